@@ -1,0 +1,71 @@
+"""Polygon helpers shared by every module: normals, areas, centroids, bounds, triangulation.
+
+Polygons are padded (N, 4, 3) float64 arrays with a vertex count (N,) of 3 or 4 (see
+:mod:`core.scene`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def polygon_normals_areas(verts: np.ndarray, nverts: np.ndarray):
+    """Unit normals (N, 3) and areas (N,) by Newell's method, relative to vertex 0.
+
+    Degenerate polygons get area 0 and normal (0, 0, 0).
+    """
+    r = verts - verts[:, :1]                    # relative to v0: exact under translation
+    # For a triangle slot 3 repeats slot 2, so the (v2, v3) and (v3, v0) terms reduce properly.
+    c = np.cross(r[:, 1], r[:, 2]) + np.cross(r[:, 2], r[:, 3])
+    c = np.where((nverts == 3)[:, None], np.cross(r[:, 1], r[:, 2]), c)
+    n2 = np.linalg.norm(c, axis=1)
+    area = 0.5 * n2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = np.where(n2[:, None] > 0, c / np.where(n2 > 0, n2, 1)[:, None], 0.0)
+    return normal, area
+
+
+def polygon_centroids(verts: np.ndarray, nverts: np.ndarray) -> np.ndarray:
+    """Area centroids (N, 3) of triangles and convex quads."""
+    tri = (verts[:, 0] + verts[:, 1] + verts[:, 2]) / 3.0
+    # Quad: area-weighted mean of the centroids of triangles (0,1,2) and (0,2,3).
+    t2 = (verts[:, 0] + verts[:, 2] + verts[:, 3]) / 3.0
+    a1 = 0.5 * np.linalg.norm(np.cross(verts[:, 1] - verts[:, 0], verts[:, 2] - verts[:, 0]), axis=1)
+    a2 = 0.5 * np.linalg.norm(np.cross(verts[:, 2] - verts[:, 0], verts[:, 3] - verts[:, 0]), axis=1)
+    w = a1 + a2
+    quad = np.where(w[:, None] > 0, (tri * a1[:, None] + t2 * a2[:, None]) / np.where(w > 0, w, 1)[:, None],
+                    verts.mean(axis=1))
+    return np.where((nverts == 3)[:, None], tri, quad)
+
+
+def polygon_bounds(verts: np.ndarray):
+    """Axis-aligned bounds (N, 3), (N, 3); padding vertices repeat real ones so they are harmless."""
+    return verts.min(axis=1), verts.max(axis=1)
+
+
+def triangulate(verts: np.ndarray, nverts: np.ndarray):
+    """Split polygons into triangles: returns (T, 3, 3) vertices and (T,) owning polygon index."""
+    quads = np.nonzero(nverts == 4)[0]
+    tris = np.concatenate([verts[:, [0, 1, 2]], verts[quads][:, [0, 2, 3]]])
+    owner = np.concatenate([np.arange(len(verts)), quads])
+    return tris, owner
+
+
+def planarity_error(verts: np.ndarray, nverts: np.ndarray) -> np.ndarray:
+    """Distance of quad vertex 3 from the plane of vertices 0-2, relative to the quad's size."""
+    n, _ = polygon_normals_areas(verts, nverts)
+    d = np.abs(np.einsum("ij,ij->i", verts[:, 3] - verts[:, 0], n))
+    size = np.linalg.norm(verts.max(axis=1) - verts.min(axis=1), axis=1)
+    return np.where(nverts == 4, d / np.where(size > 0, size, 1), 0.0)
+
+
+def polygon_point(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Points at parametric (s, t) in [0, 1]^2 on each polygon (N,) -> (N, 3).
+
+    Quads: bilinear ``(1-s)(1-t) v0 + s(1-t) v1 + s t v2 + (1-s) t v3``. Triangles: barycentric
+    ``v0 + s (v1 - v0) + t (v2 - v0)`` (callers keep s + t <= 1).
+    """
+    s = s[:, None]; t = t[:, None]
+    quad = ((1 - s) * (1 - t) * verts[:, 0] + s * (1 - t) * verts[:, 1] + s * t * verts[:, 2]
+            + (1 - s) * t * verts[:, 3])
+    tri = verts[:, 0] + s * (verts[:, 1] - verts[:, 0]) + t * (verts[:, 2] - verts[:, 0])
+    return np.where((nverts == 3)[:, None], tri, quad)

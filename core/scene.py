@@ -1,0 +1,359 @@
+"""The core scene: everything the solver needs, as numpy arrays.
+
+The Blender side (``operators/gather.py``) fills a :class:`Scene` from a depsgraph; tests and
+benchmarks build one directly (``core.scenes`` has builders). Nothing here knows about Blender.
+
+Units and conventions
+---------------------
+* Lengths in metres, world space, right-handed, Z up (Blender's frame). float64 everywhere.
+* **Radiosity** ``B`` and **emission** ``E`` are exitances in W/m^2, so a diffuse surface of
+  radiosity B has radiance B/pi (what Cycles' pixels hold). An Emission shader of colour c and
+  strength s gives ``E = pi * c * s``.
+* **Irradiance** ``H`` in W/m^2: ``B = E + rho * H``.
+* Polygons are triangles or planar convex quads, stored padded to 4 vertices: a triangle repeats
+  its third vertex in slot 3 (``poly_nverts == 3``). The front side is the side the right-handed
+  winding's normal points to.
+* A polygon with ``poly_two_sided`` receives and reflects light on both sides (open surfaces: a
+  plane, a leaf). The solver models its back side as a twin polygon with the opposite normal (see
+  :meth:`Scene.expanded_sides`), so the two sides carry separate radiosities. Closed meshes are
+  one-sided: their inside is never lit and never modelled.
+* ``poly_emission`` is what the front side emits. ``poly_emits_back`` says whether the back side
+  emits the same (Cycles' plain Emission does; ``strength * (1 - Backfacing)`` does not).
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+SCENE_FORMAT_VERSION = 1
+
+LAMP_POINT = 0
+LAMP_SPOT = 1
+LAMP_SUN = 2
+LAMP_KIND_NAMES = {LAMP_POINT: "point", LAMP_SPOT: "spot", LAMP_SUN: "sun"}
+
+
+class SceneError(ValueError):
+    """Bad input that the user must fix; the message is meant for the user."""
+
+
+@dataclass
+class Lamps:
+    """Point, spot and sun lamps as a struct of arrays (L lamps). Area lamps are polygons.
+
+    Attributes
+    ----------
+    kind : (L,) int8, LAMP_POINT / LAMP_SPOT / LAMP_SUN
+    position : (L, 3) float64, world position (ignored for suns)
+    direction : (L, 3) float64, unit vector the light travels along (spot axis; sun rays)
+    intensity : (L, 3) float64. Point and spot: radiant intensity in W/sr, so that the irradiance
+        at distance d and incidence angle theta is ``intensity * cos(theta) / d**2``. Sun:
+        irradiance in W/m^2 on a surface facing it.
+    radius : (L,) float64, point/spot emitter sphere radius (soft shadows), 0 for a point
+    angle : (L,) float64, sun angular diameter in radians
+    spot_size : (L,) float64, full cone angle in radians (spot only)
+    spot_blend : (L,) float64, Blender's spot blend in [0, 1]
+    name : list of L str
+    """
+
+    kind: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))
+    position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    direction: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    intensity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    angle: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    spot_size: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    spot_blend: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    name: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.kind.shape[0])
+
+    @staticmethod
+    def concat(parts: list["Lamps"]) -> "Lamps":
+        if not parts:
+            return Lamps()
+        out = {}
+        for f in dataclasses.fields(Lamps):
+            vals = [getattr(p, f.name) for p in parts]
+            out[f.name] = sum(vals, []) if f.name == "name" else np.concatenate(vals)
+        return Lamps(**out)
+
+    def add(self, kind: int, *, position=(0, 0, 0), direction=(0, 0, -1), intensity=(1, 1, 1),
+            radius=0.0, angle=0.0, spot_size=np.pi, spot_blend=0.0, name="lamp") -> "Lamps":
+        """Return a new Lamps with one lamp appended (for tests and builders)."""
+        d = np.asarray(direction, float)
+        d = d / np.linalg.norm(d)
+        one = Lamps(np.array([kind], np.int8), np.asarray(position, float)[None],
+                    d[None], np.broadcast_to(np.asarray(intensity, float), (3,))[None].copy(),
+                    np.array([radius], float), np.array([angle], float),
+                    np.array([spot_size], float), np.array([spot_blend], float), [name])
+        return Lamps.concat([self, one])
+
+
+@dataclass
+class Sky:
+    """Light from infinitely far away: the world.
+
+    ``radiance`` is either a constant (3,) radiance (W/m^2/sr) or an equirectangular map
+    (H, W, 3), row 0 at the top (zenith), in Blender's world convention (Cycles'
+    ``direction_to_equirectangular``): ``u = 0.5 - atan2(y, x) / (2 pi)``,
+    ``v = 0.5 + asin(z) / pi`` with v = 1 at the zenith; :mod:`core.sky` owns the mapping.
+    """
+
+    radiance: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def is_constant(self) -> bool:
+        return self.radiance.ndim == 1
+
+    @property
+    def is_black(self) -> bool:
+        return not np.any(self.radiance > 0)
+
+
+@dataclass
+class Camera:
+    """A pinhole (``'PERSP'``) or orthographic (``'ORTHO'``) camera.
+
+    Camera space is Blender's: the camera looks along -Z, +Y is up, +X is right.
+    ``matrix_world`` (4, 4) maps camera space to world space (rotation and translation only;
+    scale is removed by the gatherer). The film rectangle at distance 1 (persp) or the view
+    rectangle (ortho) spans ``[-half_width + shift_x, half_width + shift_x]`` in X and likewise in
+    Y, in the same units (shift already multiplied out). Pixels: ``width x height``, row 0 at the top.
+    """
+
+    kind: str = "PERSP"
+    matrix_world: np.ndarray = field(default_factory=lambda: np.eye(4))
+    width: int = 64
+    height: int = 64
+    half_width: float = 0.5
+    half_height: float = 0.5
+    shift_x: float = 0.0
+    shift_y: float = 0.0
+    clip_start: float = 1e-3
+    clip_end: float = 1e9
+
+
+@dataclass
+class Scene:
+    """The scene as polygons plus lamps, sky and camera. P polygons, M materials, O objects.
+
+    Attributes
+    ----------
+    poly_vertices : (P, 4, 3) float64, world positions; triangles repeat vertex 2 in slot 3
+    poly_nverts : (P,) int8, 3 or 4
+    poly_reflectance : (P, 3) float64 in [0, 1), diffuse albedo (mean over a texture)
+    poly_emission : (P, 3) float64, emitted exitance of the front side, W/m^2 (= pi * radiance)
+    poly_emits_back : (P,) bool, the back side emits ``poly_emission`` too
+    poly_two_sided : (P,) bool, the back side receives and reflects light (open surfaces)
+    poly_camera_visible : (P,) bool, seen by camera rays (False for area lamps)
+    poly_casts_shadow : (P,) bool, blocks visibility rays (False for area lamps)
+    poly_object : (P,) int32, index into ``object_names``
+    poly_material : (P,) int32, index into ``material_names``
+    poly_uv : (P, 4, 2) float64 or None, texture coordinates of each vertex (textures only)
+    material_texture : list of M entries, None or an (H, W, 3) float64 linear reflectance image
+        (row 0 at the top, sampled with ``uv`` in [0, 1], repeat); its mean is in
+        ``poly_reflectance`` already
+    """
+
+    poly_vertices: np.ndarray
+    poly_nverts: np.ndarray
+    poly_reflectance: np.ndarray
+    poly_emission: np.ndarray
+    poly_emits_back: np.ndarray
+    poly_two_sided: np.ndarray
+    poly_camera_visible: np.ndarray
+    poly_casts_shadow: np.ndarray
+    poly_object: np.ndarray
+    poly_material: np.ndarray
+    object_names: list = field(default_factory=list)
+    material_names: list = field(default_factory=list)
+    material_texture: list = field(default_factory=list)
+    poly_uv: Optional[np.ndarray] = None
+    lamps: Lamps = field(default_factory=Lamps)
+    sky: Sky = field(default_factory=Sky)
+    camera: Optional[Camera] = None
+    warnings: list = field(default_factory=list)
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def from_polygons(vertices, nverts=None, reflectance=0.5, emission=0.0, *, emits_back=False,
+                      two_sided=False, camera_visible=True, casts_shadow=True, obj=0, material=0,
+                      object_names=None, material_names=None, lamps=None, sky=None,
+                      camera=None) -> "Scene":
+        """Build a scene from (P, 3 or 4, 3) vertices and per-polygon (or scalar) attributes."""
+        v = np.asarray(vertices, dtype=np.float64)
+        if v.ndim != 3 or v.shape[2] != 3 or v.shape[1] not in (3, 4):
+            raise SceneError(f"polygon vertices must be (P, 3|4, 3), got {v.shape}")
+        P = v.shape[0]
+        if v.shape[1] == 3:
+            v = np.concatenate([v, v[:, 2:3]], axis=1)
+            nv = np.full(P, 3, np.int8)
+        else:
+            nv = np.full(P, 4, np.int8) if nverts is None else np.asarray(nverts, np.int8)
+
+        def per_poly(x, dtype, width=None):
+            a = np.asarray(x, dtype=dtype)
+            shape = (P,) if width is None else (P, width)
+            if width is not None and a.ndim == 1 and a.shape[0] == width and P != width:
+                a = a[None]
+            return np.broadcast_to(a, shape).copy()
+
+        return Scene(
+            poly_vertices=v, poly_nverts=nv,
+            poly_reflectance=per_poly(reflectance, np.float64, 3) if np.ndim(reflectance) else
+            np.full((P, 3), float(reflectance)),
+            poly_emission=per_poly(emission, np.float64, 3) if np.ndim(emission) else
+            np.full((P, 3), float(emission)),
+            poly_emits_back=per_poly(emits_back, bool), poly_two_sided=per_poly(two_sided, bool),
+            poly_camera_visible=per_poly(camera_visible, bool),
+            poly_casts_shadow=per_poly(casts_shadow, bool),
+            poly_object=per_poly(obj, np.int32), poly_material=per_poly(material, np.int32),
+            object_names=list(object_names or ["object"]),
+            material_names=list(material_names or ["material"]),
+            material_texture=[None] * len(material_names or ["material"]),
+            lamps=lamps if lamps is not None else Lamps(), sky=sky if sky is not None else Sky(),
+            camera=camera)
+
+    @staticmethod
+    def concat(scenes: list["Scene"]) -> "Scene":
+        """Join scenes (their lamps, sky and camera are taken from the first)."""
+        first = scenes[0]
+        names = ["poly_vertices", "poly_nverts", "poly_reflectance", "poly_emission",
+                 "poly_emits_back", "poly_two_sided", "poly_camera_visible", "poly_casts_shadow"]
+        kw = {n: np.concatenate([getattr(s, n) for s in scenes]) for n in names}
+        obj_off = np.cumsum([0] + [len(s.object_names) for s in scenes])[:-1]
+        mat_off = np.cumsum([0] + [len(s.material_names) for s in scenes])[:-1]
+        kw["poly_object"] = np.concatenate([s.poly_object + o for s, o in zip(scenes, obj_off)])
+        kw["poly_material"] = np.concatenate([s.poly_material + o for s, o in zip(scenes, mat_off)])
+        kw["object_names"] = sum([list(s.object_names) for s in scenes], [])
+        kw["material_names"] = sum([list(s.material_names) for s in scenes], [])
+        kw["material_texture"] = sum([list(s.material_texture) for s in scenes], [])
+        if any(s.poly_uv is not None for s in scenes):
+            kw["poly_uv"] = np.concatenate([s.poly_uv if s.poly_uv is not None
+                                            else np.zeros((s.n_polygons, 4, 2)) for s in scenes])
+        return Scene(**kw, lamps=Lamps.concat([s.lamps for s in scenes]), sky=first.sky,
+                     camera=first.camera)
+
+    # ------------------------------------------------------------------ derived geometry
+    @property
+    def n_polygons(self) -> int:
+        return int(self.poly_vertices.shape[0])
+
+    def poly_normals_areas(self):
+        """Unit normals (P, 3) and areas (P,) from Newell's method (exact for planar polygons)."""
+        from .geometry import polygon_normals_areas
+        return polygon_normals_areas(self.poly_vertices, self.poly_nverts)
+
+    def bounds(self):
+        """(min (3,), max (3,)) over all polygon vertices; zeros for an empty scene."""
+        if self.n_polygons == 0:
+            return np.zeros(3), np.zeros(3)
+        v = self.poly_vertices.reshape(-1, 3)
+        return v.min(axis=0), v.max(axis=0)
+
+    @property
+    def size(self) -> float:
+        """The scene's length scale: its bounding-box diagonal (1 for an empty scene)."""
+        lo, hi = self.bounds()
+        d = float(np.linalg.norm(hi - lo))
+        return d if d > 0 else 1.0
+
+    @property
+    def has_light(self) -> bool:
+        return bool(np.any(self.poly_emission > 0) or len(self.lamps) > 0
+                    or not self.sky.is_black)
+
+    def validate(self) -> None:
+        """Raise :class:`SceneError` with a user-facing message for input the core cannot solve."""
+        if self.n_polygons == 0:
+            raise SceneError("the scene has no mesh faces to light")
+        bad = ~np.all(np.isfinite(self.poly_vertices.reshape(self.n_polygons, -1)), axis=1)
+        if bad.any():
+            names = sorted({self.object_names[i] for i in self.poly_object[bad]
+                            if 0 <= i < len(self.object_names)})
+            raise SceneError(f"NaN or infinite coordinates in {', '.join(names) or 'the scene'}")
+        if not self.has_light:
+            raise SceneError("the scene has no light: no emissive material, no lamp and a black "
+                             "world. Add an Emission material, a lamp or a world colour")
+        for n in ("poly_reflectance", "poly_emission"):
+            a = getattr(self, n)
+            if not np.all(np.isfinite(a)) or np.any(a < 0):
+                raise SceneError(f"{n} must be finite and non-negative")
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path) -> None:
+        """Write the scene to one ``.npz`` file (format version :data:`SCENE_FORMAT_VERSION`)."""
+        arrays = {n: getattr(self, n) for n in (
+            "poly_vertices", "poly_nverts", "poly_reflectance", "poly_emission", "poly_emits_back",
+            "poly_two_sided", "poly_camera_visible", "poly_casts_shadow", "poly_object",
+            "poly_material")}
+        if self.poly_uv is not None:
+            arrays["poly_uv"] = self.poly_uv
+        for f in dataclasses.fields(Lamps):
+            if f.name != "name":
+                arrays["lamps_" + f.name] = getattr(self.lamps, f.name)
+        arrays["sky_radiance"] = self.sky.radiance
+        for i, t in enumerate(self.material_texture):
+            if t is not None:
+                arrays[f"texture_{i}"] = t
+        meta = {"format": "radiosity-scene", "version": SCENE_FORMAT_VERSION,
+                "object_names": list(self.object_names),
+                "material_names": list(self.material_names), "lamp_names": list(self.lamps.name),
+                "warnings": list(self.warnings),
+                "camera": None if self.camera is None else {
+                    k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                    for k, v in dataclasses.asdict(self.camera).items()}}
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+        np.savez_compressed(path, **arrays)
+
+    @staticmethod
+    def load(path) -> "Scene":
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            if meta.get("format") != "radiosity-scene":
+                raise SceneError(f"{path} is not a radiosity scene file")
+            if meta.get("version") != SCENE_FORMAT_VERSION:
+                raise SceneError(f"{path}: scene format {meta.get('version')}, this version reads "
+                                 f"{SCENE_FORMAT_VERSION}")
+            lamps = Lamps(**{f.name: z["lamps_" + f.name] for f in dataclasses.fields(Lamps)
+                             if f.name != "name"}, name=meta["lamp_names"])
+            cam = meta["camera"]
+            camera = None if cam is None else Camera(
+                **{k: (np.asarray(v) if k == "matrix_world" else v) for k, v in cam.items()})
+            nmat = len(meta["material_names"])
+            return Scene(
+                **{n: z[n] for n in ("poly_vertices", "poly_nverts", "poly_reflectance",
+                                     "poly_emission", "poly_emits_back", "poly_two_sided",
+                                     "poly_camera_visible", "poly_casts_shadow", "poly_object",
+                                     "poly_material")},
+                object_names=meta["object_names"], material_names=meta["material_names"],
+                material_texture=[z[f"texture_{i}"] if f"texture_{i}" in z else None
+                                  for i in range(nmat)],
+                poly_uv=z["poly_uv"] if "poly_uv" in z else None, lamps=lamps,
+                sky=Sky(z["sky_radiance"]), camera=camera, warnings=meta.get("warnings", []))
+
+    def content_hash(self) -> str:
+        """A hash of everything a solution depends on (geometry, materials, lamps, sky).
+
+        The camera is left out on purpose: a solution is view-independent.
+        """
+        import hashlib
+        h = hashlib.sha1()
+        for n in ("poly_vertices", "poly_nverts", "poly_reflectance", "poly_emission",
+                  "poly_emits_back", "poly_two_sided", "poly_casts_shadow"):
+            a = np.ascontiguousarray(getattr(self, n))
+            h.update(n.encode()); h.update(str(a.shape).encode()); h.update(a.tobytes())
+        for f in dataclasses.fields(Lamps):
+            if f.name != "name":
+                h.update(np.ascontiguousarray(getattr(self.lamps, f.name)).tobytes())
+        h.update(np.ascontiguousarray(self.sky.radiance).tobytes())
+        for t in self.material_texture:
+            h.update(b"-" if t is None else np.ascontiguousarray(t).tobytes())
+        return h.hexdigest()

@@ -1,0 +1,86 @@
+"""Settings of the two passes, and the progress / cancel protocol every long core call follows.
+
+The Blender side maps its PropertyGroup onto these dataclasses; tests and the CLI build them
+directly. Defaults are the product's defaults.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+
+class Cancelled(Exception):
+    """Raised inside a core call when its ``cancel`` event is set; nothing was returned."""
+
+
+@dataclass
+class SolverSettings:
+    """Global pass (hierarchical radiosity with clustering).
+
+    refine_tolerance : power oracle threshold, as a fraction of the scene's total emitted power:
+        a link is refined while its transported-power uncertainty exceeds this share. Smaller is
+        slower and more accurate.
+    min_element_area : smallest element, as a fraction of the scene's total surface area.
+    iteration_tolerance : stop iterating when the relative change of radiosity (max over
+        elements, area-weighted) falls below this.
+    max_iterations : hard stop for the solve loop (reported as not converged).
+    refine_passes : solve-refine-solve cycles of Hanrahan et al. 1991 (1 = refine once
+        against the emitters' power only).
+    visibility_rays : stratified rays per partially visible surface link.
+    memory_budget_mb : refinement stops (with a warning) before links and elements exceed it.
+    sky_resolution : cube-map cells per cube face edge for a textured sky (1 for constant).
+    seed : random seed of visibility sampling (results are reproducible).
+    """
+
+    refine_tolerance: float = 2e-4
+    min_element_area: float = 2e-5
+    iteration_tolerance: float = 1e-4
+    max_iterations: int = 2000
+    refine_passes: int = 2
+    visibility_rays: int = 16
+    memory_budget_mb: float = 4096.0
+    sky_resolution: int = 4
+    seed: int = 1
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+METHODS = ("A", "B", "C", "D", "E", "F")
+
+
+@dataclass
+class LocalPassSettings:
+    """Local pass (per-point irradiance reusing the links), methods A-F.
+
+    method : 'A' leaf radiosity, 'B' point form factors + stored visibility, 'C' also visibility
+        by rays for every link, 'D' rays only for primary sources, 'E' a fixed budget of
+        ``rays`` per point importance-sampled over the links, 'F' as E but fully visible links
+        use B and get no rays. 'A_SMOOTH' is A interpolated between neighbouring elements.
+    rays : ray budget per point (E, F) or rays per link (C, D).
+    samples_per_pixel : camera samples per pixel (stratified, box filter).
+    uniform_share : share of E/F's ray budget spread uniformly over the sampled links so that no
+        contributing link has probability 0.
+    seed : random seed (results are reproducible).
+    chunk_pairs : bound on (point, link) pairs held in memory at once.
+    """
+
+    method: str = "F"
+    rays: int = 16
+    samples_per_pixel: int = 4
+    uniform_share: float = 0.1
+    seed: int = 1
+    chunk_pairs: int = 4_000_000
+
+
+def report(progress, phase: str, fraction: float) -> None:
+    """Call ``progress(phase, fraction)`` if a callback was given."""
+    if progress is not None:
+        progress(phase, float(min(max(fraction, 0.0), 1.0)))
+
+
+def check_cancel(cancel) -> None:
+    """Raise :class:`Cancelled` if ``cancel`` (anything with ``is_set()``) is set."""
+    if cancel is not None and cancel.is_set():
+        raise Cancelled()

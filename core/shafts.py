@@ -1,0 +1,161 @@
+"""Shaft culling (Haines & Wallace 1991) against the cluster hierarchy, vectorised over links.
+
+The shaft of a link is the convex hull of the bounding boxes of its two ends: their union box plus
+the planes through pairs of parallel box edges where the two boxes take turns setting the union's
+extent (at most 12, usually <= 8). For a lamp or a sky cell the far "box" is a point, or the
+receiver box swept to infinity along the light's directions (see :func:`far_box`).
+
+A link is **fully visible** only when no polygon other than the link's own two lies inside or
+across its shaft -- never merely because sampled rays passed (RenderPark's 255 vs 254 rule).
+Children of a fully visible link are fully visible without a new test.
+
+Culling runs on a frontier of (shaft, node) pairs starting at (every shaft, root cluster): all
+node boxes are tested against their shaft's planes at once, pairs outside are dropped, clusters
+are opened into their children, and polygons of leaf clusters are tested by their vertices.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .hierarchy import CLUSTER, ELEMENT, _ranges
+
+#: Tolerance of the plane tests, as a fraction of the scene size: a polygon touching a shaft
+#: face (a wall meeting the floor element the shaft starts from) is outside, not an occluder.
+PLANE_TOLERANCE_REL = 1e-7
+#: Frontier pairs processed at once (bounds memory).
+FRONTIER_CHUNK = 1 << 20
+
+
+def shaft_planes(a_lo, a_hi, b_lo, b_hi):
+    """Planes of the shafts between boxes A and B (N each).
+
+    Returns ``normals`` (N, 18, 3) and ``offsets`` (N, 18): a point x is outside the shaft when
+    ``normals @ x - offsets > 0`` for any plane. Planes 0-5 are the union box's faces; 6-17 the
+    edge planes (zero normals where a plane is not needed). float64, relative to nothing: callers
+    pass coordinates already centred on the scene.
+    """
+    N = len(a_lo)
+    lo = np.minimum(a_lo, b_lo)
+    hi = np.maximum(a_hi, b_hi)
+    normals = np.zeros((N, 18, 3))
+    offsets = np.zeros((N, 18))
+    eye = np.eye(3)
+    for k in range(3):
+        normals[:, k, k] = -1.0; offsets[:, k] = -lo[:, k]
+        normals[:, 3 + k, k] = 1.0; offsets[:, 3 + k] = hi[:, k]
+    p = 6
+    ca = 0.5 * (a_lo + a_hi)
+    cb = 0.5 * (b_lo + b_hi)
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        for si in (0, 1):
+            for sj in (0, 1):
+                ai = a_hi[:, i] if si else a_lo[:, i]
+                aj = a_hi[:, j] if sj else a_lo[:, j]
+                bi = b_hi[:, i] if si else b_lo[:, i]
+                bj = b_hi[:, j] if sj else b_lo[:, j]
+                # Box A sets the union's extent on face (i, si) and B on (j, sj), or vice versa.
+                a_sets_i = (ai >= bi) if si else (ai <= bi)
+                a_sets_j = (aj >= bj) if sj else (aj <= bj)
+                b_sets_i = (bi >= ai) if si else (bi <= ai)
+                b_sets_j = (bj >= aj) if sj else (bj <= aj)
+                need = (a_sets_i & b_sets_j & ~(a_sets_j & b_sets_i)) | \
+                       (b_sets_i & a_sets_j & ~(b_sets_j & a_sets_i))
+                # Line through (ai, aj) and (bi, bj) in the (i, j) plane; normal perpendicular.
+                di = bi - ai; dj = bj - aj
+                n = di[:, None] * eye[j] - dj[:, None] * eye[i]
+                norm = np.linalg.norm(n, axis=1)
+                need &= norm > 0
+                n = n / np.where(norm > 0, norm, 1)[:, None]
+                pa = ai[:, None] * eye[i] + aj[:, None] * eye[j]
+                d = np.einsum("ij,ij->i", n, pa)
+                # Orient so that both box centres are inside (negative side).
+                flip = (np.einsum("ij,ij->i", n, ca) - d + np.einsum("ij,ij->i", n, cb) - d) > 0
+                n = np.where(flip[:, None], -n, n)
+                d = np.where(flip, -d, d)
+                normals[:, p] = np.where(need[:, None], n, 0.0)
+                offsets[:, p] = np.where(need, d, 0.0)
+                p += 1
+    return normals, offsets
+
+
+def _box_outside(normals, offsets, lo, hi, tol):
+    """True where box (lo, hi) lies entirely on the positive side of some plane. (M, ...)."""
+    # Nearest corner to each plane: min over the box of n.x = sum_k min(n_k lo_k, n_k hi_k).
+    m = np.minimum(normals * lo[:, None, :], normals * hi[:, None, :]).sum(axis=2)
+    return np.any(m - offsets > tol[:, None], axis=1)
+
+
+def _poly_outside(normals, offsets, verts, tol):
+    """True where all 4 (padded) vertices of a polygon are beyond one plane."""
+    s = np.einsum("mpk,mvk->mpv", normals, verts) - offsets[:, :, None]
+    return np.any(np.all(s > -tol[:, None, None], axis=2) & (np.abs(normals).sum(2) > 0), axis=1)
+
+
+def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None):
+    """Which shafts contain no candidate occluder.
+
+    Parameters
+    ----------
+    hierarchy : :class:`core.hierarchy.Hierarchy`
+    a_lo, a_hi, b_lo, b_hi : (N, 3) boxes of the two ends of each link
+    exclude_a, exclude_b : (N,) side index of each end's own polygon side (-1 for none); those
+        polygons (and their twins) never count as occluders
+
+    Returns
+    -------
+    empty : (N,) bool, True where the shaft is empty (the link is fully visible)
+    """
+    N = len(a_lo)
+    empty = np.ones(N, bool)
+    if N == 0:
+        return empty
+    h = hierarchy
+    nd = h.nodes
+    center = h.center
+    tol_abs = PLANE_TOLERANCE_REL * h.size
+    sides = h.sides
+    polygon_of_side = sides.polygon
+    ex_a = np.where(exclude_a >= 0, polygon_of_side[np.maximum(exclude_a, 0)], -1)
+    ex_b = np.where(exclude_b >= 0, polygon_of_side[np.maximum(exclude_b, 0)], -1)
+    normals, offsets = shaft_planes(a_lo - center, a_hi - center, b_lo - center, b_hi - center)
+    tol = np.full(N, tol_abs)
+    # Occluders are front sides only (a twin is the same geometry) that cast shadows.
+    casts = h.scene.poly_casts_shadow
+    shaft = np.arange(N)
+    node = np.full(N, h.root)
+    while len(shaft):
+        if len(shaft) > FRONTIER_CHUNK:
+            # Process the frontier depth-first in chunks to bound memory.
+            rest_s, rest_n = shaft[FRONTIER_CHUNK:], node[FRONTIER_CHUNK:]
+            shaft, node = shaft[:FRONTIER_CHUNK], node[:FRONTIER_CHUNK]
+        else:
+            rest_s = rest_n = None
+        live = empty[shaft]
+        shaft, node = shaft[live], node[live]
+        out = _box_outside(normals[shaft], offsets[shaft], nd.lo[node] - center,
+                           nd.hi[node] - center, tol[shaft])
+        shaft, node = shaft[~out], node[~out]
+        is_cl = nd.kind[node] == CLUSTER
+        # Leaf clusters hold root elements: test their polygons directly.
+        kids, owner = h.children(node[is_cl])
+        ks = shaft[is_cl][owner]
+        kid_is_elem = nd.kind[kids] == ELEMENT
+        # Elements reached directly (root elements) -> polygon test.
+        el_s = np.concatenate([shaft[~is_cl], ks[kid_is_elem]])
+        el_n = np.concatenate([node[~is_cl], kids[kid_is_elem]])
+        if len(el_n):
+            side = nd.side[el_n]
+            poly = polygon_of_side[side]
+            cand = (~sides.is_back[side]) & casts[poly] & (poly != ex_a[el_s]) & (poly != ex_b[el_s])
+            el_s, el_n = el_s[cand], el_n[cand]
+            if len(el_n):
+                pout = _poly_outside(normals[el_s], offsets[el_s], nd.verts[el_n] - center,
+                                     tol[el_s])
+                hit = el_s[~pout]
+                empty[hit] = False
+        shaft = ks[~kid_is_elem]
+        node = kids[~kid_is_elem]
+        if rest_s is not None:
+            shaft = np.concatenate([shaft, rest_s])
+            node = np.concatenate([node, rest_n])
+    return empty

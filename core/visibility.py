@@ -1,0 +1,145 @@
+"""Ray casting through Embree (embreex), in large batches.
+
+This is the only module that talks to Embree. Geometry is handed to Embree in float32 *relative
+to the scene's centre* (float32 only at this boundary); every caller works in float64 and passes
+ray segments, which are shortened at both ends by a scene-relative epsilon so that a ray leaving a
+surface does not hit that surface and a ray aimed at a source polygon does not hit the source.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import triangulate
+
+#: Rays per Embree call: large enough to amortise the call, small enough to bound memory.
+RAY_CHUNK = 1 << 21
+
+#: Ray offset as a fraction of the scene's size (bounding-box diagonal). float32 resolves about
+#: 6e-8 of the coordinate magnitude, so 1e-5 of the scene size is well above round-off while
+#: far below any feature the solver resolves (its minimum element is ~1e-3 of the scene size).
+RAY_EPSILON_REL = 1e-5
+
+
+class RayCaster:
+    """Shadow and primary rays against a set of polygons.
+
+    Parameters
+    ----------
+    verts : (P, 4, 3) float64 padded polygons, nverts : (P,) int
+    mask : (P,) bool or None, which polygons take part (e.g. ``poly_casts_shadow``)
+    scene_size : float, the length that ray offsets are relative to
+    """
+
+    def __init__(self, verts: np.ndarray, nverts: np.ndarray, mask=None, scene_size=None):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        verts = np.asarray(verts, np.float64)
+        idx = np.arange(len(verts)) if mask is None else np.nonzero(mask)[0]
+        tris, owner = triangulate(verts[idx], np.asarray(nverts)[idx])
+        self.tri_polygon = idx[owner].astype(np.int64)
+        self.tri_vertices = tris
+        if len(verts):
+            lo, hi = verts.reshape(-1, 3).min(0), verts.reshape(-1, 3).max(0)
+        else:
+            lo = hi = np.zeros(3)
+        self.center = 0.5 * (lo + hi)
+        self.size = float(scene_size) if scene_size else float(max(np.linalg.norm(hi - lo), 1e-30))
+        self.epsilon = RAY_EPSILON_REL * self.size
+        self.rays_cast = 0
+        self._scene = None
+        if len(tris):
+            self._scene = rtcore_scene.EmbreeScene()
+            v = (tris - self.center).reshape(-1, 3).astype(np.float32)
+            f = np.arange(len(v), dtype=np.int32).reshape(-1, 3)
+            self._mesh = TriangleMesh(self._scene, v, f)
+
+    # ------------------------------------------------------------------ shadow rays
+    def segment_blocked(self, origins: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """True where something lies strictly between ``origins`` and ``targets`` (both (N, 3)).
+
+        The segment is shortened by ``epsilon`` at both ends.
+        """
+        d = np.asarray(targets, np.float64) - np.asarray(origins, np.float64)
+        length = np.linalg.norm(d, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = d / np.where(length > 0, length, 1.0)[:, None]
+        o = origins + u * self.epsilon
+        return self.ray_blocked(o, u, length - 2 * self.epsilon)
+
+    def ray_blocked(self, origins: np.ndarray, directions: np.ndarray, tfar=None) -> np.ndarray:
+        """True where the ray ``origins + t * directions``, 0 < t < tfar, hits a polygon.
+
+        ``directions`` must be unit vectors; ``tfar`` None means infinity. Rays with tfar <= 0
+        are never blocked.
+        """
+        n = len(origins)
+        out = np.zeros(n, bool)
+        if self._scene is None or n == 0:
+            return out
+        self.rays_cast += n
+        if tfar is None:
+            tfar = np.full(n, 1e30)
+        tfar = np.asarray(tfar, np.float64)
+        live = tfar > 0
+        for s in range(0, n, RAY_CHUNK):
+            e = min(s + RAY_CHUNK, n)
+            sel = live[s:e]
+            if not sel.any():
+                continue
+            o = (origins[s:e][sel] - self.center).astype(np.float32)
+            d = directions[s:e][sel].astype(np.float32)
+            t = np.minimum(tfar[s:e][sel], 1e30).astype(np.float32)
+            res = self._scene.run(o, d, dists=t, query="OCCLUDED")
+            blk = np.zeros(e - s, bool)
+            blk[sel] = np.asarray(res) != -1
+            out[s:e] = blk
+        return out
+
+    # ------------------------------------------------------------------ primary rays
+    def intersect(self, origins: np.ndarray, directions: np.ndarray, tnear=0.0):
+        """First hits of rays: (t (N,), polygon (N,) or -1, triangle (N,) or -1, b1, b2).
+
+        ``b1, b2`` are Embree's barycentrics on the hit triangle (weights of its vertices 1 and 2).
+        ``t`` is in the units of ``directions`` (unit vectors give metres); misses get t = inf.
+        """
+        n = len(origins)
+        t_out = np.full(n, np.inf)
+        tri_out = np.full(n, -1, np.int64)
+        b1 = np.zeros(n)
+        b2 = np.zeros(n)
+        if self._scene is None or n == 0:
+            return t_out, tri_out.copy(), tri_out, b1, b2
+        self.rays_cast += n
+        for s in range(0, n, RAY_CHUNK):
+            e = min(s + RAY_CHUNK, n)
+            o = (origins[s:e] + directions[s:e] * tnear - self.center).astype(np.float32)
+            d = directions[s:e].astype(np.float32)
+            r = self._scene.run(o, d, output=1)
+            prim = np.asarray(r["primID"]).astype(np.int64)
+            hit = prim >= 0
+            tri_out[s:e] = prim
+            t_out[s:e] = np.where(hit, np.asarray(r["tfar"], np.float64) + tnear, np.inf)
+            b1[s:e] = np.asarray(r["u"], np.float64)
+            b2[s:e] = np.asarray(r["v"], np.float64)
+        poly = np.where(tri_out >= 0, self.tri_polygon[np.maximum(tri_out, 0)], -1)
+        return t_out, poly, tri_out, b1, b2
+
+    def refine_hits(self, origins, directions, tri):
+        """Recompute hit distances and barycentrics in float64 against the hit triangles.
+
+        Embree works in float32; the local pass wants hit points accurate to float64 so that the
+        point lies on its polygon. Returns (t, b1, b2) for rays with ``tri >= 0``.
+        """
+        v = self.tri_vertices[tri]                 # (N, 3, 3)
+        e1 = v[:, 1] - v[:, 0]
+        e2 = v[:, 2] - v[:, 0]
+        p = np.cross(directions, e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        det = np.where(np.abs(det) > 0, det, 1e-300)
+        s = origins - v[:, 0]
+        b1 = np.einsum("ij,ij->i", s, p) / det
+        q = np.cross(s, e1)
+        b2 = np.einsum("ij,ij->i", directions, q) / det
+        t = np.einsum("ij,ij->i", e2, q) / det
+        return t, b1, b2
