@@ -1,0 +1,91 @@
+"""Bake Vertex Radiosity and Bake Lightmaps."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty
+
+from . import pipeline
+from .base import RadiosityJobOperator
+
+
+class RADIOSITY_OT_bake_vertex(RadiosityJobOperator, bpy.types.Operator):
+    """Compute the light at every vertex corner of the meshes with the local pass and store it
+    as the colour attribute 'Radiosity' (linear radiance, corner domain so that hard edges and
+    material borders stay sharp). Meshes whose modifiers change the topology are skipped"""
+    bl_idname = "radiosity.bake_vertex"
+    bl_label = "Bake Vertex Radiosity"
+    bl_options = {'REGISTER', 'UNDO'}
+    operation = "bake_vertex"
+
+    selected_only: BoolProperty(
+        name="Selected Only", default=False,
+        description="Bake only the selected mesh objects (otherwise every mesh visible to the "
+                    "render)")
+
+    def objects(self, context):
+        if self.selected_only:
+            return [ob.name for ob in context.selected_objects if ob.type == 'MESH']
+        return None
+
+
+def objects_missing_uv(context) -> list:
+    return [ob for ob in pipeline.lightmap_objects(context.scene)
+            if pipeline.lightmap_uv_name(ob) is None]
+
+
+def create_lightmap_uv(context, ob, name: str = pipeline.LIGHTMAP_UV_DEFAULT) -> str:
+    """Add the UV map ``name`` to ``ob`` and fill it with Lightmap Pack (other maps untouched,
+    the active map restored)."""
+    me = ob.data
+    uvs = me.uv_layers
+    old_active = uvs.active_index if len(uvs) else -1
+    layer = uvs.get(name) or uvs.new(name=name, do_init=False)
+    uvs.active = layer
+    with context.temp_override(selected_objects=[ob], selected_editable_objects=[ob],
+                               active_object=ob, object=ob):
+        bpy.ops.uv.lightmap_pack(PREF_CONTEXT='ALL_FACES', PREF_PACK_IN_ONE=False,
+                                 PREF_NEW_UVLAYER=False)
+    if old_active >= 0:
+        uvs.active_index = old_active
+    ob.radiosity_lightmap.uv_map = layer.name
+    return layer.name
+
+
+class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
+    """Bake a lightmap for every object with 'Bake Lightmap' enabled: the local pass at the
+    texel centres of its UV map, dilated into the gutters, saved as EXR and loaded as an image"""
+    bl_idname = "radiosity.bake_lightmaps"
+    bl_label = "Bake Lightmaps"
+    bl_options = {'REGISTER', 'UNDO'}
+    operation = "bake_lightmaps"
+
+    create_missing_uv: BoolProperty(
+        name="Create Missing UV Maps", default=False,
+        description="Objects without a lightmap UV map get a new UV map 'Lightmap' made by "
+                    "Lightmap Pack (their other UV maps are left alone)")
+
+    def invoke(self, context, event):
+        missing = objects_missing_uv(context)
+        if missing and not self.create_missing_uv:
+            self.create_missing_uv = True
+            names = ", ".join(ob.name for ob in missing[:5]) + (" ..." if len(missing) > 5
+                                                               else "")
+            return context.window_manager.invoke_confirm(
+                self, event, title="Create Lightmap UV Maps?",
+                message=f"{names} {'has' if len(missing) == 1 else 'have'} no lightmap UV "
+                        f"map. Create '{pipeline.LIGHTMAP_UV_DEFAULT}' with Lightmap Pack?",
+                confirm_text="Create and Bake")
+        return self.execute(context)
+
+    def before(self, context) -> bool:
+        if self.create_missing_uv:
+            for ob in objects_missing_uv(context):
+                if not ob.data.is_editable:
+                    self.report({'ERROR'}, f"{ob.name}: its mesh is linked and cannot get a UV "
+                                           f"map")
+                    return False
+                create_lightmap_uv(context, ob)
+        return True
+
+
+classes = (RADIOSITY_OT_bake_vertex, RADIOSITY_OT_bake_lightmaps)

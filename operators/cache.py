@@ -1,0 +1,103 @@
+"""The solution cache: memory plus one ``.npz`` per solution in a cache folder.
+
+A solution depends on the gathered geometry, materials, lamps and sky (``Scene.content_hash()``,
+which leaves the camera out) and on the solver settings (``SolverSettings.to_json()``); the key
+hashes both. Moving the camera therefore reuses the solution; any other change makes a new key.
+
+The folder is ``$RADIOSITY_CACHE_DIR`` when set, else ``<temp>/radiosity_cache``. Nothing here
+imports bpy: the worker thread writes the file right after solving.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections import OrderedDict
+
+#: Solutions kept in memory (most recent last).
+MEMORY_SLOTS = 3
+
+_memory: "OrderedDict[str, object]" = OrderedDict()
+
+
+def cache_dir() -> str:
+    return os.environ.get("RADIOSITY_CACHE_DIR") or os.path.join(tempfile.gettempdir(),
+                                                                 "radiosity_cache")
+
+
+def solution_key(scene, solver_settings) -> str:
+    h = hashlib.sha1()
+    h.update(scene.content_hash().encode())
+    h.update(solver_settings.to_json().encode())
+    return h.hexdigest()[:20]
+
+
+def file_for(key: str) -> str:
+    return os.path.join(cache_dir(), f"solution_{key}.npz")
+
+
+def lookup(key: str, scene, use_file: bool = True):
+    """(solution, where) with where in {'memory', 'file'}, or (None, None)."""
+    sol = _memory.get(key)
+    if sol is not None:
+        _memory.move_to_end(key)
+        return sol, "memory"
+    if use_file:
+        path = file_for(key)
+        if os.path.isfile(path):
+            try:
+                from ..core.hierarchy import Solution
+                sol = Solution.load(path, scene)
+            except Exception as e:  # stale format, another scene, truncated file: re-solve
+                print(f"Radiosity: ignoring cached solution {path}: {e}")
+                return None, None
+            remember(key, sol)
+            return sol, "file"
+    return None, None
+
+
+def remember(key: str, solution) -> None:
+    _memory[key] = solution
+    _memory.move_to_end(key)
+    while len(_memory) > MEMORY_SLOTS:
+        _memory.popitem(last=False)
+
+
+def store(key: str, solution, use_file: bool = True) -> str | None:
+    """Keep ``solution`` in memory and (optionally) on disk; returns the file written."""
+    remember(key, solution)
+    if not use_file:
+        return None
+    path = file_for(key)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".part.npz"
+    try:
+        solution.save(tmp)
+        os.replace(tmp, path)
+    except Exception as e:  # a cache that cannot be written is not an error of the run
+        print(f"Radiosity: could not write the solution cache {path}: {e}")
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        return None
+    return path
+
+
+def clear(files: bool = True) -> int:
+    """Forget every cached solution; returns how many entries (memory + files) were dropped."""
+    n = len(_memory)
+    _memory.clear()
+    if files and os.path.isdir(cache_dir()):
+        for name in os.listdir(cache_dir()):
+            if name.startswith("solution_") and name.endswith(".npz"):
+                try:
+                    os.remove(os.path.join(cache_dir(), name))
+                    n += 1
+                except OSError:
+                    pass
+    return n
+
+
+def in_memory() -> list:
+    return list(_memory)

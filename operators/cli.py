@@ -1,0 +1,162 @@
+"""``blender -b scene.blend -c radiosity <solve|render|bake-vertex|bake-lightmaps> [options]``.
+
+Registered with ``bpy.utils.register_cli_command``; :func:`main` takes the argument list after
+the command name and returns the process exit code (0 ok, 1 error, 2 bad usage, 130
+cancelled). Progress goes to stdout, errors to stderr. It calls the same service
+(:func:`pipeline.run`) as the buttons, with an explicit scene, not ``bpy.ops``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import bpy
+
+from . import pipeline
+
+COMMAND = "radiosity"
+SUBCOMMANDS = {"solve": "solve", "render": "solve_and_render", "bake-vertex": "bake_vertex",
+               "bake-lightmaps": "bake_lightmaps"}
+_handles = []
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):          # no sys.exit inside Blender: report and return 2
+        raise _UsageError(f"{self.prog}: error: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="blender -b FILE.blend -c radiosity",
+                description="Hierarchical radiosity: solve, render, or bake a .blend headless.",
+                epilog="Settings not given come from the scene's Radiosity panel. Example: "
+                       "blender -b room.blend -c radiosity render --method F --rays 32 "
+                       "--output /tmp/out --png")
+    p.add_argument("command", choices=list(SUBCOMMANDS),
+                   help="solve: global pass only (fills the solution cache); render: solve if "
+                        "needed and render the camera; bake-vertex: colour attribute "
+                        "'Radiosity' on the meshes; bake-lightmaps: lightmaps of the enabled "
+                        "objects")
+    p.add_argument("--scene", help="scene name (default: the file's active scene)")
+    g = p.add_argument_group("local pass")
+    g.add_argument("--method", choices=["A", "A_SMOOTH", "B", "C", "D", "E", "F"])
+    g.add_argument("--rays", type=int, help="rays per point (E, F) or per link (C, D)")
+    g.add_argument("--spp", type=int, dest="samples_per_pixel", help="samples per pixel")
+    g.add_argument("--seed", type=int)
+    g = p.add_argument_group("global pass")
+    g.add_argument("--refine-tolerance", type=float)
+    g.add_argument("--min-element-area", type=float)
+    g.add_argument("--visibility-rays", type=int)
+    g.add_argument("--iteration-tolerance", type=float)
+    g.add_argument("--memory-budget-mb", type=float)
+    g.add_argument("--no-cache", action="store_true", help="do not read or write the solution "
+                   "cache file (memory only)")
+    g = p.add_argument_group("output")
+    g.add_argument("--output", help="output folder (default: the scene's Output Folder)")
+    g.add_argument("--name", help="rendered image file name without extension")
+    g.add_argument("--png", action="store_true", help="also write a PNG (view transform)")
+    g.add_argument("--no-exr", action="store_true", help="do not write the EXR")
+    g = p.add_argument_group("baking")
+    g.add_argument("--objects", nargs="+", metavar="NAME",
+                   help="objects to bake (default: vertex: every rendered mesh; lightmaps: the "
+                        "objects with Bake Lightmap enabled)")
+    g.add_argument("--lightmap-resolution", type=int, help="override every lightmap's size")
+    g.add_argument("--create-uv", action="store_true", help="create a 'Lightmap' UV map with "
+                   "Lightmap Pack on objects that have none")
+    g.add_argument("--save", action="store_true", help="save the .blend after baking (keeps "
+                   "the colour attributes and lightmap images)")
+    return p
+
+
+def _overrides(a) -> dict:
+    ov = {}
+    for k in ("method", "rays", "samples_per_pixel", "seed", "refine_tolerance",
+              "min_element_area", "visibility_rays", "iteration_tolerance", "memory_budget_mb",
+              "lightmap_resolution"):
+        v = getattr(a, k)
+        if v is not None:
+            ov[k] = v
+    if a.output:
+        ov["output_dir"] = a.output
+    if a.name:
+        ov["output_name"] = a.name
+    if a.png:
+        ov["write_png"] = True
+    if a.no_exr:
+        ov["write_exr"] = False
+    if a.no_cache:
+        ov["cache_to_file"] = False
+    return ov
+
+
+def main(argv) -> int:
+    from ..core.scene import SceneError
+    from ..core.settings import Cancelled
+    from .jobs import printing_sink
+
+    parser = build_parser()
+    argv = list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0 if argv else 2
+    try:
+        a = parser.parse_args(argv)
+    except _UsageError as e:
+        parser.print_usage(sys.stderr)
+        print(e, file=sys.stderr)
+        return 2
+    except SystemExit as e:            # --help inside a sub-command
+        return int(e.code or 0)
+    scene = bpy.data.scenes.get(a.scene) if a.scene else bpy.context.scene
+    if scene is None:
+        print(f"radiosity: error: no scene named {a.scene!r}", file=sys.stderr)
+        return 2
+    operation = SUBCOMMANDS[a.command]
+    print(f"radiosity: {a.command} on scene {scene.name!r} of "
+          f"{bpy.data.filepath or '(unsaved file)'}", flush=True)
+    try:
+        if a.create_uv and operation == "bake_lightmaps":
+            from .bake import create_lightmap_uv
+            names = set(a.objects or [])
+            for ob in pipeline.lightmap_objects(scene, a.objects):
+                if pipeline.lightmap_uv_name(ob) is None and (not names or ob.name in names):
+                    uv = create_lightmap_uv(bpy.context, ob)
+                    print(f"radiosity: created UV map {uv!r} on {ob.name}")
+        stats = pipeline.run(bpy.context, scene, operation, objects=a.objects,
+                             overrides=_overrides(a), progress_sink=printing_sink("radiosity"))
+    except Cancelled:
+        print("radiosity: cancelled", file=sys.stderr)
+        return 130
+    except (SceneError, pipeline.Unavailable, ValueError) as e:
+        print(f"radiosity: error: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:
+        import traceback
+        traceback.print_exc()
+        print(f"radiosity: error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    for w in stats.get("warnings", []):
+        print(f"radiosity: warning: {w}")
+    print("radiosity: " + pipeline.format_summary(stats))
+    for f in stats.get("files", []):
+        print(f"radiosity: wrote {f}")
+    if a.save and operation in ("bake_vertex", "bake_lightmaps"):
+        if not bpy.data.filepath:
+            print("radiosity: error: --save needs a saved .blend", file=sys.stderr)
+            return 1
+        bpy.ops.wm.save_mainfile()
+        print(f"radiosity: saved {bpy.data.filepath}")
+    return 0
+
+
+def register():
+    if hasattr(bpy.utils, "register_cli_command"):
+        _handles.append(bpy.utils.register_cli_command(COMMAND, main))
+
+
+def unregister():
+    while _handles:
+        bpy.utils.unregister_cli_command(_handles.pop())

@@ -1,0 +1,457 @@
+"""The service every entry point calls: the buttons, the CLI, the render engine and the demo.
+
+Each operation runs in three steps:
+
+1. :func:`prepare` (main thread): read the settings, gather the scene (``operators/gather.py``),
+   look the solution up in the cache, read the meshes to bake. Raises
+   :class:`core.scene.SceneError` (bad input) or :class:`Unavailable` (a core module missing).
+2. :func:`compute` (worker thread or inline; no bpy): solve when needed, then the local pass
+   (render, vertex points or lightmap texels). Raises :class:`core.settings.Cancelled` when the
+   cancel event is set; nothing has been written to the .blend or to the output folder then.
+3. :func:`apply` (main thread): write everything back in one step (image datablock, EXR / PNG,
+   colour attributes, lightmaps) and store the statistics in ``scene.radiosity.last_stats``.
+
+:func:`run` chains the three synchronously (background mode, CLI, tests).
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from . import cache
+from .jobs import Progress, run_sync
+
+OPERATIONS = ("solve", "render", "solve_and_render", "bake_vertex", "bake_lightmaps")
+RENDER_IMAGE_NAME = "Radiosity Render"
+VERTEX_ATTRIBUTE = "Radiosity"
+LIGHTMAP_UV_DEFAULT = "Lightmap"
+
+#: Core modules each step needs (checked before any work, so the user gets one clear message).
+_NEEDS = {
+    "solve": ("solver",),
+    "render": ("solver", "render", "imageio"),
+    "bake_vertex": ("solver", "local_pass"),
+    "bake_lightmaps": ("solver", "bake", "imageio"),
+}
+
+
+class Unavailable(RuntimeError):
+    """A part of the core this operation needs is not in this build."""
+
+
+def missing_core_modules(operation: str) -> list:
+    """Names of the ``core`` modules ``operation`` needs that do not exist."""
+    base = __package__.rsplit(".", 1)[0]
+    needs = _NEEDS["render" if operation == "solve_and_render" else operation]
+    return [f"core.{m}" for m in needs if importlib.util.find_spec(f"{base}.core.{m}") is None]
+
+
+def missing_gatherer() -> bool:
+    return importlib.util.find_spec(f"{__package__}.gather") is None
+
+
+def check_available(operation: str) -> None:
+    missing = missing_core_modules(operation)
+    if missing_gatherer():
+        missing.insert(0, "operators.gather")
+    if missing:
+        raise Unavailable(f"{operation.replace('_', ' ')} needs {', '.join(missing)}, which "
+                          f"this build of the Radiosity extension does not have yet")
+
+
+# ---------------------------------------------------------------------------------- data
+@dataclass
+class Prepared:
+    operation: str
+    scene_name: str
+    core_scene: object
+    solver: object
+    local: object
+    key: str
+    solution: object = None          # from the cache, or None: compute() solves
+    solution_source: str = ""        # "memory" / "file" / "" (to be solved)
+    use_file_cache: bool = True
+    camera: object = None
+    meshes: list = field(default_factory=list)          # MeshArrays to bake
+    lightmaps: list = field(default_factory=list)       # (MeshArrays, resolution, margin)
+    warnings: list = field(default_factory=list)
+    output_dir: str = ""
+    output_name: str = "render"
+    write_exr: bool = True
+    write_png: bool = False
+    lightmap_preview: bool = False
+    seconds: dict = field(default_factory=dict)
+
+    @property
+    def renders(self) -> bool:
+        return self.operation in ("render", "solve_and_render")
+
+
+@dataclass
+class Result:
+    solution: object
+    solution_source: str                                 # "memory", "file" or "solved"
+    image: Optional[np.ndarray] = None                   # (H, W, 3) float32 radiance
+    render_stats: dict = field(default_factory=dict)
+    vertex: list = field(default_factory=list)           # (MeshArrays, (L,3) radiance, stats)
+    lightmaps: list = field(default_factory=list)        # (MeshArrays, (R,R,3) radiance)
+    seconds: dict = field(default_factory=dict)
+    cache_file: Optional[str] = None
+
+
+# ---------------------------------------------------------------------------------- prepare
+def output_folder(scene_settings, warnings: list) -> str:
+    """The absolute output folder; a '//' path of an unsaved file goes to the temp folder."""
+    import bpy
+    raw = scene_settings.output_dir or "//radiosity/"
+    if raw.startswith("//") and not bpy.data.filepath:
+        path = os.path.join(tempfile.gettempdir(), "radiosity", raw[2:])
+        warnings.append(f"the .blend is not saved: writing to {path}")
+        return os.path.normpath(path)
+    return os.path.normpath(bpy.path.abspath(raw))
+
+
+def lightmap_uv_name(ob) -> Optional[str]:
+    """The UV map a lightmap of ``ob`` uses, or None if it has none of that name."""
+    uvs = ob.data.uv_layers
+    want = ob.radiosity_lightmap.uv_map
+    if want:
+        return want if uvs.get(want) is not None else None
+    if uvs.get(LIGHTMAP_UV_DEFAULT) is not None:
+        return LIGHTMAP_UV_DEFAULT
+    return uvs.active.name if uvs.active is not None else None
+
+
+def lightmap_objects(scene, names=None) -> list:
+    """Objects to bake lightmaps for: ``names`` if given, else the enabled mesh objects."""
+    if names:
+        missing = [n for n in names if scene.objects.get(n) is None]
+        if missing:
+            from ..core.scene import SceneError
+            raise SceneError(f"no object named {', '.join(missing)} in scene {scene.name!r}")
+        obs = [scene.objects[n] for n in names]
+    else:
+        obs = [ob for ob in scene.objects if ob.type == 'MESH' and ob.radiosity_lightmap.enabled]
+    return [ob for ob in obs if ob.type == 'MESH']
+
+
+def vertex_objects(scene, names=None) -> list:
+    if names:
+        return [scene.objects[n] for n in names if n in scene.objects
+                and scene.objects[n].type == 'MESH']
+    return [ob for ob in scene.objects if ob.type == 'MESH' and not ob.hide_render]
+
+
+def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, report=None,
+            overrides: Optional[dict] = None) -> Prepared:
+    """Main-thread step: settings, gather, cache lookup and mesh reading.
+
+    ``context`` may be None when ``depsgraph`` is given (the render engine). ``objects`` limits
+    the bake to these object names. ``overrides`` replaces scene settings for this run only
+    (the CLI's options), e.g. ``{"method": "C", "output_dir": "/tmp/x"}``.
+    """
+    if operation not in OPERATIONS:
+        raise ValueError(f"unknown operation {operation!r}")
+    check_available(operation)
+    from ..core.scene import SceneError
+    from .gather import gather_scene
+    from .meshdata import read_mesh
+
+    t0 = time.perf_counter()
+    props = scene.radiosity
+    solver = props.to_solver_settings()
+    local = props.to_local_settings()
+    ov = dict(overrides or {})
+    for k in list(ov):
+        hit = [t for t in (solver, local) if hasattr(t, k)]
+        for target in hit:              # 'seed' is in both
+            setattr(target, k, type(getattr(target, k))(ov[k]))
+        if hit:
+            ov.pop(k)
+    if depsgraph is None:
+        depsgraph = context.evaluated_depsgraph_get()
+    core_scene, warnings = gather_scene(depsgraph if context is None else context, scene,
+                                        report=report)
+    warnings = list(warnings or [])
+    core_scene.validate()
+    key = cache.solution_key(core_scene, solver)
+    use_file = bool(ov.pop("cache_to_file", props.cache_to_file))
+    sol, where = cache.lookup(key, core_scene, use_file=use_file)
+    prep = Prepared(operation=operation, scene_name=scene.name, core_scene=core_scene,
+                    solver=solver, local=local, key=key, solution=sol,
+                    solution_source=where or "", use_file_cache=use_file, warnings=warnings)
+    prep.output_name = ov.pop("output_name", props.output_name) or "render"
+    prep.write_exr = bool(ov.pop("write_exr", props.write_exr))
+    prep.write_png = bool(ov.pop("write_png", props.write_png))
+    prep.lightmap_preview = bool(ov.pop("lightmap_preview", props.lightmap_preview))
+    out = ov.pop("output_dir", None)
+    prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)
+
+    if prep.renders:
+        if core_scene.camera is None:
+            raise SceneError("the scene has no camera: add one (or set Scene > Camera) to render")
+        prep.camera = core_scene.camera
+    elif operation == "bake_vertex":
+        for ob in vertex_objects(scene, objects):
+            if ob.data.users > 1 and any(m.object_name != ob.name and m.mesh_name == ob.data.name
+                                         for m in prep.meshes):
+                warnings.append(f"{ob.name}: shares its mesh with another object; skipped "
+                                f"(make it single-user to bake it separately)")
+                continue
+            m = read_mesh(ob, depsgraph, uv_name=_active_uv(ob))
+            if len(m.corner_positions) != m.n_corners_original:
+                warnings.append(f"{ob.name}: its modifiers change the topology; skipped (apply "
+                                f"them to bake vertex radiosity)")
+                continue
+            prep.meshes.append(m)
+        if not prep.meshes:
+            raise SceneError("no mesh to bake vertex radiosity on")
+    elif operation == "bake_lightmaps":
+        obs = lightmap_objects(scene, objects)
+        if not obs:
+            raise SceneError("no object has a lightmap enabled (Object Properties > Radiosity "
+                             "Lightmap > Bake Lightmap)")
+        no_uv = [ob.name for ob in obs if lightmap_uv_name(ob) is None]
+        if no_uv:
+            raise SceneError(f"no lightmap UV map on {', '.join(no_uv)}: add one, or let Bake "
+                             f"Lightmaps create '{LIGHTMAP_UV_DEFAULT}' with Lightmap Pack")
+        res_override = ov.pop("lightmap_resolution", None)
+        for ob in obs:
+            lm = ob.radiosity_lightmap
+            prep.lightmaps.append((read_mesh(ob, depsgraph, uv_name=lightmap_uv_name(ob)),
+                                   int(res_override or lm.resolution), int(lm.margin)))
+    if ov:
+        raise ValueError(f"unknown settings: {', '.join(sorted(ov))}")
+    prep.seconds["gather"] = time.perf_counter() - t0
+    return prep
+
+
+def _active_uv(ob) -> Optional[str]:
+    uvs = ob.data.uv_layers
+    for layer in uvs:
+        if getattr(layer, "active_render", False):
+            return layer.name
+    return uvs.active.name if uvs.active is not None else None
+
+
+def progress_weights(prep: Prepared) -> list:
+    w = [("solve", 0.0 if prep.solution is not None else 3.0)]
+    if prep.renders:
+        w.append(("render", 2.0))
+    elif prep.operation == "bake_vertex":
+        w.append(("shade", 2.0))
+    elif prep.operation == "bake_lightmaps":
+        w.append(("bake", 2.0))
+    return w
+
+
+# ---------------------------------------------------------------------------------- compute
+def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
+    """Worker step: pure core calls on the prepared arrays. Never touches bpy."""
+    from ..core.settings import check_cancel
+    seconds = {}
+    sol, source, cache_file = prep.solution, prep.solution_source, None
+    if sol is None:
+        from ..core.solver import solve
+        t = time.perf_counter()
+        sol = solve(prep.core_scene, prep.solver, progress=progress.phase("solve"), cancel=cancel)
+        seconds["solve"] = time.perf_counter() - t
+        source = "solved"
+        check_cancel(cancel)
+        cache_file = cache.store(prep.key, sol, use_file=prep.use_file_cache)
+    res = Result(solution=sol, solution_source=source, seconds=seconds, cache_file=cache_file)
+    check_cancel(cancel)
+    if prep.renders:
+        from ..core.render import render_image
+        t = time.perf_counter()
+        img, st = render_image(sol, prep.camera, prep.local, progress=progress.phase("render"),
+                               cancel=cancel)
+        seconds["render"] = time.perf_counter() - t
+        res.image = np.asarray(img, np.float32)
+        res.render_stats = dict(st or {})
+    elif prep.operation == "bake_vertex":
+        from ..core.local_pass import shade_points
+        from .meshdata import corner_points, triangle_polygons
+        t = time.perf_counter()
+        total = sum(len(m.corner_positions) for m in prep.meshes) or 1
+        done = 0
+        for m in prep.meshes:
+            check_cancel(cancel)
+            tri_poly = triangle_polygons(prep.core_scene, m.tri_positions, m.tri_face_normals,
+                                         m.object_name)
+            pts, nrm, poly = corner_points(m, tri_poly, prep.core_scene.size)
+            rad = np.zeros((len(pts), 3), np.float64)
+            ok = poly >= 0
+            stats = {}
+            if ok.any():
+                base = done / total
+                share = len(pts) / total
+                cb = progress.phase("shade")
+                sub = (lambda ph, f, b=base, s=share: cb(ph, b + s * f))
+                uv = None
+                if getattr(prep.core_scene, "poly_uv", None) is not None and m.corner_uv is not None:
+                    uv = m.corner_uv[ok]
+                r = shade_points(sol, pts[ok], nrm[ok], poly[ok], prep.local, uv=uv,
+                                 progress=sub, cancel=cancel)
+                rad[ok] = np.asarray(r.radiosity, np.float64)
+                stats = dict(getattr(r, "stats", {}) or {})
+            stats["unmapped_corners"] = int((~ok).sum())
+            res.vertex.append((m, (rad / np.pi).astype(np.float32), stats))
+            done += len(pts)
+        seconds["shade"] = time.perf_counter() - t
+    elif prep.operation == "bake_lightmaps":
+        from ..core.bake import bake_lightmap
+        from .meshdata import triangle_polygons
+        t = time.perf_counter()
+        n = len(prep.lightmaps) or 1
+        for i, (m, resolution, margin) in enumerate(prep.lightmaps):
+            check_cancel(cancel)
+            tri_poly = triangle_polygons(prep.core_scene, m.tri_positions, m.tri_face_normals,
+                                         m.object_name)
+            keep = tri_poly >= 0
+            cb = progress.phase("bake")
+            sub = (lambda ph, f, i=i: cb(f"{m.object_name} {ph}", (i + f) / n))
+            lm = bake_lightmap(sol, m.tri_uv[keep], m.tri_positions[keep],
+                               m.tri_corner_normals[keep], tri_poly[keep], resolution,
+                               prep.local, margin=margin, progress=sub, cancel=cancel)
+            res.lightmaps.append((m, np.asarray(lm, np.float32)))
+        seconds["bake"] = time.perf_counter() - t
+    check_cancel(cancel)
+    return res
+
+
+# ---------------------------------------------------------------------------------- apply
+def summarize(prep: Prepared, res: Result) -> dict:
+    """The json-able statistics of a run (what the panel's "Last Run" shows)."""
+    st = dict(getattr(res.solution, "stats", {}) or {})
+    links = st.get("links")
+    if links is None and isinstance(st.get("links_by_kind"), dict):
+        links = int(sum(st["links_by_kind"].values()))
+    out = {"operation": prep.operation, "scene": prep.scene_name,
+           "solution": res.solution_source, "solution_key": prep.key,
+           "method": prep.local.method, "rays_per_point": prep.local.rays,
+           "samples_per_pixel": prep.local.samples_per_pixel,
+           "polygons": prep.core_scene.n_polygons,
+           "elements": st.get("elements"), "links": links, "rays": st.get("rays"),
+           "iterations": st.get("iterations"), "residual": st.get("residual"),
+           "converged": st.get("converged"),
+           "solver_seconds": st.get("seconds"),
+           "warnings": list(prep.warnings)}
+    seconds = dict(prep.seconds)
+    seconds.update(res.seconds)
+    out["seconds"] = {k: round(float(v), 4) for k, v in seconds.items()}
+    out["total_seconds"] = round(float(sum(seconds.values())), 4)
+    if res.image is not None:
+        h, w = res.image.shape[:2]
+        rs = res.render_stats
+        out["width"], out["height"] = int(w), int(h)
+        shadow = rs.get("shadow_rays")
+        if shadow is not None:
+            out["shadow_rays"] = int(shadow)
+            out["rays_per_pixel"] = float(shadow) / float(w * h)
+        elif rs.get("rays_per_pixel") is not None:
+            out["rays_per_pixel"] = float(rs["rays_per_pixel"])
+        if rs.get("links_per_pixel") is not None:
+            out["links_per_pixel"] = float(rs["links_per_pixel"])
+        out["render_stats"] = _jsonable(rs)
+    if res.vertex:
+        out["points"] = int(sum(len(r) for _, r, _ in res.vertex))
+        out["objects"] = [m.object_name for m, _, _ in res.vertex]
+        sr = [s.get("shadow_rays") for _, _, s in res.vertex if s.get("shadow_rays") is not None]
+        if sr:
+            out["shadow_rays"] = int(sum(sr))
+    if res.lightmaps:
+        out["objects"] = [m.object_name for m, _ in res.lightmaps]
+        out["points"] = int(sum(lm.shape[0] * lm.shape[1] for _, lm in res.lightmaps))
+    return _jsonable(out)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    return str(x)
+
+
+def image_metadata(stats: dict) -> dict:
+    """EXR header attributes of a render (strings and numbers only)."""
+    md = {"radiosity:method": stats.get("method"),
+          "radiosity:rays_per_point": stats.get("rays_per_point"),
+          "radiosity:samples_per_pixel": stats.get("samples_per_pixel"),
+          "radiosity:elements": stats.get("elements"), "radiosity:links": stats.get("links"),
+          "radiosity:rays_per_pixel": stats.get("rays_per_pixel"),
+          "radiosity:solution": stats.get("solution"),
+          "radiosity:seconds": json.dumps(stats.get("seconds", {})),
+          "radiosity:total_seconds": stats.get("total_seconds")}
+    return {k: v for k, v in md.items() if v is not None}
+
+
+def apply(context, prep: Prepared, res: Result) -> dict:
+    """Main-thread step: write every result back; returns the run's statistics."""
+    import bpy
+    from . import writeback
+
+    scene = bpy.data.scenes.get(prep.scene_name)
+    if scene is None:
+        raise RuntimeError(f"scene {prep.scene_name!r} was removed while the job ran")
+    t = time.perf_counter()
+    stats = summarize(prep, res)
+    files = []
+    if res.image is not None:
+        files += writeback.write_render(context, scene, res.image, prep, image_metadata(stats))
+    if res.vertex:
+        stats["warnings"] += writeback.write_vertex_colors(res.vertex)
+    if res.lightmaps:
+        lm_files, warn = writeback.write_lightmaps(res.lightmaps, prep)
+        files += lm_files
+        stats["warnings"] += warn
+    prep.seconds["write"] = time.perf_counter() - t
+    stats["seconds"]["write"] = round(prep.seconds["write"], 4)
+    stats["files"] = files
+    if res.cache_file:
+        stats["cache_file"] = res.cache_file
+    scene.radiosity.last_stats = json.dumps(stats)
+    return stats
+
+
+# ---------------------------------------------------------------------------------- run
+def run(context, scene, operation: str, *, objects=None, overrides=None, progress_sink=None,
+        cancel=None, report=None) -> dict:
+    """prepare → compute → apply on this thread; returns the statistics."""
+    prep = prepare(context, scene, operation, objects=objects, overrides=overrides,
+                   report=report)
+    progress = Progress(progress_weights(prep), sink=progress_sink)
+    res = run_sync(lambda p, c: compute(prep, p, c), progress, cancel)
+    return apply(context, prep, res)
+
+
+def format_summary(stats: dict) -> str:
+    """One line for reports and the console."""
+    parts = [stats.get("operation", "").replace("_", " ")]
+    if stats.get("elements") is not None:
+        parts.append(f"{stats['elements']:,} elements")
+    if stats.get("links") is not None:
+        parts.append(f"{stats['links']:,} links")
+    parts.append(f"solution {stats.get('solution')}")
+    if stats.get("rays_per_pixel") is not None:
+        parts.append(f"{stats['rays_per_pixel']:.1f} rays/pixel")
+    if stats.get("points") is not None:
+        parts.append(f"{stats['points']:,} points")
+    parts.append(f"{stats.get('total_seconds', 0):.2f} s")
+    return ", ".join(parts)

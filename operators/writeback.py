@@ -1,0 +1,195 @@
+"""Writing results into the .blend and the output folder (main thread, one step per run)."""
+from __future__ import annotations
+
+import os
+import re
+
+import bpy
+import numpy as np
+
+from .pipeline import RENDER_IMAGE_NAME, VERTEX_ATTRIBUTE
+
+_LINEAR_NAMES = ("Linear Rec.709", "Linear", "Linear Rec.709 (sRGB)")
+
+
+def set_linear(img) -> None:
+    """Mark ``img`` as scene-linear Rec.709 (the name differs between OCIO configs)."""
+    items = img.colorspace_settings.bl_rna.properties["name"].enum_items
+    names = {it.identifier for it in items}
+    for n in _LINEAR_NAMES:
+        if n in names:
+            img.colorspace_settings.name = n
+            return
+
+
+def safe_filename(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "object"
+
+
+def _core_imageio():
+    from ..core import imageio
+    return imageio
+
+
+def pixels_to_image(name: str, rgb: np.ndarray, *, existing_ok=True):
+    """A float, linear Image datablock holding ``rgb`` (H, W, 3), row 0 at the top."""
+    h, w = rgb.shape[:2]
+    img = bpy.data.images.get(name) if existing_ok else None
+    if img is not None and (not img.is_float or img.source != 'GENERATED'):
+        bpy.data.images.remove(img)
+        img = None
+    if img is None:
+        img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
+    elif tuple(img.size) != (w, h):
+        img.scale(w, h)
+    set_linear(img)
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb
+    img.pixels.foreach_set(rgba[::-1].ravel())     # Blender's rows are bottom-up
+    img.update()
+    return img
+
+
+def show_in_image_editors(img) -> None:
+    wm = bpy.context.window_manager
+    for window in getattr(wm, "windows", []):
+        screen = window.screen
+        if screen is None:
+            continue
+        for area in screen.areas:
+            if area.type == 'IMAGE_EDITOR':
+                area.spaces.active.image = img
+                area.tag_redraw()
+
+
+class _ImageSettings:
+    """Temporarily switch ``scene.render.image_settings`` to an 8-bit PNG."""
+
+    def __init__(self, scene):
+        self.s = scene.render.image_settings
+        self.saved = {}
+
+    def __enter__(self):
+        for k, v in (("media_type", 'IMAGE'), ("file_format", 'PNG'), ("color_mode", 'RGB'),
+                     ("color_depth", '8')):
+            if hasattr(self.s, k):
+                self.saved[k] = getattr(self.s, k)
+                try:
+                    setattr(self.s, k, v)
+                except (TypeError, ValueError):
+                    pass
+        return self
+
+    def __exit__(self, *exc):
+        for k in ("media_type", "file_format", "color_mode", "color_depth"):
+            if k in self.saved:
+                try:
+                    setattr(self.s, k, self.saved[k])
+                except (TypeError, ValueError):
+                    pass
+        return False
+
+
+def save_png_view_transformed(img, scene, path: str) -> None:
+    """Save ``img`` as PNG through the scene's view transform and look (like a render)."""
+    with _ImageSettings(scene):
+        img.save_render(path, scene=scene)
+
+
+def write_render(context, scene, rgb, prep, metadata: dict) -> list:
+    img = pixels_to_image(RENDER_IMAGE_NAME, rgb)
+    files = []
+    os.makedirs(prep.output_dir, exist_ok=True)
+    if prep.write_exr:
+        path = os.path.join(prep.output_dir, prep.output_name + ".exr")
+        _core_imageio().write_exr(path, rgb, metadata)
+        files.append(path)
+    if prep.write_png:
+        path = os.path.join(prep.output_dir, prep.output_name + ".png")
+        save_png_view_transformed(img, scene, path)
+        files.append(path)
+    show_in_image_editors(img)
+    return files
+
+
+def write_vertex_colors(results) -> list:
+    """Corner-domain FLOAT_COLOR attribute ``Radiosity`` (linear radiance) on each mesh."""
+    warnings = []
+    for m, radiance, _stats in results:
+        ob = bpy.data.objects.get(m.object_name)
+        if ob is None or ob.type != 'MESH':
+            warnings.append(f"{m.object_name}: removed while baking; skipped")
+            continue
+        me = ob.data
+        if len(me.loops) != len(radiance):
+            warnings.append(f"{ob.name}: its mesh changed while baking; skipped")
+            continue
+        attr = me.color_attributes.get(VERTEX_ATTRIBUTE)
+        if attr is not None and (attr.domain != 'CORNER' or attr.data_type != 'FLOAT_COLOR'):
+            me.color_attributes.remove(attr)
+            attr = None
+        if attr is None:
+            attr = me.color_attributes.new(name=VERTEX_ATTRIBUTE, type='FLOAT_COLOR',
+                                           domain='CORNER')
+        rgba = np.ones((len(radiance), 4), np.float32)
+        rgba[:, :3] = radiance
+        attr.data.foreach_set("color", rgba.ravel())
+        me.color_attributes.active_color = attr
+        try:
+            me.attributes.render_color_index = me.color_attributes.find(VERTEX_ATTRIBUTE)
+        except (AttributeError, TypeError):
+            pass
+        me.update()
+    return warnings
+
+
+LIGHTMAP_NODE = "Radiosity Lightmap"
+
+
+def preview_in_materials(ob, img, uv_name: str) -> None:
+    """Add (or update) an Image Texture node 'Radiosity Lightmap' with its UV Map node in each
+    of ``ob``'s materials. Nothing is connected to the shader: the node is there to inspect and
+    to wire by hand; the user's shading is unchanged."""
+    for slot in ob.material_slots:
+        mat = slot.material
+        if mat is None or mat.node_tree is None:
+            continue
+        nodes = mat.node_tree.nodes
+        tex = nodes.get(LIGHTMAP_NODE)
+        if tex is None:
+            tex = nodes.new("ShaderNodeTexImage")
+            tex.name = tex.label = LIGHTMAP_NODE
+            tex.location = (-600, 400)
+        tex.image = img
+        uvn = nodes.get(LIGHTMAP_NODE + " UV")
+        if uvn is None:
+            uvn = nodes.new("ShaderNodeUVMap")
+            uvn.name = uvn.label = LIGHTMAP_NODE + " UV"
+            uvn.location = (-800, 400)
+            mat.node_tree.links.new(uvn.outputs["UV"], tex.inputs["Vector"])
+        uvn.uv_map = uv_name
+        nodes.active = tex
+
+
+def write_lightmaps(results, prep):
+    files, warnings = [], []
+    folder = os.path.join(prep.output_dir, "lightmaps")
+    os.makedirs(folder, exist_ok=True)
+    io = _core_imageio()
+    for m, lm in results:
+        ob = bpy.data.objects.get(m.object_name)
+        if ob is None:
+            warnings.append(f"{m.object_name}: removed while baking; skipped")
+            continue
+        path = os.path.join(folder, safe_filename(ob.name) + ".exr")
+        io.write_exr(path, lm, {"radiosity:object": ob.name, "radiosity:uv_map": m.uv_name,
+                                "radiosity:method": prep.local.method})
+        files.append(path)
+        img = bpy.data.images.load(path, check_existing=True)
+        img.reload()
+        img.name = f"{ob.name} Radiosity Lightmap"
+        set_linear(img)
+        ob.radiosity_lightmap.image = img
+        if prep.lightmap_preview:
+            preview_in_materials(ob, img, m.uv_name)
+    return files, warnings

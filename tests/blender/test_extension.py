@@ -1,0 +1,115 @@
+"""The package installed as a real extension: registration, panels, operators, re-registration."""
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+import addon_utils  # noqa: E402
+
+from conftest import PACKAGE, ext_module  # noqa: E402
+
+PANELS = ("RADIOSITY_PT_render", "RADIOSITY_PT_render_solver", "RADIOSITY_PT_render_output",
+          "RADIOSITY_PT_render_stats", "RADIOSITY_PT_view3d", "RADIOSITY_PT_object_lightmap")
+OPERATORS = ("solve", "render", "solve_and_render", "bake_vertex", "bake_lightmaps",
+             "clear_solution", "cancel")
+
+
+def _registered_operator(name):
+    try:
+        getattr(bpy.ops.radiosity, name).get_rna_type()
+        return True
+    except (KeyError, AttributeError):
+        return False
+
+
+def _engine_selectable():
+    r = bpy.context.scene.render
+    old = r.engine
+    try:
+        r.engine = 'RADIOSITY'
+        return r.engine == 'RADIOSITY'
+    except TypeError:
+        return False
+    finally:
+        r.engine = old
+
+
+def test_installed_as_extension(ext):
+    assert ext.__name__ == PACKAGE
+    assert ext.__file__.endswith(os.path.join("radiosity", "__init__.py"))
+    assert PACKAGE in bpy.context.preferences.addons
+    # relative imports: the core the operators use lives inside the extension package
+    assert ext_module("operators.pipeline").__package__ == f"{PACKAGE}.operators"
+    assert ext_module("core.scene").__name__ == f"{PACKAGE}.core.scene"
+    # the extension must not touch sys.path (Blender flags that as a policy violation)
+    assert not any("radiosity-ext-repo" in p for p in sys.path)
+
+
+def test_panels_operators_engine_registered(ext):
+    for name in PANELS:
+        cls = getattr(bpy.types, name, None)
+        assert cls is not None, name
+        assert cls.bl_idname == name
+    assert bpy.types.RADIOSITY_PT_render.bl_context == "render"
+    assert bpy.types.RADIOSITY_PT_view3d.bl_space_type == 'VIEW_3D'
+    for op in OPERATORS:
+        assert _registered_operator(op), op
+    assert _engine_selectable()
+
+
+def test_settings_defaults_match_core(ext, empty_scene):
+    settings_mod = ext_module("core.settings")
+    s = empty_scene.radiosity
+    assert s.method == "F"
+    assert s.to_solver_settings() == settings_mod.SolverSettings()
+    assert s.to_local_settings() == settings_mod.LocalPassSettings()
+    ob = bpy.data.objects.new("Empty", None)
+    assert ob.radiosity_lightmap.enabled is False
+    assert ob.radiosity_lightmap.resolution == 128
+    assert bpy.context.window_manager.radiosity_job.running is False
+
+
+def test_trivial_operator_clears_cache_files(ext, empty_scene):
+    cache = ext_module("operators.cache")
+    os.makedirs(cache.cache_dir(), exist_ok=True)
+    stale = os.path.join(cache.cache_dir(), "solution_0123456789abcdef0123.npz")
+    with open(stale, "wb") as f:
+        f.write(b"not a solution")
+    empty_scene.radiosity.last_stats = '{"operation": "solve"}'
+    assert bpy.ops.radiosity.clear_solution() == {'FINISHED'}
+    assert not os.path.exists(stale)
+    assert empty_scene.radiosity.last_stats == ""
+
+
+def test_solve_without_geometry_reports_error_not_traceback(ext, empty_scene):
+    # An empty scene is bad input: the operator reports an error (RuntimeError in background
+    # mode carries the report) whether or not the gatherer/solver exist yet.
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.radiosity.solve()
+    assert "Error" in str(e.value)
+    assert "Traceback" not in str(e.value)
+
+
+def test_unregister_and_register_again(ext, empty_scene):
+    cli = ext_module("operators.cli")
+    assert len(cli._handles) == 1
+    addon_utils.disable(PACKAGE, default_set=True, handle_error=None)
+    try:
+        for name in PANELS:
+            assert getattr(bpy.types, name, None) is None, name
+        assert not _registered_operator("solve")
+        assert not hasattr(bpy.types.Scene, "radiosity")
+        assert not hasattr(bpy.types.Object, "radiosity_lightmap")
+        assert len(cli._handles) == 0
+        assert not _engine_selectable()
+    finally:
+        mod = addon_utils.enable(PACKAGE, default_set=True, handle_error=None)
+    assert mod is not None
+    for name in PANELS:
+        assert getattr(bpy.types, name, None) is not None, name
+    assert _registered_operator("solve_and_render")
+    assert bpy.context.scene.radiosity.method == "F"
+    assert len(ext_module("operators.cli")._handles) == 1

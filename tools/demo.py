@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""``make demo``: the Cornell box, solved and rendered headless exactly as the button does.
+
+Opens ``../shared/scenes/cornell_box/cornell_box.blend`` (or builds the same box in code when it
+is absent), enables this folder as a real Blender extension (an extension repository in a
+temporary, isolated Blender user folder), runs ``bpy.ops.radiosity.solve_and_render()`` and
+writes ``out/cornell_box.exr`` and ``out/cornell_box.png``. Prints elements, links, rays, time and
+the relative RMSE against ``REF_cornell_box.exr`` (``shared/tools/score.py``'s definition).
+Parts of the product that are not in the tree yet are named, and the demo runs what exists.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+BLEND = SHARED / "scenes" / "cornell_box" / "cornell_box.blend"
+REFERENCE = SHARED / "scenes" / "cornell_box" / "REF_cornell_box.exr"
+OUT = REPO / "out"
+PACKAGE = "bl_ext.demo_repo.radiosity"
+
+
+def enable_extension():
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="radiosity-demo-"))
+    import bpy
+    import addon_utils
+    folder = tempfile.mkdtemp(prefix="radiosity-demo-repo-")
+    os.symlink(str(REPO), os.path.join(folder, "radiosity"))
+    bpy.context.preferences.extensions.repos.new(name="Demo", module="demo_repo",
+                                                 custom_directory=folder, source='USER')
+    addon_utils.extensions_refresh(ensure_wheels=True, addon_modules_pending=[PACKAGE])
+    mod = addon_utils.enable(PACKAGE, default_set=True, handle_error=None)
+    if mod is None:
+        raise SystemExit("could not enable the extension")
+    return mod
+
+
+def score(image_path: Path):
+    spec = importlib.util.spec_from_file_location("score", SHARED / "tools" / "score.py")
+    sc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sc)
+    return sc.score(sc.read_rgb(str(image_path)), sc.read_rgb(str(REFERENCE)))
+
+
+def main() -> int:
+    t_start = time.perf_counter()
+    os.environ.setdefault("RADIOSITY_CACHE_DIR", str(OUT / "cache"))
+    import bpy
+    if hasattr(bpy.utils, "expose_bundled_modules"):
+        bpy.utils.expose_bundled_modules()
+    print(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}")
+    mod = enable_extension()
+    print(f"extension enabled as {mod.__name__}")
+    pipeline = importlib.import_module(PACKAGE + ".operators.pipeline")
+
+    if BLEND.is_file():
+        bpy.ops.wm.open_mainfile(filepath=str(BLEND))
+        print(f"opened {BLEND}")
+    else:
+        sys.path.insert(0, str(REPO / "tools"))
+        import cornell_box
+        cornell_box.build(bpy)
+        print(f"{BLEND} not found: built the Cornell box in code")
+    scene = bpy.context.scene
+    s = scene.radiosity
+    OUT.mkdir(exist_ok=True)
+    s.output_dir = str(OUT) + os.sep
+    s.output_name = "cornell_box"
+    s.write_exr = True
+    s.write_png = True
+    print(f"settings: method {s.method}, {s.rays} rays per point, {s.samples_per_pixel} "
+          f"samples per pixel, {scene.render.resolution_x}x{scene.render.resolution_y} pixels")
+
+    missing = [m for m in ["operators.gather"] if pipeline.missing_gatherer()] + \
+        pipeline.missing_core_modules("solve_and_render")
+    if missing:
+        print(f"NOT YET IN THE TREE: {', '.join(missing)}.")
+        if "operators.gather" not in missing and "core.solver" not in missing:
+            print("running Solve (the global pass) only ...")
+            bpy.ops.radiosity.solve()
+            st = s.stats()
+            print(f"  elements {st.get('elements')}, links {st.get('links')}, rays "
+                  f"{st.get('rays')}, {st.get('total_seconds')} s")
+        print("Solve and Render will run here once these exist; nothing else to do. "
+              f"({time.perf_counter() - t_start:.1f} s)")
+        return 0
+
+    t = time.perf_counter()
+    try:
+        result = bpy.ops.radiosity.solve_and_render()      # exactly what the button runs
+    except RuntimeError as e:                              # the operator's error report
+        print(f"Solve and Render failed: {str(e).strip()}")
+        return 1
+    wall = time.perf_counter() - t
+    st = s.stats()
+    print(f"result {sorted(result)} in {wall:.2f} s")
+    print(f"  polygons {st.get('polygons')}, elements {st.get('elements')}, links "
+          f"{st.get('links')}, global rays {st.get('rays')}")
+    if st.get("rays_per_pixel") is not None:
+        print(f"  shadow rays per pixel {st['rays_per_pixel']:.2f}")
+    print(f"  seconds per phase {json.dumps(st.get('seconds'))}; total "
+          f"{st.get('total_seconds')} s")
+    for f in st.get("files", []):
+        print(f"  wrote {f}")
+    exr = OUT / "cornell_box.exr"
+    if REFERENCE.is_file() and exr.is_file():
+        e = score(exr)
+        print(f"  relative RMSE vs {REFERENCE.name}: {100 * e['rrmse']:.2f} % "
+              f"(4x4 blocks {100 * e['rrmse_4x4']:.2f} %, bias {100 * e['bias']:+.2f} %)")
+    else:
+        print("  (no reference image: error not measured)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

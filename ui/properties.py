@@ -1,0 +1,198 @@
+"""Settings stored in the .blend: ``Scene.radiosity``, ``Object.radiosity_lightmap``, and the
+run-time job state ``WindowManager.radiosity_job`` (not saved, drawn as the progress bar).
+
+The scene settings map one to one onto :class:`core.settings.SolverSettings` and
+:class:`core.settings.LocalPassSettings` (``to_solver_settings`` / ``to_local_settings``).
+"""
+from __future__ import annotations
+
+import json
+
+import bpy
+import numpy as np
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+from ..core.settings import LocalPassSettings, SolverSettings
+
+_SOLVER_DEFAULTS = SolverSettings()
+
+
+def _f(x) -> float:
+    """A FloatProperty value (float32) as the shortest decimal that round-trips, so that the
+    panel's 2e-4 is the core's 2e-4 (and the solution cache key does not depend on the route)."""
+    return float(str(np.float32(x)))
+
+_LOCAL_DEFAULTS = LocalPassSettings()
+
+METHOD_ITEMS = (
+    ('A', "A: Leaf Radiosity",
+     "Stored radiosity of the element under each point. Fastest, blocky: shows the mesh of "
+     "elements"),
+    ('A_SMOOTH', "A: Smoothed",
+     "Leaf radiosity interpolated between neighbouring elements. Fast, smooth, but shadows "
+     "stay as coarse as the elements"),
+    ('B', "B: Form Factors",
+     "Exact point form factor to every linked source with the stored visibility. No rays; "
+     "shadow edges as coarse as the elements"),
+    ('C', "C: All Rays",
+     "Form factors plus shadow rays for every link. Most accurate and slowest"),
+    ('D', "D: Rays to Lights",
+     "Shadow rays only towards primary light sources (emitters, lamps, sky); stored visibility "
+     "for indirect light. Sharp direct shadows, moderate cost"),
+    ('E', "E: Ray Budget",
+     "A fixed number of rays per point, importance-sampled over the links. Cost independent of "
+     "the number of links; unbiased, with some noise"),
+    ('F', "F: Ray Budget, Visible Skipped",
+     "As E, but links known to be fully visible get no rays. Usually the best speed for a "
+     "given error (default)"),
+)
+
+
+class RadiositySettings(bpy.types.PropertyGroup):
+    """Scene-level settings of the global pass, the local pass and the outputs."""
+
+    # ---------------------------------------------------------------- local pass
+    method: EnumProperty(
+        name="Method", items=METHOD_ITEMS, default=_LOCAL_DEFAULTS.method,
+        description="How the local pass computes the light at each shaded point")
+    rays: IntProperty(
+        name="Rays per Point", default=_LOCAL_DEFAULTS.rays, min=1, soft_max=256,
+        description="Shadow-ray budget per point (E, F) or per link (C, D). More rays: less "
+                    "noise in shadows, proportionally more time")
+    samples_per_pixel: IntProperty(
+        name="Samples per Pixel", default=_LOCAL_DEFAULTS.samples_per_pixel, min=1,
+        soft_max=64,
+        description="Camera samples per pixel (stratified, box filter). Smoother edges and less "
+                    "noise; render time grows linearly")
+    seed: IntProperty(
+        name="Seed", default=_LOCAL_DEFAULTS.seed, min=0,
+        description="Random seed of ray sampling (results are reproducible)")
+
+    # ---------------------------------------------------------------- global pass
+    refine_tolerance: FloatProperty(
+        name="Refinement Tolerance", default=_SOLVER_DEFAULTS.refine_tolerance, min=1e-7,
+        max=0.5, precision=6, step=0.001,
+        description="A link is subdivided while the power it may carry in error exceeds this "
+                    "share of the scene's emitted power. Smaller: more elements and links, "
+                    "slower solve, smaller error")
+    min_element_area: FloatProperty(
+        name="Minimum Element Size", default=_SOLVER_DEFAULTS.min_element_area, min=1e-9,
+        max=0.5, precision=7, step=0.0001,
+        description="Smallest element, as a share of the scene's total surface area. Smaller: "
+                    "finer shadows in the solution, more memory and time")
+    memory_budget_mb: FloatProperty(
+        name="Memory Budget (MB)", default=_SOLVER_DEFAULTS.memory_budget_mb, min=16.0,
+        description="Refinement stops (with a warning) before elements and links exceed this")
+    iteration_tolerance: FloatProperty(
+        name="Iteration Tolerance", default=_SOLVER_DEFAULTS.iteration_tolerance, min=1e-9,
+        max=0.5, precision=6, step=0.001,
+        description="Solving stops when radiosity changes by less than this (relative). "
+                    "Smaller: more iterations, less error in the light that bounced")
+    max_iterations: IntProperty(
+        name="Max Iterations", default=_SOLVER_DEFAULTS.max_iterations, min=1,
+        description="Hard limit on solver iterations (the run is then reported as not "
+                    "converged)")
+    visibility_rays: IntProperty(
+        name="Visibility Rays", default=_SOLVER_DEFAULTS.visibility_rays, min=1, soft_max=256,
+        description="Rays estimating the visibility of each partly visible link in the global "
+                    "pass. More: less error in the solution, slower refinement")
+
+    # ---------------------------------------------------------------- outputs
+    output_dir: StringProperty(
+        name="Output Folder", subtype='DIR_PATH', default="//radiosity/",
+        description="Where images and lightmaps are written ('//' is the .blend's folder; an "
+                    "unsaved file writes to the temporary folder)")
+    output_name: StringProperty(
+        name="Image Name", default="render",
+        description="File name (without extension) of the rendered image")
+    write_exr: BoolProperty(
+        name="Save EXR", default=True,
+        description="Save the render as linear OpenEXR with the run's statistics as metadata")
+    write_png: BoolProperty(
+        name="Save PNG", default=False,
+        description="Also save a PNG through the scene's view transform")
+    cache_to_file: BoolProperty(
+        name="Cache Solution on Disk", default=True,
+        description="Keep the solution in a file (temporary folder) so that it survives "
+                    "restarts; it is reused while geometry, materials, lights and solver "
+                    "settings are unchanged")
+    lightmap_preview: BoolProperty(
+        name="Preview in Material", default=False,
+        description="Wire each baked lightmap into a copy-free preview node of the object's "
+                    "materials (an Image Texture node named 'Radiosity Lightmap')")
+
+    # ---------------------------------------------------------------- last run (read-only)
+    last_stats: StringProperty(
+        name="Last Run", default="", options={'HIDDEN'},
+        description="Statistics of the last run (JSON)")
+
+    def stats(self) -> dict:
+        try:
+            return json.loads(self.last_stats) if self.last_stats else {}
+        except ValueError:
+            return {}
+
+    def to_solver_settings(self) -> SolverSettings:
+        return SolverSettings(
+            refine_tolerance=_f(self.refine_tolerance),
+            min_element_area=_f(self.min_element_area),
+            iteration_tolerance=_f(self.iteration_tolerance),
+            max_iterations=int(self.max_iterations),
+            visibility_rays=int(self.visibility_rays),
+            memory_budget_mb=_f(self.memory_budget_mb),
+            seed=int(self.seed))
+
+    def to_local_settings(self) -> LocalPassSettings:
+        return LocalPassSettings(method=str(self.method), rays=int(self.rays),
+                                 samples_per_pixel=int(self.samples_per_pixel),
+                                 seed=int(self.seed))
+
+
+class RadiosityLightmapSettings(bpy.types.PropertyGroup):
+    """Per-object lightmap settings."""
+
+    enabled: BoolProperty(
+        name="Bake Lightmap", default=False,
+        description="Include this object when baking lightmaps")
+    resolution: IntProperty(
+        name="Resolution", default=128, min=4, soft_max=4096, max=16384,
+        description="Width and height of the lightmap in texels. Time grows with its square")
+    uv_map: StringProperty(
+        name="UV Map", default="",
+        description="UV map that lays out the lightmap (empty: a map named 'Lightmap' if "
+                    "present, else the active one). The map must not overlap")
+    margin: IntProperty(
+        name="Margin", default=4, min=0, soft_max=32,
+        description="Texels the lightmap is extended past its UV islands (gutter), so that "
+                    "bilinear and mip-mapped lookups never read black")
+    image: PointerProperty(
+        name="Lightmap", type=bpy.types.Image,
+        description="The last baked lightmap of this object")
+
+
+class RadiosityJobState(bpy.types.PropertyGroup):
+    """Progress of the running job (window manager: not saved, not undone)."""
+
+    running: BoolProperty(name="Running", default=False)
+    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype='FACTOR')
+    status: StringProperty(name="Status", default="")
+
+
+classes = (RadiositySettings, RadiosityLightmapSettings, RadiosityJobState)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.radiosity = PointerProperty(type=RadiositySettings)
+    bpy.types.Object.radiosity_lightmap = PointerProperty(type=RadiosityLightmapSettings)
+    bpy.types.WindowManager.radiosity_job = PointerProperty(type=RadiosityJobState)
+
+
+def unregister():
+    del bpy.types.WindowManager.radiosity_job
+    del bpy.types.Object.radiosity_lightmap
+    del bpy.types.Scene.radiosity
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)
