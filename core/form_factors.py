@@ -1,0 +1,761 @@
+"""Form factors: point to polygon (exact), element to element, cheap far-field and cluster forms.
+
+Everything is vectorised over *pairs*: row ``i`` of every argument belongs to pair ``i``. Polygons
+follow :mod:`core.scene`: padded ``(N, 4, 3)`` float64 vertices with a vertex count ``(N,)`` of 3 or
+4 (a triangle repeats vertex 2 in slot 3); the front side is the side the right-handed winding's
+normal points to.
+
+Conventions
+-----------
+``F`` is always the form factor *receiver <- source* as used in the gather
+``B_r = E_r + rho_r * sum_s F_rs B_s``: the fraction of the energy leaving the receiver (point or
+element) that would reach the source, equivalently the cosine-weighted solid angle of the source
+over pi, averaged over the receiver. Reciprocity: ``A_r F_rs = A_s F_sr``.
+
+The exact point-to-polygon value uses Lambert's contour formula (see ``../shared/paper/local_pass.md``
+section 4)::
+
+    F(x -> P) = -(1 / 2 pi) * sum_i gamma_i * (n_x . c_i / |c_i|),
+    r_i = v_i - x,  c_i = r_i x r_{i+1},  gamma_i = atan2(|c_i|, r_i . r_{i+1})
+
+(the minus sign because a polygon that faces ``x`` winds clockwise as seen from ``x``), evaluated in
+float64 relative to ``x`` on the polygon clipped to ``x``'s hemisphere.
+
+Tolerances are relative: a point is "on" a source's plane, edge or vertex when it is within
+``EDGE_TOL_REL`` times the source's size (plus a few ulps of the coordinates' magnitude, the
+resolution of the input itself).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import polygon_centroids, polygon_normals_areas
+
+__all__ = [
+    "EDGE_TOL_REL", "point_to_polygon", "directions_to_polygon_at_infinity",
+    "element_to_element", "element_to_element_cheap", "cheap_error_estimate",
+    "element_to_element_auto", "cluster_form_factor", "auto_order", "receiver_quadrature",
+]
+
+#: A point closer than this fraction of the source polygon's size to the source's plane (or to
+#: one of its edges or vertices) is treated as lying on it, and its value is the one-sided limit
+#: (see :func:`point_to_polygon`). 1e-9 is far above float64 round-off of geometry relative to the
+#: point (1e-16) and of translated scenes (coordinates at 1e5 m with 1 m elements: 1e-11), and far
+#: below anything the solver resolves.
+EDGE_TOL_REL = 1e-9
+
+#: Input round-off allowance, in units of float64 epsilon times the largest coordinate magnitude.
+_COORD_ULPS = 64.0
+
+#: Pairs per internal chunk of :func:`point_to_polygon` (bounds memory: ~40 temporaries of
+#: (chunk, 8) float64, i.e. ~100 MB at 2**15... well below that in practice; see the bench).
+CHUNK = 1 << 14
+
+_TWO_PI = 2.0 * np.pi
+_EPS = np.finfo(np.float64).eps
+
+
+# --------------------------------------------------------------------------------------- helpers
+def _dot(a, b):
+    """Dot product of component-major arrays ``(3, ...)``."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    """Cross product of component-major arrays ``(3, ...)``."""
+    return np.stack((a[1] * b[2] - a[2] * b[1],
+                     a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]))
+
+
+def _norm(a):
+    return np.sqrt(_dot(a, a))
+
+
+def _unit_rows(v):
+    """Normalise rows of (N, 3); zero rows stay zero."""
+    n = np.linalg.norm(v, axis=1)
+    return np.where(n[:, None] > 0, v / np.where(n > 0, n, 1.0)[:, None], 0.0)
+
+
+def _sutherland_hodgman(R, d):
+    """Clip polygons to ``d >= 0`` (one plane), with masks.
+
+    Parameters
+    ----------
+    R : (3, n, K) float64 component-major vertices (closed cyclically)
+    d : (n, K) float64 signed distances of the vertices from the clip plane
+
+    Returns
+    -------
+    Q : (3, n, 2K) float64 candidate output vertices, in order; valid : (n, 2K) bool.
+        Every input edge k -> k+1 emits its start vertex when it is inside (slot 2k) and its
+        crossing point when it crosses the plane (slot 2k+1): at most K + 1 valid outputs.
+    """
+    K = R.shape[2]
+    n = R.shape[1]
+    ins = d >= 0.0
+    Rn = np.roll(R, -1, axis=2)
+    dn = np.roll(d, -1, axis=1)
+    cross = ins != np.roll(ins, -1, axis=1)
+    t = np.where(cross, d / np.where(cross, d - dn, 1.0), 0.0)
+    Q = np.empty((3, n, 2 * K))
+    Q[:, :, 0::2] = R
+    Q[:, :, 1::2] = R + t[None] * (Rn - R)
+    valid = np.empty((n, 2 * K), bool)
+    valid[:, 0::2] = ins
+    valid[:, 1::2] = cross
+    return Q, valid
+
+
+def _lambert(A, nX, dhat=None, tol=None, on=None):
+    """Signed Lambert sum ``sum_i gamma_i (n_x . c_i / |c_i|)`` over closed polygons.
+
+    Parameters
+    ----------
+    A : (3, n, K) float64, component-major vertices relative to the point, closed cyclically
+        (repeated vertices give zero-length edges, which contribute exactly 0)
+    nX : (3, n) float64, unit receiver normals
+    dhat : (3, n) float64 or None, unit direction of the infinitesimal nudge of the point
+    tol : (n,) float64 or None, distance below which a vertex is "at" the point and an edge
+        "through" it
+    on : (n,) bool or None, rows that may be degenerate (points on the source's plane); only these
+        get the degeneracy treatment
+
+    Returns
+    -------
+    S : (n,) float64
+    """
+    B = np.roll(A, -1, axis=2)
+    c = _cross(A, B)
+    nc = _norm(c)
+    dt = _dot(A, B)
+    gamma = np.arctan2(nc, dt)
+    proj = _dot(nX[:, :, None], c)
+    pos = nc > 0
+    term = np.where(pos, gamma * proj / np.where(pos, nc, 1.0), 0.0)
+    if on is not None and on.any():
+        # Degenerate configurations exist only for points (numerically) on the source's plane.
+        # They are evaluated as the exact limit of the point moved by delta * dhat, delta -> 0+:
+        #  * a vertex at the point (|a| <= tol): r = -delta*dhat, i.e. its direction is -dhat;
+        #  * an edge through the point (distance <= tol, endpoints on either side): gamma -> pi and
+        #    c(delta) = c + delta * (b - a) x dhat  ->  direction (b - a) x dhat.
+        r = np.nonzero(on)[0]
+        a, b = A[:, r], B[:, r]
+        dh = dhat[:, r][:, :, None]
+        nxr = nX[:, r][:, :, None]
+        tl = tol[r][:, None]
+        na, nb = _norm(a), _norm(b)
+        za, zb = na <= tl, nb <= tl
+        E = b - a
+        deg = ~za & ~zb & (nc[r] <= tl * _norm(E)) & (dt[r] < 0)
+        a2 = np.where(za, -dh * nb, a)
+        b2 = np.where(zb, -dh * na, b)
+        cc = _cross(a2, b2)
+        ncc = _norm(cc)
+        g = np.arctan2(ncc, _dot(a2, b2))
+        ce = _cross(E, dh)
+        nce = _norm(ce)
+        tv = np.where(ncc > 0, g * _dot(nxr, cc) / np.where(ncc > 0, ncc, 1.0), 0.0)
+        te = np.where(nce > 0, np.pi * _dot(nxr, ce) / np.where(nce > 0, nce, 1.0), 0.0)
+        tr = np.where(za | zb, np.where(za & zb, 0.0, tv), np.where(deg, te, term[r]))
+        term[r] = tr
+    return term.sum(axis=1)
+
+
+def _clip_and_sum(R, nX, dhat=None, tol=None, on=None):
+    """Signed Lambert sum over the polygons ``R`` clipped to the hemispheres ``n_x . r >= 0``.
+
+    Parameters
+    ----------
+    R : (3, n, K) float64, component-major vertices relative to the point (K = 3 or 4, closed
+        cyclically; repeated vertices are harmless)
+    nX : (3, n) float64, unit receiver normals
+    dhat, tol, on : see :func:`_lambert` (None: no degeneracy handling, e.g. directions)
+
+    Returns
+    -------
+    S : (n,) float64, 0 where the polygon lies entirely below the horizon.
+
+    Rows whose vertices are all above the horizon skip the clipping (K edges instead of 2K).
+    """
+    n = R.shape[1]
+    d = np.einsum("kn,knj->nj", nX, R)                          # (n, K) heights above horizon
+    S = np.zeros(n)
+    allin = (d >= 0).all(axis=1)
+    some = (d > 0).any(axis=1) & ~allin
+    sub = lambda x, m: None if x is None else x[..., m]          # noqa: E731
+    if allin.all():
+        return _lambert(R, nX, dhat, tol, on)
+    if allin.any():
+        S[allin] = _lambert(R[:, allin], nX[:, allin], sub(dhat, allin), sub(tol, allin),
+                            sub(on, allin))
+    if some.any():
+        Q, valid = _sutherland_hodgman(R[:, some], d[some])
+        # Compact by forward fill: an invalid slot repeats the previous valid vertex (leading
+        # invalid slots repeat the last valid one): the same polygon, plus zero-length edges.
+        K2 = Q.shape[2]
+        idx = np.where(valid, np.arange(K2), -1)
+        np.maximum.accumulate(idx, axis=1, out=idx)
+        idx = np.where(idx < 0, idx[:, -1:], idx)
+        Q = np.take_along_axis(Q, np.broadcast_to(idx[None], Q.shape), axis=2)
+        S[some] = _lambert(Q, nX[:, some], sub(dhat, some), sub(tol, some), sub(on, some))
+    return S
+
+
+# ------------------------------------------------------------------------------ point to polygon
+def point_to_polygon(points, normals, poly_verts, poly_nverts, *, poly_normals=None,
+                     one_sided=True, nudge=None) -> np.ndarray:
+    """Exact differential-area-to-polygon form factor for pairs (row ``i`` with polygon ``i``).
+
+    Lambert's contour formula relative to the point in float64 with ``atan2`` edge angles, on the
+    polygon clipped (Sutherland-Hodgman, masks not branches) to the receiver's hemisphere
+    ``n . (y - x) >= 0``, clamped to [0, 1].
+
+    Parameters
+    ----------
+    points : (N, 3) float64, receiving points x
+    normals : (N, 3) float64, unit receiver normals n
+    poly_verts : (N, 4, 3) float64, padded source polygons (triangles repeat vertex 2 in slot 3)
+    poly_nverts : (N,) int, 3 or 4 (only used to compute normals; the padding is self-consistent)
+    poly_normals : (N, 3) float64 or None, unit source normals (computed by Newell's method if None)
+    one_sided : bool or (N,) bool, True: a source is seen only from its front side
+        (``n_s . (x - v_0) > 0``), else 0. False: seen from both sides.
+    nudge : (N, 3) float64 or None, direction *into the receiver's own element* at points that may
+        lie on a source's edge (see below). Only its component tangent to the receiver plane
+        matters and its length is irrelevant. None (or a zero row, or a direction that would not
+        leave the source's plane): the tangent projection of the source normal, i.e. the direction
+        within the receiver plane towards the source's front side.
+
+    Returns
+    -------
+    F : (N,) float64 in [0, 1]
+
+    Notes
+    -----
+    *On-plane points and the on-edge limit.* When x lies (within ``EDGE_TOL_REL`` of the source's
+    size) on the source's plane, the contour formula is singular on the polygon's edges (|c_i| = 0
+    with ``r_i . r_{i+1} < 0``), at its vertices (r_i = 0) and on clipped edges through x, and the
+    true value depends on the side from which x is approached. This function returns the exact
+    limit of the value at ``x + delta * d`` as ``delta -> 0+``, with ``d`` the nudge direction
+    projected onto the receiver plane: rather than moving x by a size-relative amount (which
+    costs accuracy ~delta log delta), the limit is taken analytically per edge (see
+    ``_clip_and_sum``). Hence a point on the shared edge of two perpendicular walls gets 0.5 to
+    machine precision, and a point on the base line of a wall standing on a floor sees the floor as
+    half its hemisphere. The side of approach decides the one-sided facing test for such points.
+    On-plane points whose receiver plane is parallel to the source's (coplanar neighbours) get 0.
+    Zero-area sources give 0.
+    """
+    points = np.asarray(points, np.float64)
+    normals = np.asarray(normals, np.float64)
+    poly_verts = np.asarray(poly_verts, np.float64)
+    poly_nverts = np.asarray(poly_nverts)
+    N = points.shape[0]
+    if poly_verts.shape != (N, 4, 3):
+        raise ValueError(f"poly_verts must be (N, 4, 3), got {poly_verts.shape}")
+    one_sided = np.broadcast_to(np.asarray(one_sided, bool), (N,))
+    out = np.empty(N)
+    for s in range(0, N, CHUNK):
+        e = min(N, s + CHUNK)
+        out[s:e] = _p2p_chunk(points[s:e], normals[s:e], poly_verts[s:e], poly_nverts[s:e],
+                              None if poly_normals is None else np.asarray(poly_normals)[s:e],
+                              one_sided[s:e], None if nudge is None else np.asarray(nudge)[s:e])
+    return out
+
+
+def _p2p_chunk(X, nX, V, nv, nS, one_sided, m):
+    r = V - X[:, None, :]                                       # float64 relative to the point
+    R = np.ascontiguousarray(r.transpose(2, 0, 1))              # (3, n, 4)
+    if nS is None:
+        # Newell's normal relative to vertex 0 (triangles: slot 3 = slot 2 drops out).
+        e1, e2, e3 = R[:, :, 1] - R[:, :, 0], R[:, :, 2] - R[:, :, 0], R[:, :, 3] - R[:, :, 0]
+        nSc = _cross(e1, e2) + np.where(np.asarray(nv) == 4, 1.0, 0.0) * _cross(e2, e3)
+    else:
+        nSc = np.asarray(nS, np.float64).T
+    ln = _norm(nSc)
+    good = ln > 0
+    nSc = nSc / np.where(good, ln, 1.0)
+    nXc = np.asarray(nX, np.float64).T
+    nXc = nXc / np.where((lx := _norm(nXc)) > 0, lx, 1.0)
+    lo, hi = R.min(axis=2), R.max(axis=2)
+    size = _norm(hi - lo)
+    mag = np.maximum(np.abs(X).max(axis=1), np.maximum(np.abs(lo + X.T).max(axis=0),
+                                                        np.abs(hi + X.T).max(axis=0)))
+    tol = EDGE_TOL_REL * size + _COORD_ULPS * _EPS * mag
+    h = -_dot(nSc, R.mean(axis=2))                               # height of x in front of P
+
+    # Nudge direction: tangent to the receiver plane.
+    t = nSc - _dot(nSc, nXc) * nXc
+    tn = _norm(t)
+    dhat = t / np.where(tn > 0, tn, 1.0)
+    s_on = tn                                                    # = dhat . n_s >= 0 (sin angle)
+    side_on = np.ones(X.shape[0])
+    if m is not None:
+        m = np.asarray(m, np.float64).T
+        tm = m - _dot(m, nXc) * nXc
+        tmn = _norm(tm)
+        dm = tm / np.where(tmn > 0, tmn, 1.0)
+        sm = _dot(dm, nSc)
+        use = (tmn > 0) & (np.abs(sm) > 1e-9)
+        dhat = np.where(use, dm, dhat)
+        side_on = np.where(use, np.sign(sm), 1.0)
+        s_on = np.where(use, np.abs(sm), s_on)
+
+    on = np.abs(h) <= tol
+    side = np.where(on, side_on, np.sign(h))
+    keep = good & (side != 0) & ~(on & (s_on <= 1e-9)) & (~one_sided | (side > 0))
+    F = np.zeros(X.shape[0])
+    live = keep if keep.sum() < 0.9 * len(keep) else None
+    if live is None:
+        S = _clip_and_sum(R, nXc, dhat, tol, on)
+        F = -side * S
+    elif live.any():
+        S = _clip_and_sum(R[:, live], nXc[:, live], dhat[:, live], tol[live], on[live])
+        F[live] = -side[live] * S
+    F = np.clip(F / _TWO_PI, 0.0, 1.0)
+    return np.where(keep, F, 0.0)
+
+
+def directions_to_polygon_at_infinity(normals, corner_dirs) -> np.ndarray:
+    """Form factor from points to spherical polygons at infinity (sky patches, cube-map cells).
+
+    The patch is the spherical polygon whose corners are the directions ``corner_dirs`` and whose
+    edges are great-circle arcs; its value is the cosine-weighted solid angle over pi of the part
+    above the receiver's horizon, i.e. Lambert's formula with ``r_i = direction_i``, clipped to the
+    hemisphere (the linear chord between two directions projects onto their great circle, so
+    clipping the chords is exact). Patches are seen from either winding (a sky has no back side).
+
+    Parameters
+    ----------
+    normals : (N, 3) float64, unit receiver normals
+    corner_dirs : (N, K, 3) float64, K = 3 or 4 corner directions (any length, not zero), each
+        patch convex and smaller than a hemisphere
+
+    Returns
+    -------
+    F : (N,) float64 in [0, 1]; the six faces of a cube around the point sum to 1.
+    """
+    normals = np.asarray(normals, np.float64)
+    D = np.asarray(corner_dirs, np.float64)
+    N = normals.shape[0]
+    out = np.empty(N)
+    for s in range(0, N, CHUNK):
+        e = min(N, s + CHUNK)
+        d = D[s:e]
+        d = d / np.linalg.norm(d, axis=2, keepdims=True)
+        R = np.ascontiguousarray(d.transpose(2, 0, 1))
+        S = _clip_and_sum(R, _unit_rows(normals[s:e]).T, None, None)
+        out[s:e] = np.clip(np.abs(S) / _TWO_PI, 0.0, 1.0)
+    return out
+
+
+# ------------------------------------------------------------------------- element to element
+_GAUSS_CACHE: dict = {}
+
+
+def _gauss01(q):
+    """Gauss-Legendre nodes and weights on [0, 1] (cached)."""
+    if q not in _GAUSS_CACHE:
+        x, w = np.polynomial.legendre.leggauss(q)
+        _GAUSS_CACHE[q] = (0.5 * (x + 1.0), 0.5 * w)
+    return _GAUSS_CACHE[q]
+
+
+def receiver_quadrature(verts, nverts, order):
+    """Quadrature points and weights on polygons: ``order x order`` Gauss points.
+
+    Quads use the bilinear map of the parametric square (:func:`core.geometry.polygon_point`);
+    a triangle is the quad with vertex 3 = vertex 2 (the collapsed square, Duffy's map), so one
+    rule serves both. Weights include the Jacobian, so they sum to the polygon's area (exactly,
+    for planar polygons).
+
+    Parameters
+    ----------
+    verts : (N, 4, 3) float64 padded polygons; nverts : (N,) 3 | 4; order : int >= 1
+
+    Returns
+    -------
+    points : (N, order**2, 3) float64, weights : (N, order**2) float64
+    """
+    verts = np.asarray(verts, np.float64)
+    v = verts.copy()
+    v[:, 3] = np.where((np.asarray(nverts) == 3)[:, None], verts[:, 2], verts[:, 3])
+    g, w = _gauss01(order)
+    s = np.repeat(g, order)[None, :, None]                     # (1, q*q, 1)
+    t = np.tile(g, order)[None, :, None]
+    W = np.outer(w, w).ravel()
+    v0, v1, v2, v3 = (v[:, k][:, None, :] for k in range(4))
+    p = (1 - s) * (1 - t) * v0 + s * (1 - t) * v1 + s * t * v2 + (1 - s) * t * v3
+    ds = (1 - t) * (v1 - v0) + t * (v2 - v3)
+    dt = (1 - s) * (v3 - v0) + s * (v2 - v1)
+    jac = np.linalg.norm(np.cross(ds, dt), axis=2)
+    return p, jac * W[None]
+
+
+#: Receiver-quadrature points per internal chunk of :func:`element_to_element`.
+E2E_CHUNK_POINTS = 1 << 15
+
+
+def _sizes_distance(recv_verts, recv_nverts, src_verts, src_nverts):
+    """Bounding radii about the centroids and the centroid distance, all (N,)."""
+    cr = polygon_centroids(recv_verts, recv_nverts)
+    cs = polygon_centroids(src_verts, src_nverts)
+    rr = np.linalg.norm(recv_verts - cr[:, None], axis=2).max(axis=1)
+    rs = np.linalg.norm(src_verts - cs[:, None], axis=2).max(axis=1)
+    d = np.linalg.norm(cs - cr, axis=1)
+    return cr, cs, rr, rs, d
+
+
+def auto_order(recv_verts, recv_nverts, src_verts, src_nverts):
+    """Receiver Gauss order per pair, from how close the source is relative to the receiver's size.
+
+    The inner integral is exact, so the outer rule only has to follow the variation of the
+    point-to-source value over the receiver, whose length scale is the gap between the two
+    elements. With ``g = max(d - r_r - r_s, 0) / r_r`` (centroid distance ``d``, bounding radii
+    ``r_r``, ``r_s``): order 2 when ``g > 8``, 3 when ``g > 2``, 5 when ``g > 0.5``, 6 when
+    ``g > 0.1``, else 8 (touching and overlapping bounding spheres). Measured on random pairs of
+    quads and triangles (``bench/bench_form_factors.py``), the 99th percentile of the relative
+    error is then ~1e-4 or less except for nearly-closed wedges and nearly-touching parallel
+    elements (gap << size), whose large ``dF`` makes the refinement split them anyway.
+
+    Returns
+    -------
+    order : (N,) int
+    """
+    _, _, rr, rs, d = _sizes_distance(np.asarray(recv_verts, float), recv_nverts,
+                                      np.asarray(src_verts, float), src_nverts)
+    g = np.maximum(d - rr - rs, 0.0) / np.where(rr > 0, rr, 1.0)
+    return np.select([g > 8.0, g > 2.0, g > 0.5, g > 0.1], [2, 3, 5, 6], 8)
+
+
+def element_to_element(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_normals=None,
+                       src_normals=None, order=None, one_sided=True):
+    """Area-averaged form factor receiver <- source, with its uncertainty, for pairs.
+
+    ``F = (1 / A_r) * integral over the receiver of point_to_polygon(x -> source) dA_x``, the outer
+    integral by ``order x order`` Gauss points on the receiver (:func:`receiver_quadrature`), the
+    inner one exact. Because the inner value is bounded by 1 and the weights are positive and
+    normalised, F is in [0, 1] and never blows up for adjacent or touching elements, and for
+    non-overlapping sources ``sum_s F_rs <= 1`` holds per receiver (it holds at every quadrature
+    point); a closed enclosure's rows sum to 1 to round-off.
+
+    Everything is evaluated relative to the receiver's vertex 0 (translation invariant in float64).
+
+    Parameters
+    ----------
+    recv_verts, src_verts : (N, 4, 3) float64 padded polygons
+    recv_nverts, src_nverts : (N,) 3 | 4
+    recv_normals, src_normals : (N, 3) float64 or None (Newell normals if None)
+    order : int, (N,) int or None. Gauss points per parametric direction on the receiver;
+        None: :func:`auto_order`.
+    one_sided : bool or (N,) bool, see :func:`point_to_polygon`
+
+    Returns
+    -------
+    F : (N,) float64 in [0, 1]
+    dF : (N,) float64 >= 0, ``max_k |F(x_k -> source) - F|`` over the receiver's quadrature points
+        (RenderPark's Delta K): the spread the refinement oracle compares against its threshold.
+        It is 0 only when the value is the same at every point (e.g. a coplanar pair).
+    """
+    rv = np.asarray(recv_verts, np.float64)
+    sv = np.asarray(src_verts, np.float64)
+    rn_ = np.asarray(recv_nverts)
+    sn_ = np.asarray(src_nverts)
+    N = rv.shape[0]
+    if recv_normals is None:
+        recv_normals, _ = polygon_normals_areas(rv, rn_)
+    if src_normals is None:
+        src_normals, _ = polygon_normals_areas(sv, sn_)
+    recv_normals = np.asarray(recv_normals, np.float64)
+    src_normals = np.asarray(src_normals, np.float64)
+    one_sided = np.broadcast_to(np.asarray(one_sided, bool), (N,))
+    if order is None:
+        order = auto_order(rv, rn_, sv, sn_)
+    order = np.broadcast_to(np.asarray(order, int), (N,))
+    F = np.zeros(N)
+    dF = np.zeros(N)
+    for q in np.unique(order):
+        sel = np.nonzero(order == q)[0]
+        step = max(1, E2E_CHUNK_POINTS // (q * q))
+        for s in range(0, len(sel), step):
+            ii = sel[s:s + step]
+            F[ii], dF[ii] = _e2e_chunk(rv[ii], rn_[ii], sv[ii], sn_[ii], recv_normals[ii],
+                                       src_normals[ii], int(q), one_sided[ii])
+    return F, dF
+
+
+def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
+    o = rv[:, 0:1, :]
+    rv = rv - o                                                  # relative to receiver vertex 0
+    sv = sv - o
+    n = rv.shape[0]
+    _, area = polygon_normals_areas(rv, rn_)
+    size = np.maximum(np.linalg.norm(rv.max(1) - rv.min(1), axis=1),
+                      np.linalg.norm(sv.max(1) - sv.min(1), axis=1))
+    tol = EDGE_TOL_REL * size + _COORD_ULPS * _EPS * (np.abs(o[:, 0]).max(1) + np.abs(sv).max((1, 2)))
+    hs = np.einsum("ij,ikj->ik", nr, sv - rv[:, :1])             # source above receiver plane
+    hr = np.einsum("ij,ikj->ik", ns, rv - sv[:, :1])             # receiver in front of source
+    zero = (hs.max(1) <= tol) | (one_sided & (hr.max(1) <= tol)) | (area <= 0)
+    straddle = ~zero & (hr.min(1) < -tol) & (hr.max(1) > tol)
+    plain = ~zero & ~straddle
+    F = np.zeros(n)
+    dF = np.zeros(n)
+    if plain.any():
+        i = np.nonzero(plain)[0]
+        pts, w = receiver_quadrature(rv[i], rn_[i], q)           # (m, k, 3), (m, k)
+        ff = _ff_at(pts, nr[i], sv[i], sn_[i], ns[i], one_sided[i])
+        wsum = w.sum(axis=1)
+        ok = wsum > 0
+        Fi = np.where(ok, (ff * w).sum(axis=1) / np.where(ok, wsum, 1.0), 0.0)
+        F[i] = Fi
+        dF[i] = np.where(ok, np.abs(ff - Fi[:, None]).max(axis=1), 0.0)
+    if straddle.any():
+        # The receiver crosses the source's plane: the value has a kink there (and is 0 behind a
+        # one-sided source), so each side is integrated on its own, clipped, fan-triangulated.
+        i = np.nonzero(straddle)[0]
+        R = np.ascontiguousarray(rv[i].transpose(2, 0, 1))
+        tot = np.zeros(len(i))
+        spread_pts = []
+        for sgn in (1.0, -1.0):
+            Q, valid = _sutherland_hodgman(R, sgn * hr[i])
+            order_ = np.argsort(~valid, axis=1, kind="stable")
+            Q = np.take_along_axis(Q, np.broadcast_to(order_[None], Q.shape), axis=2)
+            m = valid.sum(axis=1)
+            slot = np.minimum(np.arange(5)[None], np.maximum(m - 1, 0)[:, None])
+            Q = np.take_along_axis(Q, np.broadcast_to(slot[None], (3, len(i), 5)), axis=2)
+            Q = Q.transpose(1, 2, 0)                             # (m, 5, 3)
+            tris = np.stack([Q[:, [0, j, j + 1, j + 1]] for j in (1, 2, 3)], axis=1)
+            pts, w = receiver_quadrature(tris.reshape(-1, 4, 3), np.full(3 * len(i), 3), q)
+            pts = pts.reshape(len(i), -1, 3)
+            w = w.reshape(len(i), -1)
+            ff = np.zeros(w.shape)
+            # Behind a one-sided source every point sees 0: not evaluated, but part of the spread.
+            ev = np.ones(len(i), bool) if sgn > 0 else ~one_sided[i]
+            if ev.any():
+                j = i[ev]
+                ff[ev] = _ff_at(pts[ev], nr[j], sv[j], sn_[j], ns[j], one_sided[j])
+            tot += (ff * w).sum(axis=1)
+            spread_pts.append(np.where(w > 0, ff, np.nan))
+        Fi = tot / area[i]
+        F[i] = Fi
+        allff = np.concatenate(spread_pts, axis=1)
+        dF[i] = np.nanmax(np.abs(allff - Fi[:, None]), axis=1)
+    return np.clip(F, 0.0, 1.0), dF
+
+
+def _ff_at(pts, nr, sv, sn_, ns, one_sided):
+    """point_to_polygon for (m, k) points on m receivers against their m sources -> (m, k)."""
+    m, k = pts.shape[:2]
+    return point_to_polygon(pts.reshape(-1, 3), np.repeat(nr, k, axis=0),
+                            np.repeat(sv, k, axis=0), np.repeat(sn_, k),
+                            poly_normals=np.repeat(ns, k, axis=0),
+                            one_sided=np.repeat(one_sided, k)).reshape(m, k)
+
+
+# ------------------------------------------------------------------------------ cheap far field
+#: Measured constant of the cheap form's error model: ``|F_cheap - F| / F <= CHEAP_ERR_C * e``
+#: with ``e`` from :func:`cheap_error_estimate` (see that function and the bench).
+CHEAP_ERR_C = 1.0
+
+
+def _disc(As, cos_r, cos_s, d2):
+    """Wallace's bounded disc form ``A_s cos_r cos_s / (pi d^2 + A_s)``, in [0, 1]."""
+    den = np.pi * d2 + As
+    return np.clip(np.where(den > 0, As * cos_r * cos_s / np.where(den > 0, den, 1.0), 0.0),
+                   0.0, 1.0)
+
+
+def _cheap_terms(rv, rn_, sv, sn_, recv_normals, src_normals, one_sided):
+    rv = np.asarray(rv, np.float64)
+    sv = np.asarray(sv, np.float64)
+    nr, Ar = polygon_normals_areas(rv, np.asarray(rn_))
+    ns, As = polygon_normals_areas(sv, np.asarray(sn_))
+    if recv_normals is not None:
+        nr = _unit_rows(np.asarray(recv_normals, np.float64))
+    if src_normals is not None:
+        ns = _unit_rows(np.asarray(src_normals, np.float64))
+    o = rv[:, 0:1]
+    cr, cs, rr, rs, d = _sizes_distance(rv - o, rn_, sv - o, sn_)
+    w = cs - cr
+    u = w / np.where(d > 0, d, 1.0)[:, None]
+    cos_r = np.einsum("ij,ij->i", nr, u)
+    cos_s = -np.einsum("ij,ij->i", ns, u)
+    cos_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), cos_s.shape), cos_s,
+                     np.abs(cos_s))
+    return As, np.maximum(cos_r, 0.0), np.maximum(cos_s, 0.0), d, rr, rs, cos_r, cos_s
+
+
+def cheap_error_estimate(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_normals=None,
+                         src_normals=None, one_sided=True):
+    """The switch criterion of the cheap form: a relative error estimate ``e`` per pair.
+
+    ``e = (r_r^2 + r_s^2) / (d^2 cos_r cos_s)`` (bounding radii about the centroids, centroid
+    distance ``d``, cosines at the centroids) when each element's bounding sphere lies wholly in
+    front of the other's plane (``r_s < d cos_r`` and ``r_r < d cos_s``: no horizon crossing,
+    where the point form is blind to clipping), else ``inf``. The neglected terms of the centroid
+    rule are second order in size/distance, each divided by the cosine it perturbs, hence this
+    form; :data:`CHEAP_ERR_C` is the measured constant with ``|F_cheap / F - 1| <= C * e``.
+
+    Returns
+    -------
+    e : (N,) float64 >= 0 (inf where the cheap form must not be used)
+    """
+    _, _, _, d, rr, rs, cr, cs = _cheap_terms(recv_verts, recv_nverts, src_verts, src_nverts,
+                                              recv_normals, src_normals, one_sided)
+    ok = (rs < d * cr) & (rr < d * cs) & (d > 0)
+    den = d * d * cr * cs
+    return np.where(ok, (rr * rr + rs * rs) / np.where(ok, den, 1.0), np.inf)
+
+
+def element_to_element_cheap(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_normals=None,
+                             src_normals=None, one_sided=True):
+    """Cheap bounded far-field form factor receiver <- source (centroid-to-centroid disc form).
+
+    ``F = A_s cos_r cos_s / (pi d^2 + A_s)`` (Wallace, Elmquist and Haines 1989), cosines at the
+    centroids clamped at 0 (and ``|cos_s|`` if not one-sided). It is in [0, 1] for any input
+    (no 1/d^2 blow-up; exact for a point facing a coaxial disc), but it is *accurate* only where
+    :func:`cheap_error_estimate` is small: relative error <= ``CHEAP_ERR_C * e``.
+
+    Returns
+    -------
+    F : (N,) float64 in [0, 1]
+    dF : (N,) float64, estimated spread of the point-to-source value over the receiver, first
+        order in ``r_r / d``: ``F * (r_r / d) * (2 + 1 / cos_r + 1 / cos_s)`` (capped at 1),
+        the counterpart of :func:`element_to_element`'s dF for the refinement oracle.
+    """
+    As, cr, cs, d, rr, rs, _, _ = _cheap_terms(recv_verts, recv_nverts, src_verts, src_nverts,
+                                               recv_normals, src_normals, one_sided)
+    F = _disc(As, cr, cs, d * d)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        rel = np.nan_to_num((rr / d) * (2.0 + 1.0 / cr + 1.0 / cs), nan=np.inf, posinf=np.inf)
+        dF = np.where(F > 0, np.minimum(F * rel, 1.0), 0.0)
+    return F, dF
+
+
+def element_to_element_auto(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_normals=None,
+                            src_normals=None, order=None, one_sided=True, rel_tol=1e-3):
+    """Per pair: the cheap form where its estimated relative error is below ``rel_tol``, else exact.
+
+    Returns
+    -------
+    F : (N,) float64, dF : (N,) float64 (as in the chosen function), cheap : (N,) bool
+    """
+    e = cheap_error_estimate(recv_verts, recv_nverts, src_verts, src_nverts,
+                             recv_normals=recv_normals, src_normals=src_normals,
+                             one_sided=one_sided)
+    cheap = CHEAP_ERR_C * e <= rel_tol
+    N = len(e)
+    F = np.zeros(N)
+    dF = np.zeros(N)
+    rv = np.asarray(recv_verts, np.float64)
+    sv = np.asarray(src_verts, np.float64)
+    rn_ = np.asarray(recv_nverts)
+    sn_ = np.asarray(src_nverts)
+    os_ = np.broadcast_to(np.asarray(one_sided, bool), (N,))
+
+    def sub(a, m):
+        return None if a is None else np.asarray(a)[m]
+
+    for mask, fn, kw in ((cheap, element_to_element_cheap, {}),
+                         (~cheap, element_to_element, {"order": None if order is None else
+                                                      np.broadcast_to(order, (N,))[~cheap]})):
+        if mask.any():
+            F[mask], dF[mask] = fn(rv[mask], rn_[mask], sv[mask], sn_[mask],
+                                   recv_normals=sub(recv_normals, mask),
+                                   src_normals=sub(src_normals, mask), one_sided=os_[mask], **kw)
+    return F, dF, cheap
+
+
+# ------------------------------------------------------------------------------------ clusters
+#: Mean projected area over area of a convex body, or of isotropically oriented one-sided
+#: surfaces, over all directions: the cosine of an isotropic cluster end (Sillion 1995).
+ISOTROPIC_COS = 0.25
+
+
+def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
+                        src_center, src_normal, src_area, src_is_cluster, *, src_radius=None,
+                        recv_radius=None, one_sided=True):
+    """Bounded estimate and conservative upper bound of F receiver <- source, either end a cluster.
+
+    Rule (isotropic clustering: F. Sillion, "A unified hierarchical algorithm for global
+    illumination with scattering volumes and object clusters", IEEE TVCG 1(3), 1995; B. Smits,
+    J. Arvo, D. Greenberg, "A clustering algorithm for radiosity in complex environments",
+    SIGGRAPH 1994; as in RenderPark's ``formfactor.cpp``): a cluster end replaces its cosine by
+    ``ISOTROPIC_COS = 1/4`` (its projected area towards any direction is a quarter of its total
+    surface area, as for a convex body or isotropically oriented surfaces), a surface end uses the
+    clamped cosine at its centre, and the distance term is Wallace's bounded disc form::
+
+        F = A_s k_r k_s / (pi d^2 + A_s),   k = 1/4 (cluster) or max(cos, 0) (surface)
+
+    which is finite and in [0, 1] for any input, overlapping or coincident ends included.
+
+    Upper bound (geometry only, occlusion ignored; for bounding spheres that do not overlap,
+    ``d > r_r + r_s``): every receiving point lies within ``r_r`` of the receiver centre and every
+    source point within ``r_s`` of the source centre, so each direction between them is within
+    ``beta = asin((r_r + r_s) / d)`` of the centre line, and the source lies in a ball seen from
+    any receiving point within a cone of half-angle ``alpha``, ``sin alpha = r_s / (d - r_r)``,
+    of solid angle ``2 pi (1 - cos alpha)``. So (max cosine times solid angle over pi, or the
+    point-to-point kernel at the smallest distance)::
+
+        F_upper = min(1, 2 (1 - cos alpha) cu_r,  A_s cu_r cu_s / (pi (d - r_r - r_s)^2))
+
+    with ``cu = cos(max(0, theta - beta))`` for a surface (theta: angle between its normal and the
+    centre line) and 1 for a cluster. When the spheres overlap, ``F_upper = 1``, which forces the
+    refinement oracle to open the pair. ``F`` is capped at ``F_upper``.
+
+    Parameters
+    ----------
+    recv_center, src_center : (N, 3) float64
+    recv_normal, src_normal : (N, 3) float64, unit normals (ignored for clusters)
+    recv_area, src_area : (N,) float64, total surface area
+    recv_is_cluster, src_is_cluster : (N,) bool
+    recv_radius, src_radius : (N,) float64 or None, bounding-sphere radii about the centres.
+        None: the most compact shape of that area (``sqrt(A / pi)``: a disc, for a surface;
+        ``sqrt(A / (4 pi))``: a sphere, for a cluster); pass the true radii for a guaranteed bound.
+    one_sided : bool or (N,) bool, the source surface radiates from its front only
+
+    Returns
+    -------
+    F : (N,) float64 in [0, 1], F_upper : (N,) float64 in [F, 1]
+    """
+    cr = np.asarray(recv_center, np.float64)
+    cs = np.asarray(src_center, np.float64)
+    nr = np.asarray(recv_normal, np.float64)
+    ns = np.asarray(src_normal, np.float64)
+    Ar = np.asarray(recv_area, np.float64)
+    As = np.asarray(src_area, np.float64)
+    rc = np.broadcast_to(np.asarray(recv_is_cluster, bool), Ar.shape)
+    sc = np.broadcast_to(np.asarray(src_is_cluster, bool), As.shape)
+    if recv_radius is None:
+        recv_radius = np.sqrt(Ar / np.where(rc, 4 * np.pi, np.pi))
+    if src_radius is None:
+        src_radius = np.sqrt(As / np.where(sc, 4 * np.pi, np.pi))
+    rr = np.asarray(recv_radius, np.float64)
+    rs = np.asarray(src_radius, np.float64)
+
+    w = cs - cr
+    d = np.linalg.norm(w, axis=1)
+    u = w / np.where(d > 0, d, 1.0)[:, None]
+    c_r = np.einsum("ij,ij->i", nr, u)
+    c_s = -np.einsum("ij,ij->i", ns, u)
+    c_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), c_s.shape), c_s, np.abs(c_s))
+    k_r = np.where(rc, ISOTROPIC_COS, np.maximum(c_r, 0.0))
+    k_s = np.where(sc, ISOTROPIC_COS, np.maximum(c_s, 0.0))
+    F = _disc(As, k_r, k_s, d * d)
+
+    sep = d > rr + rs
+    ds = np.where(sep, d, 1.0)
+    beta = np.arcsin(np.clip((rr + rs) / ds, 0.0, 1.0))
+    cu_r = np.where(rc, 1.0, np.cos(np.maximum(0.0, np.arccos(np.clip(c_r, -1, 1)) - beta)))
+    cu_s = np.where(sc, 1.0, np.cos(np.maximum(0.0, np.arccos(np.clip(c_s, -1, 1)) - beta)))
+    cu_r = np.maximum(cu_r, 0.0)
+    cu_s = np.maximum(cu_s, 0.0)
+    g1 = np.where(sep, d - rr, 1.0)
+    g2 = np.where(sep, d - rr - rs, 1.0)
+    sa2 = np.minimum(1.0, (rs / g1) ** 2)                        # sin^2 alpha
+    b_cap = cu_r * 2.0 * sa2 / (1.0 + np.sqrt(1.0 - sa2))        # cu_r * solid angle / pi
+    b_pt = As * cu_r * cu_s / (np.pi * g2 * g2)
+    Fu = np.where(sep, np.minimum(1.0, np.minimum(b_cap, b_pt)), 1.0)
+    Fu = np.where(np.isfinite(Fu), Fu, 1.0)
+    F = np.minimum(F, Fu)
+    return F, Fu
