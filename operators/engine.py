@@ -18,6 +18,8 @@ from . import jobs, pipeline
 ENGINE_ID = "RADIOSITY"
 #: Statistics of the engine's last frame (the engine cannot write to the scene while rendering).
 last_stats: dict = {}
+#: (frame, where the solution came from) of the last frames rendered, newest last.
+history: list = []
 
 
 class RadiosityRenderEngine(bpy.types.RenderEngine):
@@ -67,6 +69,8 @@ class RadiosityRenderEngine(bpy.types.RenderEngine):
         result.layers[0].passes["Combined"].rect = rgba[::-1].reshape(-1, 4)
         self.end_result(result)
         last_stats = pipeline.summarize(prep, res)
+        history.append((scene.frame_current, res.solution_source))
+        del history[:-100]
         self.update_stats("", "Radiosity | " + pipeline.format_summary(last_stats))
 
 

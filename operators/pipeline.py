@@ -176,7 +176,7 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
         if hit:
             ov.pop(k)
     if depsgraph is None:
-        depsgraph = context.evaluated_depsgraph_get()
+        depsgraph = _depsgraph_of(context, scene)
     core_scene, warnings = gather_scene(depsgraph if context is None else context, scene,
                                         report=report)
     warnings = list(warnings or [])
@@ -192,7 +192,8 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     prep.write_png = bool(ov.pop("write_png", props.write_png))
     prep.lightmap_preview = bool(ov.pop("lightmap_preview", props.lightmap_preview))
     out = ov.pop("output_dir", None)
-    prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)
+    if operation != "solve":            # only the operations that write files resolve it
+        prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)
 
     if prep.renders:
         if core_scene.camera is None:
@@ -231,6 +232,16 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
         raise ValueError(f"unknown settings: {', '.join(sorted(ov))}")
     prep.seconds["gather"] = time.perf_counter() - t0
     return prep
+
+
+def _depsgraph_of(context, scene):
+    """The evaluated depsgraph of ``scene`` (which may differ from the context's)."""
+    if scene == context.scene:
+        return context.evaluated_depsgraph_get()
+    vl = next((v for v in scene.view_layers if v.use), scene.view_layers[0])
+    with context.temp_override(scene=scene, view_layer=vl):
+        import bpy
+        return bpy.context.evaluated_depsgraph_get()
 
 
 def _active_uv(ob) -> Optional[str]:

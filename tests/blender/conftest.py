@@ -123,36 +123,61 @@ def box_quads(lo, hi):
     ]
 
 
-def build_room(size=32, with_block=True):
-    """A floor (2 x 2 m, facing up), a small block on it, a downward emissive quad above and a
-    camera looking down at the floor. ``size`` x ``size`` pixels. Returns the scene."""
+def grid_quads(n, half=1.0, z=0.0):
+    """An n x n grid of upward quads covering [-half, half]^2 at height z."""
+    e = np.linspace(-half, half, n + 1)
+    return [[(e[i], e[j], z), (e[i + 1], e[j], z), (e[i + 1], e[j + 1], z), (e[i], e[j + 1], z)]
+            for j in range(n) for i in range(n)]
+
+
+BLOCK_LO, BLOCK_HI = (0.3, -0.2, 0.0), (0.7, 0.2, 0.4)
+CAMERA_HEIGHT, CAMERA_LENS, SENSOR = 3.0, 50.0, 36.0
+
+
+def build_room(size=32, with_block=True, floor_cells=1):
+    """A 2 x 2 m floor facing up (``floor_cells`` x ``floor_cells`` quads), a 0.4 m block off
+    centre (x in [0.3, 0.7]), a 0.6 m emissive quad facing down at 1.5 m above the origin, and a
+    camera 3 m above the origin looking straight down. ``size`` x ``size`` pixels.
+
+    The floor point (0.85, 0, 0) is in the block's shadow; (0, 0.85, 0) is as far from the light
+    and unoccluded."""
     scene = bpy.context.scene
     white = material("White", (0.7, 0.7, 0.7))
     light = material("Light", (0.0, 0.0, 0.0), emission=(1.0, 1.0, 1.0), strength=10.0)
-    quad_object("Floor", [[(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)]], white)
+    quad_object("Floor", grid_quads(floor_cells), white)
     if with_block:
-        quad_object("Block", box_quads((-0.2, -0.2, 0.0), (0.2, 0.2, 0.4)), white)
+        quad_object("Block", box_quads(BLOCK_LO, BLOCK_HI), white)
     # faces down: wound clockwise seen from above
     quad_object("Light", [[(-0.3, -0.3, 1.5), (-0.3, 0.3, 1.5), (0.3, 0.3, 1.5),
                            (0.3, -0.3, 1.5)]], light, uv=False)
     cam_data = bpy.data.cameras.new("Camera")
-    cam_data.lens = 30.0
+    cam_data.lens = CAMERA_LENS
+    cam_data.sensor_width = SENSOR
+    cam_data.sensor_fit = 'AUTO'
     cam = bpy.data.objects.new("Camera", cam_data)
-    cam.location = (0.0, 0.0, 3.0)
-    cam.rotation_euler = (0.0, 0.0, 0.0)          # looks down -Z
+    cam.location = (0.0, 0.0, CAMERA_HEIGHT)
+    cam.rotation_euler = (0.0, 0.0, 0.0)          # looks down -Z, image up = +Y
     scene.collection.objects.link(cam)
     scene.camera = cam
     scene.render.resolution_x = size
     scene.render.resolution_y = size
     scene.render.resolution_percentage = 100
-    if scene.world is None:
-        scene.world = bpy.data.worlds.new("World")
-    scene.world.color = (0.0, 0.0, 0.0)
-    if scene.world.use_nodes and scene.world.node_tree:
-        bg = scene.world.node_tree.nodes.get("Background")
+    world = bpy.data.worlds.new("World")
+    world.color = (0.0, 0.0, 0.0)
+    if world.node_tree is not None:
+        bg = world.node_tree.nodes.get("Background")
         if bg is not None:
             bg.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    scene.world = world
     return scene
+
+
+def floor_pixel(x, y, size):
+    """(row, col) of the floor point (x, y, 0) in the top-down camera of :func:`build_room`."""
+    half = CAMERA_HEIGHT * (SENSOR / 2) / CAMERA_LENS
+    col = int((x / half * 0.5 + 0.5) * size)
+    row = int((0.5 - y / half * 0.5) * size)
+    return row, col
 
 
 def fast_settings(scene):
@@ -164,3 +189,9 @@ def fast_settings(scene):
     s.rays = 4
     s.samples_per_pixel = 1
     return s
+
+
+# Test modules import these helpers as ``from blender_conftest import ...``: a unique name, so
+# that another conftest.py elsewhere in tests/ can never shadow this one.
+import sys as _sys  # noqa: E402
+_sys.modules.setdefault("blender_conftest", _sys.modules[__name__])

@@ -9,7 +9,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 import addon_utils  # noqa: E402
 
-from conftest import PACKAGE, ext_module  # noqa: E402
+from blender_conftest import PACKAGE, ext_module  # noqa: E402
 
 PANELS = ("RADIOSITY_PT_render", "RADIOSITY_PT_render_solver", "RADIOSITY_PT_render_output",
           "RADIOSITY_PT_render_stats", "RADIOSITY_PT_view3d", "RADIOSITY_PT_object_lightmap")

@@ -1,0 +1,114 @@
+"""The ``radiosity`` command (``blender -b f.blend -c radiosity ...``), called with argv lists:
+the bpy module has no ``-c``, so the registered callback is invoked directly."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from blender_conftest import build_room, ext_module, fast_settings, needs_module  # noqa: E402
+
+
+@pytest.fixture
+def cli(ext):
+    mod = ext_module("operators.cli")
+    assert mod._handles, "the command is registered"
+    return mod.main
+
+
+@pytest.fixture
+def saved_room(ext, empty_scene, tmp_path):
+    scene = build_room(16, floor_cells=2)
+    fast_settings(scene)
+    bpy.data.objects["Floor"].radiosity_lightmap.enabled = True
+    bpy.data.objects["Floor"].radiosity_lightmap.resolution = 16
+    path = tmp_path / "room.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))       # as `blender -b room.blend`
+    return path
+
+
+def test_help_lists_commands_and_options(cli, capsys):
+    assert cli(["--help"]) == 0
+    out = capsys.readouterr().out
+    for word in ("solve", "render", "bake-vertex", "bake-lightmaps", "--method", "--rays",
+                 "--output", "--png", "--create-uv", "--save"):
+        assert word in out
+    assert cli(["render", "--help"]) == 0
+
+
+def test_bad_usage_exits_2_with_message(cli, capsys):
+    assert cli([]) == 2
+    assert cli(["paint"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'paint'" in err
+    assert cli(["render", "--bogus"]) == 2
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+    assert cli(["render", "--rays", "many"]) == 2
+    assert "invalid int value" in capsys.readouterr().err
+
+
+def test_unknown_scene_exits_2(cli, saved_room, capsys):
+    assert cli(["solve", "--scene", "Nope"]) == 2
+    assert "no scene named 'Nope'" in capsys.readouterr().err
+
+
+def test_bad_input_exits_1_with_message(cli, ext, empty_scene, capsys):
+    needs_module(ext, "operators.gather", "core.solver")
+    assert cli(["solve"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("radiosity: error: ") and "Traceback" not in err
+
+
+def test_solve(cli, ext, saved_room, capsys):
+    needs_module(ext, "operators.gather", "core.solver")
+    cache = ext_module("operators.cache")
+    assert cli(["solve", "--visibility-rays", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "solution solved" in out and "elements" in out
+    assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 1
+
+
+def test_render_writes_files(cli, ext, saved_room, tmp_path, capsys):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    imageio = ext_module("core.imageio")
+    out_dir = tmp_path / "cli_out"
+    assert cli(["render", "--output", str(out_dir), "--name", "shot", "--png",
+                "--method", "D", "--rays", "2"]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {out_dir / 'shot.exr'}" in out and "%" in out      # progress lines
+    img = imageio.read_image(str(out_dir / "shot.exr"))
+    assert img.shape[:2] == (16, 16) and np.all(np.isfinite(img)) and img.max() > 0
+    assert (out_dir / "shot.png").is_file()
+
+
+def test_bake_vertex_saves_attribute(cli, ext, saved_room, capsys):
+    needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
+    assert cli(["bake-vertex", "--objects", "Floor", "--save"]) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(saved_room))
+    floor = bpy.data.objects["Floor"].data
+    attr = floor.color_attributes.get("Radiosity")
+    assert attr is not None and attr.domain == 'CORNER'
+    vals = np.empty(len(floor.loops) * 4, np.float32)
+    attr.data.foreach_get("color", vals)
+    assert np.all(vals.reshape(-1, 4)[:, :3] > 0)
+    assert "Radiosity" not in bpy.data.objects["Block"].data.color_attributes
+
+
+def test_bake_lightmaps_writes_exr(cli, ext, saved_room, tmp_path, capsys):
+    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
+    imageio = ext_module("core.imageio")
+    out_dir = tmp_path / "lm"
+    assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8"]) == 0
+    lm = imageio.read_image(str(out_dir / "lightmaps" / "Floor.exr"))
+    assert lm.shape[:2] == (8, 8) and np.all(lm[..., :3] > 0)
+    # an object without UVs needs --create-uv
+    bpy.data.objects["Light"].radiosity_lightmap.enabled = True
+    assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8"]) == 1
+    assert "no lightmap UV map on Light" in capsys.readouterr().err
+    assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8",
+                "--create-uv"]) == 0
+    assert (out_dir / "lightmaps" / "Light.exr").is_file()

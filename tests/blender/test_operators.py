@@ -1,0 +1,329 @@
+"""The operators on tiny built scenes: outputs, reuse of the solution, cancel, error reports.
+
+Tests that need a part of the product not in the tree yet skip with a reason naming it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import threading
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from blender_conftest import (build_room, ext_module, fast_settings, floor_pixel,  # noqa: E402
+                              needs_module)
+
+SIZE = 32
+
+
+@pytest.fixture
+def room(ext, empty_scene, tmp_path):
+    scene = build_room(SIZE)
+    s = fast_settings(scene)
+    s.output_dir = str(tmp_path / "out") + os.sep
+    s.output_name = "frame"
+    return scene
+
+
+def stats(scene):
+    return json.loads(scene.radiosity.last_stats)
+
+
+def snapshot():
+    """What a run may change: datablock names, colour attributes, object settings."""
+    return {
+        "images": sorted(i.name for i in bpy.data.images),
+        "meshes": sorted(m.name for m in bpy.data.meshes),
+        "attributes": {m.name: sorted(a.name for a in m.color_attributes)
+                       for m in bpy.data.meshes},
+        "uv": {m.name: sorted(u.name for u in m.uv_layers) for m in bpy.data.meshes},
+        "lightmap_images": {o.name: (o.radiosity_lightmap.image.name
+                                     if o.radiosity_lightmap.image else None)
+                            for o in bpy.data.objects},
+        "stats": bpy.context.scene.radiosity.last_stats,
+    }
+
+
+def files_in(folder):
+    out = []
+    for root, _, names in os.walk(folder):
+        out += [os.path.join(root, n) for n in names]
+    return sorted(out)
+
+
+# ------------------------------------------------------------------------------ errors
+def test_empty_scene_is_an_error_report(ext, empty_scene):
+    needs_module(ext, "operators.gather", "core.solver")
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.radiosity.solve()
+    msg = str(e.value)
+    assert ("empty" in msg or "no mesh" in msg) and "Traceback" not in msg
+
+
+def test_render_without_camera_is_an_error_report(ext, room):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    room.camera = None
+    bpy.data.objects.remove(bpy.data.objects["Camera"])
+    before = snapshot()
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.radiosity.render()
+    assert "no camera" in str(e.value)
+    assert snapshot() == before
+
+
+def test_missing_core_parts_are_named(ext):
+    pipeline = ext_module("operators.pipeline")
+    missing = pipeline.missing_core_modules("solve_and_render")
+    for m in missing:
+        assert m.startswith("core.")
+        with pytest.raises(pipeline.Unavailable, match=m.replace(".", r"\.")):
+            pipeline.check_available("solve_and_render")
+
+
+# ------------------------------------------------------------------------------ solve + cache
+def test_solve_reports_statistics_and_caches(ext, room):
+    needs_module(ext, "operators.gather", "core.solver")
+    cache = ext_module("operators.cache")
+    assert bpy.ops.radiosity.solve() == {'FINISHED'}
+    st = stats(room)
+    assert st["operation"] == "solve" and st["solution"] == "solved"
+    assert st["polygons"] == 7                      # floor + 5 block faces + light
+    assert st["elements"] >= st["polygons"] and st["links"] > 0
+    assert st["seconds"]["solve"] > 0
+    path = cache.file_for(st["solution_key"])
+    assert os.path.isfile(path)
+    # memory first, then the file, then nothing once cleared
+    assert bpy.ops.radiosity.solve() == {'FINISHED'}
+    assert stats(room)["solution"] == "memory" and "solve" not in stats(room)["seconds"]
+    cache.clear(files=False)
+    assert bpy.ops.radiosity.solve() == {'FINISHED'}
+    assert stats(room)["solution"] == "file"
+    assert stats(room)["elements"] == st["elements"] and stats(room)["links"] == st["links"]
+    assert bpy.ops.radiosity.clear_solution() == {'FINISHED'}
+    assert not os.path.exists(path)
+    assert bpy.ops.radiosity.solve() == {'FINISHED'}
+    assert stats(room)["solution"] == "solved"
+
+
+def test_solution_key_ignores_camera_and_follows_materials_and_settings(ext, room):
+    needs_module(ext, "operators.gather", "core.solver")
+    pipeline = ext_module("operators.pipeline")
+    key = pipeline.prepare(bpy.context, room, "solve").key
+    room.camera.location.x += 0.3
+    room.camera.rotation_euler.x += 0.1
+    assert pipeline.prepare(bpy.context, room, "solve").key == key
+    bsdf = bpy.data.materials["White"].node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Base Color"].default_value = (0.5, 0.7, 0.7, 1.0)
+    key2 = pipeline.prepare(bpy.context, room, "solve").key
+    assert key2 != key
+    bpy.data.objects["Block"].location.x -= 0.1
+    key3 = pipeline.prepare(bpy.context, room, "solve").key
+    assert key3 not in (key, key2)
+    room.radiosity.refine_tolerance *= 2
+    assert pipeline.prepare(bpy.context, room, "solve").key not in (key, key2, key3)
+
+
+def test_settings_overrides_reach_the_core(ext, room):
+    needs_module(ext, "operators.gather", "core.solver")
+    pipeline = ext_module("operators.pipeline")
+    prep = pipeline.prepare(bpy.context, room, "solve",
+                            overrides={"method": "C", "rays": 7, "seed": 5,
+                                       "visibility_rays": 3})
+    assert (prep.local.method, prep.local.rays, prep.local.seed) == ("C", 7, 5)
+    assert (prep.solver.visibility_rays, prep.solver.seed) == (3, 5)
+    with pytest.raises(ValueError, match="unknown settings: bogus"):
+        pipeline.prepare(bpy.context, room, "solve", overrides={"bogus": 1})
+
+
+# ------------------------------------------------------------------------------ cancel
+def test_cancel_during_solve_changes_nothing(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    pipeline = ext_module("operators.pipeline")
+    jobs = ext_module("operators.jobs")
+    Cancelled = ext_module("core.settings").Cancelled
+    before = snapshot()
+    prep = pipeline.prepare(bpy.context, room, "solve_and_render")
+    seen = []
+
+    def sink(fraction, status):                  # "Esc" at the first progress report
+        seen.append(status)
+        job.cancel.set()
+
+    job = jobs.Job(lambda p, c: pipeline.compute(prep, p, c),
+                   jobs.Progress(pipeline.progress_weights(prep), sink=sink))
+    job.start()
+    job.join(120)
+    job.finish()
+    assert job.done and isinstance(job.error, Cancelled), job.error_traceback
+    assert seen and seen[0].startswith("solve")
+    assert snapshot() == before
+    assert files_in(tmp_path / "out") == []
+    assert not jobs.is_running()
+
+
+def test_cancel_during_render_changes_nothing(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    pipeline = ext_module("operators.pipeline")
+    Cancelled = ext_module("core.settings").Cancelled
+    assert bpy.ops.radiosity.solve() == {'FINISHED'}
+    before = snapshot()
+    cancel = threading.Event()
+
+    def sink(fraction, status):
+        if status.startswith("render"):
+            cancel.set()
+
+    with pytest.raises(Cancelled):
+        pipeline.run(bpy.context, room, "render", progress_sink=sink, cancel=cancel)
+    assert cancel.is_set()
+    assert snapshot() == before
+    assert files_in(tmp_path / "out") == []
+
+
+# ------------------------------------------------------------------------------ render
+def test_render_matches_core_and_writes_files(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    render = ext_module("core.render")
+    imageio = ext_module("core.imageio")
+    cache = ext_module("operators.cache")
+    pipeline = ext_module("operators.pipeline")
+    room.radiosity.write_png = True
+    assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
+    st = stats(room)
+    img = bpy.data.images["Radiosity Render"]
+    assert tuple(img.size) == (SIZE, SIZE) and img.is_float
+    px = np.empty(SIZE * SIZE * 4, np.float32)
+    img.pixels.foreach_get(px)
+    px = px.reshape(SIZE, SIZE, 4)[::-1, :, :3]      # to row 0 at the top
+    # the same solution and camera through the core directly
+    prep = pipeline.prepare(bpy.context, room, "render")
+    sol, where = cache.lookup(st["solution_key"], prep.core_scene)
+    assert where == "memory"
+    ref, _ = render.render_image(sol, prep.camera, prep.local)
+    np.testing.assert_allclose(px, ref, rtol=1e-5, atol=1e-6)
+    exr = tmp_path / "out" / "frame.exr"
+    png = tmp_path / "out" / "frame.png"
+    assert exr.is_file() and png.is_file()
+    back = imageio.read_image(str(exr))
+    assert back.shape[:2] == (SIZE, SIZE)
+    np.testing.assert_allclose(back[..., :3], ref, rtol=1e-3, atol=1e-5)
+    assert st["width"] == SIZE and st["height"] == SIZE
+    # a lit floor pixel is brighter than one in the block's shadow at the same distance
+    lit = ref[floor_pixel(0.0, 0.85, SIZE)].mean()
+    shadow = ref[floor_pixel(0.85, 0.0, SIZE)].mean()
+    assert lit > 1.5 * shadow > 0, (lit, shadow)
+
+
+def test_render_after_camera_move_reuses_solution(ext, room):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
+    first = stats(room)
+    assert first["solution"] == "solved" and "solve" in first["seconds"]
+    room.camera.location.x += 0.2
+    assert bpy.ops.radiosity.render() == {'FINISHED'}
+    second = stats(room)
+    assert second["solution"] == "memory" and "solve" not in second["seconds"]
+    assert second["solution_key"] == first["solution_key"]
+    bpy.data.materials["White"].node_tree.nodes["Principled BSDF"].inputs[
+        "Base Color"].default_value = (0.3, 0.3, 0.3, 1.0)
+    assert bpy.ops.radiosity.render() == {'FINISHED'}
+    third = stats(room)
+    assert third["solution"] == "solved" and third["solution_key"] != first["solution_key"]
+
+
+# ------------------------------------------------------------------------------ vertex bake
+def test_bake_vertex_matches_core(ext, empty_scene, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
+    scene = build_room(SIZE, floor_cells=8)
+    fast_settings(scene)
+    local_pass = ext_module("core.local_pass")
+    meshdata = ext_module("operators.meshdata")
+    pipeline = ext_module("operators.pipeline")
+    cache = ext_module("operators.cache")
+    assert bpy.ops.radiosity.bake_vertex() == {'FINISHED'}
+    floor = bpy.data.objects["Floor"].data
+    attr = floor.color_attributes["Radiosity"]
+    assert attr.domain == 'CORNER' and attr.data_type == 'FLOAT_COLOR'
+    got = np.empty(len(floor.loops) * 4, np.float32)
+    attr.data.foreach_get("color", got)
+    got = got.reshape(-1, 4)
+    assert np.all(got[:, 3] == 1.0)
+    # the core at the same points
+    prep = pipeline.prepare(bpy.context, scene, "bake_vertex")
+    m = next(x for x in prep.meshes if x.object_name == "Floor")
+    tri_poly = meshdata.triangle_polygons(prep.core_scene, m.tri_positions, m.tri_face_normals,
+                                          "Floor")
+    assert np.all(tri_poly >= 0)
+    assert set(prep.core_scene.poly_object[tri_poly]) == {
+        prep.core_scene.object_names.index("Floor")}
+    pts, nrm, poly = meshdata.corner_points(m, tri_poly, prep.core_scene.size)
+    sol, _ = cache.lookup(prep.key, prep.core_scene)
+    ref = local_pass.shade_points(sol, pts, nrm, poly, prep.local)
+    np.testing.assert_allclose(got[:, :3], ref.radiosity / np.pi, rtol=1e-5, atol=1e-7)
+    # a corner in the block's shadow is darker than one as far from the light in the open
+    co = m.corner_positions
+    lum = got[:, :3].mean(axis=1)
+    shadow = lum[np.argmin(np.linalg.norm(co - (0.75, 0.0, 0.0), axis=1))]
+    lit = lum[np.argmin(np.linalg.norm(co - (0.0, 0.75, 0.0), axis=1))]
+    assert lit > 1.5 * shadow, (lit, shadow)
+    assert "Radiosity" in bpy.data.objects["Block"].data.color_attributes
+
+
+def test_bake_vertex_skips_topology_modifiers(ext, room):
+    needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
+    block = bpy.data.objects["Block"]
+    block.modifiers.new("Subdivision", 'SUBSURF')
+    assert bpy.ops.radiosity.bake_vertex() == {'FINISHED'}
+    assert "Radiosity" not in block.data.color_attributes
+    assert "Radiosity" in bpy.data.objects["Floor"].data.color_attributes
+    assert any("Block" in w and "topology" in w for w in stats(room)["warnings"])
+
+
+# ------------------------------------------------------------------------------ lightmaps
+def test_bake_lightmaps_needs_a_uv_map_or_permission(ext, room):
+    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
+    light = bpy.data.objects["Light"]                  # built without UVs
+    light.radiosity_lightmap.enabled = True
+    before = snapshot()
+    with pytest.raises(RuntimeError, match="no lightmap UV map on Light"):
+        bpy.ops.radiosity.bake_lightmaps()
+    assert snapshot() == before
+    light.radiosity_lightmap.resolution = 8
+    assert bpy.ops.radiosity.bake_lightmaps(create_missing_uv=True) == {'FINISHED'}
+    assert "Lightmap" in light.data.uv_layers
+    assert light.radiosity_lightmap.uv_map == "Lightmap"
+    assert light.radiosity_lightmap.image is not None
+
+
+def test_bake_lightmaps_matches_core(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
+    bake = ext_module("core.bake")
+    imageio = ext_module("core.imageio")
+    meshdata = ext_module("operators.meshdata")
+    pipeline = ext_module("operators.pipeline")
+    cache = ext_module("operators.cache")
+    floor = bpy.data.objects["Floor"]
+    floor.radiosity_lightmap.enabled = True
+    floor.radiosity_lightmap.resolution = 32
+    floor.radiosity_lightmap.uv_map = "UVMap"
+    room.radiosity.lightmap_preview = True
+    assert bpy.ops.radiosity.bake_lightmaps() == {'FINISHED'}
+    path = tmp_path / "out" / "lightmaps" / "Floor.exr"
+    assert path.is_file()
+    img = floor.radiosity_lightmap.image
+    assert img is not None and tuple(img.size) == (32, 32)
+    got = imageio.read_image(str(path))[..., :3]
+    prep = pipeline.prepare(bpy.context, room, "bake_lightmaps")
+    m, res, margin = prep.lightmaps[0]
+    tri_poly = meshdata.triangle_polygons(prep.core_scene, m.tri_positions, m.tri_face_normals,
+                                          "Floor")
+    sol, _ = cache.lookup(prep.key, prep.core_scene)
+    ref = bake.bake_lightmap(sol, m.tri_uv, m.tri_positions, m.tri_corner_normals, tri_poly,
+                             res, prep.local, margin=margin)
+    np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-5)
+    assert np.all(got > 0)                              # dilated: no black texel anywhere
+    node = floor.data.materials[0].node_tree.nodes.get("Radiosity Lightmap")
+    assert node is not None and node.image == img
