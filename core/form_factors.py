@@ -83,28 +83,27 @@ def _sutherland_hodgman(R, d):
 
     Parameters
     ----------
-    R : (3, n, K) float64 component-major vertices (closed cyclically)
-    d : (n, K) float64 signed distances of the vertices from the clip plane
+    R : (3, K, n) float64 component-major vertices (closed cyclically)
+    d : (K, n) float64 signed distances of the vertices from the clip plane
 
     Returns
     -------
-    Q : (3, n, 2K) float64 candidate output vertices, in order; valid : (n, 2K) bool.
+    Q : (3, 2K, n) float64 candidate output vertices, in order; valid : (2K, n) bool.
         Every input edge k -> k+1 emits its start vertex when it is inside (slot 2k) and its
         crossing point when it crosses the plane (slot 2k+1): at most K + 1 valid outputs.
     """
-    K = R.shape[2]
-    n = R.shape[1]
+    K, n = d.shape
     ins = d >= 0.0
-    Rn = np.roll(R, -1, axis=2)
-    dn = np.roll(d, -1, axis=1)
-    cross = ins != np.roll(ins, -1, axis=1)
+    Rn = np.roll(R, -1, axis=1)
+    dn = np.roll(d, -1, axis=0)
+    cross = ins != np.roll(ins, -1, axis=0)
     t = np.where(cross, d / np.where(cross, d - dn, 1.0), 0.0)
-    Q = np.empty((3, n, 2 * K))
-    Q[:, :, 0::2] = R
-    Q[:, :, 1::2] = R + t[None] * (Rn - R)
-    valid = np.empty((n, 2 * K), bool)
-    valid[:, 0::2] = ins
-    valid[:, 1::2] = cross
+    Q = np.empty((3, 2 * K, n))
+    Q[:, 0::2] = R
+    Q[:, 1::2] = R + t[None] * (Rn - R)
+    valid = np.empty((2 * K, n), bool)
+    valid[0::2] = ins
+    valid[1::2] = cross
     return Q, valid
 
 
@@ -113,7 +112,7 @@ def _lambert(A, nX, dhat=None, tol=None, on=None):
 
     Parameters
     ----------
-    A : (3, n, K) float64, component-major vertices relative to the point, closed cyclically
+    A : (3, K, n) float64, component-major vertices relative to the point, closed cyclically
         (repeated vertices give zero-length edges, which contribute exactly 0)
     nX : (3, n) float64, unit receiver normals
     dhat : (3, n) float64 or None, unit direction of the infinitesimal nudge of the point
@@ -126,12 +125,12 @@ def _lambert(A, nX, dhat=None, tol=None, on=None):
     -------
     S : (n,) float64
     """
-    B = np.roll(A, -1, axis=2)
+    B = np.roll(A, -1, axis=1)
     c = _cross(A, B)
     nc = _norm(c)
     dt = _dot(A, B)
     gamma = np.arctan2(nc, dt)
-    proj = _dot(nX[:, :, None], c)
+    proj = _dot(nX[:, None], c)
     pos = nc > 0
     term = np.where(pos, gamma * proj / np.where(pos, nc, 1.0), 0.0)
     if on is not None and on.any():
@@ -141,14 +140,14 @@ def _lambert(A, nX, dhat=None, tol=None, on=None):
         #  * an edge through the point (distance <= tol, endpoints on either side): gamma -> pi and
         #    c(delta) = c + delta * (b - a) x dhat  ->  direction (b - a) x dhat.
         r = np.nonzero(on)[0]
-        a, b = A[:, r], B[:, r]
-        dh = dhat[:, r][:, :, None]
-        nxr = nX[:, r][:, :, None]
-        tl = tol[r][:, None]
+        a, b = A[:, :, r], B[:, :, r]
+        dh = dhat[:, None, r]
+        nxr = nX[:, None, r]
+        tl = tol[None, r]
         na, nb = _norm(a), _norm(b)
         za, zb = na <= tl, nb <= tl
         E = b - a
-        deg = ~za & ~zb & (nc[r] <= tl * _norm(E)) & (dt[r] < 0)
+        deg = ~za & ~zb & (nc[:, r] <= tl * _norm(E)) & (dt[:, r] < 0)
         a2 = np.where(za, -dh * nb, a)
         b2 = np.where(zb, -dh * na, b)
         cc = _cross(a2, b2)
@@ -158,9 +157,8 @@ def _lambert(A, nX, dhat=None, tol=None, on=None):
         nce = _norm(ce)
         tv = np.where(ncc > 0, g * _dot(nxr, cc) / np.where(ncc > 0, ncc, 1.0), 0.0)
         te = np.where(nce > 0, np.pi * _dot(nxr, ce) / np.where(nce > 0, nce, 1.0), 0.0)
-        tr = np.where(za | zb, np.where(za & zb, 0.0, tv), np.where(deg, te, term[r]))
-        term[r] = tr
-    return term.sum(axis=1)
+        term[:, r] = np.where(za | zb, np.where(za & zb, 0.0, tv), np.where(deg, te, term[:, r]))
+    return term.sum(axis=0)
 
 
 def _clip_and_sum(R, nX, dhat=None, tol=None, on=None):
@@ -168,7 +166,7 @@ def _clip_and_sum(R, nX, dhat=None, tol=None, on=None):
 
     Parameters
     ----------
-    R : (3, n, K) float64, component-major vertices relative to the point (K = 3 or 4, closed
+    R : (3, K, n) float64, component-major vertices relative to the point (K = 3 or 4, closed
         cyclically; repeated vertices are harmless)
     nX : (3, n) float64, unit receiver normals
     dhat, tol, on : see :func:`_lambert` (None: no degeneracy handling, e.g. directions)
@@ -179,26 +177,29 @@ def _clip_and_sum(R, nX, dhat=None, tol=None, on=None):
 
     Rows whose vertices are all above the horizon skip the clipping (K edges instead of 2K).
     """
-    n = R.shape[1]
-    d = np.einsum("kn,knj->nj", nX, R)                          # (n, K) heights above horizon
-    S = np.zeros(n)
-    allin = (d >= 0).all(axis=1)
-    some = (d > 0).any(axis=1) & ~allin
-    sub = lambda x, m: None if x is None else x[..., m]          # noqa: E731
+    n = R.shape[2]
+    d = _dot(nX[:, None], R)                                     # (K, n) heights above horizon
+    allin = (d >= 0).all(axis=0)
     if allin.all():
         return _lambert(R, nX, dhat, tol, on)
+    S = np.zeros(n)
+    some = (d > 0).any(axis=0) & ~allin
+
+    def sub(x, m):
+        return None if x is None else x[..., m]
+
     if allin.any():
-        S[allin] = _lambert(R[:, allin], nX[:, allin], sub(dhat, allin), sub(tol, allin),
+        S[allin] = _lambert(R[:, :, allin], nX[:, allin], sub(dhat, allin), sub(tol, allin),
                             sub(on, allin))
     if some.any():
-        Q, valid = _sutherland_hodgman(R[:, some], d[some])
+        Q, valid = _sutherland_hodgman(R[:, :, some], d[:, some])
         # Compact by forward fill: an invalid slot repeats the previous valid vertex (leading
         # invalid slots repeat the last valid one): the same polygon, plus zero-length edges.
-        K2 = Q.shape[2]
-        idx = np.where(valid, np.arange(K2), -1)
-        np.maximum.accumulate(idx, axis=1, out=idx)
-        idx = np.where(idx < 0, idx[:, -1:], idx)
-        Q = np.take_along_axis(Q, np.broadcast_to(idx[None], Q.shape), axis=2)
+        K2 = Q.shape[1]
+        idx = np.where(valid, np.arange(K2)[:, None], -1)
+        np.maximum.accumulate(idx, axis=0, out=idx)
+        idx = np.where(idx < 0, idx[-1:], idx)
+        Q = np.take_along_axis(Q, np.broadcast_to(idx[None], Q.shape), axis=1)
         S[some] = _lambert(Q, nX[:, some], sub(dhat, some), sub(tol, some), sub(on, some))
     return S
 
@@ -264,25 +265,27 @@ def point_to_polygon(points, normals, poly_verts, poly_nverts, *, poly_normals=N
 
 
 def _p2p_chunk(X, nX, V, nv, nS, one_sided, m):
-    r = V - X[:, None, :]                                       # float64 relative to the point
-    R = np.ascontiguousarray(r.transpose(2, 0, 1))              # (3, n, 4)
+    Xc = X.T                                                     # (3, n)
+    R = V.transpose(2, 1, 0) - Xc[:, None]                       # (3, 4, n) relative to the point
     if nS is None:
         # Newell's normal relative to vertex 0 (triangles: slot 3 = slot 2 drops out).
-        e1, e2, e3 = R[:, :, 1] - R[:, :, 0], R[:, :, 2] - R[:, :, 0], R[:, :, 3] - R[:, :, 0]
-        nSc = _cross(e1, e2) + np.where(np.asarray(nv) == 4, 1.0, 0.0) * _cross(e2, e3)
+        e1, e2, e3 = R[:, 1] - R[:, 0], R[:, 2] - R[:, 0], R[:, 3] - R[:, 0]
+        nSc = _cross(e1, e2) + (np.asarray(nv) == 4) * _cross(e2, e3)
     else:
         nSc = np.asarray(nS, np.float64).T
     ln = _norm(nSc)
     good = ln > 0
     nSc = nSc / np.where(good, ln, 1.0)
     nXc = np.asarray(nX, np.float64).T
-    nXc = nXc / np.where((lx := _norm(nXc)) > 0, lx, 1.0)
-    lo, hi = R.min(axis=2), R.max(axis=2)
+    lx = _norm(nXc)
+    nXc = nXc / np.where(lx > 0, lx, 1.0)
+    lo = np.minimum(np.minimum(R[:, 0], R[:, 1]), np.minimum(R[:, 2], R[:, 3]))
+    hi = np.maximum(np.maximum(R[:, 0], R[:, 1]), np.maximum(R[:, 2], R[:, 3]))
     size = _norm(hi - lo)
-    mag = np.maximum(np.abs(X).max(axis=1), np.maximum(np.abs(lo + X.T).max(axis=0),
-                                                        np.abs(hi + X.T).max(axis=0)))
+    ax = np.abs(Xc)
+    mag = np.maximum(np.maximum(ax[0], ax[1]), ax[2]) + size
     tol = EDGE_TOL_REL * size + _COORD_ULPS * _EPS * mag
-    h = -_dot(nSc, R.mean(axis=2))                               # height of x in front of P
+    h = -0.25 * _dot(nSc, R[:, 0] + R[:, 1] + R[:, 2] + R[:, 3])  # height of x in front of P
 
     # Nudge direction: tangent to the receiver plane.
     t = nSc - _dot(nSc, nXc) * nXc
@@ -304,14 +307,13 @@ def _p2p_chunk(X, nX, V, nv, nS, one_sided, m):
     on = np.abs(h) <= tol
     side = np.where(on, side_on, np.sign(h))
     keep = good & (side != 0) & ~(on & (s_on <= 1e-9)) & (~one_sided | (side > 0))
+    nkeep = np.count_nonzero(keep)
     F = np.zeros(X.shape[0])
-    live = keep if keep.sum() < 0.9 * len(keep) else None
-    if live is None:
-        S = _clip_and_sum(R, nXc, dhat, tol, on)
-        F = -side * S
-    elif live.any():
-        S = _clip_and_sum(R[:, live], nXc[:, live], dhat[:, live], tol[live], on[live])
-        F[live] = -side[live] * S
+    if nkeep >= 0.9 * len(keep):
+        F = -side * _clip_and_sum(R, nXc, dhat, tol, on)
+    elif nkeep:
+        S = _clip_and_sum(R[:, :, keep], nXc[:, keep], dhat[:, keep], tol[keep], on[keep])
+        F[keep] = -side[keep] * S
     F = np.clip(F / _TWO_PI, 0.0, 1.0)
     return np.where(keep, F, 0.0)
 
@@ -343,7 +345,7 @@ def directions_to_polygon_at_infinity(normals, corner_dirs) -> np.ndarray:
         e = min(N, s + CHUNK)
         d = D[s:e]
         d = d / np.linalg.norm(d, axis=2, keepdims=True)
-        R = np.ascontiguousarray(d.transpose(2, 0, 1))
+        R = np.ascontiguousarray(d.transpose(2, 1, 0))
         S = _clip_and_sum(R, _unit_rows(normals[s:e]).T, None, None)
         out[s:e] = np.clip(np.abs(S) / _TWO_PI, 0.0, 1.0)
     return out
@@ -511,21 +513,25 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
         dF[i] = np.where(ok, np.abs(ff - Fi[:, None]).max(axis=1), 0.0)
     if straddle.any():
         # The receiver crosses the source's plane: the value has a kink there (and is 0 behind a
-        # one-sided source), so each side is integrated on its own, clipped, fan-triangulated.
+        # one-sided source), so each side is integrated on its own, clipped to that side.
         i = np.nonzero(straddle)[0]
-        R = np.ascontiguousarray(rv[i].transpose(2, 0, 1))
+        R = np.ascontiguousarray(rv[i].transpose(2, 1, 0))      # (3, 4, m)
         tot = np.zeros(len(i))
         spread_pts = []
         for sgn in (1.0, -1.0):
-            Q, valid = _sutherland_hodgman(R, sgn * hr[i])
-            order_ = np.argsort(~valid, axis=1, kind="stable")
-            Q = np.take_along_axis(Q, np.broadcast_to(order_[None], Q.shape), axis=2)
+            Q, valid = _sutherland_hodgman(R, sgn * hr[i].T)
+            Q = Q.transpose(2, 1, 0)                             # (m, 8, 3)
+            valid = valid.T
+            order_ = np.argsort(~valid, axis=1, kind="stable")   # valid vertices first, in order
             m = valid.sum(axis=1)
-            slot = np.minimum(np.arange(5)[None], np.maximum(m - 1, 0)[:, None])
-            Q = np.take_along_axis(Q, np.broadcast_to(slot[None], (3, len(i), 5)), axis=2)
-            Q = Q.transpose(1, 2, 0)                             # (m, 5, 3)
-            tris = np.stack([Q[:, [0, j, j + 1, j + 1]] for j in (1, 2, 3)], axis=1)
-            pts, w = receiver_quadrature(tris.reshape(-1, 4, 3), np.full(3 * len(i), 3), q)
+            slot = np.take_along_axis(order_, np.minimum(np.arange(5)[None],
+                                                         np.maximum(m - 1, 0)[:, None]), axis=1)
+            Q = np.take_along_axis(Q, slot[:, :, None], axis=1)  # (m, 5, 3), last one repeated
+            # Pieces: the quad (0, 1, 2, 3) (a triangle when m = 3: slot 3 repeats slot 2) and
+            # the triangle (0, 3, 4) (zero area unless m = 5).
+            pieces = np.stack([Q[:, [0, 1, 2, 3]], Q[:, [0, 3, 4, 4]]], axis=1)
+            pnv = np.stack([np.where(m >= 4, 4, 3), np.full(len(i), 3)], axis=1)
+            pts, w = receiver_quadrature(pieces.reshape(-1, 4, 3), pnv.ravel(), q)
             pts = pts.reshape(len(i), -1, 3)
             w = w.reshape(len(i), -1)
             ff = np.zeros(w.shape)

@@ -271,6 +271,20 @@ def test_perpendicular_squares_sharing_an_edge():
     assert F[0] == pytest.approx(ff_perpendicular_common_edge(0.5, 2), rel=1e-4)
 
 
+def test_receiver_straddling_the_source_plane():
+    # A 2 x 1 floor running under a unit wall at x = 0 (facing +x): the half behind the wall sees
+    # nothing of a one-sided wall, each half sees its side of a two-sided one.
+    floor = quad([-1, 0, 0], [1, 0, 0], [1, 1, 0], [-1, 1, 0])
+    wall = quad([0, 0, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1])
+    ref = ff_perpendicular_common_edge(1, 1)
+    for order in (None, 4, 8):
+        F, dF = e2e(floor, wall, order=order)
+        assert F[0] == pytest.approx(0.5 * ref, rel=1e-4)
+        assert dF[0] >= F[0]                                 # half the points see 0
+        F2, _ = e2e(floor, wall, order=order, one_sided=False)
+        assert F2[0] == pytest.approx(ref, rel=1e-4)
+
+
 def test_coaxial_unit_discs():
     N = 48
     # N-gons with the disc's area: the polygon error is second order in the shape deviation.
