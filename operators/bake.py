@@ -78,14 +78,26 @@ class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
         return self.execute(context)
 
     def before(self, context) -> bool:
+        self._created = []
         if self.create_missing_uv:
             for ob in objects_missing_uv(context):
                 if not ob.data.is_editable:
                     self.report({'ERROR'}, f"{ob.name}: its mesh is linked and cannot get a UV "
                                            f"map")
+                    self.revert(context)
                     return False
-                create_lightmap_uv(context, ob)
+                old_setting = ob.radiosity_lightmap.uv_map
+                self._created.append((ob.name, create_lightmap_uv(context, ob), old_setting))
         return True
+
+    def revert(self, context) -> None:
+        # a cancelled or failed bake leaves the meshes as they were: drop the new UV maps
+        for name, uv, old_setting in getattr(self, "_created", []):
+            ob = bpy.data.objects.get(name)
+            if ob is not None and ob.data.uv_layers.get(uv) is not None:
+                ob.data.uv_layers.remove(ob.data.uv_layers[uv])
+                ob.radiosity_lightmap.uv_map = old_setting
+        self._created = []
 
 
 classes = (RADIOSITY_OT_bake_vertex, RADIOSITY_OT_bake_lightmaps)

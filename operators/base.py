@@ -68,8 +68,12 @@ class RadiosityJobOperator:
         """Main-thread work before gathering (e.g. creating UV maps); False aborts."""
         return True
 
+    def revert(self, context) -> None:
+        """Undo what :meth:`before` did (called when the run is cancelled or fails)."""
+
     # -- reporting -----------------------------------------------------------------
     def _report_error(self, e: BaseException):
+        self.revert(bpy.context)
         msg = _error_message(e)
         if not _is_expected(e):
             print(traceback.format_exc() if e.__traceback__ else msg)
@@ -101,6 +105,7 @@ class RadiosityJobOperator:
             stats = pipeline.run(context, context.scene, self.operation,
                                  objects=self.objects(context), progress_sink=sink)
         except Cancelled:
+            self.revert(context)
             self.report({'WARNING'}, "Radiosity: cancelled; nothing was changed")
             return {'CANCELLED'}
         except Exception as e:
@@ -159,9 +164,11 @@ class RadiosityJobOperator:
             return {'RUNNING_MODAL'}
         self._end(context)
         if isinstance(job.error, Cancelled) or (job.error is None and job.cancel.is_set()):
+            self.revert(context)
             self.report({'WARNING'}, "Radiosity: cancelled; nothing was changed")
             return {'CANCELLED'}
         if job.error is not None:
+            self.revert(context)
             if not _is_expected(job.error):
                 print(job.error_traceback)
             self.report({'ERROR'}, _error_message(job.error))
@@ -178,3 +185,4 @@ class RadiosityJobOperator:
             self._job.cancel.set()
             self._job.join(5.0)
         self._end(context)
+        self.revert(context)

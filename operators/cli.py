@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lightmap-resolution", type=int, help="override every lightmap's size")
     g.add_argument("--create-uv", action="store_true", help="create a 'Lightmap' UV map with "
                    "Lightmap Pack on objects that have none")
+    g.add_argument("--lightmap-hdr", action="store_true", help="also save lightmaps as .hdr")
+    g.add_argument("--lightmap-png", action="store_true", help="also save lightmaps as PNG")
     g.add_argument("--save", action="store_true", help="save the .blend after baking (keeps "
                    "the colour attributes and lightmap images)")
     return p
@@ -89,6 +91,10 @@ def _overrides(a) -> dict:
         ov["write_exr"] = False
     if a.no_cache:
         ov["cache_to_file"] = False
+    if a.lightmap_hdr:
+        ov["lightmap_hdr"] = True
+    if a.lightmap_png:
+        ov["lightmap_png"] = True
     return ov
 
 

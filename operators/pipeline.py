@@ -87,6 +87,8 @@ class Prepared:
     write_exr: bool = True
     write_png: bool = False
     lightmap_preview: bool = False
+    lightmap_hdr: bool = False
+    lightmap_png: bool = False
     seconds: dict = field(default_factory=dict)
 
     @property
@@ -191,6 +193,8 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     prep.write_exr = bool(ov.pop("write_exr", props.write_exr))
     prep.write_png = bool(ov.pop("write_png", props.write_png))
     prep.lightmap_preview = bool(ov.pop("lightmap_preview", props.lightmap_preview))
+    prep.lightmap_hdr = bool(ov.pop("lightmap_hdr", props.lightmap_hdr))
+    prep.lightmap_png = bool(ov.pop("lightmap_png", props.lightmap_png))
     out = ov.pop("output_dir", None)
     if operation != "solve":            # only the operations that write files resolve it
         prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)

@@ -171,6 +171,24 @@ def preview_in_materials(ob, img, uv_name: str) -> None:
         nodes.active = tex
 
 
+def _oiio():
+    if hasattr(bpy.utils, "expose_bundled_modules"):
+        bpy.utils.expose_bundled_modules()
+    import OpenImageIO
+    return OpenImageIO
+
+
+def write_hdr(path: str, rgb: np.ndarray) -> None:
+    """Radiance RGBE ``.hdr`` (linear) through Blender's OpenImageIO; row 0 at the top."""
+    oiio = _oiio()
+    a = np.ascontiguousarray(np.asarray(rgb, np.float32)[..., :3])
+    spec = oiio.ImageSpec(a.shape[1], a.shape[0], 3, "float")
+    out = oiio.ImageOutput.create(path)
+    if out is None or not out.open(path, spec) or not out.write_image(a):
+        raise OSError(f"cannot write {path}: {oiio.geterror()}")
+    out.close()
+
+
 def write_lightmaps(results, prep):
     files, warnings = [], []
     folder = os.path.join(prep.output_dir, "lightmaps")
@@ -190,6 +208,13 @@ def write_lightmaps(results, prep):
         img.name = f"{ob.name} Radiosity Lightmap"
         set_linear(img)
         ob.radiosity_lightmap.image = img
+        stem = os.path.splitext(path)[0]
+        if prep.lightmap_hdr:
+            write_hdr(stem + ".hdr", lm)
+            files.append(stem + ".hdr")
+        if prep.lightmap_png:
+            save_png_view_transformed(img, bpy.data.scenes[prep.scene_name], stem + ".png")
+            files.append(stem + ".png")
         if prep.lightmap_preview:
             preview_in_materials(ob, img, m.uv_name)
     return files, warnings

@@ -3,10 +3,6 @@ from __future__ import annotations
 
 import bpy
 
-_PHASE_LABELS = (("gather", "Gather"), ("solve", "Solve"), ("shade", "Local Pass"),
-                 ("write", "Write"))
-
-
 def draw_job(layout, context) -> bool:
     """Progress bar and cancel button of a running job; returns True if one is running."""
     job = getattr(context.window_manager, "radiosity_job", None)
@@ -137,6 +133,8 @@ class RADIOSITY_PT_render_output(bpy.types.Panel):
         col.prop(s, "write_exr")
         col.prop(s, "write_png")
         col.prop(s, "lightmap_preview")
+        col.prop(s, "lightmap_hdr")
+        col.prop(s, "lightmap_png")
 
 
 class RADIOSITY_PT_render_stats(bpy.types.Panel):

@@ -119,8 +119,16 @@ class RadiositySettings(bpy.types.PropertyGroup):
                     "settings are unchanged")
     lightmap_preview: BoolProperty(
         name="Preview in Material", default=False,
-        description="Wire each baked lightmap into a copy-free preview node of the object's "
-                    "materials (an Image Texture node named 'Radiosity Lightmap')")
+        description="Add an Image Texture node 'Radiosity Lightmap' (with its UV Map node) "
+                    "holding the baked lightmap to each of the object's materials. Nothing "
+                    "is reconnected: the material renders as before")
+    lightmap_hdr: BoolProperty(
+        name="Also Save HDR", default=False,
+        description="Save each lightmap as Radiance .hdr too (linear, for engines that want it)")
+    lightmap_png: BoolProperty(
+        name="Also Save PNG", default=False,
+        description="Save each lightmap as an 8-bit PNG too, through the scene's view "
+                    "transform (for viewing; loses the dynamic range)")
 
     # ---------------------------------------------------------------- last run (read-only)
     last_stats: StringProperty(

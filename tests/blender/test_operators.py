@@ -140,12 +140,13 @@ def test_settings_overrides_reach_the_core(ext, room):
 
 # ------------------------------------------------------------------------------ cancel
 def test_cancel_during_solve_changes_nothing(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
     jobs = ext_module("operators.jobs")
+    cache = ext_module("operators.cache")
     Cancelled = ext_module("core.settings").Cancelled
     before = snapshot()
-    prep = pipeline.prepare(bpy.context, room, "solve_and_render")
+    prep = pipeline.prepare(bpy.context, room, "solve")
     seen = []
 
     def sink(fraction, status):                  # "Esc" at the first progress report
@@ -162,6 +163,9 @@ def test_cancel_during_solve_changes_nothing(ext, room, tmp_path):
     assert snapshot() == before
     assert files_in(tmp_path / "out") == []
     assert not jobs.is_running()
+    # no half-made solution was kept
+    assert prep.key not in cache.in_memory()
+    assert not os.path.exists(cache.file_for(prep.key))
 
 
 def test_cancel_during_render_changes_nothing(ext, room, tmp_path):
@@ -327,3 +331,121 @@ def test_bake_lightmaps_matches_core(ext, room, tmp_path):
     assert np.all(got > 0)                              # dilated: no black texel anywhere
     node = floor.data.materials[0].node_tree.nodes.get("Radiosity Lightmap")
     assert node is not None and node.image == img
+
+
+def test_failed_lightmap_bake_removes_the_uv_maps_it_created(ext, room):
+    # No light in the scene (or a core part missing): the bake fails after Lightmap Pack made
+    # a UV map, and that map is removed again, so the mesh is as it was.
+    light = bpy.data.objects["Light"]
+    bsdf = light.data.materials[0].node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Emission Strength"].default_value = 0.0
+    light.radiosity_lightmap.enabled = True
+    before = snapshot()
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.radiosity.bake_lightmaps(create_missing_uv=True)
+    assert "Traceback" not in str(e.value)
+    assert "Lightmap" not in light.data.uv_layers
+    assert light.radiosity_lightmap.uv_map == ""
+    assert snapshot() == before
+
+
+def test_bake_lightmaps_extra_formats(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
+    imageio = ext_module("core.imageio")
+    floor = bpy.data.objects["Floor"]
+    floor.radiosity_lightmap.enabled = True
+    floor.radiosity_lightmap.resolution = 8
+    room.radiosity.lightmap_hdr = True
+    room.radiosity.lightmap_png = True
+    assert bpy.ops.radiosity.bake_lightmaps() == {'FINISHED'}
+    folder = tmp_path / "out" / "lightmaps"
+    exr = imageio.read_image(str(folder / "Floor.exr"))[..., :3]
+    hdr = imageio.read_image(str(folder / "Floor.hdr"))[..., :3]
+    assert (folder / "Floor.png").is_file()
+    # RGBE keeps 8 bits of mantissa: within 1 % of the EXR
+    np.testing.assert_allclose(hdr, exr, rtol=0.01, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ glue pieces
+def test_triangle_to_polygon_map(ext, empty_scene):
+    needs_module(ext, "operators.gather")
+    scene = build_room(SIZE, floor_cells=3)
+    block = bpy.data.objects["Block"]
+    block.location = (0.0, 0.0, 0.0)
+    block.rotation_euler = (0.0, 0.0, 0.4)           # world transform must be applied
+    block.scale = (1.0, -1.0, 1.0)                    # a mirror flips the winding
+    meshdata = ext_module("operators.meshdata")
+    pipeline = ext_module("operators.pipeline")
+    gather = ext_module("operators.gather")
+    core_scene, _ = gather.gather_scene(bpy.context, scene)
+    normals, _ = core_scene.poly_normals_areas()
+    dg = bpy.context.evaluated_depsgraph_get()
+    for name in ("Floor", "Block", "Light"):
+        m = meshdata.read_mesh(bpy.data.objects[name], dg,
+                               uv_name=pipeline._active_uv(bpy.data.objects[name]))
+        tri_poly = meshdata.triangle_polygons(core_scene, m.tri_positions, m.tri_face_normals,
+                                              name)
+        assert np.all(tri_poly >= 0), name
+        obj = core_scene.poly_object[tri_poly]
+        assert set(np.asarray(core_scene.object_names)[obj]) == {name}
+        # same plane: the triangle's normal is the polygon's (up to the side)
+        dots = np.abs(np.einsum("ij,ij->i", normals[tri_poly], m.tri_face_normals))
+        np.testing.assert_allclose(dots, 1.0, atol=1e-6)
+        # and the triangle's centroid lies on that polygon's plane
+        c = m.tri_positions.mean(axis=1)
+        v0 = core_scene.poly_vertices[tri_poly, 0]
+        dist = np.abs(np.einsum("ij,ij->i", c - v0, normals[tri_poly]))
+        assert dist.max() < 1e-9 * core_scene.size
+        pts, nrm, poly = meshdata.corner_points(m, tri_poly, core_scene.size)
+        assert len(pts) == len(m.corner_positions) and np.all(poly >= 0)
+        shift = np.linalg.norm(pts - m.corner_positions, axis=1)
+        assert shift.max() <= 1.01 * meshdata.CORNER_INSET_REL * core_scene.size
+    # the mirrored block: its world face normals still point out of the box
+    m = meshdata.read_mesh(block, dg)
+    centre = np.array([0.5, 0.0, 0.2])
+    from mathutils import Vector
+    cw = np.array(block.matrix_world @ Vector(centre))
+    out = np.einsum("ij,ij->i", m.tri_positions.mean(axis=1) - cw, m.tri_face_normals)
+    assert np.all(out > 0)
+
+
+def test_progress_maps_phases_onto_one_bar(ext):
+    jobs = ext_module("operators.jobs")
+    seen = []
+    p = jobs.Progress([("solve", 3.0), ("render", 1.0)], sink=lambda f, s: seen.append((f, s)))
+    p.phase("solve")("refine", 0.5)
+    assert p.fraction == pytest.approx(0.375) and p.status == "solve: refine 50%"
+    p.phase("solve")("iterate", 1.0)
+    p.phase("render")("render", 0.5)
+    assert p.fraction == pytest.approx(0.875)
+    p.phase("solve")("late", 0.1)                   # never moves backwards
+    assert p.fraction == pytest.approx(0.875)
+    assert len(seen) == 4
+    # a solution from the cache: the solve phase weighs nothing
+    q = jobs.Progress([("solve", 0.0), ("render", 2.0)])
+    q.phase("render")("render", 0.25)
+    assert q.fraction == pytest.approx(0.25)
+
+
+def test_job_runs_in_a_worker_thread_and_reports_errors(ext):
+    jobs = ext_module("operators.jobs")
+    main = threading.get_ident()
+
+    def work(progress, cancel):
+        progress.phase("solve")("x", 1.0)
+        return threading.get_ident()
+
+    j = jobs.Job(work, jobs.Progress([("solve", 1.0)])).start()
+    assert jobs.current is j
+    j.join(10)
+    assert j.done and j.error is None and j.result != main and j.fraction == 1.0
+    j.finish()
+    assert jobs.current is None and not jobs.is_running()
+
+    def fail(progress, cancel):
+        raise ValueError("bad thing")
+
+    j = jobs.Job(fail, jobs.Progress([("solve", 1.0)])).start()
+    j.join(10)
+    j.finish()
+    assert isinstance(j.error, ValueError) and "bad thing" in j.error_traceback
