@@ -47,9 +47,10 @@ EDGE_TOL_REL = 1e-9
 #: Input round-off allowance, in units of float64 epsilon times the largest coordinate magnitude.
 _COORD_ULPS = 64.0
 
-#: Pairs per internal chunk of :func:`point_to_polygon` (bounds memory: ~40 temporaries of
-#: (chunk, 8) float64, i.e. ~100 MB at 2**15... well below that in practice; see the bench).
-CHUNK = 1 << 14
+#: Pairs per internal chunk of :func:`point_to_polygon`. Memory per chunk is a few dozen
+#: temporaries of (3, 8, chunk) float64 at most, ~10 MB at 2**13; chunks of this size keep the
+#: temporaries in cache, and larger ones were not faster (bench/bench_form_factors.py).
+CHUNK = 1 << 13
 
 _TWO_PI = 2.0 * np.pi
 _EPS = np.finfo(np.float64).eps
@@ -57,15 +58,20 @@ _EPS = np.finfo(np.float64).eps
 
 # --------------------------------------------------------------------------------------- helpers
 def _dot(a, b):
-    """Dot product of component-major arrays ``(3, ...)``."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    """Dot product of component-major arrays ``(3, ...)`` (broadcasting)."""
+    return np.einsum("i...,i...->...", a, b)
 
 
 def _cross(a, b):
-    """Cross product of component-major arrays ``(3, ...)``."""
-    return np.stack((a[1] * b[2] - a[2] * b[1],
-                     a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]))
+    """Cross product of component-major arrays ``(3, ...)`` (same shapes or broadcasting)."""
+    o = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.multiply(a[1], b[2], out=o[0])
+    o[0] -= a[2] * b[1]
+    np.multiply(a[2], b[0], out=o[1])
+    o[1] -= a[0] * b[2]
+    np.multiply(a[0], b[1], out=o[2])
+    o[2] -= a[1] * b[0]
+    return o
 
 
 def _norm(a):
