@@ -32,7 +32,7 @@ import numpy as np
 from .geometry import polygon_centroids, polygon_normals_areas
 
 __all__ = [
-    "EDGE_TOL_REL", "point_to_polygon", "directions_to_polygon_at_infinity",
+    "EDGE_TOL_REL", "CHEAP_ERR_C", "ISOTROPIC_COS", "point_to_polygon", "directions_to_polygon_at_infinity",
     "element_to_element", "element_to_element_cheap", "cheap_error_estimate",
     "element_to_element_auto", "cluster_form_factor", "auto_order", "receiver_quadrature",
 ]
@@ -443,9 +443,16 @@ def element_to_element(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_n
     ``F = (1 / A_r) * integral over the receiver of point_to_polygon(x -> source) dA_x``, the outer
     integral by ``order x order`` Gauss points on the receiver (:func:`receiver_quadrature`), the
     inner one exact. Because the inner value is bounded by 1 and the weights are positive and
-    normalised, F is in [0, 1] and never blows up for adjacent or touching elements, and for
-    non-overlapping sources ``sum_s F_rs <= 1`` holds per receiver (it holds at every quadrature
-    point); a closed enclosure's rows sum to 1 to round-off.
+    normalised, F is in [0, 1] and never blows up for adjacent or touching elements. For
+    non-overlapping sources the point values sum to at most 1 at every receiving point, so with
+    one ``order`` for all of a receiver's sources ``sum_s F_rs <= 1`` holds exactly and a closed
+    enclosure's rows sum to 1 to round-off; with per-pair orders (``order=None``) each F carries
+    its own quadrature error (see :func:`auto_order`) and the row sum is 1 within those errors
+    (7e-9 for a 2x2-split cube).
+    A receiver that crosses the source's plane is split there and each side integrated on its
+    own (the value has a kink at the plane and is 0 behind a one-sided source). Pairs with the
+    source wholly on or below the receiver's plane, or (one-sided) the receiver wholly on or
+    behind the source's plane, get exactly 0 without evaluation.
 
     Everything is evaluated relative to the receiver's vertex 0 (translation invariant in float64).
 
