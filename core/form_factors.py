@@ -517,7 +517,7 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
     dF = np.zeros(n)
     if plain.any():
         i = np.nonzero(plain)[0]
-        pts, w = receiver_quadrature(rv[i], rn_[i], q)           # (m, k, 3), (m, k)
+        pts, w = receiver_quadrature(_collapse_towards(rv[i], rn_[i], sv[i]), rn_[i], q)
         ff = _ff_at(pts, nr[i], sv[i], sn_[i], ns[i], one_sided[i])
         wsum = w.sum(axis=1)
         ok = wsum > 0
@@ -544,7 +544,9 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
             # the triangle (0, 3, 4) (zero area unless m = 5).
             pieces = np.stack([Q[:, [0, 1, 2, 3]], Q[:, [0, 3, 4, 4]]], axis=1)
             pnv = np.stack([np.where(m >= 4, 4, 3), np.full(len(i), 3)], axis=1)
-            pts, w = receiver_quadrature(pieces.reshape(-1, 4, 3), pnv.ravel(), q)
+            pieces = _collapse_towards(pieces.reshape(-1, 4, 3), pnv.ravel(),
+                                       np.repeat(sv[i], 2, axis=0))
+            pts, w = receiver_quadrature(pieces, pnv.ravel(), q)
             pts = pts.reshape(len(i), -1, 3)
             w = w.reshape(len(i), -1)
             ff = np.zeros(w.shape)
@@ -560,6 +562,28 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
         allff = np.concatenate(spread_pts, axis=1)
         dF[i] = np.nanmax(np.abs(allff - Fi[:, None]), axis=1)
     return np.clip(F, 0.0, 1.0), dF
+
+
+def _collapse_towards(verts, nverts, src_verts):
+    """Rotate triangles so that slot 2, where the collapsed-square rule clusters its points, is
+    the vertex nearest to a source vertex: a source corner touching the receiver is where the
+    value is least smooth (measured: 1e-7 instead of 2e-4 at order 8 for a triangle touching a
+    wall's corner). Quads are returned unchanged; the winding is kept (cyclic rotation).
+
+    verts : (m, 4, 3) padded polygons, nverts : (m,), src_verts : (m, 4, 3) -> (m, 4, 3)
+    """
+    tri = np.asarray(nverts) == 3
+    if not tri.any():
+        return verts
+    d = np.linalg.norm(verts[:, :3, None, :] - src_verts[:, None, :, :], axis=3).min(axis=2)
+    k = np.argmin(d, axis=1)                                     # vertex to put in slot 2
+    rot = (np.arange(3)[None] + (k[:, None] + 1)) % 3            # slot j <- vertex (j + k + 1) % 3
+    out = verts.copy()
+    t = np.nonzero(tri)[0]
+    r3 = np.take_along_axis(verts[t, :3], rot[t][:, :, None], axis=1)
+    out[t, :3] = r3
+    out[t, 3] = r3[:, 2]
+    return out
 
 
 def _ff_at(pts, nr, sv, sn_, ns, one_sided):

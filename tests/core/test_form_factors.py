@@ -283,6 +283,26 @@ def test_receiver_straddling_the_source_plane():
         assert dF[0] >= F[0]                                 # half the points see 0
         F2, _ = e2e(floor, wall, order=order, one_sided=False)
         assert F2[0] == pytest.approx(ref, rel=1e-4)
+    # A triangle crossing the wall's plane: its front part is the triangle (0,0)-(1,0)-(0,0.5).
+    tri = np.array([[[-1, 0, 0], [1, 0, 0], [-1, 1, 0], [-1, 1, 0]]], float)
+    front = np.array([[[0, 0, 0], [1, 0, 0], [0, 0.5, 0], [0, 0.5, 0]]], float)
+    n3, n4 = np.array([3]), np.array([4])
+    Ff, _ = element_to_element(front, n3, wall, n4, order=24)
+    F, _ = element_to_element(tri, n3, wall, n4, order=8)
+    assert F[0] == pytest.approx(Ff[0] * 0.25 / 1.0, rel=1e-6)
+
+
+def test_triangle_touching_a_corner_converges():
+    # The same triangle in its three rotations, touching the wall along (0,0)-(0,0.5) with the
+    # wall's corner at (0,0): the rule's collapsed vertex goes to the corner, so all rotations
+    # give the converged value at order 8.
+    wall = quad([0, 0, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1])
+    t = np.array([[0, 0, 0], [1, 0, 0], [0, 0.5, 0]], float)
+    tris = np.array([np.r_[np.roll(t, k, axis=0), np.roll(t, k, axis=0)[2:3]] for k in range(3)])
+    n3 = np.full(3, 3)
+    ref, _ = element_to_element(tris[:1], n3[:1], wall, np.array([4]), order=48)
+    F, _ = element_to_element(tris, n3, np.repeat(wall, 3, 0), np.full(3, 4), order=8)
+    np.testing.assert_allclose(F, ref[0], rtol=1e-6)
 
 
 def test_coaxial_unit_discs():
