@@ -421,10 +421,12 @@ def auto_order(recv_verts, recv_nverts, src_verts, src_nverts):
     point-to-source value over the receiver, whose length scale is the gap between the two
     elements. With ``g = max(d - r_r - r_s, 0) / r_r`` (centroid distance ``d``, bounding radii
     ``r_r``, ``r_s``): order 2 when ``g > 8``, 3 when ``g > 2``, 5 when ``g > 0.5``, 6 when
-    ``g > 0.1``, else 8 (touching and overlapping bounding spheres). Measured on random pairs of
-    quads and triangles (``bench/bench_form_factors.py``), the 99th percentile of the relative
-    error is then ~1e-4 or less except for nearly-closed wedges and nearly-touching parallel
-    elements (gap << size), whose large ``dF`` makes the refinement split them anyway.
+    ``g > 0.1``, else 8 (touching and overlapping bounding spheres). Measured on random facing
+    pairs of quads and triangles (``bench/bench_form_factors.py``, reference order 24), the
+    relative error's 99th percentile is then 3e-4 / 6e-5 / 1e-5 / 4e-5 / 4e-5 for g in
+    [8, 30] / [2, 8] / [0.5, 2] / [0.1, 0.5] / [0, 0.1], and its maximum 2e-3. Worse: nearly
+    closed wedges, nearly touching parallel elements (gap << size) and intersecting elements,
+    whose large ``dF`` makes the refinement split them anyway. Cost grows as order**2.
 
     Returns
     -------
