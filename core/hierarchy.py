@@ -415,3 +415,101 @@ def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.int64)
     offs = np.repeat(starts - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
     return np.arange(total, dtype=np.int64) + offs
+
+
+class Solution:
+    """A solved global pass: hierarchy, links and radiosity, reusable for any view.
+
+    Attributes
+    ----------
+    scene : the :class:`~core.scene.Scene` it was solved for
+    hierarchy : :class:`Hierarchy`
+    links : :class:`Links`
+    B : (n_nodes, 3) radiosity of every node (lamps: intensity, sky cells: pi * L)
+    H : (n_nodes, 3) irradiance gathered at each node through its own links (before push)
+    H_down : (n_nodes, 3) irradiance pushed down to each node (its own + its ancestors')
+    stats : dict (json-able)
+    settings_json : the :class:`~core.settings.SolverSettings` used, as JSON
+    lamp_index, sky_index : (n_nodes,) lamp / sky-cell number of LAMP / SKY nodes, else -1
+    sky_corners : (K, 4, 3) corner directions of the sky cells
+    """
+
+    def __init__(self, scene, hierarchy, links, B, H, H_down, stats, settings_json,
+                 lamp_index, sky_index, sky_corners):
+        self.scene = scene
+        self.hierarchy = hierarchy
+        self.links = links
+        self.B = B
+        self.H = H
+        self.H_down = H_down
+        self.stats = stats
+        self.settings_json = settings_json
+        self.lamp_index = lamp_index
+        self.sky_index = sky_index
+        self.sky_corners = sky_corners
+        self._csr = None
+
+    @property
+    def nodes(self):
+        return self.hierarchy.nodes
+
+    def links_by_receiver(self):
+        """Cached CSR view of the links by receiver (see :meth:`Links.by_receiver`)."""
+        if self._csr is None:
+            self._csr = self.links.by_receiver(self.nodes.n)
+        return self._csr
+
+    def leaf_radiosity(self, nodes):
+        return self.B[nodes]
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path) -> None:
+        """Write the solution to one ``.npz`` (format :data:`SOLUTION_FORMAT_VERSION`)."""
+        nd = self.nodes
+        arrays = {"node_" + k: nd.view(k) for k in Nodes.FIELDS}
+        for k in ("recv", "src", "F", "V", "flags"):
+            arrays["link_" + k] = getattr(self.links, k)
+        arrays.update(B=self.B, H=self.H, H_down=self.H_down, lamp_index=self.lamp_index,
+                      sky_index=self.sky_index, sky_corners=self.sky_corners,
+                      side_order=self.hierarchy.side_order, side_root=self.hierarchy.side_root)
+        meta = {"format": "radiosity-solution", "version": SOLUTION_FORMAT_VERSION,
+                "scene_hash": self.scene.content_hash(), "settings": self.settings_json,
+                "stats": self.stats, "root": int(self.hierarchy.root)}
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+        np.savez(path, **arrays)
+
+    @staticmethod
+    def load(path, scene: Scene) -> "Solution":
+        """Read a solution; raises :class:`SceneError` if it was made for another scene."""
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            if meta.get("format") != "radiosity-solution":
+                raise SceneError(f"{path} is not a radiosity solution file")
+            if meta.get("version") != SOLUTION_FORMAT_VERSION:
+                raise SceneError(f"{path}: solution format {meta.get('version')}, this version "
+                                 f"reads {SOLUTION_FORMAT_VERSION}")
+            if meta["scene_hash"] != scene.content_hash():
+                raise SceneError(f"{path} was solved for a different scene (geometry, materials or "
+                                 f"lights changed); solve again")
+            sides = Sides(scene)
+            h = Hierarchy.__new__(Hierarchy)
+            h.scene, h.sides = scene, sides
+            lo, hi = scene.bounds()
+            h.center, h.size = 0.5 * (lo + hi), scene.size
+            nd = Nodes(0)
+            n = len(z["node_kind"])
+            nd._grow(n)
+            nd.n = n
+            for k in Nodes.FIELDS:
+                getattr(nd, k)[:n] = z["node_" + k]
+            h.nodes = nd
+            h.root = meta["root"]
+            h.side_order = z["side_order"]
+            h.side_root = z["side_root"]
+            h.lamp_nodes = np.nonzero(nd.kind[:n] == LAMP)[0]
+            h.sky_nodes = np.nonzero(nd.kind[:n] == SKY)[0]
+            links = Links()
+            for k in ("recv", "src", "F", "V", "flags"):
+                setattr(links, k, z["link_" + k])
+            return Solution(scene, h, links, z["B"], z["H"], z["H_down"], meta["stats"],
+                            meta["settings"], z["lamp_index"], z["sky_index"], z["sky_corners"])

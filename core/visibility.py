@@ -38,6 +38,8 @@ class RayCaster:
         idx = np.arange(len(verts)) if mask is None else np.nonzero(mask)[0]
         tris, owner = triangulate(verts[idx], np.asarray(nverts)[idx])
         self.tri_polygon = idx[owner].astype(np.int64)
+        #: Triangles below this index are (v0, v1, v2) of their polygon, the rest (v0, v2, v3).
+        self.n_first = len(idx)
         self.tri_vertices = tris
         if len(verts):
             lo, hi = verts.reshape(-1, 3).min(0), verts.reshape(-1, 3).max(0)

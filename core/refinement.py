@@ -1,0 +1,397 @@
+"""Hierarchical refinement: build the links of the global pass, level by level, on whole arrays.
+
+Starting from the root cluster's self-link (and a link from every lamp and sky cell to the root),
+each round takes the whole array of candidate pairs (receiver, source) and
+
+1. estimates the form factor F and its uncertainty dF (:mod:`core.form_factors` for surfaces and
+   clusters, :mod:`core.lamps` and :mod:`core.sky` for primary sources);
+2. applies the **power oracle** (Hanrahan et al. 1991 "BF refinement", in the power form used by
+   RenderPark): the power a link could carry in error is ``rho_r * B_s * dF * A_r``; a link whose
+   error exceeds ``refine_tolerance * total emitted power`` is split;
+3. splits the larger splittable end (clusters open into their children; elements split into 4
+   quadtree children, never below ``min_element_area * total area``; lamps and sky cells never);
+4. for pairs that would be accepted, computes visibility (:func:`link_visibility`): shaft culling
+   first (empty shaft -> *fully visible*, no rays, inherited by children), else stratified rays;
+   a link that is *partially* visible and could carry more than the threshold is split too
+   (that is what refines shadow boundaries); a fully occluded link is dropped;
+5. appends accepted links and loops with the children pairs of the split ones.
+
+Pairs that cannot exchange light (each behind the other's plane, one-sided) get F = 0 and are
+dropped. The memory budget is checked before every round: hitting it accepts every remaining
+candidate as it is and records a warning.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import form_factors as ff
+from . import lamps as lamp_mod
+from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
+from .sampling import pick_by_area, points_on_polygons, shuffled, stratified_2d
+from .settings import check_cancel, report
+from .shafts import cull
+
+#: Bytes per link and per node held by the solver (arrays plus temporaries), for the budget.
+BYTES_PER_LINK = 64
+BYTES_PER_NODE = 400
+
+#: Receiver quadrature order of element-to-element estimates during refinement.
+REFINE_ORDER = 2
+
+
+class Refiner:
+    """Holds what refinement needs between rounds: hierarchy, links, ray caster, budget."""
+
+    def __init__(self, hierarchy, links, caster, settings, *, rng, progress=None, cancel=None):
+        self.h = hierarchy
+        self.links = links
+        self.caster = caster
+        self.settings = settings
+        self.rng = rng
+        self.progress = progress
+        self.cancel = cancel
+        nd = hierarchy.nodes
+        self.total_area = float(hierarchy.sides.area.sum())
+        self.min_area = settings.min_element_area * self.total_area
+        self.rays = 0
+        self.shaft_tests = 0
+        self.warnings = []
+        self.budget_hit = False
+        self.link_dF = np.zeros(0)
+        # Source "radiosity" for primary nodes (fixed) is stored by the solver in B; refinement
+        # reads the per-node maximum channel through `bmax`.
+        self.bmax = np.zeros(nd.n)
+        self.rho_max = np.zeros(nd.n)
+
+    # ------------------------------------------------------------------ estimates
+    def estimate(self, recv, src):
+        """F (M,) and dF (M,) for candidate pairs."""
+        h = self.h
+        nd = h.nodes
+        M = len(recv)
+        F = np.zeros(M)
+        dF = np.zeros(M)
+        kr = nd.kind[recv]
+        ks = nd.kind[src]
+        # Surfaces <-> surfaces.
+        m = (kr == ELEMENT) & (ks == ELEMENT)
+        if m.any():
+            r, s = recv[m], src[m]
+            f, df = ff.element_to_element(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s],
+                                          recv_normals=nd.normal[r], src_normals=nd.normal[s],
+                                          order=REFINE_ORDER)
+            F[m], dF[m] = f, df
+        # Any cluster end (surface or cluster source).
+        m = ((kr == CLUSTER) & ((ks == CLUSTER) | (ks == ELEMENT))) | ((kr == ELEMENT) & (ks == CLUSTER))
+        if m.any():
+            r, s = recv[m], src[m]
+            rc = nd.kind[r] == CLUSTER
+            sc = nd.kind[s] == CLUSTER
+            f, fu = ff.cluster_form_factor(
+                nd.centroid[r], nd.normal[r], nd.area[r], rc, nd.centroid[s], nd.normal[s],
+                nd.area[s], sc, src_radius=0.5 * np.linalg.norm(nd.hi[s] - nd.lo[s], axis=1),
+                recv_radius=0.5 * np.linalg.norm(nd.hi[r] - nd.lo[r], axis=1))
+            F[m] = f
+            dF[m] = np.maximum(fu - f, 0.0) + 0.0 * f
+            # A cluster estimate is an approximation even when bounds agree: keep it refinable.
+            dF[m] = np.maximum(dF[m], f)
+        # Lamps.
+        m = ks == LAMP
+        if m.any():
+            F[m], dF[m] = self._lamp_estimate(recv[m], src[m])
+        m = ks == SKY
+        if m.any():
+            F[m], dF[m] = self._sky_estimate(recv[m], src[m])
+        return F, dF
+
+    def _quadrature(self, nodes, k=3):
+        """k*k receiver points per element (N, k*k, 3) at cell centres of the parameter square."""
+        nd = self.h.nodes
+        g = (np.arange(k) + 0.5) / k
+        s, t = np.meshgrid(g, g, indexing="ij")
+        s = np.tile(s.ravel(), len(nodes)); t = np.tile(t.ravel(), len(nodes))
+        rep = np.repeat(nodes, k * k)
+        p = points_on_polygons(nd.verts[rep], nd.nverts[rep], s, t)
+        return p.reshape(len(nodes), k * k, 3), rep
+
+    def _lamp_estimate(self, recv, src):
+        h = self.h
+        nd = h.nodes
+        lamps = h.scene.lamps
+        li = self.lamp_index[src]
+        F = np.zeros(len(recv)); dF = np.zeros(len(recv))
+        el = nd.kind[recv] == ELEMENT
+        if el.any():
+            r = recv[el]
+            pts, rep = self._quadrature(r)
+            K = pts.shape[1]
+            f = lamp_mod.irradiance_factor(lamps, np.repeat(li[el], K), pts.reshape(-1, 3),
+                                           nd.normal[rep], h.size).reshape(-1, K)
+            F[el] = f.mean(axis=1)
+            dF[el] = np.abs(f - F[el][:, None]).max(axis=1)
+            # Points between quadrature nodes may be brighter (a lamp close to a surface):
+            # the spread between the centre and the corners bounds that too.
+            cen = lamp_mod.irradiance_factor(lamps, li[el], nd.centroid[r], nd.normal[r], h.size)
+            dF[el] = np.maximum(dF[el], np.abs(cen - F[el]))
+        cl = ~el
+        if cl.any():
+            r = recv[cl]
+            l = li[cl]
+            sun = lamps.kind[l] == 2
+            c = nd.centroid[r]
+            rad = 0.5 * np.linalg.norm(nd.hi[r] - nd.lo[r], axis=1)
+            d = np.linalg.norm(lamps.position[l] - c, axis=1)
+            near = np.maximum(d - rad, 1e-3 * h.size)
+            F[cl] = np.where(sun, 0.25, 0.25 / np.maximum(d, 1e-300) ** 2)
+            dF[cl] = np.where(sun, 1.0, 1.0 / near ** 2)
+        return F, dF
+
+    def _sky_estimate(self, recv, src):
+        h = self.h
+        nd = h.nodes
+        ci = self.sky_index[src]
+        F = np.zeros(len(recv)); dF = np.zeros(len(recv))
+        el = nd.kind[recv] == ELEMENT
+        if el.any():
+            F[el] = ff.directions_to_polygon_at_infinity(nd.normal[recv[el]], self.sky_corners[ci[el]])
+        cl = ~el
+        if cl.any():
+            om = self.sky_solid[ci[cl]]
+            F[cl] = om / (4 * np.pi)
+            dF[cl] = om / np.pi
+        return F, dF
+
+    # ------------------------------------------------------------------ visibility
+    def link_visibility(self, recv, src, inherited_fv):
+        """Visibility V (M,) in [0, 1] and the fully-visible flag (M,) for accepted pairs."""
+        h = self.h
+        nd = h.nodes
+        M = len(recv)
+        V = np.ones(M)
+        fv = inherited_fv.copy()
+        todo = np.nonzero(~fv)[0]
+        if not len(todo):
+            return V, fv
+        r, s = recv[todo], src[todo]
+        kr, ks = nd.kind[r], nd.kind[s]
+        # Shaft culling for links whose ends are surfaces or primary sources.
+        shaftable = (kr == ELEMENT) & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))
+        if shaftable.any():
+            t = todo[shaftable]
+            rr, ss = recv[t], src[t]
+            b_lo, b_hi = self._source_boxes(rr, ss)
+            ex_b = np.where(nd.kind[ss] == ELEMENT, nd.side[ss], -1)
+            empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b)
+            self.shaft_tests += len(t)
+            fv[t[empty]] = True
+            todo = np.setdiff1d(todo, t[empty], assume_unique=True)
+        if len(todo):
+            V[todo] = self._ray_visibility(recv[todo], src[todo])
+        return V, fv
+
+    def _source_boxes(self, recv, src):
+        """Boxes of the far end of each link: elements' bounds, a lamp's point (+ radius), or the
+        receiver's box swept to beyond the scene along the sun's or a sky cell's directions."""
+        h = self.h
+        nd = h.nodes
+        lo = nd.lo[src].copy(); hi = nd.hi[src].copy()
+        ks = nd.kind[src]
+        far = 4.0 * h.size
+        m = ks == LAMP
+        if m.any():
+            lamps = h.scene.lamps
+            li = self.lamp_index[src[m]]
+            sun = lamps.kind[li] == 2
+            p = lamps.position[li]
+            rad = lamps.radius[li][:, None]
+            # Sun: the receiver's box moved far towards the sun, widened by the sun's cone.
+            toward = -lamps.direction[li]
+            spread = far * np.tan(0.5 * lamps.angle[li])[:, None]
+            s_lo = nd.lo[recv[m]] + toward * far - spread
+            s_hi = nd.hi[recv[m]] + toward * far + spread
+            lo[m] = np.where(sun[:, None], s_lo, p - rad)
+            hi[m] = np.where(sun[:, None], s_hi, p + rad)
+        m = ks == SKY
+        if m.any():
+            c = self.sky_corners[self.sky_index[src[m]]] * far           # (k, 4, 3)
+            rl, rh = nd.lo[recv[m]], nd.hi[recv[m]]
+            lo[m] = rl + c.min(axis=1)
+            hi[m] = rh + c.max(axis=1)
+        return lo, hi
+
+    def _end_points(self, nodes, u, v, partner_center):
+        """Sample points (M, R, 3) and their normals on link ends for stratified (u, v) (M, R).
+
+        Elements: points on the element. Clusters: points on the cluster's sides, chosen by area.
+        Lamps and sky cells are handled by the caller.
+        """
+        h = self.h
+        nd = h.nodes
+        M, R = u.shape
+        pts = np.zeros((M, R, 3)); nrm = np.zeros((M, R, 3))
+        el = nd.kind[nodes] == ELEMENT
+        if el.any():
+            e = np.repeat(nodes[el], R)
+            p = points_on_polygons(nd.verts[e], nd.nverts[e], u[el].ravel(), v[el].ravel())
+            pts[el] = p.reshape(-1, R, 3)
+            nrm[el] = np.repeat(nd.normal[nodes[el]][:, None], R, axis=1)
+        cl = nd.kind[nodes] == CLUSTER
+        if cl.any():
+            c = nodes[cl]
+            sides_idx = pick_by_area(self.rng, self.cum_side_area, nd.side_start[c], nd.side_end[c], R)
+            side = h.side_order[sides_idx].ravel()
+            sd = h.sides
+            p = points_on_polygons(sd.verts[side], sd.nverts[side], u[cl].ravel(), v[cl].ravel())
+            pts[cl] = p.reshape(-1, R, 3)
+            nrm[cl] = sd.normal[side].reshape(-1, R, 3)
+        return pts, nrm
+
+    def _ray_visibility(self, recv, src):
+        h = self.h
+        nd = h.nodes
+        M = len(recv)
+        k = max(int(round(np.sqrt(self.settings.visibility_rays))), 1)
+        R = k * k
+        u, v = stratified_2d(self.rng, M, k)
+        ps, pt = shuffled(self.rng, *stratified_2d(self.rng, M, k))
+        o, on = self._end_points(recv, u, v, None)
+        eps = self.caster.epsilon
+        origin = o + on * eps
+        ks = nd.kind[src]
+        blocked = np.zeros((M, R), bool)
+        surf = (ks == ELEMENT) | (ks == CLUSTER)
+        if surf.any():
+            tgt, tn = self._end_points(src[surf], ps[surf], pt[surf], None)
+            tgt = tgt + tn * eps
+            blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
+                                                        tgt.reshape(-1, 3)).reshape(-1, R)
+        lm = ks == LAMP
+        if lm.any():
+            li = np.repeat(self.lamp_index[src[lm]], R)
+            p = origin[lm].reshape(-1, 3)
+            tgt, d, tfar = lamp_mod.shadow_targets(h.scene.lamps, li, p, ps[lm].ravel(),
+                                                   pt[lm].ravel(), h.size)
+            tfar = np.where(np.isfinite(tfar), tfar - 2 * eps, 8 * h.size)
+            blocked[lm] = self.caster.ray_blocked(p, d, tfar).reshape(-1, R)
+        sk = ks == SKY
+        if sk.any():
+            from .sky import sample_cell_directions
+            ci = np.repeat(self.sky_index[src[sk]], R)
+            d = sample_cell_directions(self.sky_corners[ci], ps[sk].ravel(), pt[sk].ravel())
+            p = origin[sk].reshape(-1, 3)
+            blocked[sk] = self.caster.ray_blocked(p, d, np.full(len(p), 8 * h.size)).reshape(-1, R)
+        self.rays += M * R
+        return 1.0 - blocked.mean(axis=1)
+
+    # ------------------------------------------------------------------ the loop
+    def splittable(self, nodes):
+        nd = self.h.nodes
+        kind = nd.kind[nodes]
+        return (kind == CLUSTER) | ((kind == ELEMENT) & (nd.area[nodes] * 0.25 >= self.min_area))
+
+    def refine(self, recv, src, inherited_fv, threshold):
+        """Refine candidate pairs until every pair is accepted or dropped; append links."""
+        h = self.h
+        nd = h.nodes
+        links = self.links
+        rounds = 0
+        while len(recv):
+            check_cancel(self.cancel)
+            rounds += 1
+            report(self.progress, "refine", min(0.95, 0.1 * rounds))
+            # Cluster self-links open into all pairs of children.
+            selfl = recv == src
+            if selfl.any():
+                c = recv[selfl]
+                kids, owner = h.children(c)
+                cnt = np.bincount(owner, minlength=len(c))
+                # All ordered pairs within each group.
+                start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+                pr = np.repeat(kids, np.repeat(cnt, cnt))
+                grp = np.repeat(np.arange(len(c)), cnt * cnt)
+                local = np.arange(len(pr)) - np.repeat(np.concatenate([[0], np.cumsum(cnt * cnt)[:-1]]), cnt * cnt)
+                ps = kids[start[grp] + local % cnt[grp]]
+                keep = (pr != ps) | (nd.kind[pr] == CLUSTER)
+                new_r, new_s = pr[keep], ps[keep]
+                recv = np.concatenate([recv[~selfl], new_r])
+                src = np.concatenate([src[~selfl], new_s])
+                inherited_fv = np.concatenate([inherited_fv[~selfl], np.zeros(len(new_r), bool)])
+                continue
+            F, dF = self.estimate(recv, src)
+            live = F > 0
+            recv, src, inherited_fv, F, dF = recv[live], src[live], inherited_fv[live], F[live], dF[live]
+            if not len(recv):
+                break
+            rho = self.rho_max[recv]
+            A = nd.area[recv]
+            B = self.bmax[src]
+            err = rho * B * dF * A
+            can_r = self.splittable(recv)
+            can_s = self.splittable(src)
+            over_budget = bool(self._over_budget(len(recv)))
+            may_split = not over_budget
+            split = (err > threshold) & (can_r | can_s) & may_split
+            accept = ~split
+            # Visibility of would-be links; partially visible bright links are split instead.
+            ai = np.nonzero(accept)[0]
+            V, fv = self.link_visibility(recv[ai], src[ai], inherited_fv[ai])
+            partial = (V < 1) & ~fv & (rho[ai] * B[ai] * F[ai] * A[ai] > threshold) \
+                & (can_r[ai] | can_s[ai]) & may_split
+            split[ai[partial]] = True
+            ok = ~partial & (V > 0)
+            acc = ai[ok]
+            flags = np.where(fv[ok], FULLY_VISIBLE, 0) | np.where(self.is_primary[src[acc]], PRIMARY, 0)
+            links.extend(recv[acc], src[acc], F[acc], V[ok], flags)
+            self.link_dF = np.concatenate([self.link_dF, dF[acc]])
+            # Split: the larger splittable end.
+            si = np.nonzero(split)[0]
+            if not len(si):
+                break
+            r, s = recv[si], src[si]
+            ar = np.where(can_r[si], nd.area[r], -1.0)
+            as_ = np.where(can_s[si], nd.area[s], -1.0)
+            # A source cluster containing a light source is opened first (RenderPark's rule).
+            split_src = as_ > ar
+            fvi = inherited_fv[si]
+            # If the pair was tested and found fully visible, the children inherit it.
+            tested_fv = np.zeros(len(si), bool)
+            if len(ai):
+                pos = np.searchsorted(ai, si)
+                hit = (pos < len(ai)) & (ai[np.minimum(pos, len(ai) - 1)] == si)
+                tested_fv[hit] = fv[pos[hit]]
+            fvi = fvi | tested_fv
+            h.split_elements(np.concatenate([r[~split_src], s[split_src]]))
+            self._grow_node_arrays()
+            kr, orr = h.children(r[~split_src])
+            ks_, os_ = h.children(s[split_src])
+            rr = np.concatenate([kr, r[split_src][os_]])
+            ss = np.concatenate([s[~split_src][orr], ks_])
+            ff_ = np.concatenate([fvi[~split_src][orr], fvi[split_src][os_]])
+            recv, src, inherited_fv = rr, ss, ff_
+        return rounds
+
+    def _over_budget(self, pending):
+        used = len(self.links) * BYTES_PER_LINK + self.h.nodes.n * BYTES_PER_NODE \
+            + pending * BYTES_PER_LINK * 4
+        if used > self.settings.memory_budget_mb * 2 ** 20:
+            if not self.budget_hit:
+                self.budget_hit = True
+                self.warnings.append(
+                    f"refinement stopped at the memory budget ({self.settings.memory_budget_mb:.0f} MB): "
+                    f"{len(self.links)} links, {self.h.nodes.n} nodes; raise the budget or the "
+                    f"minimum element size")
+            return True
+        return False
+
+    def _grow_node_arrays(self):
+        """Extend per-node refinement state to newly created nodes (children inherit)."""
+        nd = self.h.nodes
+        n_old = len(self.bmax)
+        if nd.n == n_old:
+            return
+        new = np.arange(n_old, nd.n)
+        par = nd.parent[new]
+        self.bmax = np.concatenate([self.bmax, self.bmax[par]])
+        self.rho_max = np.concatenate([self.rho_max, self.rho_max[par]])
+        self.is_primary = np.concatenate([self.is_primary, self.is_primary[par]])
+        self.leaf_B = None

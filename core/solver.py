@@ -1,0 +1,405 @@
+"""The global pass: build the hierarchy, refine links, gather / push / pull until converged.
+
+``solve(scene, settings)`` is the one entry point. Phases (each timed in ``stats['seconds']``):
+
+1. **hierarchy** — polygon sides, clusters, the Embree scene, lamp and sky nodes;
+2. **refine** — :class:`core.refinement.Refiner` from the root self-link and the primary sources;
+3. **solve** — Jacobi iteration of ``H = sum F V B_src`` (``np.bincount`` per channel over all
+   links), push H down (level by level), ``B = E + rho H`` at the leaves, pull area-weighted B
+   up; stops when the area-weighted relative change of leaf radiosity is below
+   ``iteration_tolerance``;
+4. repeat 2-3 ``refine_passes`` times (Hanrahan et al. 1991: refine against the current B).
+
+Convergence: the a-posteriori bound ``|B - B_k| <= rho/(1 - rho) |B_k - B_{k-1}|`` is reported
+as ``stats['error_bound']``. If a receiver's form-factor row sum exceeds 1 (quadrature error near
+contact), the rows are scaled back to 1 and a warning is recorded: with rho near 1 such rows would
+make the iteration diverge.
+"""
+from __future__ import annotations
+
+import resource
+import time
+
+import numpy as np
+
+from . import sky as sky_mod
+from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hierarchy, Links,
+                        Sides, Solution, KIND_NAMES)
+from .refinement import Refiner
+from .scene import Scene, SceneError
+from .settings import SolverSettings, check_cancel, report
+from .visibility import RayCaster
+
+
+def _peak_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None,
+          cancel=None) -> Solution:
+    """Solve the global pass for ``scene``; see the module docstring."""
+    settings = settings or SolverSettings()
+    _check_settings(settings)
+    scene.validate()
+    t0 = time.perf_counter()
+    seconds = {}
+    peak = {}
+    report(progress, "hierarchy", 0.0)
+    sides = Sides(scene)
+    if len(sides) == 0:
+        raise SceneError("every face of the scene has zero area")
+    h = Hierarchy(scene, sides)
+    caster = RayCaster(scene.poly_vertices, scene.poly_nverts, scene.poly_casts_shadow,
+                       scene_size=scene.size)
+    nd = h.nodes
+    # Primary source nodes.
+    lamps = scene.lamps
+    lamp_nodes = h.add_source_nodes(LAMP, len(lamps))
+    corners, _, solid = sky_mod.cells(1 if scene.sky.is_constant else settings.sky_resolution)
+    L_cells = sky_mod.cell_radiance(scene.sky, corners)
+    lit = np.nonzero(L_cells.max(axis=1) > 0)[0]
+    sky_nodes = h.add_source_nodes(SKY, len(lit))
+    h.lamp_nodes, h.sky_nodes = lamp_nodes, sky_nodes
+    n0 = nd.n
+    lamp_index = np.full(n0, -1, np.int64); lamp_index[lamp_nodes] = np.arange(len(lamps))
+    sky_index = np.full(n0, -1, np.int64); sky_index[sky_nodes] = lit
+    fixed_B = np.zeros((n0, 3))
+    fixed_B[lamp_nodes] = lamps.intensity
+    fixed_B[sky_nodes] = np.pi * L_cells[lit]
+    links = Links()
+    rng = np.random.default_rng(settings.seed)
+    ref = Refiner(h, links, caster, settings, rng=rng, progress=progress, cancel=cancel)
+    ref.lamp_index, ref.sky_index = lamp_index, sky_index
+    ref.sky_corners, ref.sky_solid = corners, solid
+    ref.cum_side_area = np.cumsum(sides.area[h.side_order])
+    _init_refine_state(ref, h, fixed_B)
+    seconds["hierarchy"] = time.perf_counter() - t0
+    peak["hierarchy"] = _peak_mb()
+
+    total_area = float(sides.area.sum())
+    emitted = float((sides.emission.max(axis=1) * sides.area).sum())
+    from .lamps import total_power
+    sky_power = float(np.pi * L_cells.max(axis=1).mean() * total_area / 4.0) if len(lit) else 0.0
+    phi = emitted + float(total_power(lamps, total_area).max()) + sky_power
+    threshold = settings.refine_tolerance * phi
+
+    root = h.root
+    cand_r = np.concatenate([[root], np.full(len(lamp_nodes) + len(sky_nodes), root)])
+    cand_s = np.concatenate([[root], lamp_nodes, sky_nodes])
+    B = None
+    iterations = 0
+    residual = np.inf
+    warnings = list(scene.warnings)
+    if sides.n_degenerate:
+        warnings.append(f"{sides.n_degenerate} zero-area faces were ignored")
+    seconds["refine"] = 0.0
+    seconds["solve"] = 0.0
+    for p in range(max(settings.refine_passes, 1)):
+        t = time.perf_counter()
+        if p > 0:
+            # Re-refine existing links against the current radiosity.
+            ref.bmax = _node_bmax(h, B)
+            err = ref.rho_max[links.recv] * ref.bmax[links.src] * ref.link_dF * nd.area[links.recv]
+            redo = (err > threshold) & (ref.splittable(links.recv) | ref.splittable(links.src))
+            cand_r, cand_s = links.recv[redo], links.src[redo]
+            cand_fv = (links.flags[redo] & FULLY_VISIBLE) > 0
+            keep = ~redo
+            links.keep(keep)
+            ref.link_dF = ref.link_dF[keep]
+        else:
+            cand_fv = np.zeros(len(cand_r), bool)
+        if len(cand_r):
+            ref.refine(cand_r, cand_s, cand_fv, threshold)
+        seconds["refine"] += time.perf_counter() - t
+        peak["refine"] = _peak_mb()
+        check_cancel(cancel)
+        t = time.perf_counter()
+        fixed = np.zeros((nd.n, 3)); fixed[:n0] = fixed_B
+        escape = _escape_fraction(h, caster, rng, settings)
+        ref.rays += int(getattr(caster, "_last_escape_rays", 0))
+        B, H, H_down, iterations_p, residual, row_warn = _iterate(
+            h, links, fixed, settings, progress, cancel, B, escape)
+        iterations += iterations_p
+        warnings += row_warn
+        seconds["solve"] += time.perf_counter() - t
+        peak["solve"] = _peak_mb()
+    warnings += ref.warnings
+    seconds["total"] = time.perf_counter() - t0
+    stats = _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,
+                        warnings, sides)
+    sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),
+                   _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners)
+    report(progress, "solve", 1.0)
+    return sol
+
+
+def _pad(a, n):
+    out = np.full(n, -1, np.int64)
+    out[: len(a)] = a
+    return out
+
+
+def _check_settings(s: SolverSettings):
+    problems = []
+    if not (s.refine_tolerance > 0):
+        problems.append("refinement tolerance must be > 0")
+    if not (0 < s.min_element_area < 1):
+        problems.append("minimum element size must be between 0 and 1 (a fraction of the area)")
+    if not (s.iteration_tolerance > 0):
+        problems.append("iteration tolerance must be > 0")
+    if s.visibility_rays < 1:
+        problems.append("visibility rays must be at least 1")
+    if not (s.memory_budget_mb > 0):
+        problems.append("memory budget must be > 0")
+    if s.max_iterations < 1:
+        problems.append("maximum iterations must be at least 1")
+    if problems:
+        raise SceneError("; ".join(problems))
+
+
+def _init_refine_state(ref, h, fixed_B):
+    nd = h.nodes
+    n = nd.n
+    kind = nd.kind[:n]
+    em = nd.emission[:n].max(axis=1)
+    ref.bmax = np.where(kind == ELEMENT, em, 0.0)
+    ref.bmax[: len(fixed_B)] = np.maximum(ref.bmax[: len(fixed_B)], fixed_B.max(axis=1))
+    ref.rho_max = np.where(kind == ELEMENT, nd.rho[:n].max(axis=1), 0.0)
+    ref.is_primary = (kind == LAMP) | (kind == SKY) | ((kind == ELEMENT) & (em > 0))
+    # Clusters: maxima over their contents, bottom-up.
+    levels = h.ancestors_levels()
+    for lv in reversed(levels[1:]):
+        lv = lv[nd.parent[lv] >= 0]
+        par = nd.parent[lv]
+        np.maximum.at(ref.bmax, par, ref.bmax[lv])
+        np.maximum.at(ref.rho_max, par, ref.rho_max[lv])
+        np.logical_or.at(ref.is_primary, par, ref.is_primary[lv])
+    ref.link_dF = np.zeros(0)
+
+
+def _node_bmax(h, B):
+    """Per-node maximum channel radiosity, clusters taking the max over their contents."""
+    nd = h.nodes
+    bmax = B.max(axis=1).copy()
+    for lv in reversed(h.ancestors_levels()[1:]):
+        lv = lv[nd.parent[lv] >= 0]
+        np.maximum.at(bmax, nd.parent[lv], bmax[lv])
+    return bmax
+
+
+def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
+    """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,).
+
+    Cast ``rays_per_leaf`` stratified cosine-distributed rays from stratified points of every leaf
+    element. A ray that leaves the scene sees no surface. In a closed scene this is exactly 0.
+    """
+    from .sampling import points_on_polygons, stratified_2d, shuffled
+    nd = h.nodes
+    n = nd.n
+    leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
+    out = np.zeros(n)
+    if not len(leaf):
+        return out
+    k = int(np.sqrt(rays_per_leaf))
+    R = k * k
+    u, v = stratified_2d(rng, len(leaf), k)
+    a, b = shuffled(rng, *stratified_2d(rng, len(leaf), k))
+    rep = np.repeat(leaf, R)
+    p = points_on_polygons(nd.verts[rep], nd.nverts[rep], u.ravel(), v.ravel())
+    nrm = nd.normal[rep]
+    # Cosine-weighted directions around the normal (Malley's method).
+    r = np.sqrt(a.ravel()); phi = 2 * np.pi * b.ravel()
+    helper = np.where(np.abs(nrm[:, :1]) > 0.9, np.array([[0.0, 1, 0]]), np.array([[1.0, 0, 0]]))
+    t1 = np.cross(nrm, helper); t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(nrm, t1)
+    z = np.sqrt(np.maximum(1 - r * r, 0))
+    d = (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2 + z[:, None] * nrm
+    hit = caster.ray_blocked(p + nrm * caster.epsilon, d, np.full(len(p), 4 * h.size))
+    caster._last_escape_rays = len(p)
+    out[leaf] = 1.0 - hit.reshape(-1, R).mean(axis=1)
+    return out
+
+
+def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
+    """Jacobi iteration with push-pull. Returns B, H, H_down, iterations, residual, warnings.
+
+    Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
+    plus its ancestors') approximate the share of its hemisphere covered by surfaces, which is
+    known independently (``1 - escape``, by rays). Each leaf's surface-to-surface irradiance is
+    scaled by ``(1 - escape) / row_sum`` (clipped to [1/2, 2]) so that rows sum to what they
+    should: without it a row sum of 1.2 in a closed box with rho = 0.99 diverges, and rows below
+    1 lose light. Primary sources (emitters' own light is a surface source too; lamps, sky) are
+    not scaled except through the surface term.
+    """
+    nd = h.nodes
+    n = nd.n
+    kind = nd.kind[:n]
+    parent = nd.parent[:n]
+    area = nd.area[:n]
+    rho = nd.rho[:n]
+    E = np.where((kind == ELEMENT)[:, None], nd.emission[:n], 0.0)
+    leaf = (kind == ELEMENT) & (nd.child_start[:n] < 0)
+    levels = h.ancestors_levels()
+    push = [lv[parent[lv] >= 0] for lv in levels[1:]]
+    warnings = []
+    recv, src = links.recv, links.src
+    w = links.F * links.V
+    surf = (kind[src] == ELEMENT) | (kind[src] == CLUSTER)
+    rs, ss, ws = recv[surf], src[surf], w[surf]
+    rp, sp, wp = recv[~surf], src[~surf], w[~surf]
+
+    def push_down(H):
+        Hd = H.copy()
+        for lv in push:
+            Hd[lv] += Hd[parent[lv]]
+        return Hd
+
+    row = push_down(np.bincount(rs, weights=ws, minlength=n)[:, None])[:, 0]
+    target = 1.0 - escape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(leaf & (row > 0), target / row, 1.0)
+    scale = np.clip(scale, 0.5, 2.0)
+    far = leaf & (np.abs(scale - 1) > 0.05)
+    if far.any():
+        warnings.append(f"{int(far.sum())} of {int(leaf.sum())} elements needed a form-factor "
+                        f"row correction above 5 % (max {np.abs(scale[far] - 1).max():.2f}); "
+                        f"a smaller refinement tolerance reduces it")
+    # Irradiance from lamps and the sky is constant over the iterations.
+    H_prim = np.zeros((n, 3))
+    for c in range(3):
+        H_prim[:, c] = np.bincount(rp, weights=wp * fixed_B[sp, c], minlength=n)
+    H_prim_down = push_down(H_prim)
+    if B0 is None:
+        B = fixed_B.copy()
+        B[leaf] = E[leaf]
+    else:
+        # Nodes created by re-refinement start from their parent's radiosity.
+        B = _extend(B0, n)
+        fresh = np.zeros(n, bool); fresh[len(B0):] = True
+        for lv in push:
+            f = lv[fresh[lv]]
+            B[f] = B[parent[f]]
+    B = _pull(B, levels, parent, area, kind, fixed_B, leaf)
+    prev = B[leaf].copy()
+    aw = area[leaf]
+    rho_max = float(rho[leaf].max()) if leaf.any() else 0.0
+    contraction = max(rho_max * float(np.max(scale[leaf] * row[leaf], initial=0.0)), 0.0)
+    residual = np.inf
+    it = 0
+    H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
+    for it in range(1, settings.max_iterations + 1):
+        if it % 8 == 0:
+            check_cancel(cancel)
+            report(progress, "solve", min(0.99, it / max(settings.max_iterations, 1)))
+        for c in range(3):
+            H[:, c] = np.bincount(rs, weights=ws * B[ss, c], minlength=n)
+        H_down = push_down(H)
+        H_down[leaf] *= scale[leaf, None]
+        H_down += H_prim_down
+        B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
+        B = _pull(B, levels, parent, area, kind, fixed_B, leaf)
+        cur = B[leaf]
+        num = (np.abs(cur - prev).sum(axis=1) * aw).sum()
+        den = (np.abs(cur).sum(axis=1) * aw).sum()
+        change = num / den if den > 0 else 0.0
+        # A-posteriori bound on the remaining error: q/(1 - q) * |B_k - B_{k-1}|.
+        q = min(contraction, 0.999999)
+        residual = change * q / (1 - q) if q > 0 else change
+        prev = cur.copy()
+        if residual < settings.iteration_tolerance:
+            break
+    if contraction >= 1:
+        warnings.append("the iteration may not converge: a reflectance times a form-factor row "
+                        "sum reaches 1")
+    H = H_prim + np.zeros_like(H) if False else H
+    nd_H = H.copy()
+    nd_H[:, :] += H_prim
+    return B, nd_H, H_down, it, float(residual), warnings
+
+
+def _extend(B0, n):
+    B = np.zeros((n, 3))
+    B[: len(B0)] = B0
+    return B
+
+
+def _pull(B, levels, parent, area, kind, fixed_B, leaf):
+    """Area-weighted radiosity of inner nodes from their children, bottom-up."""
+    n = len(B)
+    inner = ~leaf & ((kind == ELEMENT) | (kind == CLUSTER))
+    acc = np.where(leaf[:, None], B, 0.0)
+    acc[inner] = 0.0
+    for lv in reversed(levels[1:]):
+        lv = lv[parent[lv] >= 0]
+        if not len(lv):
+            continue
+        par = parent[lv]
+        contrib = acc[lv] * area[lv][:, None]
+        for c in range(3):
+            acc[:, c] += np.bincount(par, weights=contrib[:, c], minlength=n)
+        # Parents at this level are complete once all children (deeper) are summed; normalise
+        # the parents whose children are exactly this level's nodes.
+        up = np.unique(par)
+        acc[up] /= np.where(area[up] > 0, area[up], 1.0)[:, None]
+    out = np.where(((kind == LAMP) | (kind == SKY))[:, None], fixed_B, acc)
+    return out
+
+
+def _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,
+                warnings, sides):
+    nd = h.nodes
+    n = nd.n
+    kind = nd.kind[:n]
+    kr = kind[links.recv]; ks = kind[links.src]
+    def cnt(m):
+        return int(np.count_nonzero(m))
+    surf = lambda k: (k == ELEMENT)
+    by_kind = {
+        "cluster-cluster": cnt((kr == CLUSTER) & (ks == CLUSTER)),
+        "cluster-surface": cnt(((kr == CLUSTER) & surf(ks)) | (surf(kr) & (ks == CLUSTER))),
+        "surface-surface": cnt(surf(kr) & surf(ks)),
+        "lamp": cnt(ks == LAMP),
+        "sky": cnt(ks == SKY),
+    }
+    surface_links = (ks == ELEMENT) | (ks == LAMP) | (ks == SKY)
+    fv = (links.flags & FULLY_VISIBLE) > 0
+    leaf = (kind == ELEMENT) & (nd.child_start[:n] < 0)
+    area = nd.area[:n]
+    rho = nd.rho[:n]
+    E = nd.emission[:n]
+    H = H_down
+    emitted_surf = float((E[leaf] * area[leaf, None]).sum() / 3)
+    prim = (links.flags & PRIMARY) > 0
+    # Power delivered by lamps and the sky to surfaces (their first bounce).
+    from_sources = (ks == LAMP) | (ks == SKY)
+    w = links.F * links.V
+    direct = float(sum((w[from_sources] * B[links.src[from_sources], c] * area[links.recv[from_sources]]).sum()
+                       for c in range(3)) / 3)
+    absorbed = float((((1 - rho[leaf]) * H[leaf]) * area[leaf, None]).sum() / 3)
+    exitant = float((B[leaf] * area[leaf, None]).sum() / 3)
+    received = float((H[leaf] * area[leaf, None]).sum() / 3)
+    rho_max = float(rho[leaf].max()) if leaf.any() else 0.0
+    bound = rho_max / max(1 - rho_max, 1e-12) * residual
+    return {
+        "polygons": int(h.scene.n_polygons),
+        "sides": int(len(sides)),
+        "elements": int(np.count_nonzero(kind == ELEMENT)),
+        "leaf_elements": int(np.count_nonzero(leaf)),
+        "clusters": int(np.count_nonzero(kind == CLUSTER)),
+        "links": int(len(links)),
+        "links_by_kind": by_kind,
+        "fully_visible_share": float(fv[surface_links].mean()) if surface_links.any() else 0.0,
+        "fully_visible_links": int(np.count_nonzero(fv)),
+        "rays": int(ref.rays),
+        "shaft_tests": int(ref.shaft_tests),
+        "iterations": int(iterations),
+        "residual": float(residual),
+        "converged": bool(residual < settings.iteration_tolerance),
+        "error_bound": float(bound),
+        "energy": {"emitted_by_surfaces": emitted_surf, "delivered_by_lamps_and_sky": direct,
+                   "received": received, "exitant": exitant, "absorbed": absorbed,
+                   "escaped": emitted_surf + direct - absorbed},
+        "seconds": {k: float(v) for k, v in seconds.items()},
+        "peak_memory_mb": {k: float(v) for k, v in peak.items()},
+        "warnings": list(warnings),
+    }
