@@ -36,7 +36,7 @@ LIGHTMAP_UV_DEFAULT = "Lightmap"
 #: Core modules each step needs (checked before any work, so the user gets one clear message).
 _NEEDS = {
     "solve": ("solver",),
-    "render": ("solver", "render", "imageio"),
+    "render": ("solver", "render"),             # + imageio when an EXR is written
     "bake_vertex": ("solver", "local_pass"),
     "bake_lightmaps": ("solver", "bake", "imageio"),
 }
@@ -191,6 +191,11 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
                     solution_source=where or "", use_file_cache=use_file, warnings=warnings)
     prep.output_name = ov.pop("output_name", props.output_name) or "render"
     prep.write_exr = bool(ov.pop("write_exr", props.write_exr))
+    if prep.renders and prep.write_exr:
+        base = __package__.rsplit(".", 1)[0]
+        if importlib.util.find_spec(f"{base}.core.imageio") is None:
+            raise Unavailable("saving the render as EXR needs core.imageio, which this build "
+                              "does not have yet (turn off Output > Save EXR)")
     prep.write_png = bool(ov.pop("write_png", props.write_png))
     prep.lightmap_preview = bool(ov.pop("lightmap_preview", props.lightmap_preview))
     prep.lightmap_hdr = bool(ov.pop("lightmap_hdr", props.lightmap_hdr))

@@ -42,11 +42,23 @@ def enable_extension():
     return mod
 
 
-def score(image_path: Path):
+def rendered_pixels(bpy):
+    """The image "Radiosity Render" as (H, W, 3) float64, row 0 at the top (the same values
+    that went into out/cornell_box.exr)."""
+    import numpy as np
+    img = bpy.data.images["Radiosity Render"]
+    w, h = img.size
+    px = np.empty(w * h * 4, np.float32)
+    img.pixels.foreach_get(px)
+    return px.reshape(h, w, 4)[::-1, :, :3].astype(np.float64)
+
+
+def score(image):
+    """shared/tools/score.py's metrics of ``image`` against the Cycles reference."""
     spec = importlib.util.spec_from_file_location("score", SHARED / "tools" / "score.py")
     sc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sc)
-    return sc.score(sc.read_rgb(str(image_path)), sc.read_rgb(str(REFERENCE)))
+    return sc.score(image, sc.read_rgb(str(REFERENCE)))
 
 
 def main() -> int:
@@ -78,19 +90,26 @@ def main() -> int:
     print(f"settings: method {s.method}, {s.rays} rays per point, {s.samples_per_pixel} "
           f"samples per pixel, {scene.render.resolution_x}x{scene.render.resolution_y} pixels")
 
-    missing = [m for m in ["operators.gather"] if pipeline.missing_gatherer()] + \
-        pipeline.missing_core_modules("solve_and_render")
+    base = PACKAGE + ".core."
+    missing = (["operators.gather"] if pipeline.missing_gatherer() else []) + \
+        pipeline.missing_core_modules("solve_and_render") + \
+        (["core.imageio"] if importlib.util.find_spec(base + "imageio") is None else [])
     if missing:
         print(f"NOT YET IN THE TREE: {', '.join(missing)}.")
-        if "operators.gather" not in missing and "core.solver" not in missing:
-            print("running Solve (the global pass) only ...")
-            bpy.ops.radiosity.solve()
-            st = s.stats()
-            print(f"  elements {st.get('elements')}, links {st.get('links')}, rays "
-                  f"{st.get('rays')}, {st.get('total_seconds')} s")
+    if "operators.gather" in missing or "core.solver" in missing:
         print("Solve and Render will run here once these exist; nothing else to do. "
               f"({time.perf_counter() - t_start:.1f} s)")
         return 0
+    if "core.render" in missing:
+        print("running Solve (the global pass) only ...")
+        bpy.ops.radiosity.solve()
+        st = s.stats()
+        print(f"  elements {st.get('elements')}, links {st.get('links')}, rays "
+              f"{st.get('rays')}, {st.get('total_seconds')} s")
+        return 0
+    if "core.imageio" in missing:
+        print("no EXR writer yet: rendering without out/cornell_box.exr (PNG only)")
+        s.write_exr = False
 
     t = time.perf_counter()
     try:
@@ -109,9 +128,8 @@ def main() -> int:
           f"{st.get('total_seconds')} s")
     for f in st.get("files", []):
         print(f"  wrote {f}")
-    exr = OUT / "cornell_box.exr"
-    if REFERENCE.is_file() and exr.is_file():
-        e = score(exr)
+    if REFERENCE.is_file():
+        e = score(rendered_pixels(bpy))
         print(f"  relative RMSE vs {REFERENCE.name}: {100 * e['rrmse']:.2f} % "
               f"(4x4 blocks {100 * e['rrmse_4x4']:.2f} %, bias {100 * e['bias']:+.2f} %)")
     else:

@@ -191,6 +191,24 @@ def fast_settings(scene):
     return s
 
 
+def image_pixels(img):
+    """An Image datablock's pixels as (H, W, C) float32, row 0 at the top."""
+    w, h = img.size
+    px = np.empty(w * h * img.channels, np.float32)
+    img.pixels.foreach_get(px)
+    return px.reshape(h, w, img.channels)[::-1]
+
+
+def read_exr_with_blender(path):
+    """(H, W, C) float32 of an EXR file read by Blender itself (row 0 at the top)."""
+    img = bpy.data.images.load(str(path))
+    try:
+        img.colorspace_settings.is_data = True            # no view/colour conversion
+        return image_pixels(img).copy()
+    finally:
+        bpy.data.images.remove(img)
+
+
 # Test modules import these helpers as ``from blender_conftest import ...``: a unique name, so
 # that another conftest.py elsewhere in tests/ can never shadow this one.
 import sys as _sys  # noqa: E402

@@ -9,7 +9,8 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_conftest import build_room, ext_module, fast_settings, needs_module  # noqa: E402
+from blender_conftest import (build_room, ext_module, fast_settings, image_pixels,  # noqa: E402
+                              needs_module)
 
 
 @pytest.fixture
@@ -70,6 +71,17 @@ def test_solve(cli, ext, saved_room, capsys):
     out = capsys.readouterr().out
     assert "solution solved" in out and "elements" in out
     assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 1
+
+
+def test_render_writes_png(cli, ext, saved_room, tmp_path, capsys):
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
+    out_dir = tmp_path / "cli_png"
+    assert cli(["render", "--output", str(out_dir), "--no-exr", "--png", "--spp", "2"]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {out_dir / 'render.png'}" in out
+    img = bpy.data.images.load(str(out_dir / "render.png"))
+    assert tuple(img.size) == (16, 16)
+    assert image_pixels(img)[..., :3].max() > 0
 
 
 def test_render_writes_files(cli, ext, saved_room, tmp_path, capsys):

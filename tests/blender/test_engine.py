@@ -6,7 +6,8 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_conftest import build_room, ext_module, fast_settings, needs_module  # noqa: E402
+from blender_conftest import (build_room, ext_module, fast_settings, image_pixels,  # noqa: E402
+                              needs_module, read_exr_with_blender)
 
 SIZE = 16
 
@@ -24,10 +25,11 @@ def test_engine_is_selectable_and_reports_missing_parts(ext, empty_scene):
 
 @pytest.fixture
 def engine_room(ext, empty_scene, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
     scene = build_room(SIZE)
     fast_settings(scene)
     scene.radiosity.output_dir = str(tmp_path / "op") + "/"
+    scene.radiosity.write_exr = False
     scene.render.engine = 'RADIOSITY'
     st = scene.render.image_settings
     st.file_format = 'OPEN_EXR'
@@ -38,16 +40,15 @@ def engine_room(ext, empty_scene, tmp_path):
 
 
 def test_engine_frame_equals_render_operator(ext, engine_room, tmp_path):
-    imageio = ext_module("core.imageio")
     engine = ext_module("operators.engine")
     scene = engine_room
     assert bpy.ops.radiosity.render() == {'FINISHED'}
-    op_img = imageio.read_image(str(tmp_path / "op" / "render.exr"))[..., :3]
+    op_img = image_pixels(bpy.data.images["Radiosity Render"])[..., :3]
     engine.history.clear()
     assert bpy.ops.render.render(write_still=True) == {'FINISHED'}
     files = sorted(tmp_path.glob("frame_*.exr"))
     assert len(files) == 1
-    eng_img = imageio.read_image(str(files[0]))[..., :3]
+    eng_img = read_exr_with_blender(files[0])[..., :3]
     assert eng_img.shape == op_img.shape == (SIZE, SIZE, 3)
     np.testing.assert_allclose(eng_img, op_img, rtol=1e-5, atol=1e-6)
     assert engine.history == [(scene.frame_current, "memory")]      # reused the operator's
@@ -68,6 +69,5 @@ def test_animation_reuses_solution_when_only_camera_moves(ext, engine_room, tmp_
     assert [w for _, w in engine.history] == ["solved", "memory", "memory"]
     frames = sorted(tmp_path.glob("frame_*.exr"))
     assert len(frames) == 3
-    imageio = ext_module("core.imageio")
-    a, c = (imageio.read_image(str(frames[i]))[..., :3] for i in (0, 2))
+    a, c = (read_exr_with_blender(frames[i])[..., :3] for i in (0, 2))
     assert not np.allclose(a, c)                          # the camera did move

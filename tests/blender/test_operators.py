@@ -14,7 +14,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from blender_conftest import (build_room, ext_module, fast_settings, floor_pixel,  # noqa: E402
-                              needs_module)
+                              image_pixels, needs_module)
 
 SIZE = 32
 
@@ -25,6 +25,7 @@ def room(ext, empty_scene, tmp_path):
     s = fast_settings(scene)
     s.output_dir = str(tmp_path / "out") + os.sep
     s.output_name = "frame"
+    s.write_exr = False             # tests that check the EXR turn it on
     return scene
 
 
@@ -64,7 +65,7 @@ def test_empty_scene_is_an_error_report(ext, empty_scene):
 
 
 def test_render_without_camera_is_an_error_report(ext, room):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
     room.camera = None
     bpy.data.objects.remove(bpy.data.objects["Camera"])
     before = snapshot()
@@ -169,7 +170,7 @@ def test_cancel_during_solve_changes_nothing(ext, room, tmp_path):
 
 
 def test_cancel_during_render_changes_nothing(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
     pipeline = ext_module("operators.pipeline")
     Cancelled = ext_module("core.settings").Cancelled
     assert bpy.ops.radiosity.solve() == {'FINISHED'}
@@ -188,41 +189,56 @@ def test_cancel_during_render_changes_nothing(ext, room, tmp_path):
 
 
 # ------------------------------------------------------------------------------ render
-def test_render_matches_core_and_writes_files(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+def test_render_image_matches_core(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
     render = ext_module("core.render")
-    imageio = ext_module("core.imageio")
     cache = ext_module("operators.cache")
     pipeline = ext_module("operators.pipeline")
     room.radiosity.write_png = True
+    room.radiosity.method = 'D'          # shadow rays to the light for every point
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
     st = stats(room)
+    assert st["method"] == "D"
     img = bpy.data.images["Radiosity Render"]
     assert tuple(img.size) == (SIZE, SIZE) and img.is_float
-    px = np.empty(SIZE * SIZE * 4, np.float32)
-    img.pixels.foreach_get(px)
-    px = px.reshape(SIZE, SIZE, 4)[::-1, :, :3]      # to row 0 at the top
+    px = image_pixels(img)
+    assert np.all(px[..., 3] == 1.0)
     # the same solution and camera through the core directly
     prep = pipeline.prepare(bpy.context, room, "render")
     sol, where = cache.lookup(st["solution_key"], prep.core_scene)
     assert where == "memory"
-    ref, _ = render.render_image(sol, prep.camera, prep.local)
-    np.testing.assert_allclose(px, ref, rtol=1e-5, atol=1e-6)
-    exr = tmp_path / "out" / "frame.exr"
-    png = tmp_path / "out" / "frame.png"
-    assert exr.is_file() and png.is_file()
-    back = imageio.read_image(str(exr))
-    assert back.shape[:2] == (SIZE, SIZE)
-    np.testing.assert_allclose(back[..., :3], ref, rtol=1e-3, atol=1e-5)
+    ref, rstats = render.render_image(sol, prep.camera, prep.local)
+    assert ref.shape == (SIZE, SIZE, 3)
+    np.testing.assert_allclose(px[..., :3], ref, rtol=1e-5, atol=1e-6)
     assert st["width"] == SIZE and st["height"] == SIZE
+    assert st["rays_per_pixel"] == pytest.approx(rstats["shadow_rays"] / SIZE ** 2)
+    assert (tmp_path / "out" / "frame.png").is_file()
+    assert not (tmp_path / "out" / "frame.exr").exists()
     # a lit floor pixel is brighter than one in the block's shadow at the same distance
     lit = ref[floor_pixel(0.0, 0.85, SIZE)].mean()
     shadow = ref[floor_pixel(0.85, 0.0, SIZE)].mean()
-    assert lit > 1.5 * shadow > 0, (lit, shadow)
+    assert lit > 3.0 * shadow > 0, (lit, shadow)
+
+
+def test_render_exr_file_is_linear_with_metadata(ext, room, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    imageio = ext_module("core.imageio")
+    room.radiosity.write_exr = True
+    assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
+    exr = tmp_path / "out" / "frame.exr"
+    back = imageio.read_image(str(exr))
+    px = image_pixels(bpy.data.images["Radiosity Render"])
+    assert back.shape[:2] == (SIZE, SIZE)
+    np.testing.assert_allclose(back[..., :3], px[..., :3], rtol=1e-3, atol=1e-6)
+    bpy.utils.expose_bundled_modules()
+    import OpenImageIO as oiio
+    spec = oiio.ImageInput.open(str(exr)).spec()
+    assert spec.getattribute("radiosity:method") == "F"
+    assert int(spec.getattribute("radiosity:elements")) == stats(room)["elements"]
 
 
 def test_render_after_camera_move_reuses_solution(ext, room):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
     first = stats(room)
     assert first["solution"] == "solved" and "solve" in first["seconds"]
@@ -242,7 +258,7 @@ def test_render_after_camera_move_reuses_solution(ext, room):
 def test_bake_vertex_matches_core(ext, empty_scene, tmp_path):
     needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
     scene = build_room(SIZE, floor_cells=8)
-    fast_settings(scene)
+    fast_settings(scene).method = 'D'
     local_pass = ext_module("core.local_pass")
     meshdata = ext_module("operators.meshdata")
     pipeline = ext_module("operators.pipeline")
@@ -272,7 +288,7 @@ def test_bake_vertex_matches_core(ext, empty_scene, tmp_path):
     lum = got[:, :3].mean(axis=1)
     shadow = lum[np.argmin(np.linalg.norm(co - (0.75, 0.0, 0.0), axis=1))]
     lit = lum[np.argmin(np.linalg.norm(co - (0.0, 0.75, 0.0), axis=1))]
-    assert lit > 1.5 * shadow, (lit, shadow)
+    assert lit > 3.0 * shadow > 0, (lit, shadow)
     assert "Radiosity" in bpy.data.objects["Block"].data.color_attributes
 
 
@@ -449,3 +465,55 @@ def test_job_runs_in_a_worker_thread_and_reports_errors(ext):
     j.join(10)
     j.finish()
     assert isinstance(j.error, ValueError) and "bad thing" in j.error_traceback
+
+
+class _Event:
+    def __init__(self, type, value='NOTHING'):
+        self.type, self.value = type, value
+
+
+@pytest.fixture
+def modal_ops(ext, monkeypatch):
+    """Force the modal (GUI) path in the bpy module, which has no event loop: the operator
+    starts its worker thread and returns RUNNING_MODAL; the test then plays the timer and Esc
+    events into the captured operator's ``modal``."""
+    base = ext_module("operators.base")
+    captured = []
+
+    def modal_ok(self, context):
+        captured.append(self)
+        return True
+
+    monkeypatch.setattr(base.RadiosityJobOperator, "_modal_ok", modal_ok)
+    return captured
+
+
+def test_modal_solve_runs_in_worker_and_finishes(ext, room, modal_ops):
+    needs_module(ext, "operators.gather", "core.solver")
+    jobs = ext_module("operators.jobs")
+    wm = bpy.context.window_manager
+    assert bpy.ops.radiosity.solve('INVOKE_DEFAULT') == {'RUNNING_MODAL'}
+    op = modal_ops[-1]
+    assert jobs.is_running() or jobs.current.done
+    assert wm.radiosity_job.running
+    assert not bpy.ops.radiosity.solve.poll()            # one job at a time
+    assert op.modal(bpy.context, _Event('MOUSEMOVE')) == {'PASS_THROUGH'}
+    jobs.current.join(120)
+    assert room.radiosity.last_stats == ""               # nothing written before the end
+    assert op.modal(bpy.context, _Event('TIMER')) == {'FINISHED'}
+    assert stats(room)["solution"] == "solved"
+    assert not wm.radiosity_job.running and jobs.current is None
+
+
+def test_modal_esc_cancels_and_changes_nothing(ext, room, modal_ops, tmp_path):
+    needs_module(ext, "operators.gather", "core.solver")
+    jobs = ext_module("operators.jobs")
+    before = snapshot()
+    assert bpy.ops.radiosity.solve('INVOKE_DEFAULT') == {'RUNNING_MODAL'}
+    op = modal_ops[-1]
+    assert op.modal(bpy.context, _Event('ESC', 'PRESS')) == {'RUNNING_MODAL'}
+    jobs.current.join(120)
+    assert op.modal(bpy.context, _Event('TIMER')) == {'CANCELLED'}
+    assert snapshot() == before
+    assert files_in(tmp_path / "out") == []
+    assert not bpy.context.window_manager.radiosity_job.running and jobs.current is None
