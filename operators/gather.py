@@ -149,6 +149,19 @@ def _renders(inst, visible_cols) -> bool:
     return any(c.as_pointer() in visible_cols for c in orig.users_collection)
 
 
+def _viewport_differs(ob) -> bool:
+    """Whether a viewport depsgraph evaluates ``ob`` differently from a final render."""
+    if ob.hide_render:
+        return False
+    for m in getattr(ob, "modifiers", ()):
+        if m.show_viewport != m.show_render:
+            return True
+        if m.show_render and m.type in ("SUBSURF", "MULTIRES") and \
+                getattr(m, "levels", 0) != getattr(m, "render_levels", 0):
+            return True
+    return False
+
+
 # ------------------------------------------------------------------------------------- meshes
 @dataclass
 class _LocalMesh:
@@ -322,9 +335,15 @@ def _transform_part(local: _LocalMesh, M: np.ndarray, mat_map: np.ndarray, textu
         perm = np.where((nverts == 4)[:, None], _FLIP[4], _FLIP[3])
         v = np.take_along_axis(v, perm[:, :, None], axis=1)
         loops = np.take_along_axis(loops, perm, axis=1)
-    _, area = polygon_normals_areas(v, nverts)
-    edges = np.linalg.norm(np.roll(v, -1, axis=1) - v, axis=2).max(axis=1)
-    keep = area > DEGENERATE_REL * edges ** 2
+    # Vector area of a planar quad = (v2 - v0) x (v3 - v1) / 2; with slot 3 = slot 2 this is
+    # the triangle's too.
+    c = _cross(v[:, 2] - v[:, 0], v[:, 3] - v[:, 1])
+    area2 = _dot(c, c)                                     # (2 area)^2
+    e2 = np.zeros(len(v))
+    for i in range(4):
+        e = v[:, (i + 1) % 4] - v[:, i]
+        np.maximum(e2, _dot(e, e), out=e2)
+    keep = area2 > (2 * DEGENERATE_REL) ** 2 * e2 * e2
     stats["degenerate"] += int((~keep).sum())
     slots = np.clip(local.slot, 0, len(mat_map) - 1)
     mats = mat_map[slots]
@@ -579,6 +598,11 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
             emissive_used |= materials[mat_of(m)].is_emissive
 
     if dg.mode == "VIEWPORT":
+        differ = sorted({o.name for o in sc.objects if _viewport_differs(o)})
+        if differ:
+            more = f" and {len(differ) - 5} more" if len(differ) > 5 else ""
+            log.warn(f"modifiers of {', '.join(differ[:5])}{more} differ between viewport and "
+                     "render; the viewport's are gathered (Cycles renders the render settings)")
         missing = [o.name for o in sc.objects
                    if (o.type in MESH_TYPES or o.type == "LIGHT") and not o.hide_render
                    and o.name not in dg.objects

@@ -919,3 +919,100 @@ def test_gather_another_scene_and_from_a_depsgraph(G, fresh):
     dg = bpy.context.evaluated_depsgraph_get()
     s2, _ = G.gather_scene(dg)
     assert s2.object_names == ["Here"]
+
+
+# ----------------------------------------------------------------------------- more inputs
+def test_geometry_node_instances(G, fresh):
+    sun()
+    src = mesh_object("Tri", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1, 2)],
+                      principled("Red", (0.6, 0.1, 0.1)))
+    host = mesh_object("Host", [(0, 0, 0)], [])
+    ng = bpy.data.node_groups.new("Scatter", "GeometryNodeTree")
+    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    ng.nodes.new("NodeGroupInput")
+    out = ng.nodes.new("NodeGroupOutput")
+    line = ng.nodes.new("GeometryNodeMeshLine")
+    line.inputs["Count"].default_value = 4
+    line.inputs["Offset"].default_value = (0.0, 0.0, 2.0)
+    iop = ng.nodes.new("GeometryNodeInstanceOnPoints")
+    info = ng.nodes.new("GeometryNodeObjectInfo")
+    info.inputs["Object"].default_value = src
+    ng.links.new(line.outputs["Mesh"], iop.inputs["Points"])
+    ng.links.new(info.outputs["Geometry"], iop.inputs["Instance"])
+    ng.links.new(iop.outputs["Instances"], out.inputs[0])
+    host.modifiers.new("GN", "NODES").node_group = ng
+    s, _ = G.gather_scene(bpy.context)
+    assert s.n_polygons == 5                     # the source triangle + 4 instances of it
+    z = np.sort(s.poly_vertices[:, 0, 2])
+    np.testing.assert_allclose(z, [0, 0, 2, 4, 6], atol=1e-6)
+    np.testing.assert_allclose(s.poly_reflectance, np.broadcast_to((0.6, 0.1, 0.1), (5, 3)),
+                               rtol=1e-6)
+    _, area = normals_areas(s)
+    np.testing.assert_allclose(area, 0.5, rtol=1e-6)
+    assert len(set(s.object_names)) == 5
+
+
+def test_modifiers_that_differ_in_render_are_reported(G, fresh):
+    sun()
+    ob = cube("Smooth")
+    m = ob.modifiers.new("Sub", "SUBSURF")
+    m.levels, m.render_levels = 1, 3
+    s, warnings = G.gather_scene(bpy.context)
+    assert any("Smooth" in w and "viewport and render" in w for w in warnings)
+    assert _tri_equiv(s) == 48                  # the viewport's level 1 (24 quads, split)
+
+
+def test_mix_shader_and_light_colour_factors(G, fresh):
+    m = bpy.data.materials.new("Mixed")
+    use_nodes(m)
+    nt = m.node_tree
+    for n in list(nt.nodes):
+        if n.type != "OUTPUT_MATERIAL":
+            nt.nodes.remove(n)
+    a = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    a.inputs["Color"].default_value = (1.0, 0.0, 0.0, 1)
+    b = nt.nodes.new("ShaderNodeEmission")
+    b.inputs["Color"].default_value = (0.0, 1.0, 0.0, 1)
+    b.inputs["Strength"].default_value = 2.0
+    mix = nt.nodes.new("ShaderNodeMixShader")
+    mix.inputs["Fac"].default_value = 0.25
+    nt.links.new(a.outputs[0], mix.inputs[1])
+    nt.links.new(b.outputs[0], mix.inputs[2])
+    nt.links.new(mix.outputs[0], nt.nodes["Material Output"].inputs["Surface"])
+    plane("P", mat=m)
+    warm = add_lamp("POINT", (0, 0, 2), name="Warm", energy=10.0, color=(1.0, 0.5, 0.5),
+                    exposure=2.0)
+    warm.data.use_temperature = True
+    warm.data.temperature = 3000.0
+    s, warnings = G.gather_scene(bpy.context)
+    assert warnings == []
+    np.testing.assert_allclose(s.poly_reflectance[0], (0.75, 0, 0), rtol=1e-6)
+    np.testing.assert_allclose(s.poly_emission[0], np.pi * 0.25 * 2.0 * np.array([0, 1, 0]),
+                               rtol=1e-6)
+    tc = np.array(warm.data.temperature_color)
+    np.testing.assert_allclose(s.lamps.intensity[0],
+                               10.0 * 4.0 / (4 * np.pi) * np.array([1.0, 0.5, 0.5]) * tc,
+                               rtol=1e-6)
+
+
+def test_texture_through_a_mapping_uses_its_mean_and_warns(G, fresh):
+    img = bpy.data.images.new("Tex", 2, 2, alpha=False, float_buffer=True)
+    px = np.array([[0.2, 0.2, 0.2, 1], [0.4, 0.4, 0.4, 1], [0.6, 0.6, 0.6, 1], [0.8, 0.8, 0.8, 1]],
+                  np.float32)
+    img.pixels.foreach_set(px.ravel())
+    m = principled("Mapped")
+    nt = m.node_tree
+    tn = nt.nodes.new("ShaderNodeTexImage")
+    tn.image = img
+    mp = nt.nodes.new("ShaderNodeMapping")
+    tc = nt.nodes.new("ShaderNodeTexCoord")
+    nt.links.new(tc.outputs["UV"], mp.inputs["Vector"])
+    nt.links.new(mp.outputs["Vector"], tn.inputs["Vector"])
+    nt.links.new(tn.outputs["Color"], nt.nodes["Principled BSDF"].inputs["Base Color"])
+    plane("P", mat=m, uv=True)
+    sun()
+    s, warnings = G.gather_scene(bpy.context)
+    np.testing.assert_allclose(s.poly_reflectance[0], 0.5, rtol=1e-6)
+    assert s.material_texture[0] is None and s.poly_uv is None
+    assert any("'Mapped'" in w and "mean colour" in w for w in warnings)
