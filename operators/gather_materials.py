@@ -214,9 +214,21 @@ class _Evaluator:
         self.notes = notes             # approximation reasons
 
     # -------------------------------------------------------------- sockets
-    def value(self, sock, want: str):
-        """The value of an input socket as 'color' (3,) or 'float'."""
-        v = self._raw(sock)
+    def value(self, sock, want: str, fallback=None):
+        """The value of an input socket as 'color' (3,) or 'float'.
+
+        A link from something the evaluator cannot follow (a procedural texture, a Light Path
+        node ...) falls back to ``fallback`` or else to the socket's own value, with a note.
+        """
+        try:
+            v = self._raw(sock)
+        except Unsupported as e:
+            if fallback is not None:
+                v, what = fallback, "the viewport colour"
+            else:
+                v, what = _socket_default(sock), "its own value"
+            shown = ", ".join(f"{x:.3g}" for x in np.atleast_1d(np.asarray(v, float)))
+            self.notes.append(f"{e} is not supported: {sock.name} uses {what} ({shown})")
         return _as_color(v) if want == "color" else _as_float(v)
 
     def _raw(self, sock):
@@ -385,8 +397,9 @@ def _zero():
 
 
 class _ShaderReader:
-    def __init__(self, notes):
+    def __init__(self, notes, viewport=None):
         self.notes = notes
+        self.viewport = viewport            # (3,) the material's viewport colour, or None
         self.textures = []
         self.front = _Evaluator(0.0, self.textures, notes)
         self.back = _Evaluator(1.0, self.textures, notes)
@@ -409,7 +422,7 @@ class _ShaderReader:
         if t == "BSDF_PRINCIPLED":
             return self._principled(node)
         if t == "BSDF_DIFFUSE":
-            col = self.front.value(node.inputs["Color"], "color")
+            col = self.front.value(node.inputs["Color"], "color", self.viewport)
             return _Shade(col, np.zeros(3), np.zeros(3), _direct_image_node(node.inputs["Color"]))
         if t == "EMISSION":
             cf, cb = self.both(node.inputs["Color"], "color")
@@ -443,7 +456,7 @@ class _ShaderReader:
 
     def _principled(self, node):
         base_sock = node.inputs["Base Color"]
-        base = self.front.value(base_sock, "color")
+        base = self.front.value(base_sock, "color", self.viewport)
         ins = {s.name: s for s in node.inputs}
 
         def f(name, default=0.0):
@@ -496,7 +509,7 @@ def read_material(mat) -> MaterialProps:
         col = np.array(mat.diffuse_color[:3], np.float64)
         return _finish(MaterialProps(name, col, np.zeros(3), True), [])
     notes: list = []
-    reader = _ShaderReader(notes)
+    reader = _ShaderReader(notes, np.array(mat.diffuse_color[:3], np.float64))
     nt = mat.node_tree
     out = nt.get_output_node("CYCLES")
     try:

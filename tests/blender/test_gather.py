@@ -603,11 +603,23 @@ def test_unsupported_node_tree_warns_once_naming_the_material(G, fresh):
     tex = noise.node_tree.nodes.new("ShaderNodeTexNoise")
     noise.node_tree.links.new(tex.outputs["Color"],
                               noise.node_tree.nodes["Principled BSDF"].inputs["Base Color"])
+    noise.diffuse_color = (0.3, 0.4, 0.5, 1.0)
+    # emission strength through a Light Path node: the socket's own value is kept
+    lp_mat = principled("LightPathGlow", (0.2, 0.2, 0.2), emission=(1, 1, 1), strength=7.0)
+    lp = lp_mat.node_tree.nodes.new("ShaderNodeLightPath")
+    lp_mat.node_tree.links.new(lp.outputs["Is Camera Ray"],
+                               lp_mat.node_tree.nodes["Principled BSDF"].inputs["Emission Strength"])
     for i in range(3):
         plane(f"P{i}", 1.0, z=i, mat=m)
     plane("N", 1.0, z=5, mat=noise)
+    plane("L", 1.0, z=6, mat=lp_mat)
     sun()
     s, warnings = G.gather_scene(bpy.context)
+    k = {s.object_names[o]: i for i, o in enumerate(s.poly_object)}
+    np.testing.assert_allclose(s.poly_reflectance[k["N"]], (0.3, 0.4, 0.5), rtol=1e-6)
+    np.testing.assert_allclose(s.poly_emission[k["L"]], np.pi * 7.0, rtol=1e-6)
+    lpw = [w for w in warnings if "'LightPathGlow'" in w]
+    assert len(lpw) == 1 and "Emission Strength uses its own value" in lpw[0]
     shiny = [w for w in warnings if "'Shiny'" in w]
     assert len(shiny) == 1 and "approximated as diffuse" in shiny[0]
     np.testing.assert_allclose(s.poly_reflectance[0], (0.6, 0.5, 0.4), rtol=1e-6)

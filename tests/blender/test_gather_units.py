@@ -354,3 +354,24 @@ def test_sky_ground_gradient_world(fresh):
     pred = predicted_pixels(s, np.broadcast_to(E_map, (RES, RES, SUB * SUB, 3)))
     img = render_cycles(samples=256)
     check(img, pred)
+
+
+def test_area_light_is_invisible_to_camera_and_casts_no_shadow(fresh):
+    """Between the camera and the floor, facing the camera, under a tilted sun: Cycles shows
+    neither the lamp nor its shadow (the floor is uniformly sunlit), as gathered."""
+    white_floor()
+    top_camera()
+    add_lamp("SUN", (0, 0, 3), (math.radians(30), 0, 0), energy=math.pi)
+    lamp = add_lamp("AREA", (0, 0, 1.0), (math.pi, 0, 0), name="Panel", energy=2.0,
+                    shape="SQUARE", size=0.6)                   # faces up, at the camera
+    s, _ = gather()
+    sel = np.array([s.object_names[o] == "Panel" for o in s.poly_object])
+    assert not s.poly_camera_visible[sel].any() and not s.poly_casts_shadow[sel].any()
+    assert lamp.visible_camera is False
+    # the panel's light goes up, away from the floor: only the sun lights it, unshadowed
+    E = lamp_irradiance(s.lamps, floor_points(s.camera)) + \
+        polygon_irradiance(s, floor_points(s.camera))
+    pred = predicted_pixels(s, E)
+    np.testing.assert_allclose(pred, ALBEDO * math.cos(math.radians(30)), rtol=1e-6)
+    img = render_cycles(samples=16)
+    np.testing.assert_allclose(img, pred, rtol=1e-3)           # every pixel: no lamp, no shadow
