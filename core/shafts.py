@@ -24,6 +24,9 @@ from .hierarchy import CLUSTER, ELEMENT, _ranges
 PLANE_TOLERANCE_REL = 1e-7
 #: Frontier pairs processed at once (bounds memory).
 FRONTIER_CHUNK = 1 << 20
+#: A shaft that still overlaps more than this many hierarchy nodes at one step is not worth
+#: proving empty: it is declared "not fully visible" and its link is sampled by rays.
+MAX_FRONTIER = 16
 
 
 def shaft_planes(a_lo, a_hi, b_lo, b_hi):
@@ -78,10 +81,13 @@ def shaft_planes(a_lo, a_hi, b_lo, b_hi):
     return normals, offsets
 
 
-def _box_outside(normals, offsets, lo, hi, tol):
+def _box_outside(normals, offsets, lo, hi, tol, abs_normals=None):
     """True where box (lo, hi) lies entirely on the positive side of some plane. (M, ...)."""
-    # Nearest corner to each plane: min over the box of n.x = sum_k min(n_k lo_k, n_k hi_k).
-    m = np.minimum(normals * lo[:, None, :], normals * hi[:, None, :]).sum(axis=2)
+    # Nearest point of the box to each plane: n.c - |n|.h with centre c and half extent h.
+    c = 0.5 * (lo + hi)
+    e = 0.5 * (hi - lo)
+    an = np.abs(normals) if abs_normals is None else abs_normals
+    m = np.einsum("mpk,mk->mp", normals, c) - np.einsum("mpk,mk->mp", an, e)
     return np.any(m - offsets > tol[:, None], axis=1)
 
 
@@ -118,6 +124,14 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None
     ex_a = np.where(exclude_a >= 0, polygon_of_side[np.maximum(exclude_a, 0)], -1)
     ex_b = np.where(exclude_b >= 0, polygon_of_side[np.maximum(exclude_b, 0)], -1)
     normals, offsets = shaft_planes(a_lo - center, a_hi - center, b_lo - center, b_hi - center)
+    # Edge planes only (faces 0-5 are the union box, tested by comparisons); drop columns no
+    # shaft uses.
+    used = np.abs(normals[:, 6:]).sum(axis=2).max(axis=0) > 0
+    en = normals[:, 6:][:, used]
+    eo = offsets[:, 6:][:, used]
+    aen = np.abs(en)
+    u_lo = np.minimum(a_lo, b_lo) - center - tol_abs
+    u_hi = np.maximum(a_hi, b_hi) - center + tol_abs
     tol = np.full(N, tol_abs)
     # Occluders are front sides only (a twin is the same geometry) that cast shadows.
     casts = h.scene.poly_casts_shadow
@@ -132,15 +146,27 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None
             rest_s = rest_n = None
         live = empty[shaft]
         shaft, node = shaft[live], node[live]
-        out = _box_outside(normals[shaft], offsets[shaft], nd.lo[node] - center,
-                           nd.hi[node] - center, tol[shaft])
-        shaft, node = shaft[~out], node[~out]
+        # Union box first (cheap comparisons), then the edge planes for the survivors.
+        nlo = nd.lo[node] - center
+        nhi = nd.hi[node] - center
+        inbox = np.all((nlo <= u_hi[shaft]) & (nhi >= u_lo[shaft]), axis=1)
+        shaft, node, nlo, nhi = shaft[inbox], node[inbox], nlo[inbox], nhi[inbox]
+        if en.shape[1] and len(shaft):
+            out = _box_outside(en[shaft], eo[shaft], nlo, nhi, tol[shaft], aen[shaft])
+            shaft, node = shaft[~out], node[~out]
+        # A shaft whose frontier grows past MAX_FRONTIER nodes is given up: not proven empty
+        # (conservative: its link is sampled by rays instead).
+        per = np.bincount(shaft, minlength=N)
+        crowded = per > MAX_FRONTIER
+        if crowded.any():
+            empty[crowded] = False
+            keep = ~crowded[shaft]
+            shaft, node = shaft[keep], node[keep]
         is_cl = nd.kind[node] == CLUSTER
         # Leaf clusters hold root elements: test their polygons directly.
         kids, owner = h.children(node[is_cl])
         ks = shaft[is_cl][owner]
         kid_is_elem = nd.kind[kids] == ELEMENT
-        # Elements reached directly (root elements) -> polygon test.
         el_s = np.concatenate([shaft[~is_cl], ks[kid_is_elem]])
         el_n = np.concatenate([node[~is_cl], kids[kid_is_elem]])
         if len(el_n):
@@ -149,8 +175,13 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None
             cand = (~sides.is_back[side]) & casts[poly] & (poly != ex_a[el_s]) & (poly != ex_b[el_s])
             el_s, el_n = el_s[cand], el_n[cand]
             if len(el_n):
-                pout = _poly_outside(normals[el_s], offsets[el_s], nd.verts[el_n] - center,
-                                     tol[el_s])
+                v = nd.verts[el_n] - center
+                # Box faces: all vertices beyond one face of the union box -> outside.
+                lo_out = np.all(v <= u_lo[el_s][:, None, :] + 2 * tol_abs, axis=1).any(axis=1)
+                hi_out = np.all(v >= u_hi[el_s][:, None, :] - 2 * tol_abs, axis=1).any(axis=1)
+                pout = lo_out | hi_out
+                if en.shape[1]:
+                    pout |= _poly_outside(en[el_s], eo[el_s], v, tol[el_s])
                 hit = el_s[~pout]
                 empty[hit] = False
         shaft = ks[~kid_is_elem]

@@ -187,11 +187,12 @@ def _node_bmax(h, B):
     return bmax
 
 
-def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
+def _escape_fraction(h, caster, rng, settings, rays_per_leaf=36):
     """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,).
 
     Cast ``rays_per_leaf`` stratified cosine-distributed rays from stratified points of every leaf
-    element. A ray that leaves the scene sees no surface. In a closed scene this is exactly 0.
+    element. A ray that leaves the scene, or meets the back of a one-sided polygon (the inside of
+    a closed mesh), sees no radiating surface. In a closed scene this is exactly 0.
     """
     from .sampling import points_on_polygons, stratified_2d, shuffled
     nd = h.nodes
@@ -214,9 +215,19 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     t2 = np.cross(nrm, t1)
     z = np.sqrt(np.maximum(1 - r * r, 0))
     d = (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2 + z[:, None] * nrm
-    hit = caster.ray_blocked(p + nrm * caster.epsilon, d, np.full(len(p), 4 * h.size))
+    t, poly, _, _, _ = caster.intersect(p + nrm * caster.epsilon, d)
+    # A hit covers the direction only if it sees a side that radiates towards the leaf: the
+    # front of a polygon, or the back of a two-sided one. The inside of a closed mesh does not.
+    sc = h.scene
+    pn = getattr(h, "_poly_normals", None)
+    if pn is None:
+        pn, _ = sc.poly_normals_areas()
+        h._poly_normals = pn
+    hit = poly >= 0
+    front = np.einsum("ij,ij->i", pn[np.maximum(poly, 0)], d) < 0
+    covered = hit & (front | sc.poly_two_sided[np.maximum(poly, 0)])
     caster._last_escape_rays = len(p)
-    out[leaf] = 1.0 - hit.reshape(-1, R).mean(axis=1)
+    out[leaf] = 1.0 - covered.reshape(-1, R).mean(axis=1)
     return out
 
 
@@ -258,6 +269,12 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     target = 1.0 - escape
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(leaf & (row > 0), target / row, 1.0)
+    # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
+    # normalised exactly: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the
+    # ray estimate of the covered share is noisy, so rows are only scaled down, never up, which
+    # is all convergence needs.
+    closed = escape <= 0
+    scale = np.where(closed, scale, np.minimum(scale, 1.0))
     scale = np.clip(scale, 0.5, 2.0)
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():

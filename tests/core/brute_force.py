@@ -1,0 +1,63 @@
+"""A brute-force radiosity reference for tests: every pair of a fine uniform mesh, many rays.
+
+Independent of the hierarchy: each polygon is split into n x n sub-quads (or 4^k sub-triangles),
+all pairs get an element-to-element form factor (core.form_factors, high order) and a visibility
+from stratified rays, and the linear system (I - rho F V) B = E is solved directly.
+"""
+import numpy as np
+
+from core import form_factors as ff
+from core.geometry import polygon_normals_areas
+from core.hierarchy import Hierarchy, Sides
+from core.sampling import points_on_polygons, shuffled, stratified_2d
+from core.visibility import RayCaster
+
+
+def uniform_mesh(scene, levels):
+    """Split every side into 4**levels elements with the hierarchy's own quadtree rule."""
+    sides = Sides(scene)
+    h = Hierarchy(scene, sides)
+    cur = h.side_root.copy()
+    for _ in range(levels):
+        h.split_elements(cur)
+        kids, _ = h.children(cur)
+        cur = kids
+    nd = h.nodes
+    return sides, nd.verts[cur].copy(), nd.nverts[cur].copy(), nd.side[cur].copy()
+
+
+def solve_brute_force(scene, levels=2, rays=16, seed=0):
+    """Per-side mean radiosity (S, 3) of the brute-force solution."""
+    sides, verts, nverts, side = uniform_mesh(scene, levels)
+    n = len(verts)
+    normal, area = polygon_normals_areas(verts, nverts)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    i = i.ravel(); j = j.ravel()
+    keep = sides.polygon[side[i]] != sides.polygon[side[j]]
+    i, j = i[keep], j[keep]
+    F, _ = ff.element_to_element(verts[i], nverts[i], verts[j], nverts[j], recv_normals=normal[i],
+                                 src_normals=normal[j], order=4)
+    m = F > 0
+    i, j, F = i[m], j[m], F[m]
+    caster = RayCaster(scene.poly_vertices, scene.poly_nverts, scene.poly_casts_shadow)
+    rng = np.random.default_rng(seed)
+    k = int(np.sqrt(rays))
+    u, v = stratified_2d(rng, len(i), k)
+    a, b = shuffled(rng, *stratified_2d(rng, len(i), k))
+    R = k * k
+    ri = np.repeat(i, R); rj = np.repeat(j, R)
+    p = points_on_polygons(verts[ri], nverts[ri], u.ravel(), v.ravel()) + normal[ri] * caster.epsilon
+    q = points_on_polygons(verts[rj], nverts[rj], a.ravel(), b.ravel()) + normal[rj] * caster.epsilon
+    V = 1 - caster.segment_blocked(p, q).reshape(-1, R).mean(axis=1)
+    rho = sides.rho[side]
+    E = sides.emission[side]
+    B = np.zeros((n, 3))
+    for c in range(3):
+        K = np.zeros((n, n))
+        np.add.at(K, (i, j), F * V)
+        A = np.eye(n) - rho[:, c][:, None] * K
+        B[:, c] = np.linalg.solve(A, E[:, c])
+    S = len(sides)
+    w = np.bincount(side, weights=area, minlength=S)
+    mean = np.stack([np.bincount(side, weights=area * B[:, c], minlength=S) for c in range(3)], 1)
+    return mean / np.maximum(w, 1e-300)[:, None], sides
