@@ -201,7 +201,9 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     prep.lightmap_hdr = bool(ov.pop("lightmap_hdr", props.lightmap_hdr))
     prep.lightmap_png = bool(ov.pop("lightmap_png", props.lightmap_png))
     out = ov.pop("output_dir", None)
-    if operation != "solve":            # only the operations that write files resolve it
+    writes = (operation in ("bake_lightmaps",)
+              or (prep.renders and (prep.write_exr or prep.write_png)))
+    if writes:                          # only runs that write files resolve (and warn about) it
         prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)
 
     if prep.renders:

@@ -99,7 +99,8 @@ def save_png_view_transformed(img, scene, path: str) -> None:
 def write_render(context, scene, rgb, prep, metadata: dict) -> list:
     img = pixels_to_image(RENDER_IMAGE_NAME, rgb)
     files = []
-    os.makedirs(prep.output_dir, exist_ok=True)
+    if prep.write_exr or prep.write_png:
+        os.makedirs(prep.output_dir, exist_ok=True)
     if prep.write_exr:
         path = os.path.join(prep.output_dir, prep.output_name + ".exr")
         _core_imageio().write_exr(path, rgb, metadata)

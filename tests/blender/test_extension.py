@@ -113,3 +113,84 @@ def test_unregister_and_register_again(ext, empty_scene):
     assert _registered_operator("solve_and_render")
     assert bpy.context.scene.radiosity.method == "F"
     assert len(ext_module("operators.cli")._handles) == 1
+
+
+class _Layout:
+    """A stand-in for UILayout that checks what a panel draws: every ``prop`` names a real
+    property of its data, every ``operator`` a registered operator."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def __getattr__(self, name):
+        if name in ("row", "column", "box", "split", "column_flow", "grid_flow"):
+            return lambda *a, **k: _Layout(self.log)
+        if name == "prop":
+            return self._prop
+        if name == "prop_search":
+            return self._prop_search
+        if name == "operator":
+            return self._operator
+        if name in ("label", "progress", "separator"):
+            return lambda *a, **k: self.log.append((name, k.get("text")))
+        raise AttributeError(name)
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)      # use_property_split, enabled, scale_y ...
+
+    def _prop(self, data, name, **kw):
+        assert name in data.bl_rna.properties, name
+        self.log.append(("prop", name))
+
+    def _prop_search(self, data, name, search_data, search_name, **kw):
+        assert name in data.bl_rna.properties, name
+        assert search_name in search_data.bl_rna.properties, search_name
+        self.log.append(("prop", name))
+
+    def _operator(self, idname, **kw):
+        mod, op = idname.split(".")
+        getattr(getattr(bpy.ops, mod), op).get_rna_type()
+        self.log.append(("operator", idname))
+
+
+def test_panels_draw_real_properties_and_operators(ext, empty_scene):
+    panels = ext_module("ui.panels")
+    ob = bpy.data.objects.new("Plane", bpy.data.meshes.new("Plane"))
+    empty_scene.collection.objects.link(ob)
+    ob.radiosity_lightmap.image = bpy.data.images.new("lm", 4, 4)
+    empty_scene.radiosity.last_stats = ('{"operation": "render", "solution": "memory", '
+                                        '"elements": 12, "links": 40, "rays_per_pixel": 3.5, '
+                                        '"seconds": {"render": 0.5}, "total_seconds": 0.5, '
+                                        '"warnings": ["a warning"]}')
+
+    class Ctx:
+        scene = empty_scene
+        window_manager = bpy.context.window_manager
+        active_object = ob
+        object = ob
+
+    log = []
+    for cls in panels.classes:
+        p = type("Panel", (), {})()        # draw() only uses self.layout
+        p.layout = _Layout(log)
+        cls.draw(p, Ctx)
+    ops = {x for k, x in log if k == "operator"}
+    assert {"radiosity.solve", "radiosity.render", "radiosity.solve_and_render",
+            "radiosity.bake_vertex", "radiosity.bake_lightmaps",
+            "radiosity.clear_solution"} <= ops
+    props = {x for k, x in log if k == "prop"}
+    assert {"method", "rays", "samples_per_pixel", "refine_tolerance", "min_element_area",
+            "memory_budget_mb", "iteration_tolerance", "output_dir", "enabled", "resolution",
+            "uv_map"} <= props
+    labels = [x for k, x in log if k == "label"]
+    assert "40" in labels and "a warning" in labels          # the last run's statistics
+    # while a job runs the panel shows its progress bar
+    wm = bpy.context.window_manager
+    wm.radiosity_job.running, wm.radiosity_job.status = True, "solve: refine 40%"
+    try:
+        log.clear()
+        panels.RADIOSITY_PT_render.draw(p, Ctx)
+        assert ("progress", "solve: refine 40%") in log
+        assert ("operator", "radiosity.cancel") in log
+    finally:
+        wm.radiosity_job.running = False
