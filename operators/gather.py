@@ -137,15 +137,21 @@ def _render_visible_collections(view_layer) -> set:
 
 
 def _renders(inst, visible_cols) -> bool:
+    """Whether Cycles renders this depsgraph instance (a viewport depsgraph also lists objects
+    that are disabled for rendering).
+
+    Measured with Cycles (bpy 4.5 and 5.3, ``test_gather_units.py``): an object hidden from
+    rendering renders in none of its vertex, particle or collection instances, while geometry
+    that a geometry-nodes modifier instances from it does render (those instances belong to the
+    modifier's object). An instancer hidden from rendering hides its instances.
+    """
     ob = inst.object
     orig = ob.original if ob.original is not None else ob
     if orig.hide_render:
         return False
     if inst.is_instance:
         par = inst.parent
-        if par is not None and (par.original or par).hide_render:
-            return False
-        return True
+        return par is None or not (par.original or par).hide_render
     return any(c.as_pointer() in visible_cols for c in orig.users_collection)
 
 

@@ -375,3 +375,66 @@ def test_area_light_is_invisible_to_camera_and_casts_no_shadow(fresh):
     np.testing.assert_allclose(pred, ALBEDO * math.cos(math.radians(30)), rtol=1e-6)
     img = render_cycles(samples=16)
     np.testing.assert_allclose(img, pred, rtol=1e-3)           # every pixel: no lamp, no shadow
+
+
+def _glow_square(name, center, hide=False, collection=None):
+    # 0.5 m squares centred on multiples of 0.5 m: edges on pixel borders (8 px per metre)
+    ob = plane(name, 0.5, mat=emission_material(name + "Glow", (1, 1, 1), 1.0))
+    ob.location = center
+    ob.hide_render = hide
+    if collection is not None:
+        bpy.context.scene.collection.objects.unlink(ob)
+        collection.objects.link(ob)
+    return ob
+
+
+def test_instances_of_objects_hidden_from_render_match_cycles(fresh):
+    """Vertex and collection instances of an object hidden from rendering do not render;
+    geometry-node instances of it do. Emissive squares seen from above: the covered fraction of
+    the image (radiance 1 on black) must match the gathered camera-visible emitters."""
+    top_camera()
+    bpy.context.scene.camera.data.ortho_scale = 4.0
+    _glow_square("Plain", (-1.5, 1.5, 0), hide=True)                     # hidden: nothing
+    child = _glow_square("Child", (0, 0, 0), hide=True)                  # vertex instances
+    me = bpy.data.meshes.new("Points")
+    me.from_pydata([(-1.5, -1.5, 0), (-0.5, -1.5, 0)], [], [])
+    par = bpy.data.objects.new("Points", me)
+    bpy.context.scene.collection.objects.link(par)
+    par.instance_type = "VERTS"
+    child.parent = par
+    col = bpy.data.collections.new("Props")                              # collection instance
+    _glow_square("InColHidden", (0.5, 1.5, 0), hide=True, collection=col)
+    _glow_square("InColShown", (1.5, 1.5, 0), collection=col)
+    inst = bpy.data.objects.new("Inst", None)
+    inst.instance_type = "COLLECTION"
+    inst.instance_collection = col
+    bpy.context.scene.collection.objects.link(inst)
+    src = _glow_square("Scattered", (0, 0, 0), hide=True)                # geometry nodes
+    host = bpy.data.objects.new("Host", bpy.data.meshes.new("Host"))
+    bpy.context.scene.collection.objects.link(host)
+    ng = bpy.data.node_groups.new("Scatter", "GeometryNodeTree")
+    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    ng.nodes.new("NodeGroupInput")
+    out = ng.nodes.new("NodeGroupOutput")
+    line = ng.nodes.new("GeometryNodeMeshLine")
+    line.inputs["Count"].default_value = 2
+    line.inputs["Start Location"].default_value = (0.5, -0.5, 0.0)
+    line.inputs["Offset"].default_value = (1.0, 0.0, 0.0)
+    iop = ng.nodes.new("GeometryNodeInstanceOnPoints")
+    info = ng.nodes.new("GeometryNodeObjectInfo")
+    info.inputs["Object"].default_value = src
+    ng.links.new(line.outputs["Mesh"], iop.inputs["Points"])
+    ng.links.new(info.outputs["Geometry"], iop.inputs["Instance"])
+    ng.links.new(iop.outputs["Instances"], out.inputs[0])
+    host.modifiers.new("GN", "NODES").node_group = ng
+    s, _ = gather()
+    assert s.n_polygons == 3                  # InColShown + 2 geometry-node instances
+    _, area = s.poly_normals_areas()
+    seen = s.poly_camera_visible & (s.poly_emission.max(axis=1) > 0)
+    view = (2 * s.camera.half_width) * (2 * s.camera.half_height)
+    radiance = s.poly_emission[seen][:, 0] / np.pi
+    predicted = float((radiance * area[seen]).sum() / view)
+    img = render_cycles(samples=16)
+    print(f"covered: Cycles {img[..., 0].mean():.5f}, gathered {predicted:.5f}")
+    np.testing.assert_allclose(img[..., 0].mean(), predicted, rtol=TOL)
