@@ -35,6 +35,10 @@ from .shafts import cull
 BYTES_PER_LINK = 64
 BYTES_PER_NODE = 400
 
+#: A link from a primary source to a cluster receiver is opened unless its error is below this
+#: fraction of the refinement threshold.
+PRIMARY_CLUSTER_SHARE = 1e-3
+
 #: Receiver quadrature order of element-to-element estimates during refinement.
 REFINE_ORDER = 2
 
@@ -331,6 +335,12 @@ class Refiner:
             over_budget = bool(self._over_budget(len(recv)))
             may_split = not over_budget
             split = (err > threshold) & (can_r | can_s) & may_split
+            # Light from a primary source (lamp, sky, emitter) is never received by a cluster
+            # unless negligible: an isotropic cluster pushes what it receives to all its
+            # contents, including surfaces the light cannot reach -- a leak through walls.
+            to_cluster = self.is_primary[src] & (nd.kind[recv] == CLUSTER) \
+                & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
+            split |= to_cluster
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]

@@ -201,8 +201,9 @@ class Scene:
         def per_poly(x, dtype, width=None):
             a = np.asarray(x, dtype=dtype)
             shape = (P,) if width is None else (P, width)
-            if width is not None and a.ndim == 1 and a.shape[0] == width and P != width:
-                a = a[None]
+            if width is not None and a.ndim == 1:
+                # (width,) is one value for every polygon; (P,) is one grey value per polygon.
+                a = a[None] if (a.shape[0] == width and P != width) else a[:, None]
             return np.broadcast_to(a, shape).copy()
 
         return Scene(

@@ -64,7 +64,7 @@ def two_rooms(wall_thickness=0.1, emission=10.0, rho=0.6):
     lq = np.array([[[0.4, 0.4, 0.999], [0.4, 0.6, 0.999], [0.6, 0.6, 0.999], [0.6, 0.4, 0.999]]])
     s = Scene.from_polygons(np.concatenate([q, lq]), reflectance=rho,
                             emission=np.concatenate([np.zeros(len(q)), [emission]]),
-                            obj=np.concatenate([np.where(cx < 1, 0, 1), [2]]),
+                            obj=np.concatenate([np.where(cx < 1 + t / 2, 0, 1), [2]]),
                             object_names=["Room0", "Room1", "Light"])
     del light
     return s

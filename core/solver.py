@@ -94,6 +94,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         warnings.append(f"{sides.n_degenerate} zero-area faces were ignored")
     seconds["refine"] = 0.0
     seconds["solve"] = 0.0
+    coverage_rays = 0
     for p in range(max(settings.refine_passes, 1)):
         t = time.perf_counter()
         if p > 0:
@@ -116,17 +117,18 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         t = time.perf_counter()
         fixed = np.zeros((nd.n, 3)); fixed[:n0] = fixed_B
         escape = _escape_fraction(h, caster, rng, settings)
-        ref.rays += int(getattr(caster, "_last_escape_rays", 0))
+        coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         B, H, H_down, iterations_p, residual, row_warn = _iterate(
             h, links, fixed, settings, progress, cancel, B, escape)
         iterations += iterations_p
-        warnings += row_warn
+        last_row_warnings = row_warn
         seconds["solve"] += time.perf_counter() - t
         peak["solve"] = _peak_mb()
-    warnings += ref.warnings
+    warnings += last_row_warnings + ref.warnings
     seconds["total"] = time.perf_counter() - t0
     stats = _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,
                         warnings, sides)
+    stats["coverage_rays"] = coverage_rays
     sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),
                    _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners)
     report(progress, "solve", 1.0)
