@@ -96,7 +96,6 @@ def render_world_map(world, resolution=64, samples=WORLD_SAMPLES) -> np.ndarray:
     width = max(8, int(resolution))
     height = max(4, width // 2)
     had_render_result = "Render Result" in bpy.data.images
-    rr_slot = None
     tmpdir = tempfile.mkdtemp(prefix="radiosity_world_")
     scene = cam_data = cam_ob = wcopy = None
     try:
@@ -145,25 +144,12 @@ def render_world_map(world, resolution=64, samples=WORLD_SAMPLES) -> np.ndarray:
         c.sample_clamp_direct = 0.0
         c.sample_clamp_indirect = 0.0
         c.film_exposure = 1.0
-        # Keep the user's last render: render into a new slot of Render Result, removed after.
-        rr = bpy.data.images.get("Render Result")
-        if rr is not None and hasattr(rr, "render_slots"):
-            try:
-                prev = rr.render_slots.active_index
-                rr_slot = (rr, prev, rr.render_slots.new(name="radiosity world"))
-                rr.render_slots.active = rr_slot[2]
-            except (RuntimeError, AttributeError):
-                rr_slot = None
+        # The user's last render is safe: Render Result shows the render of the scene it is
+        # looked at from (each scene keeps its own), and no render slot is touched (measured:
+        # ``test_world_render_keeps_the_users_render_result``).
         bpy.ops.render.render(write_still=True, scene=scene.name)
         img = _read_exr(r.filepath)
     finally:
-        if rr_slot is not None:
-            rr, prev, slot = rr_slot
-            try:
-                rr.render_slots.remove(slot)
-                rr.render_slots.active_index = prev
-            except (RuntimeError, ReferenceError):
-                pass
         if not had_render_result and "Render Result" in bpy.data.images:
             bpy.data.images.remove(bpy.data.images["Render Result"])
         if scene is not None:

@@ -839,6 +839,38 @@ def test_gradient_world_renders_to_a_map_and_cleans_up(G, fresh):
     np.testing.assert_allclose(m[8:].reshape(-1, 3).mean(axis=0), ground, rtol=1e-4)
 
 
+def test_world_render_keeps_the_users_render_result(G, fresh, tmp_path):
+    plane()
+    sc = fresh
+    sc.render.engine = "CYCLES"
+    sc.cycles.samples = 1
+    sc.cycles.device = "CPU"
+    sc.render.resolution_x = sc.render.resolution_y = 8
+    camera()
+    set_world((1.0, 0.0, 0.0))                    # the user's render: a red world behind
+    bpy.ops.render.render()                       # the user's own render
+    rr = bpy.data.images["Render Result"]
+    slots = [sl.name for sl in rr.render_slots]
+    active = rr.render_slots.active_index
+    gradient_world((0.1, 0.1, 0.1), (0.5, 0.6, 0.7))
+    before = fingerprint()
+    s, _ = G.gather_scene(bpy.context, world_resolution=16)
+    assert s.sky.radiance.shape == (8, 16, 3)
+    assert fingerprint() == before
+    assert [sl.name for sl in rr.render_slots] == slots
+    assert rr.render_slots.active_index == active
+    # Render Result still holds the user's image (8 x 8, red), not the world map (16 x 8)
+    import OpenImageIO as oiio
+    path = str(tmp_path / "user.exr")
+    sc.render.image_settings.file_format = "OPEN_EXR"
+    rr.save_render(path, scene=sc)
+    inp = oiio.ImageInput.open(path)
+    px = np.asarray(inp.read_image(format=oiio.FLOAT))
+    inp.close()
+    assert px.shape[:2] == (8, 8)
+    assert px[0, 0, 0] > 0.3 and px[0, 0, 1] < 0.01 and px[0, 0, 2] < 0.01
+
+
 def test_world_map_orientation_follows_the_sky_convention(G, fresh):
     """World colour = 0.5 + 0.5 * direction: each map pixel must hold its own direction."""
     plane()

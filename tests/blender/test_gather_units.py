@@ -438,3 +438,20 @@ def test_instances_of_objects_hidden_from_render_match_cycles(fresh):
     img = render_cycles(samples=16)
     print(f"covered: Cycles {img[..., 0].mean():.5f}, gathered {predicted:.5f}")
     np.testing.assert_allclose(img[..., 0].mean(), predicted, rtol=TOL)
+
+
+def test_exposure_temperature_and_unnormalized_area(fresh):
+    """Light colour x 2^exposure x temperature colour; an area light with Normalize off has
+    radiance P / pi whatever its size."""
+    white_floor()
+    top_camera()
+    p = add_lamp("POINT", (0.2, 0.1, 1.4), energy=8.0, color=(1.0, 0.6, 0.4), exposure=1.5)
+    p.data.use_temperature = True
+    p.data.temperature = 4000.0
+    add_lamp("AREA", (-0.3, 0.0, 0.9), energy=3.0, shape="RECTANGLE", size=0.4, size_y=0.2,
+             normalize=False)
+    s, _ = gather()
+    pts = floor_points(s.camera)
+    pred = predicted_pixels(s, lamp_irradiance(s.lamps, pts) + polygon_irradiance(s, pts))
+    img = render_cycles(samples=128)
+    check(img, pred)
