@@ -4,8 +4,9 @@
 
 Scene: a subdivided grid (``--grid`` x ``--grid`` quads) with an Array modifier (``--count``),
 so the default is 500k planar quads = 1M triangles; plus a displaced copy (its quads are not
-planar, so the loop-triangle path runs too) of a quarter of the size. Prints the time of each
-``gather_scene`` call and the polygon counts.
+planar, so the loop-triangle path runs too) of a quarter of the size. Prints the wall and CPU
+time of each ``gather_scene`` call (CPU time is the honest number on a shared machine) and the
+polygon counts.
 """
 from __future__ import annotations
 
@@ -77,12 +78,12 @@ def main(argv=None):
     print(f"scene built and evaluated in {time.perf_counter() - t0:.2f} s "
           f"(bpy {bpy.app.version_string})")
     for i in range(args.repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         scene, warnings = gather.gather_scene(bpy.context)
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.process_time() - c
         nv = scene.poly_nverts
         tris_equiv = int((nv == 3).sum() + 2 * (nv == 4).sum())
-        print(f"run {i + 1}: gather_scene {dt:.2f} s: {scene.n_polygons} polygons "
+        print(f"run {i + 1}: gather_scene {dt:.2f} s wall, {dc:.2f} s CPU: {scene.n_polygons} polygons "
               f"({int((nv == 4).sum())} quads, {int((nv == 3).sum())} triangles, "
               f"{tris_equiv} triangles equivalent), {tris_equiv / dt / 1e6:.2f} M tri/s")
     del dg
