@@ -40,4 +40,5 @@ clean:
 	rm -rf dist out build .pytest_cache
 
 bench: venv
-	@if [ -f bench/run.py ]; then "$(VENV_PY)" bench/run.py; else echo "bench/run.py is not in the tree yet"; fi
+	"$(VENV_PY)" -m pip install -q -r requirements/bench-$(PYTAG).txt
+	"$(VENV_PY)" bench/run.py $(BENCH_ARGS)
