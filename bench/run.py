@@ -1,0 +1,972 @@
+#!/usr/bin/env python3
+"""Speed against error: the product (global + local pass) and Cycles on the shared scenes.
+
+    make bench                                   # = .venv/py311/bin/python bench/run.py
+    .venv/py313/bin/python bench/run.py          # the same with Blender 5.3's Cycles
+    .venv/py311/bin/python bench/run.py --quick  # one scene, a few settings, ~3 min
+    .venv/py311/bin/python bench/run.py --report-only   # redo md / png / README from latest.json
+
+For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront, classroom):
+
+* the **global pass** (``core.solver.solve`` with the default ``SolverSettings``): seconds per
+  phase, elements, links by kind, fully visible share, rays, peak memory;
+* the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
+  point (A and B cast no rays, so they run once, ``rays = null``), default 4 camera samples per
+  pixel: seconds, shadow rays per pixel and the errors of ``../shared/tools/score.py`` (imported
+  by path: rrmse, rrmse_4x4, p99) against ``REF_<scene>.exr``;
+* **Cycles** in the same run, from the .blend's own render settings (resolution, box filter 1 px,
+  diffuse-only light paths) with CPU, 16 / 64 / 256 samples, no denoising, no adaptive sampling,
+  seed 12345 (the references used seeds 1 and 2, so the noise is independent); a discarded
+  1-sample render first, so process start-up is not in the timings;
+* the **scaling** of the global pass (time and peak memory against polygon count) on procedural
+  rooms of 1k, 4k, 16k and 64k polygons, plus the classroom.
+
+Each piece runs in its own subprocess (one at a time, never in parallel): the gather and Cycles
+workers import bpy, the radiosity workers do not, so their peak memory (``ru_maxrss``) is the
+solver's and not Blender's. Workers stream JSON lines, so a worker that is stopped keeps what it
+measured.
+
+Time budget (``--budget-minutes``, default 27): the budget is split into blocks (one per scene
+and one for the scaling table; time a block does not use passes on to the next). Inside a block
+a setting whose predicted time (from the same method at fewer rays, or Cycles at fewer samples)
+does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
+through the core's ``cancel`` protocol: both are recorded with a ``status`` other than "ok",
+never hidden. Order inside a scene: Cycles; solve; A, B, then D/E/F at 4, 16, 64 rays; C last.
+
+Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
+has exactly the issue's fields plus ``status``), ``latest.md`` (tables), ``error_vs_time.png``
+(log-log) and the README section between ``<!-- bench:start -->`` and ``<!-- bench:end -->``.
+``--quick`` writes to ``out/bench-quick/`` and leaves the README alone.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import importlib.util
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+import types
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+SCENES_DIR = SHARED / "scenes"
+SCORE_PY = SHARED / "tools" / "score.py"
+RESULTS = REPO / "bench" / "results"
+README = REPO / "README.md"
+LOG = REPO / "out" / "bench-workers.log"          # Blender's chatter goes here, not committed
+MARK_START, MARK_END = "<!-- bench:start -->", "<!-- bench:end -->"
+
+SCENES = ("cornell_box", "cornell_sphere", "roomfront", "classroom")
+METHODS = ("A", "B", "C", "D", "E", "F")
+RAYS = (4, 16, 64)
+CYCLES_SPP = (16, 64, 256)
+CYCLES_SEED = 12345
+SCALING_SIZES = (1000, 4000, 16000, 64000)
+#: Share of the budget per block (renormalised over the blocks still to run).
+WEIGHTS = {"cornell_box": 1.0, "cornell_sphere": 1.0, "roomfront": 1.2, "classroom": 1.6,
+           "scaling": 0.8}
+RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
+               "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
+               "p99", "status")
+
+
+# ================================================================================ helpers
+def load_score():
+    """``../shared/tools/score.py`` as a module (the errors are computed by its ``score``)."""
+    spec = importlib.util.spec_from_file_location("shared_score", SCORE_PY)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class Deadline:
+    """The core's cancel protocol (``is_set()``) driven by a wall-clock deadline."""
+
+    def __init__(self, t_end: float):
+        self.t_end = t_end
+
+    def is_set(self) -> bool:
+        return time.time() > self.t_end
+
+
+class Out:
+    """JSON-lines output of a worker (flushed per line, so a killed worker keeps its lines)."""
+
+    def __init__(self, path):
+        self.f = open(path, "a", buffering=1)
+
+    def __call__(self, kind, **data):
+        data["type"] = kind
+        data["load"] = list(os.getloadavg())
+        data["time"] = time.time()
+        self.f.write(json.dumps(data) + "\n")
+        self.f.flush()
+
+
+def record(scene, renderer, **kw):
+    r = {k: None for k in RECORD_KEYS}
+    r.update(scene=scene, renderer=renderer, status="ok")
+    r.update(kw)
+    return r
+
+
+def error_fields(s):
+    return {"rrmse": s["rrmse"], "rrmse_4x4": s["rrmse_4x4"], "p99": s["p99"]}
+
+
+def _exc(e):
+    return f"{type(e).__name__}: {str(e).strip()}"[:500]
+
+
+def core_modules():
+    """The repository's ``core`` package (bpy-free), imported as a top-level package."""
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    import core.render
+    import core.scene
+    import core.settings
+    import core.solver
+    return core
+
+
+def extension_package():
+    """The repository as a package (it is the extension), without registering it in Blender."""
+    name = "radiosity_bench"
+    if name not in sys.modules:
+        pkg = types.ModuleType(name)
+        pkg.__path__ = [str(REPO)]
+        sys.modules[name] = pkg
+    return importlib.import_module(f"{name}.operators.gather")
+
+
+# ================================================================================ workers
+def worker_gather(a, out):
+    """bpy: gather the .blend into a core Scene (npz), the reference into .npy, the settings."""
+    import bpy
+    import numpy as np
+    if hasattr(bpy.utils, "expose_bundled_modules"):
+        bpy.utils.expose_bundled_modules()
+    score = load_score()
+    gather = extension_package()
+    blend = SCENES_DIR / a.scene / f"{a.scene}.blend"
+    t = time.perf_counter()
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    sc = bpy.context.scene
+    dg = bpy.context.evaluated_depsgraph_get()
+    scene, warnings = gather.gather_scene(dg, sc)
+    scene.save(os.path.join(a.work, f"{a.scene}.npz"))
+    secs = time.perf_counter() - t
+    ref = score.read_rgb(str(SCENES_DIR / a.scene / f"REF_{a.scene}.exr"))
+    np.save(os.path.join(a.work, f"REF_{a.scene}.npy"), ref)
+    c, r = sc.cycles, sc.render
+    out("gather", scene=a.scene, seconds=secs, polygons=int(scene.n_polygons),
+        warnings=list(warnings or []), width=int(ref.shape[1]), height=int(ref.shape[0]),
+        bpy_version=bpy.app.version_string,
+        blend_cycles={"samples": c.samples, "pixel_filter_type": c.pixel_filter_type,
+                      "filter_width": c.filter_width, "max_bounces": c.max_bounces,
+                      "diffuse_bounces": c.diffuse_bounces, "glossy_bounces": c.glossy_bounces,
+                      "transmission_bounces": c.transmission_bounces,
+                      "volume_bounces": c.volume_bounces,
+                      "transparent_max_bounces": c.transparent_max_bounces,
+                      "caustics_reflective": c.caustics_reflective,
+                      "caustics_refractive": c.caustics_refractive,
+                      "sample_clamp_direct": c.sample_clamp_direct,
+                      "sample_clamp_indirect": c.sample_clamp_indirect,
+                      "resolution": [r.resolution_x, r.resolution_y, r.resolution_percentage],
+                      "view_transform": sc.view_settings.view_transform})
+
+
+def worker_cycles(a, out):
+    """bpy: Cycles at each sample count, timed around ``bpy.ops.render.render``; scored."""
+    import bpy
+    if hasattr(bpy.utils, "expose_bundled_modules"):
+        bpy.utils.expose_bundled_modules()
+    score = load_score()
+    bpy.ops.wm.open_mainfile(filepath=str(SCENES_DIR / a.scene / f"{a.scene}.blend"))
+    sc = bpy.context.scene
+    c = sc.cycles
+    sc.render.engine = "CYCLES"
+    c.device = "CPU"
+    c.use_denoising = False
+    c.use_adaptive_sampling = False
+    c.seed = CYCLES_SEED
+    c.use_animated_seed = False
+    c.time_limit = 0.0
+    # The .blend stores these (SOURCE.md); set them anyway so the run does not depend on it.
+    c.pixel_filter_type = "BOX"
+    c.filter_width = 1.0
+    sc.render.resolution_percentage = 100
+    sc.render.image_settings.file_format = "OPEN_EXR"
+    sc.render.image_settings.color_depth = "32"
+    ref = score.read_rgb(str(SCENES_DIR / a.scene / f"REF_{a.scene}.exr"))
+    W, H = sc.render.resolution_x, sc.render.resolution_y
+    c.samples = 1
+    bpy.ops.render.render()                       # warm-up, discarded
+    deadline = a.deadline
+    done = []                                     # (spp, seconds)
+    for spp in a.spp:
+        rec = dict(spp=spp, width=W, height=H)
+        if done:
+            # Linear in samples through the last two points (or through 0 with one).
+            if len(done) >= 2:
+                (s0, t0), (s1, t1) = done[-2], done[-1]
+                slope = max((t1 - t0) / (s1 - s0), 0.0)
+                pred = t1 + slope * (spp - s1)
+            else:
+                pred = done[-1][1] * spp / done[-1][0]
+            if time.time() + pred > deadline:
+                out("record", **record(a.scene, "cycles", **rec, status=(
+                    f"skipped: predicted {pred:.0f} s, {max(deadline - time.time(), 0):.0f} s "
+                    "left in this scene's Cycles budget")))
+                continue
+        c.samples = spp
+        t = time.perf_counter()
+        bpy.ops.render.render()
+        secs = time.perf_counter() - t
+        path = os.path.join(a.work, f"cycles_{a.scene}_{spp}.exr")
+        bpy.data.images["Render Result"].save_render(path)
+        s = score.score(score.read_rgb(path), ref)
+        done.append((spp, secs))
+        out("record", **record(a.scene, "cycles", **rec, seconds_total=secs, **error_fields(s)))
+
+
+def worker_radiosity(a, out):
+    """No bpy: solve, then the local pass for each (method, rays), scored against the ref."""
+    import numpy as np
+    core = core_modules()
+    from core.render import render_image
+    from core.scene import Scene
+    from core.settings import Cancelled, LocalPassSettings, SolverSettings
+    from core.solver import solve
+    score = load_score()
+    scene = Scene.load(os.path.join(a.work, f"{a.scene}.npz"))
+    ref = np.load(os.path.join(a.work, f"REF_{a.scene}.npy"))
+    cam = scene.camera
+    W, H = int(cam.width), int(cam.height)
+    spp_default = LocalPassSettings().samples_per_pixel
+    t_start = time.time()
+    solve_end = t_start + a.solve_share * (a.deadline - t_start)
+    settings = SolverSettings()
+    base = dict(polygons=int(scene.n_polygons), settings=json.loads(settings.to_json()))
+    t = time.perf_counter()
+    try:
+        sol = solve(scene, settings, cancel=Deadline(solve_end))
+    except Cancelled:
+        secs = time.perf_counter() - t
+        out("global", scene=a.scene, status=f"timeout: the solve was cancelled after {secs:.0f} s "
+            f"(this scene's solve budget)", seconds={"total": secs},
+            peak_memory_mb={"total": _maxrss_mb()}, **base)
+        return
+    except Exception as e:                                   # the core failed: say how
+        out("global", scene=a.scene, status=f"error: {_exc(e)}",
+            traceback=traceback.format_exc()[-4000:], **base)
+        return
+    st = sol.stats
+    seconds_global = float(st["seconds"].get("total", time.perf_counter() - t))
+    keep = ("polygons", "sides", "elements", "leaf_elements", "clusters", "links",
+            "links_by_kind", "fully_visible_share", "fully_visible_links", "rays",
+            "shaft_tests", "iterations", "residual", "converged", "error_bound", "energy",
+            "seconds", "peak_memory_mb")
+    out("global", scene=a.scene, status="ok",
+        **{**base, **{k: st[k] for k in keep if k in st}},
+        warnings=[str(w)[:300] for w in st.get("warnings", [])][:20])
+    # Local pass: settings in priority order; C (rays to every link) last.
+    plan = []
+    for m in a.methods:
+        if m in "AB":
+            plan.append((m, None))
+    for r in a.rays:
+        for m in a.methods:
+            if m in "DEF":
+                plan.append((m, r))
+    plan += [("C", r) for r in a.rays if "C" in a.methods]
+    local_start = time.time()
+    cap = max(0.4 * (a.deadline - local_start), 20.0)
+    measured = {}                                  # method -> (rays, seconds)
+    for m, r in plan:
+        rec = dict(method=m, rays=r, spp=spp_default, width=W, height=H,
+                   seconds_global=seconds_global)
+        left = a.deadline - time.time()
+        pred = None
+        if m in measured and r is not None:
+            r0, t0 = measured[m]
+            pred = t0 * r / r0
+        if left < 3 or (pred is not None and pred > min(left, cap)):
+            why = (f"predicted {pred:.0f} s" if pred is not None else "no time") + \
+                f", {max(left, 0):.0f} s left in this scene's budget (cap {cap:.0f} s per render)"
+            out("record", **record(a.scene, "radiosity", **rec, status="skipped: " + why))
+            continue
+        ls = LocalPassSettings(method=m, rays=r if r is not None else LocalPassSettings().rays)
+        t = time.perf_counter()
+        try:
+            img, rs = render_image(sol, cam, ls, cancel=Deadline(time.time() + min(left, cap)))
+        except Cancelled:
+            secs = time.perf_counter() - t
+            out("record", **record(a.scene, "radiosity", **rec, status=(
+                f"timeout: cancelled after {secs:.0f} s (per-render cap {min(left, cap):.0f} s)")))
+            measured[m] = (r or 1, secs * 1.5)            # at least that slow
+            continue
+        except Exception as e:
+            out("record", **record(a.scene, "radiosity", **rec, status=f"error: {_exc(e)}"),
+                traceback=traceback.format_exc()[-4000:])
+            continue
+        secs = time.perf_counter() - t
+        if r is not None:
+            measured[m] = (r, secs)
+        img = np.asarray(img, np.float64)
+        if a.keep_images:
+            np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}.npy"),
+                    img.astype(np.float32))
+        s = score.score(img, ref)
+        out("record", **record(a.scene, "radiosity", **rec, seconds_local=secs,
+                               seconds_total=seconds_global + secs,
+                               shadow_rays_per_pixel=float(rs.get("shadow_rays_per_pixel", 0.0)),
+                               **error_fields(s)),
+            render_stats={k: v for k, v in rs.items() if isinstance(v, (int, float, str))})
+        del img
+
+
+def _maxrss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def procedural_room(n_polygons: int, seed: int = 1):
+    """A closed 12 x 12 x 3 m room lit by a ceiling panel, filled with a grid of boxes of random
+    size and height (5 outward quads each, no bottom): ``7 + 5 k`` polygons, k boxes."""
+    import numpy as np
+    from core.scene import Scene
+    from core.scenes import box_faces
+    rng = np.random.default_rng(seed)
+    k = max(1, (n_polygons - 7) // 5)
+    room = box_faces([0, 0, 0], [12, 12, 3], inward=True)
+    light = np.array([[[5, 5, 2.99], [5, 7, 2.99], [7, 7, 2.99], [7, 5, 2.99]]], float)  # faces down
+    g = int(np.ceil(np.sqrt(k)))
+    cell = 11.0 / g
+    ij = np.stack(np.unravel_index(np.arange(k), (g, g)), 1)
+    lo = np.zeros((k, 3))
+    lo[:, :2] = 0.5 + ij * cell + rng.uniform(0.05, 0.25, (k, 2)) * cell
+    size = np.empty((k, 3))
+    size[:, :2] = rng.uniform(0.3, 0.65, (k, 2)) * cell
+    size[:, 2] = rng.uniform(0.2, 1.8, k)
+    boxes = []
+    for b in range(k):
+        q = box_faces(lo[b], lo[b] + size[b], inward=False)
+        boxes.append(q[np.abs(q[:, :, 2].mean(1) - lo[b, 2]) > 1e-9])   # drop the bottom
+    verts = np.concatenate([room, light] + boxes)
+    n = len(verts)
+    rho = np.tile([0.7, 0.7, 0.7], (n, 1))
+    rho[6:7] = 0.78
+    rho[7:] = rng.uniform(0.2, 0.8, (n - 7, 3))
+    em = np.zeros((n, 3))
+    em[6] = 20.0
+    return Scene.from_polygons(verts, reflectance=rho, emission=em)
+
+
+def worker_scaling(a, out):
+    """No bpy: the global pass on one procedural room of about ``a.size`` polygons."""
+    core_modules()
+    from core.settings import Cancelled, SolverSettings
+    from core.solver import solve
+    scene = procedural_room(a.size)
+    t = time.perf_counter()
+    base = dict(scene=f"procedural room {a.size}", polygons=int(scene.n_polygons))
+    try:
+        sol = solve(scene, SolverSettings(), cancel=Deadline(a.deadline))
+    except Cancelled:
+        secs = time.perf_counter() - t
+        out("scaling", **base, status=f"timeout: cancelled after {secs:.0f} s",
+            seconds={"total": secs}, peak_memory_mb=_maxrss_mb())
+        return
+    except Exception as e:
+        out("scaling", **base, status=f"error: {_exc(e)}", seconds={"total": time.perf_counter() - t},
+            traceback=traceback.format_exc()[-4000:])
+        return
+    st = sol.stats
+    out("scaling", **base, status="ok", elements=st["elements"], links=st["links"],
+        rays=st["rays"], seconds=st["seconds"], peak_memory_mb=_maxrss_mb(),
+        converged=st.get("converged"))
+
+
+WORKERS = {"gather": worker_gather, "cycles": worker_cycles, "radiosity": worker_radiosity,
+           "scaling": worker_scaling}
+
+
+# ================================================================================ driver
+class Run:
+    def __init__(self, args):
+        self.args = args
+        self.work = Path(tempfile.mkdtemp(prefix="radiosity-bench-"))
+        LOG.parent.mkdir(exist_ok=True)
+        self.log = open(LOG, "w")
+        self.lines = []
+
+    def worker(self, kind, deadline, **kw):
+        """Run one worker subprocess until it ends or ``deadline`` (+ grace) passes."""
+        jl = self.work / f"{kind}-{kw.get('scene', kw.get('size', ''))}.jsonl"
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind,
+               "--work", str(self.work), "--jsonl", str(jl), "--deadline", repr(deadline)]
+        for k, v in kw.items():
+            if isinstance(v, (list, tuple)):
+                cmd += [f"--{k.replace('_', '-')}", ",".join(map(str, v))]
+            elif isinstance(v, bool):
+                cmd += [f"--{k.replace('_', '-')}"] if v else []
+            else:
+                cmd += [f"--{k.replace('_', '-')}", str(v)]
+        self.log.write(f"\n===== {' '.join(cmd)}\n")
+        self.log.flush()
+        p = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT, cwd=str(REPO))
+        seen = 0
+        killed = None
+        grace = 45.0
+        while True:
+            try:
+                p.wait(timeout=0.5)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            seen = self._relay(jl, seen)
+            if time.time() > deadline + grace:
+                p.kill()
+                p.wait()
+                killed = f"stopped by the benchmark {grace:.0f} s after its deadline"
+                break
+        self._relay(jl, seen)
+        lines = [json.loads(x) for x in open(jl)] if jl.exists() else []
+        status = killed or (None if p.returncode == 0 else
+                            f"worker exited with code {p.returncode} (see the worker log)")
+        return lines, status
+
+    def _relay(self, jl, seen):
+        if not jl.exists():
+            return seen
+        with open(jl) as f:
+            lines = f.readlines()
+        for x in lines[seen:]:
+            try:
+                d = json.loads(x)
+            except json.JSONDecodeError:
+                return seen
+            print("  " + summary_line(d), flush=True)
+            seen += 1
+        return seen
+
+
+def summary_line(d):
+    t = d.get("type")
+    if t == "record":
+        if d["renderer"] == "cycles":
+            what = f"{d['scene']:>14} cycles {d['spp']:>4} spp"
+        else:
+            what = f"{d['scene']:>14} {d['method']} {'' if d['rays'] is None else d['rays']:>4} rays"
+        if d["status"] != "ok":
+            return f"{what}: {d['status']}"
+        return (f"{what}: {d['seconds_total']:7.2f} s  rrmse {100 * d['rrmse']:6.2f} %  4x4 "
+                f"{100 * d['rrmse_4x4']:6.2f} %  p99 {d['p99']:.3f}")
+    if t == "global":
+        if d["status"] != "ok":
+            return f"{d['scene']:>14} global pass: {d['status']}"
+        return (f"{d['scene']:>14} global pass: {d['seconds']['total']:.1f} s, {d['elements']} "
+                f"elements, {d['links']} links, peak {max(d['peak_memory_mb'].values()):.0f} MB")
+    if t == "gather":
+        return f"{d['scene']:>14} gathered {d['polygons']} polygons in {d['seconds']:.1f} s"
+    if t == "scaling":
+        sec = d.get("seconds", {}).get("total")
+        return f"  scaling {d['polygons']:>7} polygons: {d['status']}" + (
+            f", {sec:.1f} s" if sec is not None else "")
+    return json.dumps(d)[:200]
+
+
+def machine_info():
+    info = {"platform": platform.platform(), "python": platform.python_version(),
+            "cpu_count": os.cpu_count()}
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemTotal"):
+                info["memory_gb"] = round(int(line.split()[1]) / 2 ** 20, 1)
+                break
+    except OSError:
+        pass
+    info["hostname"] = platform.node()
+    try:
+        import numpy
+        info["numpy"] = numpy.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def run_scaling(run, args, d_sc, scaling):
+    """The global pass on procedural rooms of growing size, each in its own process."""
+    print(f"scaling: {d_sc - time.time():.0f} s of budget", flush=True)
+    for i, n in enumerate(args.scaling_sizes):
+        left = d_sc - time.time()
+        if left < 5:
+            scaling.append({"scene": f"procedural room {n}", "polygons": n,
+                            "status": "skipped: no time left in the scaling budget"})
+            continue
+        # Each size may use the rest of the block; a size that does not finish ends the table.
+        lines, st = run.worker("scaling", d_sc, size=n)
+        got = [x for x in lines if x["type"] == "scaling"]
+        if not got:
+            got = [{"scene": f"procedural room {n}", "polygons": n,
+                    "status": f"error: {st or 'no result'}"}]
+        for x in got:
+            scaling.append({k: v for k, v in x.items() if k not in ("type", "time")})
+        if got[-1]["status"] != "ok":
+            for m in args.scaling_sizes[i + 1:]:
+                scaling.append({"scene": f"procedural room {m}", "polygons": m,
+                                "status": "skipped: a smaller size did not finish"})
+            break
+
+
+def run_benchmark(args):
+    t0 = time.time()
+    budget = args.budget_minutes * 60.0
+    end = t0 + budget
+    run = Run(args)
+    machine = machine_info()
+    machine["load_average_start"] = list(os.getloadavg())
+    print(f"benchmark: {', '.join(args.scenes)}; budget {args.budget_minutes:g} min; "
+          f"load average {machine['load_average_start']}; work folder {run.work}", flush=True)
+    records, globals_, scaling, gathers, problems = [], {}, [], {}, []
+    # The scaling table runs before the last scene, so the last (classroom: the slowest and
+    # least predictable) gets whatever the others left.
+    blocks = list(args.scenes)
+    if args.scaling:
+        blocks.insert(len(blocks) - 1 if len(blocks) > 1 else len(blocks), "scaling")
+
+    def block_deadline(name):
+        i = blocks.index(name)
+        w = [WEIGHTS.get(b, 1.0) for b in blocks[i:]]
+        return time.time() + max(end - time.time(), 0.0) * w[0] / sum(w)
+
+    for name in blocks:
+        if name == "scaling":
+            run_scaling(run, args, block_deadline("scaling"), scaling)
+            continue
+        d_scene = block_deadline(name)
+        block = d_scene - time.time()
+        print(f"{name}: {block:.0f} s of budget", flush=True)
+        lines, st = run.worker("gather", d_scene, scene=name)
+        g = next((x for x in lines if x["type"] == "gather"), None)
+        if g is None:
+            problems.append(f"{name}: gathering failed ({st}); see the worker log")
+            globals_[name] = {"scene": name, "status": f"error: gathering failed ({st})"}
+            for spp in args.spp:
+                records.append(record(name, "cycles", spp=spp, status="not run: gather failed"))
+            for m in args.methods:
+                for r in ([None] if m in "AB" else args.rays):
+                    records.append(record(name, "radiosity", method=m, rays=r,
+                                          status="not run: gather failed"))
+            continue
+        gathers[name] = g
+        machine.setdefault("bpy", g.get("bpy_version"))
+        d_cycles = time.time() + args.cycles_share * (d_scene - time.time())
+        lines, st = run.worker("cycles", d_cycles, scene=name, spp=args.spp)
+        recs = [x for x in lines if x["type"] == "record"]
+        got = {r["spp"] for r in recs}
+        for spp in args.spp:
+            if spp not in got:
+                recs.append(dict(record(name, "cycles", spp=spp, width=g["width"],
+                                        height=g["height"],
+                                        status=f"not run: {st or 'Cycles worker ended early'}"),
+                                 type="record"))
+        records += [_clean(r) for r in recs]
+        lines, st = run.worker("radiosity", d_scene, scene=name, methods=args.methods,
+                               rays=args.rays, solve_share=args.solve_share,
+                               **({"keep_images": "1"} if args.keep_images else {}))
+        gl = next((x for x in lines if x["type"] == "global"), None)
+        if gl is None:
+            gl = {"scene": name, "status": f"error: {st or 'no global-pass result'}",
+                  "polygons": g["polygons"]}
+        gl = {k: v for k, v in gl.items() if k not in ("type", "time")}
+        globals_[name] = gl
+        if gl["status"] != "ok":
+            problems.append(f"{name}: global pass: {gl['status']}")
+        recs = [x for x in lines if x["type"] == "record"]
+        for x in recs:
+            if x["status"].startswith("error") and x.get("traceback"):
+                problems.append(f"{name} {x['method']}{x['rays'] or ''}: {x['status']}")
+        have = {(r["method"], r["rays"]) for r in recs}
+        for m in args.methods:
+            for r in ([None] if m in "AB" else args.rays):
+                if (m, r) not in have:
+                    why = ("global pass " + gl["status"]) if gl["status"] != "ok" else \
+                        (st or "worker ended early")
+                    recs.append(record(name, "radiosity", method=m, rays=r, width=g["width"],
+                                       height=g["height"], status=f"not run: {why}"))
+        records += [_clean(r) for r in recs]
+
+    machine["load_average_end"] = list(os.getloadavg())
+    wall = time.time() - t0
+    result = {
+        "machine": machine,
+        "date": datetime.datetime.now(datetime.timezone.utc).astimezone().isoformat(
+            timespec="seconds"),
+        "command": " ".join(["python", "bench/run.py"] + sys.argv[1:]),
+        "wall_seconds": wall,
+        "budget_seconds": budget,
+        "cycles_seed": CYCLES_SEED,
+        "records": records,
+        "global_pass": [globals_[s] for s in args.scenes if s in globals_],
+        "scaling": scaling,
+        "gather": [{k: v for k, v in gathers[s].items() if k not in ("type", "time")}
+                   for s in args.scenes if s in gathers],
+        "problems": problems,
+    }
+    result["speedup"] = speedups(result)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "latest.json").write_text(json.dumps(result, indent=1) + "\n")
+    write_reports(result, out_dir, update_readme=not args.no_readme and not args.quick)
+    run.log.close()
+    if args.keep_images:
+        dst = Path(args.keep_images)
+        dst.mkdir(parents=True, exist_ok=True)
+        for f in run.work.iterdir():
+            shutil.copy2(f, dst / f.name)
+        print(f"images and worker log copied to {dst}")
+    else:
+        shutil.rmtree(run.work, ignore_errors=True)
+    print(f"done in {wall / 60:.1f} min; wrote {out_dir / 'latest.json'}, latest.md, "
+          f"error_vs_time.png" + ("" if args.no_readme or args.quick else " and the README"))
+    for p in problems:
+        print("PROBLEM: " + p)
+    return 0
+
+
+def _clean(r):
+    return {k: r.get(k) for k in RECORD_KEYS}
+
+
+# ================================================================================ report
+def speedups(result):
+    """Per scene: speed-up at equal rrmse_4x4 against Cycles, t_C(e) = t_ref (e_ref / e)^2,
+    t_ref / e_ref from the most-sampled Cycles run (256 spp when it ran)."""
+    out = []
+    for scene in dict.fromkeys(r["scene"] for r in result["records"]):
+        rs = [r for r in result["records"] if r["scene"] == scene and r["status"] == "ok"]
+        cyc = [r for r in rs if r["renderer"] == "cycles" and r["rrmse_4x4"]]
+        rad = [r for r in rs if r["renderer"] == "radiosity" and r["rrmse_4x4"] is not None]
+        row = {"scene": scene, "cycles_spp": None, "cycles_seconds": None,
+               "cycles_rrmse_4x4": None, "best": None, "most_accurate": None,
+               "reaches_2_percent": None, "min_rrmse_4x4": None}
+        if rad:
+            best_e = min(rad, key=lambda r: r["rrmse_4x4"])
+            row["min_rrmse_4x4"] = best_e["rrmse_4x4"]
+            row["reaches_2_percent"] = best_e["rrmse_4x4"] <= 0.02
+        if cyc and rad:
+            c = max(cyc, key=lambda r: r["spp"])
+            row.update(cycles_spp=c["spp"], cycles_seconds=c["seconds_total"],
+                       cycles_rrmse_4x4=c["rrmse_4x4"])
+
+            def su(r):
+                t_c = c["seconds_total"] * (c["rrmse_4x4"] / r["rrmse_4x4"]) ** 2
+                return {"method": r["method"], "rays": r["rays"], "rrmse_4x4": r["rrmse_4x4"],
+                        "seconds_total": r["seconds_total"], "cycles_seconds_at_e": t_c,
+                        "speedup": t_c / r["seconds_total"]}
+            row["best"] = max((su(r) for r in rad), key=lambda s: s["speedup"])
+            row["most_accurate"] = su(min(rad, key=lambda r: r["rrmse_4x4"]))
+            row["all"] = [su(r) for r in rad]
+        out.append(row)
+    return out
+
+
+def _f(x, fmt="{:.2f}", none="–"):
+    return none if x is None else fmt.format(x)
+
+
+def _pct(x):
+    return "–" if x is None else f"{100 * x:.2f} %"
+
+
+def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
+    m = result["machine"]
+    L0, L1 = m.get("load_average_start"), m.get("load_average_end")
+    loads = [x for r in result.get("global_pass", []) for x in [r.get("load")] if x]
+    md = []
+    md.append(f"Measured {result['date']} on {m.get('cpu', '?')} ({m.get('cpu_count')} cores, "
+              f"{m.get('memory_gb', '?')} GB), {m.get('platform')}, Python {m.get('python')}, "
+              f"numpy {m.get('numpy')}, Cycles from bpy {m.get('bpy')}. "
+              f"Whole run: {result['wall_seconds'] / 60:.1f} min (budget "
+              f"{result['budget_seconds'] / 60:.0f} min).")
+    md.append("")
+    md.append(f"**Load average** (1/5/15 min) at the start {_load(L0)}, at the end {_load(L1)}"
+              + (f", after each global pass {', '.join(f'{x[0]:.1f}' for x in loads)}"
+                 if loads else "")
+              + f" on {m.get('cpu_count')} cores: the machine was shared, so timings are noisy "
+              "(Cycles' own vary by up to 1.5x between runs).")
+    md.append("")
+    md.append(f"Regenerate: `make bench` (= `{result['command']}` in the venv; "
+              "`make bench PYTHON=python3.13` for Blender 5.3); `make bench BENCH_ARGS=--quick` "
+              "for a short try on one scene. See `bench/run.py --help`.")
+    md.append("")
+    # ---- summary
+    md.append("### Speed-up at equal error (rrmse_4x4) and the 2 % goal")
+    md.append("")
+    md.append("t_Cycles(e) = t_ref · (e_ref / e)², from the most-sampled Cycles run of the same "
+              "run; speed-up = t_Cycles(e) / (global + local seconds) of the product's setting. "
+              "Goal: ≥ 30× on every scene, and some setting with rrmse_4x4 ≤ 2 %.")
+    md.append("")
+    md.append("| scene | Cycles ref (spp, s, rrmse_4x4) | best speed-up (setting, rrmse_4x4, s) "
+              "| most accurate setting (rrmse_4x4, s, speed-up) | ≤ 2 %? |")
+    md.append("|---|---|---|---|---|")
+    for s in result["speedup"]:
+        ref = "–" if s["cycles_spp"] is None else \
+            f"{s['cycles_spp']} spp, {s['cycles_seconds']:.1f} s, {_pct(s['cycles_rrmse_4x4'])}"
+        b, a = s.get("best"), s.get("most_accurate")
+        bs = "–" if not b else (f"**{b['speedup']:.2f}×** ({_setting(b)}, "
+                                f"{_pct(b['rrmse_4x4'])}, {b['seconds_total']:.1f} s)")
+        acc = "–" if not a else (f"{_setting(a)}: {_pct(a['rrmse_4x4'])}, "
+                                 f"{a['seconds_total']:.1f} s, {a['speedup']:.2f}×")
+        if a is None and s.get("min_rrmse_4x4") is not None:
+            acc = _pct(s["min_rrmse_4x4"])
+        reach = "–" if s["reaches_2_percent"] is None else (
+            "yes" if s["reaches_2_percent"] else f"no (best {_pct(s['min_rrmse_4x4'])})")
+        md.append(f"| {s['scene']} | {ref} | {bs} | {acc} | {reach} |")
+    md.append("")
+    md.append(f"![error against time]({plot_rel or plot_name})")
+    md.append("")
+    # ---- records
+    md.append("### Local pass and Cycles: seconds and errors")
+    md.append("")
+    md.append("Radiosity: default solver settings; local pass with 4 camera samples per pixel "
+              "(edge pixels 256); A and B cast no rays (`rays` –). Cycles: CPU, no denoising, no "
+              f"adaptive sampling, seed {result.get('cycles_seed')}, box filter 1 px, "
+              "diffuse-only light paths as stored in the .blend. Errors as "
+              "`../shared/tools/score.py`: rrmse, rrmse over 4×4 blocks, p99 of the relative "
+              "error.")
+    md.append("")
+    md.append("| scene | renderer | method | rays | spp | global s | local s | total s | "
+              "shadow rays/px | rrmse | rrmse_4x4 | p99 | status |")
+    md.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in result["records"]:
+        md.append("| " + " | ".join([
+            r["scene"], r["renderer"], r["method"] or "–", _f(r["rays"], "{}"),
+            _f(r["spp"], "{}"), _f(r["seconds_global"], "{:.1f}"), _f(r["seconds_local"]),
+            _f(r["seconds_total"]), _f(r["shadow_rays_per_pixel"], "{:.1f}"), _pct(r["rrmse"]),
+            _pct(r["rrmse_4x4"]), _f(r["p99"], "{:.3f}"), r["status"]]) + " |")
+    md.append("")
+    # ---- global pass
+    md.append("### Global pass")
+    md.append("")
+    md.append("| scene | polygons | elements | links (cluster–cluster / cluster–surface / "
+              "surface–surface / lamp / sky) | fully visible | rays | seconds (hierarchy / "
+              "refine / solve / total) | peak MB | iterations | status |")
+    md.append("|---|---|---|---|---|---|---|---|---|---|")
+    for g in result.get("global_pass", []):
+        lk = g.get("links_by_kind") or {}
+        links = "–" if not lk else (f"{g.get('links')} ({lk.get('cluster-cluster')} / "
+                                    f"{lk.get('cluster-surface')} / {lk.get('surface-surface')} / "
+                                    f"{lk.get('lamp')} / {lk.get('sky')})")
+        sec = g.get("seconds") or {}
+        secs = " / ".join(_f(sec.get(k), "{:.1f}") for k in ("hierarchy", "refine", "solve",
+                                                              "total"))
+        peak = g.get("peak_memory_mb") or {}
+        md.append(f"| {g['scene']} | {_f(g.get('polygons'), '{:,}')} | "
+                  f"{_f(g.get('elements'), '{:,}')} | {links} | "
+                  f"{_pct(g.get('fully_visible_share'))} | {_f(g.get('rays'), '{:,}')} | {secs} | "
+                  f"{_f(max(peak.values()) if peak else None, '{:.0f}')} | "
+                  f"{_f(g.get('iterations'), '{}')} | {g['status']} |")
+    md.append("")
+    # ---- scaling
+    md.append("### Global pass scaling: time and peak memory against polygons")
+    md.append("")
+    md.append("Procedural rooms (`bench/run.py: procedural_room`: a closed 12 × 12 × 3 m room, a "
+              "ceiling panel, a grid of boxes of random size), default solver settings, each in "
+              "its own process (peak = the process's maximum resident set, Python and numpy "
+              "included); the classroom row is the scene above. Goal of the global-pass issue: "
+              "the classroom in ≤ 60 s and ≤ 4 GiB, cost growing like n log n.")
+    md.append("")
+    md.append("| scene | polygons | elements | links | rays | seconds | peak MB | status |")
+    md.append("|---|---|---|---|---|---|---|---|")
+    rows = list(result.get("scaling", []))
+    rows += [g for g in result.get("global_pass", []) if g["scene"] == "classroom"]
+    for g in rows:
+        sec = (g.get("seconds") or {}).get("total")
+        pk = g.get("peak_memory_mb")
+        pk = max(pk.values()) if isinstance(pk, dict) and pk else pk
+        md.append(f"| {g['scene']} | {_f(g.get('polygons'), '{:,}')} | "
+                  f"{_f(g.get('elements'), '{:,}')} | {_f(g.get('links'), '{:,}')} | "
+                  f"{_f(g.get('rays'), '{:,}')} | {_f(sec, '{:.1f}')} | {_f(pk, '{:.0f}')} | "
+                  f"{g['status']} |")
+    md.append("")
+    if result.get("problems"):
+        md.append("### Problems in this run")
+        md.append("")
+        for p in result["problems"]:
+            md.append(f"- {p}")
+        md.append("")
+    return "\n".join(md)
+
+
+def _setting(s):
+    return s["method"] + ("" if s["rays"] is None else f"{s['rays']}")
+
+
+def _load(x):
+    return "?" if not x else " / ".join(f"{v:.1f}" for v in x)
+
+
+def plot(result, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    scenes = list(dict.fromkeys(r["scene"] for r in result["records"]))
+    if not scenes:
+        return
+    fig, axes = plt.subplots(2, len(scenes), figsize=(4.2 * len(scenes), 7.2), squeeze=False)
+    colours = dict(zip(METHODS, ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
+                                 "#8c564b")))
+    sp = {s["scene"]: s for s in result.get("speedup", [])}
+    for j, scene in enumerate(scenes):
+        rs = [r for r in result["records"] if r["scene"] == scene and r["status"] == "ok"]
+        for i, key in enumerate(("rrmse", "rrmse_4x4")):
+            ax = axes[i, j]
+            for m in METHODS:
+                pts = sorted((r["rays"] or 0, r["seconds_total"], r[key]) for r in rs
+                             if r["renderer"] == "radiosity" and r["method"] == m)
+                if not pts:
+                    continue
+                label = m if m in "AB" else f"{m} ({'/'.join(str(p[0]) for p in pts)} rays)"
+                ax.plot([p[1] for p in pts], [p[2] for p in pts], "o-", color=colours[m],
+                        label=label, ms=4, lw=1.2)
+                if j == 0 or i == 1:
+                    for p in pts:
+                        if p[0]:
+                            ax.annotate(str(p[0]), (p[1], p[2]), fontsize=5.5, color=colours[m],
+                                        xytext=(3, 2), textcoords="offset points")
+            cyc = sorted((r["spp"], r["seconds_total"], r[key]) for r in rs
+                         if r["renderer"] == "cycles")
+            if cyc:
+                ax.plot([p[1] for p in cyc], [p[2] for p in cyc], "s-", color="black",
+                        label=f"Cycles ({'/'.join(str(p[0]) for p in cyc)} spp)", ms=5, lw=1.5)
+                for p in cyc:
+                    ax.annotate(str(p[0]), (p[1], p[2]), fontsize=5.5, xytext=(3, -7),
+                                textcoords="offset points")
+                t_ref, e_ref = cyc[-1][1], cyc[-1][2]
+                import numpy as np
+                e = np.geomspace(0.002, 2.0, 60)
+                ax.plot(t_ref * (e_ref / e) ** 2, e, ":", color="grey", lw=1,
+                        label="Cycles extrapolated, e ∝ 1/√t")
+            ax.axhline(0.02, color="green", lw=0.8, ls="--", label="2 %")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            xs = [r["seconds_total"] for r in rs]
+            ys = [r[key] for r in rs]
+            if xs:
+                ax.set_xlim(min(xs) / 2, max(xs) * 2)
+                ax.set_ylim(min(min(ys), 0.02) / 1.5, max(ys) * 1.5)
+            ax.grid(True, which="both", lw=0.3, alpha=0.5)
+            title = scene if i == 0 else f"{scene}: 4×4-block error"
+            s = sp.get(scene)
+            if i == 1 and s and s.get("best"):
+                title += f"\nbest speed-up {s['best']['speedup']:.2f}× ({_setting(s['best'])})"
+            ax.set_title(title, fontsize=9)
+            ax.set_xlabel("seconds (global + local / Cycles render)", fontsize=8)
+            ax.set_ylabel(key, fontsize=8)
+            ax.tick_params(labelsize=7)
+            if j == 0 and i == 0:
+                ax.legend(fontsize=6.5, loc="best")
+    fig.suptitle(f"Error against time ({result['date'][:16]}, load "
+                 f"{_load(result['machine'].get('load_average_start'))})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_reports(result, out_dir: Path, update_readme: bool):
+    png = out_dir / "error_vs_time.png"
+    try:
+        plot(result, png)
+    except ImportError as e:
+        print(f"no plot: {e} (pip install -r requirements/bench-py3XX.txt)")
+    (out_dir / "latest.md").write_text(markdown(result) + "\n")
+    if update_readme:
+        rel = os.path.relpath(png, README.parent)
+        section = markdown(result, plot_rel=rel)
+        text = README.read_text()
+        if MARK_START not in text or MARK_END not in text:
+            raise SystemExit(f"README.md has no {MARK_START} ... {MARK_END} section")
+        a = text.index(MARK_START) + len(MARK_START)
+        b = text.index(MARK_END)
+        README.write_text(text[:a] + "\n" + section + "\n" + text[b:])
+
+
+# ================================================================================ main
+def _csv(kind):
+    return lambda s: [kind(x) for x in s.split(",") if x]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="\n".join(__doc__.splitlines()[1:8]))
+    ap.add_argument("--quick", action="store_true",
+                    help="cornell_box only, methods A/E/F at 4 and 16 rays, Cycles 16/64 spp, "
+                         "scaling at 1k polygons; writes out/bench-quick/, not the README")
+    ap.add_argument("--scenes", type=_csv(str), default=list(SCENES))
+    ap.add_argument("--methods", type=_csv(str), default=list(METHODS))
+    ap.add_argument("--rays", type=_csv(int), default=list(RAYS))
+    ap.add_argument("--spp", type=_csv(int), default=list(CYCLES_SPP), help="Cycles samples")
+    ap.add_argument("--scaling-sizes", type=_csv(int), default=list(SCALING_SIZES))
+    ap.add_argument("--no-scaling", dest="scaling", action="store_false")
+    ap.add_argument("--budget-minutes", type=float, default=27.0)
+    ap.add_argument("--cycles-share", type=float, default=0.5,
+                    help="most of a scene's block Cycles may use")
+    ap.add_argument("--solve-share", type=float, default=0.6,
+                    help="most of the rest of a scene's block the global pass may use")
+    ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--no-readme", action="store_true")
+    ap.add_argument("--keep-images", metavar="DIR", default=None,
+                    help="copy the renders (Cycles EXR, radiosity .npy) here (the workers' log is "
+                         "always out/bench-workers.log)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rewrite latest.md, the plot and the README from latest.json")
+    # worker mode (internal)
+    ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
+    ap.add_argument("--work", help=argparse.SUPPRESS)
+    ap.add_argument("--jsonl", help=argparse.SUPPRESS)
+    ap.add_argument("--deadline", type=float, help=argparse.SUPPRESS)
+    ap.add_argument("--scene", help=argparse.SUPPRESS)
+    ap.add_argument("--size", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        WORKERS[args.worker](args, Out(args.jsonl))
+        return 0
+    if args.report_only:
+        res = json.loads((Path(args.out) / "latest.json").read_text())
+        write_reports(res, Path(args.out), update_readme=not args.no_readme)
+        return 0
+    if args.quick:
+        args.scenes = ["cornell_box"]
+        args.methods = ["A", "E", "F"]
+        args.rays = [4, 16]
+        args.spp = [16, 64]
+        args.scaling_sizes = [1000]
+        if args.budget_minutes == 27.0:
+            args.budget_minutes = 6.0
+        if args.out == str(RESULTS):
+            args.out = str(REPO / "out" / "bench-quick")
+    bad = [s for s in args.scenes if not (SCENES_DIR / s / f"{s}.blend").is_file()]
+    if bad:
+        raise SystemExit(f"scene(s) not found under {SCENES_DIR}: {', '.join(bad)}")
+    return run_benchmark(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
