@@ -39,6 +39,11 @@ BYTES_PER_NODE = 400
 #: fraction of the refinement threshold.
 PRIMARY_CLUSTER_SHARE = 1e-3
 
+#: Shaft-culling search budgets (nodes overlapping a shaft at one step) for links from primary
+#: sources and for the others.
+MAX_FRONTIER_PRIMARY = 16
+MAX_FRONTIER_OTHER = 4
+
 #: Receiver quadrature order of element-to-element estimates during refinement.
 REFINE_ORDER = 2
 
@@ -185,7 +190,11 @@ class Refiner:
             rr, ss = recv[t], src[t]
             b_lo, b_hi = self._source_boxes(rr, ss)
             ex_b = np.where(nd.kind[ss] == ELEMENT, nd.side[ss], -1)
-            empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b)
+            # Proving a shaft empty pays off where the local pass would spend rays: links from
+            # primary sources. Others get a small search budget (empty shafts are found fast).
+            limit = np.where(self.is_primary[ss], MAX_FRONTIER_PRIMARY, MAX_FRONTIER_OTHER)
+            empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b,
+                         max_frontier=limit)
             self.shaft_tests += len(t)
             fv[t[empty]] = True
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)

@@ -97,7 +97,8 @@ def _poly_outside(normals, offsets, verts, tol):
     return np.any(np.all(s > -tol[:, None, None], axis=2) & (np.abs(normals).sum(2) > 0), axis=1)
 
 
-def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None):
+def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontier=None,
+         cancel=None):
     """Which shafts contain no candidate occluder.
 
     Parameters
@@ -106,6 +107,8 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None
     a_lo, a_hi, b_lo, b_hi : (N, 3) boxes of the two ends of each link
     exclude_a, exclude_b : (N,) side index of each end's own polygon side (-1 for none); those
         polygons (and their twins) never count as occluders
+    max_frontier : (N,) int or None, per shaft: give up (not empty) when more nodes than this
+        overlap it at one step (default :data:`MAX_FRONTIER`)
 
     Returns
     -------
@@ -133,6 +136,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None
     u_lo = np.minimum(a_lo, b_lo) - center - tol_abs
     u_hi = np.maximum(a_hi, b_hi) - center + tol_abs
     tol = np.full(N, tol_abs)
+    limit = np.full(N, MAX_FRONTIER) if max_frontier is None else np.asarray(max_frontier)
     # Occluders are front sides only (a twin is the same geometry) that cast shadows.
     casts = h.scene.poly_casts_shadow
     shaft = np.arange(N)
@@ -157,7 +161,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, cancel=None
         # A shaft whose frontier grows past MAX_FRONTIER nodes is given up: not proven empty
         # (conservative: its link is sampled by rays instead).
         per = np.bincount(shaft, minlength=N)
-        crowded = per > MAX_FRONTIER
+        crowded = per > limit
         if crowded.any():
             empty[crowded] = False
             keep = ~crowded[shaft]

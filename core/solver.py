@@ -254,6 +254,8 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     leaf = (kind == ELEMENT) & (nd.child_start[:n] < 0)
     levels = h.ancestors_levels()
     push = [lv[parent[lv] >= 0] for lv in levels[1:]]
+    plan = _PullPlan(levels, parent, area)
+    inner = ~leaf & ((kind == ELEMENT) | (kind == CLUSTER))
     warnings = []
     recv, src = links.recv, links.src
     w = links.F * links.V
@@ -261,11 +263,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     rs, ss, ws = recv[surf], src[surf], w[surf]
     rp, sp, wp = recv[~surf], src[~surf], w[~surf]
 
-    def push_down(H):
-        Hd = H.copy()
-        for lv in push:
-            Hd[lv] += Hd[parent[lv]]
-        return Hd
+    push_down = plan.push
 
     row = push_down(np.bincount(rs, weights=ws, minlength=n)[:, None])[:, 0]
     target = 1.0 - escape
@@ -298,7 +296,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         for lv in push:
             f = lv[fresh[lv]]
             B[f] = B[parent[f]]
-    B = _pull(B, levels, parent, area, kind, fixed_B, leaf)
+    B = plan.pull(B, inner)
     prev = B[leaf].copy()
     aw = area[leaf]
     rho_max = float(rho[leaf].max()) if leaf.any() else 0.0
@@ -316,7 +314,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         H_down[leaf] *= scale[leaf, None]
         H_down += H_prim_down
         B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
-        B = _pull(B, levels, parent, area, kind, fixed_B, leaf)
+        B = plan.pull(B, inner)
         cur = B[leaf]
         num = (np.abs(cur - prev).sum(axis=1) * aw).sum()
         den = (np.abs(cur).sum(axis=1) * aw).sum()
@@ -342,26 +340,35 @@ def _extend(B0, n):
     return B
 
 
-def _pull(B, levels, parent, area, kind, fixed_B, leaf):
-    """Area-weighted radiosity of inner nodes from their children, bottom-up."""
-    n = len(B)
-    inner = ~leaf & ((kind == ELEMENT) | (kind == CLUSTER))
-    acc = np.where(leaf[:, None], B, 0.0)
-    acc[inner] = 0.0
-    for lv in reversed(levels[1:]):
-        lv = lv[parent[lv] >= 0]
-        if not len(lv):
-            continue
-        par = parent[lv]
-        contrib = acc[lv] * area[lv][:, None]
-        for c in range(3):
-            acc[:, c] += np.bincount(par, weights=contrib[:, c], minlength=n)
-        # Parents at this level are complete once all children (deeper) are summed; normalise
-        # the parents whose children are exactly this level's nodes.
-        up = np.unique(par)
-        acc[up] /= np.where(area[up] > 0, area[up], 1.0)[:, None]
-    out = np.where(((kind == LAMP) | (kind == SKY))[:, None], fixed_B, acc)
-    return out
+class _PullPlan:
+    """Precomputed level structure for push and pull (built once per solve, reused every
+    iteration): per level, the nodes with a parent, their parents renumbered compactly."""
+
+    def __init__(self, levels, parent, area):
+        self.steps = []
+        for lv in levels[1:]:
+            lv = lv[parent[lv] >= 0]
+            if not len(lv):
+                continue
+            up, inv = np.unique(parent[lv], return_inverse=True)
+            self.steps.append((lv, up, inv, area[lv][:, None],
+                               1.0 / np.where(area[up] > 0, area[up], 1.0)[:, None]))
+
+    def push(self, H):
+        """Add every node's value to its descendants' (top-down)."""
+        Hd = H.copy()
+        for lv, up, inv, _, _ in self.steps:
+            Hd[lv] += Hd[up][inv]
+        return Hd
+
+    def pull(self, B, inner=None):
+        """Area-weighted mean of children into every inner node (bottom-up)."""
+        for lv, up, inv, a, inv_area in reversed(self.steps):
+            w = B[lv] * a
+            acc = np.stack([np.bincount(inv, weights=w[:, c], minlength=len(up))
+                            for c in range(B.shape[1])], axis=1)
+            B[up] = acc * inv_area
+        return B
 
 
 def _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,
