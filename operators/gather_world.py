@@ -167,6 +167,101 @@ def render_world_map(world, resolution=64, samples=WORLD_SAMPLES) -> np.ndarray:
     return np.maximum(np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
 
 
+_SIMPLE_PROPS = {"BOOLEAN", "INT", "FLOAT", "STRING", "ENUM"}
+#: Rendered maps by world signature (a world evaluated once is not rendered again; this also
+#: serves gathering from a render thread, where no render can be started).
+_MAP_CACHE: dict = {}
+_MAP_CACHE_SIZE = 8
+
+
+def _props_signature(struct, out: list, depth=0):
+    for p in struct.bl_rna.properties:
+        if p.identifier in ("rna_type", "name", "location", "width", "height", "select",
+                            "dimensions", "location_absolute", "warning_propagation",
+                            "use_nodes") or getattr(p, "is_deprecated", False):
+            continue
+        if p.type in _SIMPLE_PROPS:
+            try:
+                v = getattr(struct, p.identifier)
+            except AttributeError:
+                continue
+            out.append(f"{p.identifier}={v!r}" if not getattr(p, "is_array", False)
+                       else f"{p.identifier}={tuple(v)!r}")
+        elif p.type == "POINTER" and depth < 2:
+            v = getattr(struct, p.identifier, None)
+            if v is None:
+                continue
+            if isinstance(v, _bpy_id_types()):
+                path = getattr(v, "filepath", "") or ""
+                mtime = ""
+                if path:
+                    import bpy
+                    try:
+                        mtime = os.path.getmtime(bpy.path.abspath(path))
+                    except OSError:
+                        pass
+                out.append(f"{p.identifier}->{v.name_full}:{path}:{mtime}:"
+                           f"{getattr(v, 'is_dirty', '')}")
+                if hasattr(v, "nodes"):
+                    _tree_signature(v, out, depth + 1)
+
+
+def _bpy_id_types():
+    import bpy
+    return (bpy.types.ID,)
+
+
+def _tree_signature(nt, out: list, depth=0):
+    for n in nt.nodes:
+        out.append(f"node {n.name} {n.bl_idname} mute={n.mute}")
+        _props_signature(n, out, depth)
+        for sk in n.inputs:
+            if hasattr(sk, "default_value"):
+                v = sk.default_value
+                try:
+                    v = tuple(v)
+                except TypeError:
+                    pass
+                out.append(f"  in {sk.identifier}={v!r}")
+    for lk in nt.links:
+        out.append(f"link {lk.from_node.name}.{lk.from_socket.identifier}->"
+                   f"{lk.to_node.name}.{lk.to_socket.identifier} {lk.is_muted}")
+
+
+def world_signature(world, resolution) -> str:
+    """A text that changes when anything rendering the world could change."""
+    import hashlib
+    out = [f"res={resolution}"]
+    _props_signature(world, out)
+    if world.node_tree is not None:
+        _tree_signature(world.node_tree, out)
+    return hashlib.sha1("\n".join(out).encode()).hexdigest()
+
+
+def _world_map(world, resolution, warnings):
+    import threading
+    key = world_signature(world, resolution)
+    if key in _MAP_CACHE:
+        return _MAP_CACHE[key]
+    if threading.current_thread() is not threading.main_thread():
+        if warnings is not None:
+            warnings.append(f"world '{world.name}' could not be evaluated from a render thread: "
+                            "its viewport colour is used (solve or render once from the main "
+                            "window or the command line first)")
+        return None
+    try:
+        m = render_world_map(world, resolution)
+    except Exception as e:             # no Cycles, a failed render: degrade, do not abort
+        if warnings is not None:
+            warnings.append(f"world '{world.name}' could not be evaluated ({e}): its viewport "
+                            "colour is used")
+        return None
+    while len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
+        _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
+    _MAP_CACHE[key] = m
+    return m
+
+
 def gather_world(scene, resolution=64, warnings=None) -> Sky:
     """The scene's world as a Sky: a constant radiance, or a rendered equirectangular map."""
     world = scene.world
@@ -184,7 +279,10 @@ def gather_world(scene, resolution=64, warnings=None) -> Sky:
                 warnings.append(f"world '{world.name}' uses a Light Path node: the map is what "
                                 "camera rays see")
                 break
-    m = render_world_map(world, resolution)
+    m = _world_map(world, resolution, warnings)
+    if m is None:
+        return Sky(np.maximum(np.array(world.color[:3], np.float64), 0.0))
+    m = m.copy()
     if not np.any(m > 0):
         return Sky(np.zeros(3))
     return Sky(m)

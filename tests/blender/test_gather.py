@@ -871,6 +871,38 @@ def test_world_render_keeps_the_users_render_result(G, fresh, tmp_path):
     assert px[0, 0, 0] > 0.3 and px[0, 0, 1] < 0.01 and px[0, 0, 2] < 0.01
 
 
+def test_world_maps_are_cached_and_never_rendered_off_the_main_thread(G, fresh, monkeypatch):
+    import threading
+    W = ext_module("operators.gather_world")
+    W._MAP_CACHE.clear()
+    calls = []
+    real = W.render_world_map
+    monkeypatch.setattr(W, "render_world_map",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    plane()
+    w = gradient_world((0.1, 0.1, 0.1), (0.4, 0.5, 0.6))
+    G.gather_scene(bpy.context, world_resolution=16)
+    G.gather_scene(bpy.context, world_resolution=16)
+    assert len(calls) == 1                       # the second gather reused the map
+    mix = next(n for n in w.node_tree.nodes if n.type == "MIX")
+    next(sk for sk in mix.inputs if sk.identifier == "B_Color").default_value = (1, 0, 0, 1)
+    s, _ = G.gather_scene(bpy.context, world_resolution=16)
+    assert len(calls) == 2                       # an edited world is rendered again
+    np.testing.assert_allclose(s.sky.radiance[0].mean(axis=0), (1, 0, 0), atol=1e-4)
+    # from another thread (a render engine's): no render, the viewport colour and a warning
+    w.color = (0.05, 0.06, 0.07)
+    next(sk for sk in mix.inputs if sk.identifier == "B_Color").default_value = (0, 1, 0, 1)
+    got = {}
+    warnings = []
+    t = threading.Thread(target=lambda: got.setdefault(
+        "sky", W.gather_world(bpy.context.scene, 16, warnings)))
+    t.start()
+    t.join()
+    assert len(calls) == 2
+    np.testing.assert_allclose(got["sky"].radiance, (0.05, 0.06, 0.07), rtol=1e-6)
+    assert any("render thread" in x for x in warnings)
+
+
 def test_world_map_orientation_follows_the_sky_convention(G, fresh):
     """World colour = 0.5 + 0.5 * direction: each map pixel must hold its own direction."""
     plane()
