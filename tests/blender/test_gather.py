@@ -69,12 +69,14 @@ def plane(name="Plane", size=2.0, z=0.0, mat=None, down=False, uv=False):
     return mesh_object(name, v, f, mat, uv=uvs if uv else None)
 
 
-def cube(name="Cube", size=1.0, center=(0, 0, 0), mat=None):
-    """A closed cube with outward faces."""
+def cube(name="Cube", size=1.0, center=(0, 0, 0), mat=None, inward=False):
+    """A closed cube with outward faces (``inward``: reversed faces)."""
     h = size / 2
     c = np.asarray(center, float)
     v = [c + np.array([x, y, z]) * h for z in (-1, 1) for y in (-1, 1) for x in (-1, 1)]
     f = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    if inward:
+        f = [tuple(reversed(x)) for x in f]
     return mesh_object(name, v, f, mat)
 
 
@@ -461,15 +463,36 @@ def test_closed_meshes_are_one_sided_unless_seen_from_inside(G, fresh):
     sun()
     cube("Closed", 1.0, (0, 0, 0))
     plane("Open", 1.0, z=-3)
-    room = cube("Room", 10.0, (20, 0, 0))          # outward normals, the camera inside
+    cube("Room", 10.0, (20, 0, 0))                 # outward normals, the camera inside
     camera(location=(20, 0, 0))
+    cube("LampRoom", 4.0, (0, 20, 0))              # outward normals, a lamp inside
+    add_lamp("POINT", (0, 20, 0))
+    cube("Inward", 1.0, (0, -5, 0), inward=True)   # inward normals, seen from outside
+    cube("InwardRoom", 6.0, (-20, 0, 0), inward=True)    # inward, lamp inside, camera out
+    add_lamp("POINT", (-20, 0, 0), name="P2")
+    mirrored = cube("MirroredRoom", 6.0, (0, 0, 0))      # a negative scale keeps it outward:
+    mirrored.location = (0, 0, 40)                       # the lamp inside makes it two-sided
+    mirrored.scale = (-1.0, 1.0, 1.0)
+    add_lamp("POINT", (0, 0, 40), name="P3")
     s, _ = G.gather_scene(bpy.context)
+    names = ("Closed", "Open", "Room", "LampRoom", "Inward", "InwardRoom", "MirroredRoom")
     by = {n: s.poly_two_sided[np.array([s.object_names[o] == n for o in s.poly_object])]
-          for n in ("Closed", "Open", "Room")}
+          for n in names}
+    assert all(len(v) == (1 if n == "Open" else 6) for n, v in by.items())
     assert not by["Closed"].any()
     assert by["Open"].all()
-    assert by["Room"].all()
-    assert room.name == "Room"
+    assert by["Room"].all() and by["LampRoom"].all() and by["Inward"].all()
+    assert by["InwardRoom"].all()                # the camera and other lamps see its back
+    assert by["MirroredRoom"].all()
+
+
+def test_inward_room_holding_camera_and_lamps_stays_one_sided(G, fresh):
+    cube("Room", 6.0, (0, 0, 0), inward=True)
+    cube("Box", 1.0, (1, 1, -2.0))                # outward, everything outside it
+    camera(location=(-2, -2, 1))
+    add_lamp("POINT", (0, 0, 2.5))
+    s, _ = G.gather_scene(bpy.context)
+    assert not s.poly_two_sided.any()
 
 
 def test_hidden_and_unsupported_objects_are_skipped(G, fresh):
