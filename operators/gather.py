@@ -40,8 +40,24 @@ Cycles pixel is compared with ``rho * E / pi`` averaged over the same pixels; se
   lamp polygons get ``poly_camera_visible = visible_camera`` and ``poly_casts_shadow = False``.
 * Emission shader and Principled emission: radiance ``Color * Strength`` on both faces; the
   ``strength * (1 - Backfacing)`` setup emits from the front only (see ``gather_materials``).
-* World: a constant Background gives radiance ``Color * Strength`` exactly; anything else is
-  rendered into an equirectangular map (``gather_world``).
+* World: a constant Background gives radiance ``Color * Strength`` exactly (measured ratio
+  1.0000); anything else is rendered into an equirectangular map (``gather_world``): a smooth
+  sky/ground gradient predicted from the map agrees with Cycles to 7e-4.
+* Visibility: an object hidden from rendering renders in none of its vertex, particle or
+  collection instances, but geometry-node instances of it do render (measured coverage equal to
+  the gathered one); ``visible_camera`` and ``visible_shadow`` map to ``poly_camera_visible``
+  and ``poly_casts_shadow``.
+
+Geometry rules: triangles and planar (``PLANAR_TOL``) strictly convex quads are kept, everything
+else is split along Blender's own loop triangles; zero-area faces are dropped and counted; a
+mirroring transform reverses the winding so the front stays where Blender's normal points. A mesh
+is *closed* when every edge is shared by exactly two faces traversed in opposite directions;
+closed meshes are one-sided unless the camera, a lamp or an emitter of another object lies on
+their back side (a room modelled as a cube seen from inside), open ones are two-sided.
+
+A viewport depsgraph (``context.evaluated_depsgraph_get()``) evaluates viewport settings: objects
+hidden in the viewport are missing and modifiers use their viewport levels; both are reported. A
+render depsgraph (a RenderEngine's) has neither problem.
 """
 from __future__ import annotations
 
