@@ -70,8 +70,7 @@ import numpy as np
 
 import bpy
 
-from ..core.scene import (Camera, LAMP_POINT, LAMP_SPOT, LAMP_SUN, Lamps, Scene, SceneError,
-                          Sky)
+from ..core.scene import Camera, LAMP_POINT, LAMP_SPOT, LAMP_SUN, Lamps, Scene, SceneError
 from ..core.geometry import polygon_normals_areas, polygon_centroids, triangulate
 from .gather_materials import MaterialProps, default_material, read_material
 from .gather_world import gather_world
