@@ -34,7 +34,9 @@ Texel ``(row, col)`` has its centre at ``u = (col + 0.5) / R``, ``v = 1 - (row +
 
 3. **Shade** every covered texel in one :func:`core.local_pass.shade_points` call (the local
    pass chunks by itself). Textured materials get their texture coordinates from the core
-   scene's own UV (``Scene.poly_uv``), not from the lightmap UV.
+   scene's own UV (``Scene.poly_uv``), not from the lightmap UV. Negative estimates (the
+   control-variate estimators E and F can undershoot in full shadow when every ray is
+   blocked) are clamped to 0: a lightmap holds no negative light.
 
 4. **Dilate** (:func:`dilate`) ``margin`` rings of texels into the gutters: each ring's texels
    take the mean of their already filled 8-neighbours, so that bilinear and mip-mapped lookups
@@ -436,8 +438,11 @@ def bake_lightmap(solution, tri_uv, tri_positions, tri_normals, tri_polygons, re
                 _progress(progress, "shade", top[0])
         res = shade_points(solution, pts, nrm, tpoly, settings, uv=texture_uv(sc, tpoly, pts),
                            progress=sub, cancel=cancel)
-        img[tex.index] = np.asarray(res.radiosity, np.float64) / np.pi
+        B = np.asarray(res.radiosity, np.float64)
+        negative = B < 0
+        img[tex.index] = np.maximum(B, 0.0) / np.pi
         shade_stats = dict(res.stats or {})
+        shade_stats["texels_clamped"] = int(negative.any(axis=1).sum())
     t_shade = time.perf_counter() - t
     check_cancel(cancel)
 

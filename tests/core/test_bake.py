@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from core import bake, solver
+from core import bake, scenes, solver
 from core.scene import Lamps, Scene, SceneError
 from core.settings import Cancelled, LocalPassSettings, SolverSettings
 
@@ -283,6 +283,39 @@ def test_textured_floor_uses_scene_uv(floor_solution):
     expect = point_lamp_radiance(p) / RHO * rho
     np.testing.assert_allclose(d.image[rows, cols, 0][lit], expect[lit], rtol=2e-4)
     assert (p[lit, 0] < 0).sum() > 20 and (p[lit, 0] > 0).sum() > 20
+
+
+def test_enclosed_floor_is_black_and_no_texel_is_negative():
+    """A block standing on the floor under an area light (the Blender tests' room): the floor
+    under the block is enclosed, so black; estimators that can undershoot there (F's control
+    variate with every ray blocked) are clamped, never negative."""
+    box = scenes.box_faces((0.3, -0.2, 0.0), (0.7, 0.2, 0.4), inward=False)
+    box = box[np.einsum("ij,j->i", np.cross(box[:, 1] - box[:, 0], box[:, 2] - box[:, 0]),
+                        (0, 0, 1.0)) > -1e-12]                 # no bottom face
+    light = np.array([[[-0.3, -0.3, 1.5], [-0.3, 0.3, 1.5], [0.3, 0.3, 1.5], [0.3, -0.3, 1.5]]])
+    polys = np.concatenate([FLOOR[None], box, light])
+    emission = np.zeros((len(polys), 3)); emission[-1] = 10.0 * np.pi
+    refl = np.full(len(polys), 0.7); refl[-1] = 0.0
+    sol = solver.solve(Scene.from_polygons(polys, reflectance=refl, emission=emission),
+                       SolverSettings(refine_tolerance=5e-3, min_element_area=2e-3,
+                                      visibility_rays=4))
+    uv, pos, nrm, poly = floor_mesh()
+    R = 32
+    p_all = None
+    for method, rays in (("C", 4), ("F", 1), ("F", 4), ("E", 2)):
+        d = bake.bake_lightmap(sol, uv, pos, nrm, poly, R, LocalPassSettings(method=method,
+                               rays=rays), margin=2, return_details=True)
+        assert d.image.min() >= 0.0, (method, rays)
+        if p_all is None:
+            rows, cols = d.texels.rows, d.texels.cols
+            p_all = uv_to_floor(np.clip(texel_centres_uv(R)[rows, cols], *ISLAND))
+            under = ((p_all[:, 0] > 0.3 + 0.02) & (p_all[:, 0] < 0.7 - 0.02)
+                     & (np.abs(p_all[:, 1]) < 0.2 - 0.02))
+            assert under.sum() >= 16
+        got = d.image[rows, cols, 0]
+        if method == "C":               # every ray from under the block is blocked
+            assert np.all(got[under] == 0.0)
+        assert np.median(got[~under]) > 0.05
 
 
 # ------------------------------------------------------------------------------ gutters
