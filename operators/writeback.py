@@ -27,6 +27,10 @@ def safe_filename(name: str) -> str:
 
 
 def _core_imageio():
+    # core.imageio imports OpenImageIO lazily; in the bpy module it must be exposed first, and
+    # the core never imports bpy, so the Blender side does it here
+    if hasattr(bpy.utils, "expose_bundled_modules"):
+        bpy.utils.expose_bundled_modules()
     from ..core import imageio
     return imageio
 
