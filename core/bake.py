@@ -346,11 +346,12 @@ def dilate(image, mask, margin: int, *, cancel=None):
     neighbours. Returns (float32 image, filled mask). Texels beyond ``margin`` stay as they are.
     Work per ring: boolean shifts over the map, arithmetic only on the ring's texels.
     """
-    img = np.asarray(image, np.float64)
+    img = np.asarray(image)
     H, W = img.shape[:2]
     C = img.shape[2] if img.ndim == 3 else 1
-    # padded by one texel so that neighbours never leave the array; the pad is never filled
-    pimg = np.zeros((H + 2, W + 2, C))
+    # padded by one texel so that neighbours never leave the array; the pad is never filled.
+    # float32 storage (the result's precision); each ring's means are summed in float64
+    pimg = np.zeros((H + 2, W + 2, C), np.float32)
     pimg[1:-1, 1:-1] = img.reshape(H, W, C)
     pf = np.zeros((H + 2, W + 2), bool)
     pf[1:-1, 1:-1] = np.asarray(mask, bool)
@@ -372,7 +373,7 @@ def dilate(image, mask, margin: int, *, cancel=None):
             acc += pimg[ys + dy, xs + dx] * f[:, None]
         pimg[ys, xs] = acc / cnt[:, None]
         pf[ys, xs] = True
-    out = pimg[1:-1, 1:-1].astype(np.float32)
+    out = np.ascontiguousarray(pimg[1:-1, 1:-1])
     return (out if img.ndim == 3 else out[..., 0]), pf[1:-1, 1:-1].copy()
 
 
@@ -425,7 +426,7 @@ def bake_lightmap(solution, tri_uv, tri_positions, tri_normals, tri_polygons, re
 
     pts, nrm, _ = texel_points(tex, X, N, sc.size)
     tpoly = poly[tex.triangle]
-    img = np.zeros((R * R, 3))
+    img = np.zeros((R * R, 3), np.float32)
     shade_stats = {}
     t = time.perf_counter()
     if len(pts):
