@@ -7,10 +7,11 @@ gives), row 0 at the top (``v = 1``), column 0 at ``u = 0``.
 Texel ``(row, col)`` has its centre at ``u = (col + 0.5) / R``, ``v = 1 - (row + 0.5) / R``
 (Blender's bake and image conventions). The steps:
 
-1. **Rasterise** the UV triangles (:func:`rasterize_uv`), vectorised: each triangle's texel
-   bounding box is expanded into candidate texels with ``np.repeat`` (processed in chunks of
-   :data:`RASTER_CHUNK` candidates, so one huge triangle is fine too), and every candidate is
-   tested at once with barycentric (edge-function) arithmetic in float64.
+1. **Rasterise** the UV triangles (:func:`rasterize_uv`), vectorised: the texels of every
+   triangle's bounding box are numbered in one flat range of candidates (a chunked
+   ``np.repeat``: a candidate's triangle is found by ``np.searchsorted`` on the cumulative box
+   sizes), processed :data:`RASTER_CHUNK` candidates at a time (so one huge triangle is fine
+   too), each chunk tested at once with edge-distance arithmetic in float64.
 
    * A texel whose **centre** lies in a triangle is covered by it.
    * **Conservative** (default): a texel whose centre lies in no triangle but whose square
