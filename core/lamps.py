@@ -3,8 +3,9 @@
 A lamp node's "radiosity" is its intensity I (W/sr, point and spot) or irradiance E (W/m^2, sun),
 so that ``H = F * V * B_lamp`` with the geometric factor F from :func:`irradiance_factor`:
 
-* point:  ``F = max(cos theta, 0) / d^2`` (inverse square law; Cycles' sphere light of radius r
-  gives the same for d >> r),
+* point:  ``F = max(cos theta, 0) / d^2`` (inverse square law; a sphere light of radius r with
+  Cycles' Soft Falloff -- its default -- gives ``max(cos theta, 0) / (d^2 + r^2)``, measured
+  against Cycles by the gathering tests),
 * spot:   the same times the cone mask (Cycles: ``smoothstep((cos a - cos(size/2)) / smooth)``
   with ``smooth = (1 - cos(size/2)) * blend``; a hard edge when blend = 0),
 * sun:    ``F = max(cos theta, 0)`` with theta the angle to the direction towards the sun.
@@ -43,7 +44,9 @@ def irradiance_factor(lamps, lamp_idx, points, normals, scene_size=1.0):
     w = to_lamp / d[:, None]
     w = np.where(is_sun[:, None], -lamps.direction[lamp_idx], w)
     cos = np.maximum(np.einsum("ij,ij->i", normals, w), 0.0)
-    f = np.where(is_sun, cos, cos / d2)
+    soft = lamps.soft_falloff[lamp_idx] if len(lamps.soft_falloff) == len(lamps) else False
+    r2 = np.where(soft, lamps.radius[lamp_idx] ** 2, 0.0)
+    f = np.where(is_sun, cos, cos / (d2 + r2))
     spot = kind == LAMP_SPOT
     if spot.any():
         f = np.where(spot, f * spot_mask(lamps, lamp_idx, -w), f)

@@ -31,9 +31,8 @@ from .sampling import pick_by_area, points_on_polygons, shuffled, stratified_2d
 from .settings import check_cancel, report
 from .shafts import cull
 
-#: Bytes per link and per node held by the solver (arrays plus temporaries), for the budget.
+#: Bytes per candidate link held while a refinement round runs (arrays plus temporaries).
 BYTES_PER_LINK = 64
-BYTES_PER_NODE = 400
 
 #: A link from a primary source to a cluster receiver is opened unless its error is below this
 #: fraction of the refinement threshold.
@@ -390,7 +389,9 @@ class Refiner:
         return rounds
 
     def _over_budget(self, pending):
-        used = len(self.links) * BYTES_PER_LINK + self.h.nodes.n * BYTES_PER_NODE \
+        # What is held (node table with its spare capacity, links) plus this round's
+        # candidates and their temporaries.
+        used = self.h.nodes.nbytes() + self.links.nbytes() + len(self.link_dF) * 8 \
             + pending * BYTES_PER_LINK * 4
         if used > self.settings.memory_budget_mb * 2 ** 20:
             if not self.budget_hit:

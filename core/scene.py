@@ -58,6 +58,8 @@ class Lamps:
     angle : (L,) float64, sun angular diameter in radians
     spot_size : (L,) float64, full cone angle in radians (spot only)
     spot_blend : (L,) float64, Blender's spot blend in [0, 1]
+    soft_falloff : (L,) bool, Cycles' Soft Falloff of point/spot lamps with a radius r:
+        irradiance ``I cos / (d^2 + r^2)`` instead of ``I cos / d^2`` (Cycles' default is on)
     name : list of L str
     """
 
@@ -69,6 +71,7 @@ class Lamps:
     angle: np.ndarray = field(default_factory=lambda: np.zeros(0))
     spot_size: np.ndarray = field(default_factory=lambda: np.zeros(0))
     spot_blend: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    soft_falloff: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     name: list = field(default_factory=list)
 
     def __len__(self) -> int:
@@ -85,14 +88,16 @@ class Lamps:
         return Lamps(**out)
 
     def add(self, kind: int, *, position=(0, 0, 0), direction=(0, 0, -1), intensity=(1, 1, 1),
-            radius=0.0, angle=0.0, spot_size=np.pi, spot_blend=0.0, name="lamp") -> "Lamps":
+            radius=0.0, angle=0.0, spot_size=np.pi, spot_blend=0.0, soft_falloff=False,
+            name="lamp") -> "Lamps":
         """Return a new Lamps with one lamp appended (for tests and builders)."""
         d = np.asarray(direction, float)
         d = d / np.linalg.norm(d)
         one = Lamps(np.array([kind], np.int8), np.asarray(position, float)[None],
                     d[None], np.broadcast_to(np.asarray(intensity, float), (3,))[None].copy(),
                     np.array([radius], float), np.array([angle], float),
-                    np.array([spot_size], float), np.array([spot_blend], float), [name])
+                    np.array([spot_size], float), np.array([spot_blend], float),
+                    np.array([soft_falloff], bool), [name])
         return Lamps.concat([self, one])
 
 
@@ -323,8 +328,10 @@ class Scene:
             if meta.get("version") != SCENE_FORMAT_VERSION:
                 raise SceneError(f"{path}: scene format {meta.get('version')}, this version reads "
                                  f"{SCENE_FORMAT_VERSION}")
-            lamps = Lamps(**{f.name: z["lamps_" + f.name] for f in dataclasses.fields(Lamps)
-                             if f.name != "name"}, name=meta["lamp_names"])
+            fields = {f.name: z["lamps_" + f.name] for f in dataclasses.fields(Lamps)
+                      if f.name != "name" and "lamps_" + f.name in z}
+            fields.setdefault("soft_falloff", np.zeros(len(fields["kind"]), bool))
+            lamps = Lamps(**fields, name=meta["lamp_names"])
             cam = meta["camera"]
             camera = None if cam is None else Camera(
                 **{k: (np.asarray(v) if k == "matrix_world" else v) for k, v in cam.items()})

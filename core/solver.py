@@ -116,8 +116,14 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         check_cancel(cancel)
         t = time.perf_counter()
         fixed = np.zeros((nd.n, 3)); fixed[:n0] = fixed_B
-        escape = _escape_fraction(h, caster, rng, settings)
-        coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
+        # Hemisphere coverage is measured once, for the final hierarchy; earlier passes only cap
+        # rows at 1 (escape = 1 means "unknown, never scale up").
+        last = p == max(settings.refine_passes, 1) - 1
+        if last:
+            escape = _escape_fraction(h, caster, rng, settings)
+            coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
+        else:
+            escape = np.ones(nd.n)
         B, H, H_down, iterations_p, residual, row_warn = _iterate(
             h, links, fixed, settings, progress, cancel, B, escape)
         iterations += iterations_p
@@ -189,7 +195,7 @@ def _node_bmax(h, B):
     return bmax
 
 
-def _escape_fraction(h, caster, rng, settings, rays_per_leaf=36):
+def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,).
 
     Cast ``rays_per_leaf`` stratified cosine-distributed rays from stratified points of every leaf
@@ -269,12 +275,13 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     target = 1.0 - escape
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(leaf & (row > 0), target / row, 1.0)
+        cap = np.where(row > 1.0, 1.0 / row, 1.0)
     # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
     # normalised exactly: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the
     # ray estimate of the covered share is noisy, so rows are only scaled down, never up, which
     # is all convergence needs.
     closed = escape <= 0
-    scale = np.where(closed, scale, np.minimum(scale, 1.0))
+    scale = np.where(closed, scale, np.minimum(np.minimum(scale, 1.0), cap))
     scale = np.clip(scale, 0.5, 2.0)
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():

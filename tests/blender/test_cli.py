@@ -116,7 +116,8 @@ def test_bake_lightmaps_writes_exr(cli, ext, saved_room, tmp_path, capsys):
     out_dir = tmp_path / "lm"
     assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8"]) == 0
     lm = imageio.read_image(str(out_dir / "lightmaps" / "Floor.exr"))
-    assert lm.shape[:2] == (8, 8) and np.all(lm[..., :3] > 0)
+    # Mostly lit; texels under the closed block are black for real.
+    assert lm.shape[:2] == (8, 8) and lm.min() >= 0 and np.mean(lm[..., 0] > 0) > 0.8
     # an object without UVs needs --create-uv
     bpy.data.objects["Light"].radiosity_lightmap.enabled = True
     assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8"]) == 1

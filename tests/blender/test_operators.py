@@ -344,7 +344,10 @@ def test_bake_lightmaps_matches_core(ext, room, tmp_path):
     ref = bake.bake_lightmap(sol, m.tri_uv, m.tri_positions, m.tri_corner_normals, tri_poly,
                              res, prep.local, margin=margin)
     np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-5)
-    assert np.all(got > 0)                              # dilated: no black texel anywhere
+    # The gutter is dilated: every texel no triangle covers took its neighbours' value, so it
+    # is lit (covered texels under the closed block are legitimately black).
+    cov = bake.rasterize_uv(m.tri_uv, res).coverage
+    assert got.min() >= 0 and np.all(got[~cov] > 0)
     node = floor.data.materials[0].node_tree.nodes.get("Radiosity Lightmap")
     assert node is not None and node.image == img
 
