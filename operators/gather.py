@@ -838,7 +838,9 @@ def _gather_lamp(inst, ob, M, rows, parts, materials, new_object, probes, probe_
                    direction=direction, intensity=col * power / (4 * np.pi),
                    radius=float(light.shadow_soft_size), angle=0.0,
                    spot_size=float(light.spot_size) if t == "SPOT" else np.pi,
-                   spot_blend=float(light.spot_blend) if t == "SPOT" else 0.0, name=name)
+                   spot_blend=float(light.spot_blend) if t == "SPOT" else 0.0,
+                   # Measured: with Soft Falloff (Cycles' default) E = I cos / (d^2 + r^2).
+                   soft_falloff=bool(getattr(light, "use_soft_falloff", True)), name=name)
         rows["l"].append(row)
         probes.append(pos)
         probe_owner.append(-1)
@@ -884,4 +886,5 @@ def _lamps_from_rows(rows) -> Lamps:
                  angle=np.array([x["angle"] for x in r], np.float64),
                  spot_size=np.array([x["spot_size"] for x in r], np.float64),
                  spot_blend=np.array([x["spot_blend"] for x in r], np.float64),
+                 soft_falloff=np.array([x.get("soft_falloff", False) for x in r], bool),
                  name=[x["name"] for x in r])

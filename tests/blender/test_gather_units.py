@@ -238,6 +238,8 @@ def test_point_light_soft_falloff_is_d2_plus_r2(fresh):
     img = render_cycles(samples=64)
     check(img, soft, tol=5e-3)
     assert img.mean() < 0.9 * plain.mean()             # the point formula is ~14 % too bright here
+    # The gathered lamp carries the flag the core's lamp factor uses (core/lamps.py).
+    assert bool(s.lamps.soft_falloff[0])
 
 
 def test_spot_light(fresh):
