@@ -249,3 +249,12 @@ def test_memory_budget_stops_refinement_with_a_warning():
     sol = solver.solve(scenes.cornell_box(), SolverSettings(memory_budget_mb=0.5))
     assert any("memory budget" in w for w in sol.stats["warnings"])
     assert np.all(np.isfinite(sol.B))
+
+
+def test_soft_falloff_lamp_factor():
+    from core import lamps as lamp_mod
+    L = Lamps().add(0, position=(0, 0, 1.0), intensity=1.0, radius=0.5, soft_falloff=True)
+    L = L.add(0, position=(0, 0, 1.0), intensity=1.0, radius=0.5, soft_falloff=False)
+    p = np.zeros((2, 3)); n = np.tile([0.0, 0, 1], (2, 1))
+    f = lamp_mod.irradiance_factor(L, np.array([0, 1]), p, n)
+    np.testing.assert_allclose(f, [1 / (1 + 0.25), 1.0], rtol=1e-12)
