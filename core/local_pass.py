@@ -6,55 +6,92 @@ pass paper, section 3)::
     B(x) = E(x) + rho(x) H(x),   H(x) = sum over the links of e AND of every ancestor of e of
                                          B_src * FF(x, src) * V(x, src)
 
-=======  ==================================================================================
-method   FF(x, src)                          V(x, src)
-=======  ==================================================================================
-A        (none: B(x) = the leaf's stored radiosity, rho(x) E(x) applied for textures)
-B        exact point-to-polygon (clusters:   the link's stored V
-         bounded isotropic estimate; lamps:
-         cos/d^2; sky cells: Lambert at
-         infinity)
-C        as B                                 ``rays`` shadow rays to every link's source
-D        as B                                 rays (as C) for primary sources, stored V else
-E        as B                                 a budget of ``rays`` rays per point, importance-
-                                              sampled over the links (below)
-F        as B                                 as E over the links not flagged fully visible;
-                                              fully visible links use V = 1 and get no ray
-=======  ==================================================================================
+=========  ================================================================================
+method     what is recomputed at x
+=========  ================================================================================
+A          nothing: H(x) = the irradiance stored at the leaf (B = E + rho H; rho from the
+           texture at x when there is one, else B is exactly the stored leaf radiosity)
+A_SMOOTH   A, box-filtered over a window one leaf wide around x (continuous across leaves)
+B          FF(x, src) exactly (below); V = the link's stored visibility
+C          FF(x, src) and V(x, src) by ``rays`` shadow rays to every contributing link
+D          as C for links whose source is a primary source (emitter, lamp, sky), else as B
+E          a budget of ``rays`` rays per point importance-sampled over the links (below)
+F          as E over the links not flagged fully visible; fully visible links use V = 1
+=========  ================================================================================
 
-E and F (paper eq. 5). The links of a leaf are ordered and given the discrete distribution
-``p_i = (1 - u) C_i / D + u / n`` with ``C_i = B_src,i F_i V_i`` from the *stored* link values,
-``D = sum_i C_i`` -- the irradiance stored at the node, the paper's denominator (for F the sum over
-the non-fully-visible links only) -- and a uniform share ``u`` so that no link has probability 0.
-N = ``rays`` links are drawn per point (inverse CDF by ``np.searchsorted`` on prefix sums); a drawn
-link casts one ray to a random point of its source. The estimate is the control-variate form
+Form factors FF(x, src)
+-----------------------
+* surface elements: the exact point-to-polygon form factor (Lambert's contour formula, float64
+  relative to x). Pairs whose source lies wholly above x's horizon and strictly in front of
+  which x lies (nearly all) take a fast path without clipping (:func:`lambert_unclipped`); the
+  rest -- sources straddling the horizon, points on a source's plane or edge -- go through
+  :func:`core.form_factors.point_to_polygon` with clipping and the on-edge limit, nudged into
+  x's own leaf.
+* clusters: the bounded isotropic estimate of :func:`core.form_factors.cluster_form_factor`;
+* lamps: ``cos / d^2`` (times the spot cone); sky cells: Lambert's formula at infinity.
 
-    H(x) = sum_i B_i FF_i(x) V_i  +  (1/N) sum_j B_kj FF_kj(x) (v_j - V_kj) / p_kj
+Visibility by rays
+------------------
+A shadow ray goes from x to a uniform random point of the *part of the source above x's
+horizon* (the source clipped by x's tangent plane): the form factor already excludes the part
+below, and rays aimed there would hit x's own surface and bias V low (they did: 5-16 % too little
+indirect light on the Cornell box blocks before this). V = the fraction of unblocked rays, as in
+the paper. Clusters take a point of one of their polygons chosen by area; sky cells a direction in
+the cell above the horizon; lamps a point of the lamp's disc.
 
-which is unbiased for the ray-traced visibility whatever the stored V, and reduces to the paper's
-figure 2 -- "a link that gets no ray keeps its stored visibility" -- for links that draw no ray,
-while a link that draws its expected share ``N p_i`` of rays gets exactly the fraction of its rays
-that passed.
+E and F (paper eq. 5)
+---------------------
+Over the sampled links S of x (E: every link with FF(x) > 0; F: those not flagged fully visible)
+the contributions ``c_i = lum(B_src,i) FF_i(x) V_i`` (stored V) define the discrete distribution
 
-Memory: (point, link) pairs are built per chunk of points so that a chunk holds at most
-``settings.chunk_pairs`` pairs.
+    p_i = (1 - u) c_i / sum_S c  +  u / |S|        (u = ``uniform_share``)
+
+The paper's CDF divides by the radiosity stored at the node; here the denominator is the sum of
+the c_i at the point itself, which is what makes the CDF end at exactly 1 (the stored value is
+an area average and differs from the point's sum). For F the sum runs over the non-fully-visible
+links only, as the paper says. The uniform share guarantees every contributing link a
+probability > 0. ``rays`` = N draws per point, stratified on the CDF (draw j uses (j + U_j) / N,
+found by a binary search of the prefix sums); each draw casts one ray. The estimate is
+
+    H(x) = sum_i B_i FF_i V_i  +  (1/N) sum_j B_kj FF_kj (v_j - V_kj) / p_kj
+
+(V_i stored, v_j the ray's 0/1 visibility). It is unbiased for C's expectation, whatever the
+stored V: E[(v - V)/p] summed over the draws gives sum_i B_i FF_i (V_true,i - V_i). A link that
+draws no ray keeps its stored visibility -- the paper's figure 2 -- and a link that draws its
+expected share N p_i of rays gets the fraction of its rays that passed, as in the paper.
+
+Performance
+-----------
+Points are sorted by leaf; a chunk takes consecutive points until ``settings.chunk_pairs``
+(point, link) pairs; chunks run on :data:`THREADS` threads (numpy and Embree release the GIL),
+each with its own random stream (``default_rng([seed, chunk])``: reproducible whatever the thread
+timing).
 """
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import form_factors as ff
 from . import lamps as lamp_mod
-from .geometry import polygon_normals_areas
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .sampling import pick_by_area, points_on_polygons
 from .scene import SceneError
 from .settings import METHODS, LocalPassSettings, check_cancel, report
-from .sky import sample_cell_directions
-from .visibility import RayCaster
+
+#: Worker threads for the shading chunks.
+THREADS = 2
+#: Pairs per vectorised block inside a chunk (keeps temporaries in cache).
+BLOCK = 1 << 14
+#: Largest chunk in pairs regardless of ``settings.chunk_pairs`` (several chunks feed the threads).
+MAX_CHUNK_PAIRS = 1 << 20
+#: A point closer than this fraction of a source's size to the source's plane takes the exact
+#: (clipped, on-edge) path rather than the fast unclipped one.
+ON_PLANE_REL = 1e-6
+
+_TWO_PI = 2.0 * np.pi
 
 
 @dataclass
@@ -66,8 +103,92 @@ class ShadeResult:
     stats: dict = field(default_factory=dict)
 
 
+# ------------------------------------------------------------------------------ geometry kernels
+def lambert_unclipped(R, nx):
+    """Point-to-polygon form factors from vertices relative to the points, no clipping.
+
+    R (3, 4, m) component-major vertices relative to x (triangles repeat vertex 2), nx (3, m)
+    unit normals. Valid when x lies strictly in front of the (one-sided) polygon and every vertex
+    is on or above x's horizon; then ``F = -(1/2 pi) sum_i gamma_i n.c_i/|c_i|`` (see
+    :mod:`core.form_factors`), clamped to [0, 1].
+    """
+    B = np.roll(R, -1, axis=1)
+    c0 = R[1] * B[2] - R[2] * B[1]
+    c1 = R[2] * B[0] - R[0] * B[2]
+    c2 = R[0] * B[1] - R[1] * B[0]
+    nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+    dt = R[0] * B[0] + R[1] * B[1] + R[2] * B[2]
+    g = np.arctan2(nc, dt)
+    proj = nx[0][None] * c0 + nx[1][None] * c1 + nx[2][None] * c2
+    pos = nc > 0
+    term = np.where(pos, g * proj / np.where(pos, nc, 1.0), 0.0)
+    return np.clip(-term.sum(axis=0) / _TWO_PI, 0.0, 1.0)
+
+
+def clip_polygons(Q, d):
+    """Clip convex polygons (m, K, 3) to ``d >= 0`` (d (m, K) per vertex); Sutherland-Hodgman.
+
+    Returns the clipped polygons (m, K + 1, 3), compacted to the front and padded by repeating the
+    last vertex (zero-length edges, zero-area fan triangles), and their vertex counts (m,).
+    """
+    m, K, _ = Q.shape
+    ins = d >= 0
+    Qn = np.roll(Q, -1, axis=1)
+    dn = np.roll(d, -1, axis=1)
+    cross = ins != np.roll(ins, -1, axis=1)
+    t = np.where(cross, d / np.where(cross, d - dn, 1.0), 0.0)
+    cand = np.empty((m, 2 * K, 3))
+    cand[:, 0::2] = Q
+    cand[:, 1::2] = Q + t[..., None] * (Qn - Q)
+    valid = np.empty((m, 2 * K), bool)
+    valid[:, 0::2] = ins
+    valid[:, 1::2] = cross
+    order = np.argsort(~valid, axis=1, kind="stable")
+    cnt = valid.sum(axis=1)
+    take = np.minimum(np.arange(K + 1)[None], np.maximum(cnt - 1, 0)[:, None])
+    idx = np.take_along_axis(order, take, axis=1)
+    return np.take_along_axis(cand, idx[..., None], axis=1), cnt
+
+
+def sample_convex(Q, u1, u2):
+    """Uniform points on convex polygons (m, K, 3) (padded by repeated vertices) for uniform
+    (u1, u2) in [0, 1)^2: a fan triangle chosen by area with u1 (rescaled), then uniform inside
+    it. Stratification of (u1, u2) carries over. Returns points (m, 3) and polygon areas (m,)."""
+    a = Q[:, 1:-1] - Q[:, :1]
+    b = Q[:, 2:] - Q[:, :1]
+    area = 0.5 * np.linalg.norm(np.cross(a, b), axis=2)            # (m, K-2)
+    cum = np.cumsum(area, axis=1)
+    tot = cum[:, -1]
+    x = u1 * tot
+    i = np.minimum((cum <= x[:, None]).sum(axis=1), area.shape[1] - 1)
+    prev = np.where(i > 0, np.take_along_axis(cum, np.maximum(i - 1, 0)[:, None], 1)[:, 0], 0.0)
+    ai = np.take_along_axis(area, i[:, None], 1)[:, 0]
+    w = np.clip(np.where(ai > 0, (x - prev) / np.where(ai > 0, ai, 1.0), 0.5), 0.0, 1.0)
+    s = np.sqrt(w)
+    p0 = Q[:, 0]
+    p1 = np.take_along_axis(Q, (i + 1)[:, None, None].repeat(3, 2), 1)[:, 0]
+    p2 = np.take_along_axis(Q, (i + 2)[:, None, None].repeat(3, 2), 1)[:, 0]
+    y = (1 - s)[:, None] * p0 + (s * (1 - u2))[:, None] * p1 + (s * u2)[:, None] * p2
+    return y, tot
+
+
+def stratified_pairs(rng, count, R):
+    """(u1, u2) for ``count`` sets of R samples: a jittered k x k grid when R = k^2, else u1
+    stratified in 1D and u2 random; shape (count * R,)."""
+    k = int(round(np.sqrt(R)))
+    j = np.tile(np.arange(R), count)
+    if k * k == R:
+        u1 = (j % k + rng.random(count * R)) / k
+        u2 = (j // k + rng.random(count * R)) / k
+    else:
+        u1 = (j + rng.random(count * R)) / R
+        u2 = rng.random(count * R)
+    return u1, u2
+
+
+# ------------------------------------------------------------------------------ the local pass
 class LocalPass:
-    """Per-solution state of the local pass (the ray caster, the link lists per leaf)."""
+    """Per-solution state of the local pass (ray caster, link lists per node, node tables)."""
 
     def __init__(self, solution):
         self.sol = solution
@@ -76,13 +197,17 @@ class LocalPass:
         sc = solution.scene
         self.caster = getattr(solution, "_caster", None)
         if self.caster is None:
+            from .visibility import RayCaster
             self.caster = RayCaster(sc.poly_vertices, sc.poly_nverts, sc.poly_casts_shadow,
                                     scene_size=sc.size)
             solution._caster = self.caster
         self.order, self.start = solution.links_by_receiver()
-        sides = h.sides
-        self.cum_side_area = np.cumsum(sides.area[h.side_order])
-        self._chains = {}
+        nd = h.nodes
+        n = nd.n
+        self.kind = nd.kind[:n].copy()
+        self.lum = solution.B.mean(axis=1)
+        self.size = np.linalg.norm(nd.hi[:n] - nd.lo[:n], axis=1)
+        self.cum_side_area = np.cumsum(h.sides.area[h.side_order])
 
     # ------------------------------------------------------------------ locate
     def locate(self, points, normals, polygons):
@@ -99,10 +224,8 @@ class LocalPass:
         return side, leaf
 
     def chain_links(self, leaves):
-        """Links received by each leaf and its ancestors: (owner position (M,), link (M,)).
-
-        Walks all leaves up the hierarchy one level per step (depth ~ 10-20 steps).
-        """
+        """Links received by each leaf and its ancestors: (owner position (M,), link (M,)),
+        sorted by owner. Walks all leaves up the hierarchy one level per step."""
         nd = self.h.nodes
         cur = leaves.copy()
         pos = np.arange(len(leaves))
@@ -121,70 +244,6 @@ class LocalPass:
         srt = np.argsort(o, kind="stable")
         return o[srt], l[srt]
 
-    # ------------------------------------------------------------------ shading
-    def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
-              progress=None, cancel=None) -> ShadeResult:
-        t0 = time.perf_counter()
-        method = settings.method.upper()
-        if method not in METHODS and method != "A_SMOOTH":
-            raise SceneError(f"unknown local-pass method {settings.method!r}; use one of A-F")
-        if method in "CDEF" and settings.rays < 1:
-            raise SceneError("the local pass needs at least 1 ray per point for methods C-F")
-        points = np.asarray(points, np.float64)
-        normals = np.asarray(normals, np.float64)
-        polygons = np.asarray(polygons, np.int64)
-        N = len(points)
-        sol = self.sol
-        nd = self.h.nodes
-        side, leaf = self.locate(points, normals, polygons)
-        ok = leaf >= 0
-        sides = self.h.sides
-        rho = np.zeros((N, 3))
-        rho[ok] = sides.rho[side[ok]]
-        tex_rho = _texture_reflectance(sol.scene, polygons, uv)
-        if tex_rho is not None:
-            rho = np.where(tex_rho[1][:, None], tex_rho[0], rho)
-        E = np.zeros((N, 3))
-        E[ok] = sides.emission[side[ok]]
-        H = np.zeros((N, 3))
-        stats = {"method": method, "points": int(N), "shadow_rays": 0, "pairs": 0}
-        if method in ("A", "A_SMOOTH"):
-            H[ok] = sol.H_down[leaf[ok]]
-            if method == "A_SMOOTH":
-                H[ok] = self._smooth_irradiance(points[ok], side[ok], leaf[ok])
-        else:
-            rng = np.random.default_rng(settings.seed)
-            idx = np.nonzero(ok)[0]
-            # Sort by leaf so that chunks share leaves' link lists.
-            idx = idx[np.argsort(leaf[idx], kind="stable")]
-            pos = 0
-            while pos < len(idx):
-                check_cancel(cancel)
-                report(progress, "shade", pos / max(len(idx), 1))
-                # Chunk: grow until the pair budget is reached.
-                chunk = self._next_chunk(idx, pos, leaf, settings.chunk_pairs)
-                sel = idx[pos:pos + chunk]
-                pos += chunk
-                Hc, nrays, npairs = self._shade_chunk(points[sel], normals[sel], leaf[sel],
-                                                      method, settings, rng)
-                H[sel] = Hc
-                stats["shadow_rays"] += int(nrays)
-                stats["pairs"] += int(npairs)
-        B = E + rho * H
-        stats["seconds"] = time.perf_counter() - t0
-        stats["links_per_point"] = stats["pairs"] / max(N, 1)
-        stats["shadow_rays_per_point"] = stats["shadow_rays"] / max(N, 1)
-        stats["unlocated_points"] = int((~ok).sum())
-        report(progress, "shade", 1.0)
-        return ShadeResult(B, H, stats)
-
-    def _next_chunk(self, idx, pos, leaf, budget):
-        """Number of points from ``idx[pos:]`` whose pairs fit in ``budget``."""
-        n_links = self._leaf_link_counts(leaf[idx[pos:pos + 65536]])
-        cum = np.cumsum(n_links)
-        k = int(np.searchsorted(cum, budget, side="right"))
-        return max(k, 1)
-
     def _leaf_link_counts(self, leaves):
         nd = self.h.nodes
         cnt = np.zeros(len(leaves), np.int64)
@@ -195,120 +254,274 @@ class LocalPass:
             cur, pos = par[keep], pos[keep]
         return cnt
 
-    def _shade_chunk(self, x, n, leaves, method, settings, rng):
+    # ------------------------------------------------------------------ shading
+    def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
+              reflectance=None, progress=None, cancel=None) -> ShadeResult:
+        t0 = time.perf_counter()
+        method = str(settings.method).upper()
+        if method not in METHODS and method != "A_SMOOTH":
+            raise SceneError(f"unknown local-pass method {settings.method!r}; use one of A-F")
+        if method in "CDEF" and settings.rays < 1:
+            raise SceneError("the local pass needs at least 1 ray per point for methods C-F")
+        if not (0.0 <= settings.uniform_share <= 1.0):
+            raise SceneError("the uniform share of the ray budget must be between 0 and 1")
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        normals = np.asarray(normals, np.float64).reshape(-1, 3)
+        polygons = np.asarray(polygons, np.int64).reshape(-1)
+        N = len(points)
+        sol = self.sol
+        sides = self.h.sides
+        side, leaf = self.locate(points, normals, polygons)
+        ok = leaf >= 0
+        rho = np.zeros((N, 3))
+        rho[ok] = sides.rho[side[ok]]
+        tex = texture_reflectance(sol.scene, polygons, uv)
+        textured = np.zeros(N, bool)
+        if tex is not None:
+            rho = np.where(tex[1][:, None], tex[0], rho)
+            textured = tex[1]
+        if reflectance is not None:
+            rho = np.where(ok[:, None], np.asarray(reflectance, np.float64).reshape(-1, 3), 0.0)
+            textured = ok.copy()
+        E = np.zeros((N, 3))
+        E[ok] = sides.emission[side[ok]]
+        H = np.zeros((N, 3))
+        stats = {"method": method, "points": int(N), "shadow_rays": 0, "pairs": 0,
+                 "pairs_fast_ff": 0, "chunks": 0}
+        t_locate = time.perf_counter() - t0
+        phase = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
+        if method in ("A", "A_SMOOTH"):
+            H[ok] = sol.H_down[leaf[ok]]
+            if method == "A_SMOOTH":
+                H[ok] = self._smooth_irradiance(points[ok], side[ok], leaf[ok])
+        else:
+            idx = np.nonzero(ok)[0]
+            idx = idx[np.argsort(leaf[idx], kind="stable")]
+            chunks = self._chunks(leaf[idx], min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS))
+            stats["chunks"] = len(chunks)
+
+            def work(ci):
+                check_cancel(cancel)
+                a, b = chunks[ci]
+                sel = idx[a:b]
+                rng = np.random.default_rng([int(settings.seed), ci])
+                return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], method,
+                                              settings, rng)
+
+            done = 0
+            if THREADS > 1 and len(chunks) > 1:
+                with ThreadPoolExecutor(max_workers=THREADS) as pool:
+                    futures = [pool.submit(work, ci) for ci in range(len(chunks))]
+                    try:
+                        for fu in futures:
+                            sel, res = fu.result()
+                            done += 1
+                            self._collect(H, stats, phase, sel, res)
+                            report(progress, "shade", done / len(chunks))
+                            check_cancel(cancel)
+                    except BaseException:
+                        for fu in futures:
+                            fu.cancel()
+                        raise
+            else:
+                for ci in range(len(chunks)):
+                    sel, res = work(ci)
+                    self._collect(H, stats, phase, sel, res)
+                    report(progress, "shade", (ci + 1) / len(chunks))
+        # Untextured points of method A return the stored leaf radiosity exactly.
+        B = E + rho * H
+        if method == "A":
+            plain = ok & ~textured
+            B[plain] = sol.B[leaf[plain]]
+        stats["seconds"] = time.perf_counter() - t0
+        stats["seconds_phases"] = {"locate": t_locate, **phase}
+        stats["links_per_point"] = stats["pairs"] / max(N, 1)
+        stats["shadow_rays_per_point"] = stats["shadow_rays"] / max(N, 1)
+        stats["unlocated_points"] = int((~ok).sum())
+        report(progress, "shade", 1.0)
+        return ShadeResult(B, H, stats)
+
+    @staticmethod
+    def _collect(H, stats, phase, sel, res):
+        Hc, nrays, npairs, nfast, times = res
+        H[sel] = Hc
+        stats["shadow_rays"] += int(nrays)
+        stats["pairs"] += int(npairs)
+        stats["pairs_fast_ff"] += int(nfast)
+        for k, v in times.items():
+            phase[k] += v
+
+    def _chunks(self, leaves_sorted, budget):
+        """[start, end) ranges of the leaf-sorted points, each with at most ``budget`` pairs."""
+        cnt = np.zeros(len(leaves_sorted), np.int64)
+        if len(leaves_sorted):
+            ul, inv = np.unique(leaves_sorted, return_inverse=True)
+            cnt = self._leaf_link_counts(ul)[inv]
+        cum = np.cumsum(cnt)
+        out = []
+        a = 0
+        n = len(leaves_sorted)
+        while a < n:
+            base = cum[a - 1] if a > 0 else 0
+            b = int(np.searchsorted(cum, base + budget, side="right"))
+            b = max(b, a + 1)
+            out.append((a, b))
+            a = b
+        return out
+
+    def _shade_chunk(self, x, nrm, leaves, method, settings, rng):
         sol = self.sol
         nd = self.h.nodes
         links = sol.links
+        t = time.perf_counter()
+        times = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
         ul, inv = np.unique(leaves, return_inverse=True)
-        lo, ll = self.chain_links(ul)               # pairs (unique leaf, link), sorted by leaf
+        lo, ll = self.chain_links(ul)
         per_leaf = np.bincount(lo, minlength=len(ul))
         leaf_start = np.concatenate([[0], np.cumsum(per_leaf)])
-        # (point, link) pairs.
         cnt = per_leaf[inv]
         pp = np.repeat(np.arange(len(x)), cnt)
         li = ll[_ranges(leaf_start[inv], leaf_start[inv] + cnt)]
         M = len(li)
         H = np.zeros((len(x), 3))
+        times["links"] += time.perf_counter() - t
         if M == 0:
-            return H, 0, 0
+            return H, 0, 0, 0, times
+        t = time.perf_counter()
         src = links.src[li]
-        Bs = sol.B[src]
+        nudge = nd.centroid[leaves] - x
+        FF, nfast = self.point_form_factors(x, nrm, pp, src, nudge)
+        times["form_factors"] += time.perf_counter() - t
+        t = time.perf_counter()
         Vst = links.V[li]
         flags = links.flags[li]
-        FF = self.point_form_factors(x[pp], n[pp], src, li)
-        V = Vst.copy()
+        live = FF > 0
         nrays = 0
-        if method in ("C", "D"):
-            sel = np.arange(M) if method == "C" else np.nonzero(flags & PRIMARY)[0]
-            R = settings.rays
-            # Fully visible links need no ray in C either? C recomputes every visibility (paper).
+        if method == "B":
+            w = FF * Vst
+        elif method in ("C", "D"):
+            w = FF * Vst
+            sel = np.nonzero(live if method == "C" else live & ((flags & PRIMARY) > 0))[0]
+            R = int(settings.rays)
             if len(sel):
                 rep = np.repeat(sel, R)
-                blocked = self.shadow_rays(x[pp[rep]], n[pp[rep]], src[rep], rng)
-                V[sel] = 1.0 - blocked.reshape(-1, R).mean(axis=1)
-                nrays = len(rep)
-            contrib = Bs * (FF * V)[:, None]
-        elif method == "B":
-            contrib = Bs * (FF * V)[:, None]
+                u1, u2 = stratified_pairs(rng, len(sel), R)
+                blocked, valid = self.shadow_rays(x[pp[rep]], nrm[pp[rep]], src[rep], u1, u2)
+                nrays = int(valid.sum())
+                nv = valid.reshape(-1, R).sum(axis=1)
+                vis = (valid & ~blocked).reshape(-1, R).sum(axis=1)
+                V = np.where(nv > 0, vis / np.maximum(nv, 1), Vst[sel])
+                w[sel] = FF[sel] * V
         else:  # E, F
-            sampled = np.ones(M, bool) if method == "E" else (flags & FULLY_VISIBLE) == 0
-            if method == "F":
-                V = np.where(sampled, Vst, 1.0)
-            lum = Bs.mean(axis=1)
-            # Importance from the stored link values (paper eq. 5); the denominator is the
-            # stored irradiance of the node chain (sum of C_i over the sampled links).
-            Ci = np.where(sampled, lum * links.F[li] * Vst, 0.0)
-            # Per point: prefix sums over its pairs (pairs are contiguous per point).
-            pstart = np.concatenate([[0], np.cumsum(cnt)])
-            nsamp = np.bincount(pp, weights=sampled.astype(float), minlength=len(x))
-            D = np.bincount(pp, weights=Ci, minlength=len(x))
-            u = settings.uniform_share
-            has = nsamp > 0
+            fully = (flags & FULLY_VISIBLE) > 0
+            S = live if method == "E" else live & ~fully
+            Vbar = np.where(fully, 1.0, Vst) if method == "F" else Vst
+            w = FF * Vbar
+            c = np.where(S, self.lum[src] * FF * Vst, 0.0)
+            n = len(x)
+            nS = np.bincount(pp, weights=S, minlength=n)
+            D = np.bincount(pp, weights=c, minlength=n)
+            u = float(settings.uniform_share)
+            Dp = D[pp]; nSp = nS[pp]
             with np.errstate(divide="ignore", invalid="ignore"):
-                p = np.where(sampled,
-                             np.where(D[pp] > 0, (1 - u) * Ci / np.where(D[pp] > 0, D[pp], 1), 0)
-                             + np.where(D[pp] > 0, u, 1.0) / np.maximum(nsamp[pp], 1), 0.0)
-            base = Bs * (FF * V)[:, None]
-            contrib = base
-            Np = settings.rays
-            pts_with = np.nonzero(has)[0]
-            if len(pts_with):
+                p = np.where(S, np.where(Dp > 0, (1 - u) * c / np.where(Dp > 0, Dp, 1.0)
+                                         + u / np.maximum(nSp, 1), 1.0 / np.maximum(nSp, 1)),
+                             0.0)
+            pts = np.nonzero(nS > 0)[0]
+            Nr = int(settings.rays)
+            if len(pts):
                 cdf = np.cumsum(p)
-                # Offset of each point's block in the global cumulative array.
+                pstart = np.concatenate([[0], np.cumsum(np.bincount(pp, minlength=n))])
                 before = np.where(pstart[:-1] > 0, cdf[np.maximum(pstart[:-1] - 1, 0)], 0.0)
-                total = cdf[np.maximum(pstart[1:] - 1, 0)] - before
-                pr = np.repeat(pts_with, Np)
-                r = before[pr] + rng.random(len(pr)) * total[pr]
+                total = cdf[pstart[1:] - 1] - before
+                pr = np.repeat(pts, Nr)
+                j = np.tile(np.arange(Nr), len(pts))
+                r = before[pr] + (j + rng.random(len(pr))) / Nr * total[pr]
                 k = np.searchsorted(cdf, r, side="right")
                 k = np.clip(k, pstart[pr], pstart[pr + 1] - 1)
-                # Guard against landing on a zero-probability pair at the block edge.
-                k = np.where(p[k] > 0, k, _nearest_positive(p, k, pstart[pr], pstart[pr + 1]))
-                blocked = self.shadow_rays(x[pr], n[pr], src[k], rng)
-                nrays = len(k)
-                v = 1.0 - blocked
+                bad = p[k] <= 0
+                if bad.any():
+                    k[bad] = _nearest_positive(p, k[bad], pstart[pr[bad]], pstart[pr[bad] + 1])
+                u1, u2 = rng.random(len(k)), rng.random(len(k))
+                blocked, valid = self.shadow_rays(x[pp[k]], nrm[pp[k]], src[k], u1, u2)
+                nrays = int(valid.sum())
+                v = np.where(valid, (~blocked).astype(float), Vbar[k])
                 pk = p[k]
-                w = np.where(pk > 0, (v - V[k]) / (Np * np.where(pk > 0, pk, 1.0)), 0.0)
-                corr = Bs[k] * (FF[k] * w)[:, None]
-                # Add the correction to the pair it belongs to.
-                contrib = base.copy()
-                for c in range(3):
-                    contrib[:, c] += np.bincount(k, weights=corr[:, c], minlength=M)
-        for c in range(3):
-            H[:, c] = np.bincount(pp, weights=contrib[:, c], minlength=len(x))
-        return H, nrays, M
+                corr = FF[k] * (v - Vbar[k]) / (Nr * pk)
+                w = w + np.bincount(k, weights=corr, minlength=M)
+        times["rays"] += time.perf_counter() - t
+        t = time.perf_counter()
+        B = sol.B
+        for ch in range(3):
+            H[:, ch] = np.bincount(pp, weights=w * B[src, ch], minlength=len(x))
+        times["sum"] += time.perf_counter() - t
+        return H, nrays, M, nfast, times
 
-    # ------------------------------------------------------------------ pieces
-    def point_form_factors(self, x, n, src, link_idx):
-        """FF(x, src) (M,) for each (point, link source) pair, by source kind."""
+    # ------------------------------------------------------------------ form factors
+    def point_form_factors(self, x, n, pp, src, nudge=None):
+        """FF(x[pp], src) (M,) for (point, link source) pairs, by source kind; and the number of
+        pairs that took the fast unclipped path. ``nudge`` (N, 3): directions into each point's
+        own element (for points on a source's edge)."""
         sol = self.sol
         nd = self.h.nodes
-        kind = nd.kind[src]
-        F = np.zeros(len(src))
-        m = kind == ELEMENT
-        if m.any():
-            s = src[m]
-            F[m] = ff.point_to_polygon(x[m], n[m], nd.verts[s], nd.nverts[s],
-                                       poly_normals=nd.normal[s])
+        kind = self.kind[src]
+        M = len(src)
+        F = np.zeros(M)
+        nfast = 0
+        m = np.nonzero(kind == ELEMENT)[0]
+        for s in range(0, len(m), BLOCK):
+            b = m[s:s + BLOCK]
+            F[b], k = self._element_ff(x, n, pp[b], src[b], nudge)
+            nfast += k
         m = kind == CLUSTER
         if m.any():
             s = src[m]
-            f, _ = ff.cluster_form_factor(x[m], n[m], np.zeros(m.sum()), np.zeros(m.sum(), bool),
+            k = int(m.sum())
+            f, _ = ff.cluster_form_factor(x[pp[m]], n[pp[m]], np.zeros(k), np.zeros(k, bool),
                                           nd.centroid[s], nd.normal[s], nd.area[s],
-                                          np.ones(m.sum(), bool),
-                                          src_radius=0.5 * np.linalg.norm(nd.hi[s] - nd.lo[s], axis=1),
-                                          recv_radius=np.zeros(m.sum()))
+                                          np.ones(k, bool), src_radius=0.5 * self.size[s],
+                                          recv_radius=np.zeros(k))
             F[m] = f
         m = kind == LAMP
         if m.any():
-            F[m] = lamp_mod.irradiance_factor(sol.scene.lamps, sol.lamp_index[src[m]], x[m], n[m],
-                                              sol.scene.size)
+            F[m] = lamp_mod.irradiance_factor(sol.scene.lamps, sol.lamp_index[src[m]], x[pp[m]],
+                                              n[pp[m]], sol.scene.size)
         m = kind == SKY
         if m.any():
-            F[m] = ff.directions_to_polygon_at_infinity(n[m], sol.sky_corners[sol.sky_index[src[m]]])
-        return F
+            F[m] = ff.directions_to_polygon_at_infinity(n[pp[m]],
+                                                        sol.sky_corners[sol.sky_index[src[m]]])
+        return F, nfast
 
-    def shadow_rays(self, x, n, src, rng):
-        """One shadow ray per row from x (offset along n) to a random point of ``src``: blocked (M,)."""
+    def _element_ff(self, x, n, p, s, nudge):
+        nd = self.h.nodes
+        V = nd.verts[s]                                         # (m, 4, 3)
+        R = V.transpose(2, 1, 0) - x[p].T[:, None]              # (3, 4, m)
+        nx = n[p].T
+        ns = nd.normal[s].T
+        d = np.einsum("im,ikm->km", nx, R)                      # heights above x's horizon
+        h = -np.einsum("im,im->m", ns, R[:, 0])                 # height of x in front of src
+        tol = ON_PLANE_REL * self.size[s]
+        fast = (d >= 0).all(axis=0) & (h > tol)
+        out = np.zeros(len(s))
+        if fast.all():
+            return lambert_unclipped(R, nx), len(s)
+        if fast.any():
+            out[fast] = lambert_unclipped(R[:, :, fast], nx[:, fast])
+        rest = np.nonzero(~fast & (h > -tol) & (d > 0).any(axis=0))[0]
+        if len(rest):
+            out[rest] = ff.point_to_polygon(
+                x[p[rest]], n[p[rest]], V[rest], nd.nverts[s[rest]],
+                poly_normals=nd.normal[s[rest]],
+                nudge=None if nudge is None else nudge[p[rest]])
+        return out, int(fast.sum())
+
+    # ------------------------------------------------------------------ visibility
+    def shadow_rays(self, x, n, src, u1, u2):
+        """One shadow ray per row from x (offset along n) towards ``src`` at sample (u1, u2).
+
+        Returns (blocked (M,), valid (M,)); ``valid`` is False where no part of the source lies
+        above x's horizon (no ray is cast; the caller keeps the stored visibility).
+        """
         sol = self.sol
         h = self.h
         nd = h.nodes
@@ -317,86 +530,117 @@ class LocalPass:
         o = x + n * eps
         M = len(src)
         blocked = np.zeros(M, bool)
-        kind = nd.kind[src]
-        u1 = rng.random(M); u2 = rng.random(M)
-        m = kind == ELEMENT
-        if m.any():
+        valid = np.ones(M, bool)
+        kind = self.kind[src]
+        m = np.nonzero(kind == ELEMENT)[0]
+        if len(m):
             s = src[m]
-            tgt = points_on_polygons(nd.verts[s], nd.nverts[s], u1[m], u2[m]) + nd.normal[s] * eps
-            blocked[m] = c.segment_blocked(o[m], tgt)
-        m = kind == CLUSTER
-        if m.any():
+            Q = nd.verts[s]
+            d = np.einsum("mi,mki->mk", n[m], Q - x[m][:, None]) - 2 * eps
+            need = ~(d >= 0).all(axis=1)
+            cnt = np.full(len(m), 4)
+            if need.any():
+                Qc, cc = clip_polygons(Q[need], d[need])
+                Qf = np.empty((len(m), 5, 3))
+                Qf[:, :4] = Q; Qf[:, 4] = Q[:, 3]
+                Qf[need] = Qc
+                Q = Qf
+                cnt[need] = cc
+            y, area = sample_convex(Q, u1[m], u2[m])
+            ok = (cnt >= 3) & (area > 0)
+            tgt = y + nd.normal[s] * eps
+            b = np.zeros(len(m), bool)
+            if ok.any():
+                b[ok] = c.segment_blocked(o[m[ok]], tgt[ok])
+            blocked[m] = b
+            valid[m] = ok
+        m = np.nonzero(kind == CLUSTER)[0]
+        if len(m):
             s = src[m]
-            side_pos = pick_by_area(rng, self.cum_side_area, nd.side_start[s], nd.side_end[s], 1)[:, 0]
-            side = h.side_order[side_pos]
+            # u1 picks one of the cluster's sides by area, and its remainder the point on it.
+            cum = self.cum_side_area
+            a, b = nd.side_start[s], nd.side_end[s]
+            base = np.where(a > 0, cum[np.maximum(a - 1, 0)], 0.0)
+            xpos = base + u1[m] * (cum[b - 1] - base)
+            pos = np.clip(np.searchsorted(cum, xpos, side="right"), a, b - 1)
+            lo_ = np.where(pos > 0, cum[np.maximum(pos - 1, 0)], 0.0)
+            wid = cum[pos] - lo_
+            uu = np.clip(np.where(wid > 0, (xpos - lo_) / np.where(wid > 0, wid, 1.0), 0.5), 0, 1)
+            side = h.side_order[pos]
             sd = h.sides
-            tgt = points_on_polygons(sd.verts[side], sd.nverts[side], u1[m], u2[m]) + sd.normal[side] * eps
+            Q = sd.verts[side]
+            y, _ = sample_convex(Q, uu, u2[m])
+            tgt = y + sd.normal[side] * eps
             blocked[m] = c.segment_blocked(o[m], tgt)
-        m = kind == LAMP
-        if m.any():
+        m = np.nonzero(kind == LAMP)[0]
+        if len(m):
             li = sol.lamp_index[src[m]]
-            _, d, tfar = lamp_mod.shadow_targets(sol.scene.lamps, li, o[m], u1[m], u2[m], h.size)
+            _, dd, tfar = lamp_mod.shadow_targets(sol.scene.lamps, li, o[m], u1[m], u2[m], h.size)
             tfar = np.where(np.isfinite(tfar), tfar - 2 * eps, 8 * h.size)
-            blocked[m] = c.ray_blocked(o[m], d, tfar)
-        m = kind == SKY
-        if m.any():
-            d = sample_cell_directions(sol.sky_corners[sol.sky_index[src[m]]], u1[m], u2[m])
-            blocked[m] = c.ray_blocked(o[m], d, np.full(int(m.sum()), 8 * h.size))
-        return blocked
+            blocked[m] = c.ray_blocked(o[m], dd, tfar)
+        m = np.nonzero(kind == SKY)[0]
+        if len(m):
+            cor = sol.sky_corners[sol.sky_index[src[m]]]            # (k, 4, 3) directions
+            d = np.einsum("mi,mki->mk", n[m], cor) - 1e-9
+            Qc, cc = clip_polygons(cor, d)
+            y, area = sample_convex(Qc, u1[m], u2[m])
+            ok = (cc >= 3) & (area > 0)
+            dirs = y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-300)
+            b = np.zeros(len(m), bool)
+            if ok.any():
+                b[ok] = c.ray_blocked(o[m[ok]], dirs[ok], np.full(int(ok.sum()), 8 * h.size))
+            blocked[m] = b
+            valid[m] = ok
+        return blocked, valid
 
+    # ------------------------------------------------------------------ method A, smooth
     def _smooth_irradiance(self, x, side, leaf):
-        """Method A, smooth variant: irradiance interpolated bilinearly between the leaf values
-        sampled at the leaf's own centre and its neighbours' (inverse-distance weights over the
-        leaves of the same side within one leaf size)."""
-        sol = self.sol
+        """Method A_SMOOTH: the stored leaf irradiance averaged over a window one leaf wide
+        centred on x (4 samples at x +- e1/2 +- e2/2 with e1, e2 the leaf's edge vectors from its
+        vertex 0, clamped into the side's polygon): continuous across leaf boundaries of equal
+        size, a blend where sizes change."""
         nd = self.h.nodes
-        H = sol.H_down
-        # Weighted mean of the leaf and the leaves touching it on the same side: approximate the
-        # neighbours by the leaves containing x +- half a leaf size along the side's two axes.
         sides = self.h.sides
         v = nd.verts[leaf]
         e1 = v[:, 1] - v[:, 0]
-        e2 = v[:, -1] - v[:, 0]
-        acc = np.zeros((len(x), 3)); wsum = np.zeros(len(x))
-        cen = nd.centroid[leaf]
-        for a, b in ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)):
-            q = x + 0.5 * a * e1 + 0.5 * b * e2
+        e2 = np.where((nd.nverts[leaf] == 4)[:, None], v[:, 3] - v[:, 0], v[:, 2] - v[:, 0])
+        acc = np.zeros((len(x), 3))
+        for a, b in ((-1, -1), (1, -1), (-1, 1), (1, 1)):
+            q = x + 0.25 * a * e1 + 0.25 * b * e2
             s, t = inverse_parametric(sides.verts[side], sides.nverts[side], q)
-            inside = (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-            lf = self.h.locate(side, s, t)
-            d = np.linalg.norm(nd.centroid[lf] - x, axis=1)
-            w = np.where(inside, 1.0 / (d + 1e-3 * np.sqrt(nd.area[leaf]) + 1e-300), 0.0)
-            acc += w[:, None] * H[lf]
-            wsum += w
-        del cen
-        return acc / np.maximum(wsum, 1e-300)[:, None]
+            tri = sides.nverts[side] == 3
+            st = s + t
+            over = tri & (st > 1)
+            s = np.where(over, s / np.where(over, st, 1), s)
+            t = np.where(over, t / np.where(over, st, 1), t)
+            acc += self.sol.H_down[self.h.locate(side, s, t)]
+        return acc / 4.0
 
 
 def _nearest_positive(p, k, lo, hi):
-    """For draws that hit a zero-probability pair, step back to the previous positive pair."""
+    """For draws that landed on a zero-probability pair, the nearest positive pair of the block."""
     out = k.copy()
-    bad = p[out] <= 0
-    for _ in range(64):
+    for step in range(1, 256):
+        bad = p[out] <= 0
         if not bad.any():
             break
-        out[bad] = np.maximum(out[bad] - 1, lo[bad])
-        bad = p[out] <= 0
+        dn = np.maximum(k - step, lo); up = np.minimum(k + step, hi - 1)
+        out = np.where(bad & (p[dn] > 0), dn, np.where(bad & (p[up] > 0), up, out))
     return out
 
 
-def inverse_parametric(verts, nverts, p):
+def inverse_parametric(verts, nverts, p, clip=True):
     """Parametric (s, t) of points p (N, 3) on their polygons (N, 4, 3).
 
     Triangles: barycentric weights of vertices 1 and 2 (least squares in the plane). Quads: the
-    inverse of the bilinear map, by Newton's method from the parallelogram guess (3 steps: planar
-    convex quads converge to round-off). Clipped to [0, 1].
+    inverse of the bilinear map, by Newton's method from the parallelogram guess (4 steps: planar
+    convex quads converge to round-off). Clipped to [0, 1] unless ``clip`` is False.
     """
     v0 = verts[:, 0]
     e1 = verts[:, 1] - v0
     e2 = verts[:, 2] - v0
     e3 = verts[:, 3] - v0
     r = p - v0
-    # Triangle / parallelogram guess: solve r = s e1 + t e2 (tri) or r = s e1 + t e3 (quad).
     quad = nverts == 4
     b = np.where(quad[:, None], e3, e2)
     a11 = np.einsum("ij,ij->i", e1, e1); a12 = np.einsum("ij,ij->i", e1, b)
@@ -424,13 +668,17 @@ def inverse_parametric(verts, nverts, p):
             ss = ss + (g22 * h1 - g12 * h2) / dd
             tt = tt + (g11 * h2 - g12 * h1) / dd
         s[q], t[q] = ss, tt
+    if not clip:
+        return s, t
     return np.clip(s, 0, 1), np.clip(t, 0, 1)
 
 
-def _texture_reflectance(scene, polygons, uv):
-    """(rho (N, 3), has_texture (N,)) from material textures at ``uv``, or None."""
+def texture_reflectance(scene, polygons, uv):
+    """(rho (N, 3), has_texture (N,)) from material textures at ``uv`` (nearest texel, repeat),
+    or None when there is no uv or no texture."""
     if uv is None or not any(t is not None for t in scene.material_texture):
         return None
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
     mat = scene.poly_material[polygons]
     out = np.zeros((len(polygons), 3)); has = np.zeros(len(polygons), bool)
     for m, tex in enumerate(scene.material_texture):
@@ -441,23 +689,28 @@ def _texture_reflectance(scene, polygons, uv):
             continue
         Ht, Wt = tex.shape[:2]
         u = np.mod(uv[sel, 0], 1.0); v = np.mod(uv[sel, 1], 1.0)
-        x = np.clip((u * Wt).astype(np.int64), 0, Wt - 1)
-        y = np.clip(((1 - v) * Ht).astype(np.int64), 0, Ht - 1)
-        out[sel] = np.clip(tex[y, x, :3], 0, 1)
+        xi = np.clip((u * Wt).astype(np.int64), 0, Wt - 1)
+        yi = np.clip(((1 - v) * Ht).astype(np.int64), 0, Ht - 1)
+        out[sel] = np.clip(tex[yi, xi, :3], 0, 1)
         has[sel] = True
     return out, has
 
 
 def shade_points(solution, points, normals, polygons, settings: LocalPassSettings | None = None, *,
-                 uv=None, progress=None, cancel=None) -> ShadeResult:
+                 uv=None, reflectance=None, progress=None, cancel=None) -> ShadeResult:
     """Radiosity and irradiance at surface points (see the module docstring).
 
-    points (N, 3) on the surfaces, normals (N, 3) of the side being shaded, polygons (N,) index
-    into ``solution.scene``; uv (N, 2) texture coordinates for textured materials.
+    points (N, 3) on the surfaces, normals (N, 3) of the side being shaded (the back side of a
+    two-sided polygon when it points against the polygon's normal), polygons (N,) index into
+    ``solution.scene``; uv (N, 2) texture coordinates for textured materials, or reflectance
+    (N, 3) to use instead of the material's (e.g. a texture averaged over a pixel).
+
+    Returns a :class:`ShadeResult`; ``stats`` holds the method, points, pairs (point, link),
+    shadow rays, per-point means and seconds per phase.
     """
     lp = getattr(solution, "_local_pass", None)
-    if lp is None:
+    if lp is None or lp.sol is not solution:
         lp = LocalPass(solution)
         solution._local_pass = lp
     return lp.shade(points, normals, polygons, settings or LocalPassSettings(), uv=uv,
-                    progress=progress, cancel=cancel)
+                    reflectance=reflectance, progress=progress, cancel=cancel)

@@ -1,11 +1,32 @@
-"""Images from a solution: camera rays through Embree, the local pass at every hit, a box filter.
+"""Images from a solution: coverage by camera rays, the local pass once per visible surface.
 
-``render_image(solution, camera, settings)`` shoots ``samples_per_pixel`` stratified camera rays
-per pixel (perspective or orthographic, :class:`core.scene.Camera`), finds the first camera-visible
-polygon in one Embree batch, refines each hit in float64 against its triangle, shades all hits at
-once with :func:`core.local_pass.shade_points`, and averages the samples of a pixel (a box filter
-1 pixel wide, as the shared references use). Pixels hold radiance ``B / pi`` (linear, Cycles'
-units); rays that escape see the world's radiance.
+``render_image(solution, camera, settings)`` returns an (H, W, 3) float32 image of linear radiance
+``B / pi`` (Cycles' units) with a box pixel filter one pixel wide (as the shared references), and
+statistics.
+
+Coverage and shading are decoupled
+----------------------------------
+1. **Coverage** -- ``samples_per_pixel`` stratified camera rays per pixel find *what* each pixel
+   sees: a key per sample (polygon and side, or the world). Only Embree's first-hit query runs
+   here, no float64 refinement.
+2. **Edges** -- a pixel is an edge pixel when its samples disagree *or any of its 8 neighbours
+   saw something else* (an edge that runs close to a pixel border is missed by the pixel's own
+   samples but not by its neighbours'). Edge pixels are resampled with :data:`EDGE_SAMPLES` rays.
+   Each (pixel, key) pair is a *group*. Its share of the pixel is, where possible, **exact**: the
+   polygon is projected onto the film and clipped against the pixel square (a convex polygon
+   clipped by a square); the exact area is used when every sample that falls inside that
+   projection (more than :data:`EXACT_MARGIN` pixels from its outline) hits that polygon, i.e.
+   nothing occludes it within the pixel. The remaining share of the pixel goes to the other groups
+   in proportion to their samples. The bright edge of an emitter against a dark ceiling -- the
+   largest per-pixel error by far with sampled coverage -- is thus exact.
+3. **Shading** -- one local-pass evaluation per group (:func:`core.local_pass.shade_points`), at
+   the point of the polygon seen through the group's film centroid (the pixel centre for interior
+   pixels; the exact clipped region's centroid, or the mean of the group's samples), computed
+   exactly in float64 by intersecting that camera ray with the polygon's plane and clamped into
+   the polygon. Textured materials use the mean texture reflectance over the group's samples.
+4. **Compose** -- pixel = sum over its groups of share x radiance; world samples see the sky.
+
+A pixel inside one polygon costs one local-pass evaluation however many samples found it.
 """
 from __future__ import annotations
 
@@ -14,9 +35,29 @@ import time
 import numpy as np
 
 from . import sky as sky_mod
-from .local_pass import shade_points
+from .geometry import polygon_point
+from .local_pass import inverse_parametric, shade_points, texture_reflectance
 from .settings import LocalPassSettings, check_cancel, report
 from .visibility import RayCaster
+
+#: Camera samples per edge pixel (a 16 x 16 jittered grid).
+EDGE_SAMPLES = 256
+
+#: Samples closer than this (in pixels) to a projected polygon's outline are not used to decide
+#: whether the polygon is occluded within a pixel (Embree's float32 hits near an edge may land on
+#: either side).
+EXACT_MARGIN = 1e-3
+
+#: Camera samples traced per batch (bounds memory: ~100 bytes per sample).
+SAMPLE_BATCH = 1 << 20
+
+
+# ------------------------------------------------------------------------------ camera geometry
+def _camera_frame(camera):
+    M = np.asarray(camera.matrix_world, np.float64)
+    R = M[:3, :3]
+    R = R / np.linalg.norm(R, axis=0, keepdims=True)
+    return R, M[:3, 3].copy()
 
 
 def camera_rays(camera, u, v):
@@ -26,10 +67,7 @@ def camera_rays(camera, u, v):
     """
     x = (2 * u - 1) * camera.half_width + camera.shift_x
     y = (1 - 2 * v) * camera.half_height + camera.shift_y
-    M = np.asarray(camera.matrix_world, np.float64)
-    R = M[:3, :3]
-    R = R / np.linalg.norm(R, axis=0, keepdims=True)
-    eye = M[:3, 3]
+    R, eye = _camera_frame(camera)
     if camera.kind == "ORTHO":
         local_o = np.stack([x, y, np.zeros_like(x)], axis=1)
         o = local_o @ R.T + eye
@@ -43,11 +81,33 @@ def camera_rays(camera, u, v):
     return o, d
 
 
+def project(camera, points):
+    """Film positions of world points: (U, V) in pixels (U right, V down) and ``in_front`` (bool).
+
+    The inverse of :func:`camera_rays` (times the image size). ``in_front`` is False for points
+    behind a perspective camera's near plane, whose projection is meaningless.
+    """
+    R, eye = _camera_frame(camera)
+    pc = (np.asarray(points, np.float64) - eye) @ R
+    if camera.kind == "ORTHO":
+        x, y = pc[..., 0], pc[..., 1]
+        front = np.ones(pc.shape[:-1], bool)
+    else:
+        depth = -pc[..., 2]
+        front = depth > max(float(camera.clip_start), 0.0) * 0.5
+        dd = np.where(front, depth, 1.0)
+        x, y = pc[..., 0] / dd, pc[..., 1] / dd
+    u = ((x - camera.shift_x) / camera.half_width + 1) * 0.5
+    v = (1 - (y - camera.shift_y) / camera.half_height) * 0.5
+    return u * camera.width, v * camera.height, front
+
+
 def pixel_samples(width, height, spp, rng, pixels=None):
     """Stratified film samples: u, v (P*spp,) and the pixel index of each sample.
 
     ``pixels`` restricts sampling to those pixel indices (default: all). Samples are a jittered
-    k x k grid (k = ceil(sqrt(spp))), of which the first spp strata are used.
+    k x k grid (k = ceil(sqrt(spp))), of which the first spp strata are used. Samples of a pixel
+    are contiguous.
     """
     k = int(np.ceil(np.sqrt(spp)))
     if pixels is None:
@@ -61,136 +121,343 @@ def pixel_samples(width, height, spp, rng, pixels=None):
     return (px + sx) / width, (py + sy) / height, pix
 
 
-class CameraHits:
-    """The first hits of camera rays: positions, shading normals, polygons, uv, escaped rays."""
+# ------------------------------------------------------------------------------ coverage
+class _Tracer:
+    """First hits of camera rays as keys: -1 the world, else 2 * polygon + (back side seen)."""
 
-    def merge(self, keep, other):
-        """These hits for the samples ``keep`` (mask over all samples) followed by ``other``."""
-        out = CameraHits.__new__(CameraHits)
-        kh = keep[self.hit]
-        out.hit = np.concatenate([self.hit[keep], other.hit])
-        out.t = np.concatenate([self.t[kh], other.t])
-        out.points = np.concatenate([self.points[kh], other.points])
-        out.polygons = np.concatenate([self.polygons[kh], other.polygons])
-        out.normals = np.concatenate([self.normals[kh], other.normals])
-        out.uv = None if self.uv is None else np.concatenate([self.uv[kh], other.uv])
-        return out
-
-    def __init__(self, solution, origins, directions):
+    def __init__(self, solution, camera):
         sc = solution.scene
         caster = getattr(solution, "_camera_caster", None)
         if caster is None:
             caster = RayCaster(sc.poly_vertices, sc.poly_nverts, sc.poly_camera_visible,
                                scene_size=sc.size)
             solution._camera_caster = caster
-        t, poly, tri, b1, b2 = caster.intersect(origins, directions)
-        hit = poly >= 0
-        self.hit = hit
-        ti = tri[hit]
-        t64, c1, c2 = caster.refine_hits(origins[hit], directions[hit], ti)
-        self.t = t64
-        self.points = origins[hit] + directions[hit] * t64[:, None]
-        self.polygons = poly[hit]
+        self.caster = caster
         normal = getattr(solution, "_poly_normals", None)
         if normal is None:
             normal, _ = sc.poly_normals_areas()
             solution._poly_normals = normal
-        n = normal[self.polygons]
-        facing = np.einsum("ij,ij->i", n, directions[hit]) < 0
-        self.normals = np.where(facing[:, None], n, -n)
-        self.uv = None
-        if sc.poly_uv is not None:
-            # Interpolate the polygon's vertex uv on the hit triangle.
-            first = ti < caster.n_first
-            uvp = sc.poly_uv[self.polygons]
+        self.normal = normal
+        self.scene = sc
+        self.camera = camera
+        self.textured = (sc.poly_uv is not None
+                         and any(t is not None for t in sc.material_texture))
+
+    def trace(self, u, v):
+        """Keys (N,), directions (N, 3), and texture reflectance (N, 3) or None for film samples."""
+        o, d = camera_rays(self.camera, u, v)
+        _, poly, tri, b1, b2 = self.caster.intersect(o, d)
+        hit = poly >= 0
+        back = np.zeros(len(u), bool)
+        back[hit] = np.einsum("ij,ij->i", self.normal[poly[hit]], d[hit]) > 0
+        key = np.where(hit, 2 * poly + back, -1)
+        rho = None
+        if self.textured:
+            rho = np.zeros((len(u), 3))
+            sc = self.scene
+            p = poly[hit]
+            first = tri[hit] < self.caster.n_first
+            uvp = sc.poly_uv[p]
             a = uvp[:, 0]
             b = np.where(first[:, None], uvp[:, 1], uvp[:, 2])
             c = np.where(first[:, None], uvp[:, 2], uvp[:, 3])
-            self.uv = a + c1[:, None] * (b - a) + c2[:, None] * (c - a)
+            uv = a + b1[hit][:, None] * (b - a) + b2[hit][:, None] * (c - a)
+            r, has = texture_reflectance(sc, p, uv)
+            rho[hit] = np.where(has[:, None], r, sc.poly_reflectance[p])
+        return key, d, rho
 
 
-#: Samples per pixel where a pixel's first samples see more than one polygon (or the world).
-EDGE_SAMPLES = 256
+def _edge_pixels(kmin, kmax, W, H):
+    """Pixels whose samples disagree or whose 8 neighbours' (min, max) keys differ from theirs."""
+    a = kmin.reshape(H, W); b = kmax.reshape(H, W)
+    edge = (a != b)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == 0 and dx == 0:
+                continue
+            ys = slice(max(dy, 0), H + min(dy, 0)); yd = slice(max(-dy, 0), H + min(-dy, 0))
+            xs = slice(max(dx, 0), W + min(dx, 0)); xd = slice(max(-dx, 0), W + min(-dx, 0))
+            diff = (a[ys, xs] != a[yd, xd]) | (b[ys, xs] != b[yd, xd])
+            edge[yd, xd] |= diff
+    return np.nonzero(edge.ravel())[0]
 
 
+def _clip_square(px, py, U, V, nv):
+    """Exact area and centroid of pixel squares clipped by convex projected polygons.
+
+    px, py (G,) pixel corners; U, V (G, 4) projected vertices (triangles repeat vertex 2); returns
+    area (G,) in pixels and centroid (G, 2). Sutherland-Hodgman of the square against each
+    polygon edge, in a fixed-size array (at most 8 vertices: a square cut by 4 lines).
+    """
+    G = len(px)
+    # Orientation of the projected polygon.
+    sa = 0.5 * (U * np.roll(V, -1, axis=1) - np.roll(U, -1, axis=1) * V).sum(axis=1)
+    sgn = np.where(sa >= 0, 1.0, -1.0)
+    K = 8
+    Q = np.zeros((G, K, 2))
+    sq = np.stack([np.stack([px, py], 1), np.stack([px + 1, py], 1),
+                   np.stack([px + 1, py + 1], 1), np.stack([px, py + 1], 1)], 1)
+    Q[:, :4] = sq
+    Q[:, 4:] = sq[:, 3:4]                       # padding repeats the last vertex
+    for i in range(4):
+        j = (i + 1) % 4
+        ax, ay = U[:, i], V[:, i]
+        ex, ey = U[:, j] - ax, V[:, j] - ay
+        # Triangles repeat vertex 2 in slot 3: edge 2 -> 3 has zero length and is skipped.
+        degenerate = (ex == 0) & (ey == 0)
+        d = sgn[:, None] * (ex[:, None] * (Q[:, :, 1] - ay[:, None])
+                            - ey[:, None] * (Q[:, :, 0] - ax[:, None]))
+        d = np.where(degenerate[:, None], 1.0, d)
+        ins = d >= 0
+        Qn = np.roll(Q, -1, axis=1)
+        dn = np.roll(d, -1, axis=1)
+        cross = ins != np.roll(ins, -1, axis=1)
+        t = np.where(cross, d / np.where(cross, d - dn, 1.0), 0.0)
+        cand = np.empty((G, 2 * K, 2))
+        cand[:, 0::2] = Q
+        cand[:, 1::2] = Q + t[..., None] * (Qn - Q)
+        valid = np.empty((G, 2 * K), bool)
+        valid[:, 0::2] = ins
+        valid[:, 1::2] = cross
+        # Compact the valid vertices to the front (stable), pad with the last valid one.
+        order = np.argsort(~valid, axis=1, kind="stable")
+        cnt = valid.sum(axis=1)
+        take = np.minimum(np.arange(K)[None], np.maximum(cnt - 1, 0)[:, None])
+        idx = np.take_along_axis(order, take, axis=1)
+        Q = np.take_along_axis(cand, idx[..., None], axis=1)
+        Q[cnt == 0] = 0.0
+        # Consecutive duplicates (zero-length edges) are harmless for the shoelace sums below.
+    x, y = Q[..., 0], Q[..., 1]
+    xn, yn = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    cr = x * yn - xn * y
+    A = 0.5 * cr.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cx = ((x + xn) * cr).sum(axis=1) / (6 * A)
+        cy = ((y + yn) * cr).sum(axis=1) / (6 * A)
+    ok = np.abs(A) > 0
+    cen = np.stack([np.where(ok, cx, px + 0.5), np.where(ok, cy, py + 0.5)], 1)
+    return np.abs(A), cen
+
+
+def _inside_distance(U, V, nv, qx, qy):
+    """Signed distance (pixels, > 0 inside) of points (M,) from projected convex polygons (M, 4)."""
+    sa = 0.5 * (U * np.roll(V, -1, axis=1) - np.roll(U, -1, axis=1) * V).sum(axis=1)
+    sgn = np.where(sa >= 0, 1.0, -1.0)
+    dist = np.full(len(qx), np.inf)
+    for i in range(4):
+        j = (i + 1) % 4
+        ex, ey = U[:, j] - U[:, i], V[:, j] - V[:, i]
+        L = np.hypot(ex, ey)
+        d = sgn * (ex * (qy - V[:, i]) - ey * (qx - U[:, i])) / np.where(L > 0, L, 1.0)
+        dist = np.minimum(dist, np.where(L > 0, d, np.inf))
+    return dist
+
+
+# ------------------------------------------------------------------------------ the renderer
 def render_image(solution, camera, settings: LocalPassSettings | None = None, *, progress=None,
                  cancel=None):
-    """Render ``camera``'s view: ((H, W, 3) float32 linear radiance, stats).
-
-    Coverage and shading are decoupled: ``samples_per_pixel`` camera rays per pixel find what the
-    pixel sees (cheap Embree rays); pixels whose samples disagree (an edge) are resampled with
-    :data:`EDGE_SAMPLES` rays. Then the samples of a pixel that hit the same polygon side are
-    shaded once, at their mean position (and mean uv), weighted by their share of the pixel -- a
-    box filter one pixel wide, as the shared references use. A pixel inside one polygon costs one
-    local-pass evaluation; edges are antialiased by all the samples.
-    """
+    """Render ``camera``'s view: ((H, W, 3) float32 linear radiance, stats). See the module doc."""
     settings = settings or LocalPassSettings()
     t0 = time.perf_counter()
     W, H = int(camera.width), int(camera.height)
+    npx = W * H
     spp = max(int(settings.samples_per_pixel), 1)
     rng = np.random.default_rng(settings.seed + 7919)
+    tr = _Tracer(solution, camera)
+    sc = solution.scene
     report(progress, "camera rays", 0.0)
-    check_cancel(cancel)
-    u, v, pix = pixel_samples(W, H, spp, rng)
-    o, d = camera_rays(camera, u, v)
-    hits = CameraHits(solution, o, d)
-    key = _sample_keys(solution, hits, len(u))
-    # Edge pixels: their samples do not all share one key.
-    kmin = np.full(W * H, np.iinfo(np.int64).max); kmax = np.full(W * H, -2, np.int64)
-    np.minimum.at(kmin, pix, key); np.maximum.at(kmax, pix, key)
-    edge = np.nonzero(kmin != kmax)[0]
-    weight = np.full(len(u), 1.0 / spp)
-    if len(edge) and EDGE_SAMPLES > spp:
+
+    # 1. coverage -------------------------------------------------------------------------
+    kmin = np.empty(npx, np.int64); kmax = np.empty(npx, np.int64)
+    sky_sum = np.zeros((npx, 3)) if not sc.sky.is_black else None
+    rho_sum = np.zeros((npx, 3)) if tr.textured else None
+    step = max(SAMPLE_BATCH // spp, 1)
+    for s in range(0, npx, step):
         check_cancel(cancel)
-        keep = ~np.isin(pix, edge)
-        u2, v2, pix2 = pixel_samples(W, H, EDGE_SAMPLES, rng, edge)
-        o2, d2 = camera_rays(camera, u2, v2)
-        hits2 = CameraHits(solution, o2, d2)
-        key2 = _sample_keys(solution, hits2, len(u2))
-        hits = hits.merge(keep, hits2)
-        d = np.concatenate([d[keep], d2]); pix = np.concatenate([pix[keep], pix2])
-        key = np.concatenate([key[keep], key2])
-        weight = np.concatenate([weight[keep], np.full(len(u2), 1.0 / EDGE_SAMPLES)])
-    t_cam = time.perf_counter() - t0
-    img = np.zeros((W * H, 3))
-    miss = ~hits.hit
-    if miss.any():
-        L = sky_mod.radiance(solution.scene.sky, d[miss]) * weight[miss, None]
+        report(progress, "camera rays", s / npx)
+        pixels = np.arange(s, min(s + step, npx))
+        u, v, pix = pixel_samples(W, H, spp, rng, pixels)
+        key, d, rho = tr.trace(u, v)
+        k2 = key.reshape(-1, spp)
+        kmin[pixels] = k2.min(axis=1); kmax[pixels] = k2.max(axis=1)
+        if sky_sum is not None:
+            miss = key < 0
+            if miss.any():
+                L = sky_mod.radiance(sc.sky, d[miss])
+                for c in range(3):
+                    sky_sum[:, c] += np.bincount(pix[miss], weights=L[:, c], minlength=npx)
+        if rho_sum is not None:
+            for c in range(3):
+                rho_sum[:, c] += np.bincount(pix, weights=rho[:, c], minlength=npx)
+    t_cov = time.perf_counter() - t0
+
+    # 2. edges ----------------------------------------------------------------------------
+    t = time.perf_counter()
+    edge = _edge_pixels(kmin, kmax, W, H)
+    is_edge = np.zeros(npx, bool); is_edge[edge] = True
+    inner = np.nonzero(~is_edge)[0]
+    # Interior pixels: one group each, at the pixel centre.
+    g_pix = [inner]
+    g_key = [kmin[inner]]
+    g_w = [np.ones(len(inner))]
+    g_film = [np.stack([inner % W + 0.5, inner // W + 0.5], 1)]
+    g_sky = [sky_sum[inner] / spp] if sky_sum is not None else None
+    g_rho = [rho_sum[inner] / spp] if rho_sum is not None else None
+    n_exact = 0
+    n_edge_samples = 0
+    if len(edge):
+        es = EDGE_SAMPLES if EDGE_SAMPLES > spp else spp
+        estep = max(SAMPLE_BATCH // es, 1)
+        for s in range(0, len(edge), estep):
+            check_cancel(cancel)
+            report(progress, "edges", s / len(edge))
+            res = _edge_groups(tr, edge[s:s + estep], es, rng, W, H)
+            n_exact += res["exact"]
+            n_edge_samples += res["samples"]
+            g_pix.append(res["pix"]); g_key.append(res["key"]); g_w.append(res["w"])
+            g_film.append(res["film"])
+            if g_sky is not None:
+                g_sky.append(res["sky"])
+            if g_rho is not None:
+                g_rho.append(res["rho"])
+    g_pix = np.concatenate(g_pix); g_key = np.concatenate(g_key); g_w = np.concatenate(g_w)
+    g_film = np.concatenate(g_film)
+    t_edge = time.perf_counter() - t
+
+    # 3. shading --------------------------------------------------------------------------
+    img = np.zeros((npx, 3))
+    if g_sky is not None:
+        gs = np.concatenate(g_sky)
+        miss = g_key < 0
         for c in range(3):
-            img[:, c] += np.bincount(pix[miss], weights=L[:, c], minlength=W * H)
-    hp = pix[hits.hit]
-    hw = weight[hits.hit]
-    gkey = hp * np.int64(2 * (solution.scene.n_polygons + 1)) + key[hits.hit]
-    uk, first, grp = np.unique(gkey, return_index=True, return_inverse=True)
-    G = len(uk)
-    wsum = np.bincount(grp, weights=hw, minlength=G)
-
-    def mean(a):
-        return np.stack([np.bincount(grp, weights=a[:, c] * hw, minlength=G)
-                         for c in range(a.shape[1])], 1) / wsum[:, None]
-
-    gp = mean(hits.points)
-    gn = hits.normals[first]
-    gpoly = hits.polygons[first]
-    guv = mean(hits.uv) if hits.uv is not None else None
-    res = shade_points(solution, gp, gn, gpoly, settings, uv=guv, progress=progress,
-                       cancel=cancel)
-    rad = res.radiosity / np.pi * wsum[:, None]
+            img[:, c] += np.bincount(g_pix[miss], weights=g_w[miss] * gs[miss, c], minlength=npx)
+    poly = g_key // 2
+    back = (g_key % 2) == 1
+    surf = g_key >= 0
+    # The back of a one-sided polygon (the inside of a closed mesh) carries no light.
+    has_back = solution.hierarchy.sides.back_side[np.maximum(poly, 0)] >= 0
+    dark = surf & back & ~has_back
+    shade = np.nonzero(surf & ~dark)[0]
+    pts, nrm = _film_points(tr, camera, g_film[shade], poly[shade], back[shade])
+    rho_override = np.concatenate(g_rho)[shade] if g_rho is not None else None
+    t = time.perf_counter()
+    res = shade_points(solution, pts, nrm, poly[shade], settings, reflectance=rho_override,
+                       progress=progress, cancel=cancel)
+    t_shade = time.perf_counter() - t
+    rad = res.radiosity / np.pi * g_w[shade, None]
     for c in range(3):
-        img[:, c] += np.bincount(hp[first], weights=rad[:, c], minlength=W * H)
+        img[:, c] += np.bincount(g_pix[shade], weights=rad[:, c], minlength=npx)
     stats = dict(res.stats)
     stats.update(width=W, height=H, samples_per_pixel=spp, edge_pixels=int(len(edge)),
-                 camera_rays=int(len(pix)), shading_points=int(G),
-                 shadow_rays_per_pixel=res.stats["shadow_rays"] / (W * H),
-                 links_per_pixel=res.stats["pairs"] / (W * H),
-                 seconds_camera=t_cam, seconds_shade=res.stats["seconds"],
+                 edge_samples=int(n_edge_samples), exact_coverage_groups=int(n_exact),
+                 camera_rays=int(npx * spp + n_edge_samples), shading_points=int(len(shade)),
+                 dark_backface_groups=int(dark.sum()),
+                 shadow_rays_per_pixel=res.stats["shadow_rays"] / npx,
+                 links_per_pixel=res.stats["pairs"] / npx,
+                 seconds_camera=t_cov, seconds_edges=t_edge, seconds_shade=t_shade,
                  seconds=time.perf_counter() - t0)
+    report(progress, "render", 1.0)
     return img.reshape(H, W, 3).astype(np.float32), stats
 
 
-def _sample_keys(solution, hits, n):
-    """Per camera sample: -1 for the world, else 2 * polygon + (1 if its back side is seen)."""
-    key = np.full(n, -1, np.int64)
-    back = np.einsum("ij,ij->i", hits.normals, solution._poly_normals[hits.polygons]) < 0
-    key[hits.hit] = 2 * hits.polygons + back
-    return key
+def _edge_groups(tr, pixels, es, rng, W, H):
+    """Groups (pixel, key) of edge pixels with their shares, film centroids, sky and texture."""
+    sc = tr.scene
+    u, v, pix = pixel_samples(W, H, es, rng, pixels)
+    key, d, rho = tr.trace(u, v)
+    # Groups: unique (pixel, key); samples are contiguous per pixel, keys sorted within.
+    gk = pix * np.int64(2 * sc.n_polygons + 2) + (key + 1)
+    ug, inv, cnt = np.unique(gk, return_inverse=True, return_counts=True)
+    G = len(ug)
+    gpix = ug // np.int64(2 * sc.n_polygons + 2)
+    gkey = ug % np.int64(2 * sc.n_polygons + 2) - 1
+    U = u * W; V = v * H
+    mean_u = np.bincount(inv, weights=U, minlength=G) / cnt
+    mean_v = np.bincount(inv, weights=V, minlength=G) / cnt
+    film = np.stack([mean_u, mean_v], 1)
+    share = cnt / float(es)
+    # Exact coverage of unoccluded polygons.
+    cand = np.nonzero(gkey >= 0)[0]
+    exact = np.zeros(G, bool)
+    if len(cand):
+        p = gkey[cand] // 2
+        Up, Vp, front = project(tr.camera, sc.poly_vertices[p])
+        ok = front.all(axis=1)
+        px = (gpix[cand] % W).astype(np.float64); py = (gpix[cand] // W).astype(np.float64)
+        area, cen = _clip_square(px, py, Up, Vp, sc.poly_nverts[p])
+        # Occlusion test: every sample of the pixel deep inside the projection hits the polygon.
+        # Pairs (sample, candidate group of the same pixel): samples are grouped by pixel.
+        pstart = np.searchsorted(pix, gpix[cand])          # first sample of each candidate's pixel
+        rep = np.repeat(np.arange(len(cand)), es)
+        si = (pstart[:, None] + np.arange(es)[None]).ravel()
+        dist = _inside_distance(Up[rep], Vp[rep], sc.poly_nverts[p][rep], U[si], V[si])
+        bad = (dist > EXACT_MARGIN) & (key[si] != gkey[cand][rep])
+        occluded = np.bincount(rep, weights=bad, minlength=len(cand)) > 0
+        good = ok & ~occluded & np.isfinite(area)
+        exact[cand[good]] = True
+        ex_area = np.zeros(G); ex_area[cand[good]] = area[good]
+        film[cand[good]] = cen[good]
+        # Per pixel: exact groups take their area; the rest share the remainder by samples.
+        pid = np.unique(gpix, return_inverse=True)[1]
+        P = pid.max() + 1
+        sum_exact = np.bincount(pid, weights=ex_area, minlength=P)
+        n_other = np.bincount(pid, weights=np.where(exact, 0.0, cnt), minlength=P)
+        rem = 1.0 - sum_exact
+        fallback = rem < -1e-6
+        share_ex = np.where(exact, ex_area, 0.0)
+        share_ot = np.where(exact, 0.0,
+                            np.where(n_other[pid] > 0, cnt / np.maximum(n_other[pid], 1), 0.0)
+                            * np.maximum(rem[pid], 0.0))
+        # No other group: normalise the exact ones (adjacent polygons tiling the pixel).
+        only = (n_other[pid] == 0) & (sum_exact[pid] > 0)
+        share_ex = np.where(only, share_ex / np.where(only, sum_exact[pid], 1.0), share_ex)
+        new = share_ex + share_ot
+        share = np.where(fallback[pid], share, new)
+        exact &= ~fallback[pid]
+    sky = None
+    if not sc.sky.is_black:
+        sky = np.zeros((G, 3))
+        miss = key < 0
+        if miss.any():
+            L = sky_mod.radiance(sc.sky, d[miss])
+            for c in range(3):
+                sky[:, c] = np.bincount(inv[miss], weights=L[:, c], minlength=G)
+        sky /= cnt[:, None]
+    rho_g = None
+    if rho is not None:
+        rho_g = np.stack([np.bincount(inv, weights=rho[:, c], minlength=G) for c in range(3)], 1)
+        rho_g /= cnt[:, None]
+    return {"pix": gpix, "key": gkey, "w": share, "film": film, "sky": sky, "rho": rho_g,
+            "exact": int(exact.sum()), "samples": int(len(u))}
+
+
+def _film_points(tr, camera, film, poly, back):
+    """Points of ``poly`` seen through film positions (pixels), clamped into the polygon, and
+    their normals facing the camera. float64 ray-plane intersection."""
+    sc = tr.scene
+    o, d = camera_rays(camera, film[:, 0] / camera.width, film[:, 1] / camera.height)
+    n = tr.normal[poly]
+    v0 = sc.poly_vertices[poly, 0]
+    den = np.einsum("ij,ij->i", n, d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.einsum("ij,ij->i", n, v0 - o) / den
+    p = o + d * t[:, None]
+    bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        p[bad] = sc.poly_vertices[poly[bad]].mean(axis=1)
+    p = clamp_to_polygons(sc.poly_vertices[poly], sc.poly_nverts[poly], p)
+    nrm = np.where(back[:, None], -n, n)
+    return p, nrm
+
+
+def clamp_to_polygons(verts, nverts, p):
+    """The points of the polygons (N, 4, 3) nearest (in parameter space) to p (N, 3): points on
+    the plane inside the polygon stay where they are (to round-off)."""
+    s, t = inverse_parametric(verts, nverts, p, clip=False)
+    tri = nverts == 3
+    s = np.clip(s, 0.0, 1.0); t = np.clip(t, 0.0, 1.0)
+    st = s + t
+    over = tri & (st > 1)
+    s = np.where(over, s / np.where(over, st, 1.0), s)
+    t = np.where(over, t / np.where(over, st, 1.0), t)
+    return polygon_point(verts, nverts, s, t)
