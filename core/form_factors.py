@@ -21,9 +21,11 @@ section 4)::
 (the minus sign because a polygon that faces ``x`` winds clockwise as seen from ``x``), evaluated in
 float64 relative to ``x`` on the polygon clipped to ``x``'s hemisphere.
 
-Tolerances are relative: a point is "on" a source's plane, edge or vertex when it is within
-``EDGE_TOL_REL`` times the source's size (plus a few ulps of the coordinates' magnitude, the
-resolution of the input itself).
+Tolerances are relative: a point is "on" a source's plane when it is within ``EDGE_TOL_REL``
+times the source's size (plus a few ulps of the coordinates' magnitude, the resolution of the
+input itself); then the side of approach decides the facing test. Such a point is evaluated where
+it is (reflected onto the side of approach if it lies just behind), and only points on the plane
+to round-off, and vertices or edges within round-off of them, take the analytic limit.
 """
 from __future__ import annotations
 
@@ -37,9 +39,9 @@ __all__ = [
     "element_to_element_auto", "cluster_form_factor", "auto_order", "receiver_quadrature",
 ]
 
-#: A point closer than this fraction of the source polygon's size to the source's plane (or to
-#: one of its edges or vertices) is treated as lying on it, and its value is the one-sided limit
-#: (see :func:`point_to_polygon`). 1e-9 is far above float64 round-off of geometry relative to the
+#: A point closer than this fraction of the source polygon's size to the source's plane is
+#: treated as lying on it for the facing decision (the side of approach, see
+#: :func:`point_to_polygon`). 1e-9 is far above float64 round-off of geometry relative to the
 #: point (1e-16) and of translated scenes (coordinates at 1e5 m with 1 m elements: 1e-11), and far
 #: below anything the solver resolves.
 EDGE_TOL_REL = 1e-9
@@ -240,14 +242,17 @@ def point_to_polygon(points, normals, poly_verts, poly_nverts, *, poly_normals=N
 
     Notes
     -----
-    *On-plane points and the on-edge limit.* When x lies (within ``EDGE_TOL_REL`` of the source's
-    size) on the source's plane, the contour formula is singular on the polygon's edges (|c_i| = 0
-    with ``r_i . r_{i+1} < 0``), at its vertices (r_i = 0) and on clipped edges through x, and the
-    true value depends on the side from which x is approached. This function returns the exact
-    limit of the value at ``x + delta * d`` as ``delta -> 0+``, with ``d`` the nudge direction
-    projected onto the receiver plane: rather than moving x by a size-relative amount (which
-    costs accuracy ~delta log delta), the limit is taken analytically per edge (see
-    ``_clip_and_sum``). Hence a point on the shared edge of two perpendicular walls gets 0.5 to
+    *On-plane points and the on-edge limit.* When x lies on the source's plane, the contour
+    formula is singular on the polygon's edges (|c_i| = 0 with ``r_i . r_{i+1} < 0``), at its
+    vertices (r_i = 0) and on clipped edges through x, and the true value depends on the side from
+    which x is approached. For x on the plane to round-off this function returns the exact limit
+    of the value at ``x + delta * d`` as ``delta -> 0+``, with ``d`` the nudge direction projected
+    onto the receiver plane: rather than moving x by a size-relative amount (which costs accuracy
+    ~delta log delta), the limit is taken analytically per edge (see ``_clip_and_sum``). A point
+    within ``EDGE_TOL_REL`` of the plane but resolvably off it takes the side of approach from the
+    nudge too, but is evaluated where it is (mirrored through the plane if it lies on the other
+    side): near a corner its distances to the vertex and to each wall are comparable, and the
+    values of the walls only sum to what the room subtends if each is evaluated at the same point. Hence a point on the shared edge of two perpendicular walls gets 0.5 to
     machine precision, and a point on the base line of a wall standing on a floor sees the floor as
     half its hemisphere. The side of approach decides the one-sided facing test for such points.
     On-plane points whose receiver plane is parallel to the source's (coplanar neighbours) get 0.
@@ -313,12 +318,24 @@ def _p2p_chunk(X, nX, V, nv, nS, one_sided, m):
     on = np.abs(h) <= tol
     side = np.where(on, side_on, np.sign(h))
     keep = good & (side != 0) & ~(on & (s_on <= 1e-9)) & (~one_sided | (side > 0))
+    # Within the on-plane band, a point whose height is resolvable (above round-off) is evaluated
+    # where it is -- reflected through the plane onto the side of approach when it lies on the
+    # other one -- with the plain formula: near a corner its distance to the vertex and to each
+    # wall are comparable, and snapping it onto the plane would replace its true direction to
+    # the vertex by the nudge (a point 1e-10 from two walls saw 1/4 instead of 3/8 of each:
+    # tests/core/test_hard_cases.py). Only points on the plane to round-off take the limit, and
+    # only vertices and edges within round-off of them are degenerate.
+    rtol = _COORD_ULPS * _EPS * mag
+    flip = on & (np.abs(h) > rtol) & (h * side < 0)
+    if flip.any():
+        R = R + np.where(flip, 2.0 * h, 0.0)[None, None] * nSc[:, None]
+    on = on & (np.abs(h) <= rtol)
     nkeep = np.count_nonzero(keep)
     F = np.zeros(X.shape[0])
     if nkeep >= 0.9 * len(keep):
-        F = -side * _clip_and_sum(R, nXc, dhat, tol, on)
+        F = -side * _clip_and_sum(R, nXc, dhat, rtol, on)
     elif nkeep:
-        S = _clip_and_sum(R[:, :, keep], nXc[:, keep], dhat[:, keep], tol[keep], on[keep])
+        S = _clip_and_sum(R[:, :, keep], nXc[:, keep], dhat[:, keep], rtol[keep], on[keep])
         F[keep] = -side[keep] * S
     F = np.clip(F / _TWO_PI, 0.0, 1.0)
     return np.where(keep, F, 0.0)
