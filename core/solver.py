@@ -195,6 +195,10 @@ def _node_bmax(h, B):
     return bmax
 
 
+#: Largest rho * (form-factor row sum) a leaf may keep; above it the row is scaled down.
+MAX_CONTRACTION = 0.995
+
+
 def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,).
 
@@ -275,13 +279,20 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     target = 1.0 - escape
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(leaf & (row > 0), target / row, 1.0)
-        cap = np.where(row > 1.0, 1.0 / row, 1.0)
+        # Convergence only needs rho * row < 1; capping rows at 1 would remove energy
+        # systematically (the hierarchy's row errors are two-sided, only the high ones cut).
+        rr = rho.max(axis=1) * row
+        cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
     # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
     # normalised exactly: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the
-    # ray estimate of the covered share is noisy, so rows are only scaled down, never up, which
-    # is all convergence needs.
-    closed = escape <= 0
-    scale = np.where(closed, scale, np.minimum(np.minimum(scale, 1.0), cap))
+    # ray estimate of the covered share is noisy, so rows are left as the hierarchy made them,
+    # except where rho * row would reach 1 (the iteration would not converge).
+    # "Closed" is decided per polygon side, over the rays of all its leaves: a single leaf's 16
+    # rays can miss a small opening that its neighbours see.
+    side = nd.side[:n]
+    esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
+    closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
+    scale = np.where(closed, scale, cap)
     scale = np.clip(scale, 0.5, 2.0)
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():

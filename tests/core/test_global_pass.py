@@ -58,23 +58,28 @@ def test_two_rooms_do_not_leak():
 
 def test_cornell_box_polygon_means_match_brute_force():
     """Per-polygon mean radiosity of the hierarchical solution against an all-pairs solve of a
-    uniform 16-elements-per-polygon mesh with 16 visibility rays per pair.
+    uniform mesh (16 elements per polygon, 16 visibility rays per pair, direct dense solve).
 
-    Measured agreement (default settings): worst polygon about 5-11 %, the large walls within
-    2-6 %. The tolerance here (15 %) records the current state; the issue's 2 % goal is not met
-    yet (see the README's accuracy notes)."""
+    Measured at refine_tolerance 5e-5 against a 64-elements-per-polygon reference (55 s, too
+    slow for the suite): walls, floor and ceiling within 0.1-3.3 %, block faces within
+    0.2-7.5 %, the whole box within 1 %. The 16-element reference used here is itself coarse on
+    the small block faces (10-13 % from the 64-element one there), hence the looser bound on
+    them. The issue's goal (every polygon within 2 %) is not met yet."""
     from tests.core.brute_force import solve_brute_force
     sc = scenes.cornell_box()
     ref, sides = solve_brute_force(sc, levels=2, rays=16, seed=3)
-    sol = solver.solve(sc, SolverSettings())
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=5e-5))
     ours = sol.B[sol.hierarchy.side_root]
     lum_ref = ref.mean(axis=1)
     rel = np.abs(ours.mean(axis=1) - lum_ref) / lum_ref
+    print("per-polygon relative difference:", np.round(rel, 3))
+    room = np.isin(np.asarray(sc.object_names)[sc.poly_object[sides.polygon]],
+                   ["floor", "ceiling", "back", "red", "green"])
+    assert rel[room].max() < 0.05, rel
     assert rel.max() < 0.15, rel
-    # Area-weighted over the whole box, the two agree much better.
     A = sides.area
     tot = abs((ours.mean(1) * A).sum() / (lum_ref * A).sum() - 1)
-    assert tot < 0.03, tot
+    assert tot < 0.02, tot
 
 
 def _grid_scene(n_side, seed=0):
