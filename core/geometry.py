@@ -64,8 +64,12 @@ def polygon_point(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.nd
     Quads: bilinear ``(1-s)(1-t) v0 + s(1-t) v1 + s t v2 + (1-s) t v3``. Triangles: barycentric
     ``v0 + s (v1 - v0) + t (v2 - v0)`` (callers keep s + t <= 1).
     """
+    # One expression for both: p = v0 + s e1 + t e2 + s t e3, with e2 = v2 - v0 and e3 = 0 for
+    # triangles, e2 = v3 - v0 and e3 = v0 - v1 + v2 - v3 for quads (the bilinear map expanded).
+    tri = (nverts == 3)[:, None]
+    v0 = verts[:, 0]
+    e1 = verts[:, 1] - v0
+    e2 = np.where(tri, verts[:, 2], verts[:, 3]) - v0
+    e3 = np.where(tri, 0.0, v0 - verts[:, 1] + verts[:, 2] - verts[:, 3])
     s = s[:, None]; t = t[:, None]
-    quad = ((1 - s) * (1 - t) * verts[:, 0] + s * (1 - t) * verts[:, 1] + s * t * verts[:, 2]
-            + (1 - s) * t * verts[:, 3])
-    tri = verts[:, 0] + s * (verts[:, 1] - verts[:, 0]) + t * (verts[:, 2] - verts[:, 0])
-    return np.where((nverts == 3)[:, None], tri, quad)
+    return v0 + s * e1 + t * (e2 + s * e3)
