@@ -87,6 +87,20 @@ THREADS = 2
 BLOCK = 1 << 14
 #: Largest chunk in pairs regardless of ``settings.chunk_pairs`` (several chunks feed the threads).
 MAX_CHUNK_PAIRS = 1 << 20
+#: Source opening: a link's source is replaced by its children for a receiving leaf when
+#: ``F V Delta_src > OPEN_TOLERANCE * H_leaf`` (Delta: how far the leaves under the source may be
+#: from its radiosity; clusters: all of it). None disables opening.
+OPEN_TOLERANCE = 2e-3
+#: Floor of H_leaf in that test, as a fraction of the mean leaf irradiance (dark leaves).
+OPEN_FLOOR = 1e-2
+#: Form-factor fits over a leaf (see :meth:`LocalPass._fit_entries`): accepted when the fit is
+#: within this fraction of the entry's largest node value at 13 nodes and check points; None
+#: disables the fits (every pair exact).
+INTERP_TOLERANCE = 1e-3
+#: ... or within this fraction of the leaf's irradiance (divided by the source's radiosity).
+INTERP_ABS = 1e-4
+#: Fits are tried for leaves with at least this many points in a chunk.
+INTERP_MIN_POINTS = 16
 #: A point closer than this fraction of a source's size to the source's plane takes the exact
 #: (clipped, on-edge) path rather than the fast unclipped one.
 ON_PLANE_REL = 1e-6
@@ -208,6 +222,68 @@ class LocalPass:
         self.lum = solution.B.mean(axis=1)
         self.size = np.linalg.norm(nd.hi[:n] - nd.lo[:n], axis=1)
         self.cum_side_area = np.cumsum(h.sides.area[h.side_order])
+        self.variation = self._subtree_variation()
+        leaf = (self.kind == ELEMENT) & (nd.child_start[:n] < 0)
+        self.leaf_H = solution.H_down[:n].mean(axis=1)
+        floor = OPEN_FLOOR * (float(self.leaf_H[leaf].mean()) if leaf.any() else 0.0)
+        self.open_scale = np.maximum(self.leaf_H, floor)
+        self.open_tolerance = OPEN_TOLERANCE
+
+    def _subtree_variation(self):
+        """Per node, how far the radiosity of the leaves below it may be from the node's own
+        (area-weighted mean absolute deviation, channel mean, accumulated down the subtree):
+        ``Delta = sum_c (A_c / A) (|B_c - B| + Delta_c)``, 0 at leaves. Clusters get their whole
+        radiosity: their form factor is an isotropic estimate, as uncertain as that."""
+        nd = self.h.nodes
+        n = nd.n
+        lum = self.lum
+        delta = np.zeros(n)
+        for lv in reversed(self.h.ancestors_levels()[1:]):
+            lv = lv[nd.parent[lv] >= 0]
+            par = nd.parent[lv]
+            m = (self.kind[lv] == ELEMENT) & (self.kind[par] == ELEMENT)
+            lv, par = lv[m], par[m]
+            if not len(lv):
+                continue
+            w = nd.area[lv] / np.where(nd.area[par] > 0, nd.area[par], 1.0)
+            np.add.at(delta, par, w * (np.abs(lum[lv] - lum[par]) + delta[lv]))
+        cl = self.kind == CLUSTER
+        delta[cl] = lum[cl]
+        return delta
+
+    def expand_sources(self, owner, link, leaves):
+        """The (owner, source) list of the leaves' links with sources opened where the source's
+        radiosity is not uniform enough for this receiver (see the module docstring).
+
+        Returns owner (K,), src (K,), stored V (K,), flags (K,), sorted by owner. A child of an
+        opened source inherits its link's V and flags (the children of a fully visible link are
+        fully visible)."""
+        links = self.sol.links
+        nd = self.h.nodes
+        src = links.src[link]
+        V = links.V[link]
+        fl = links.flags[link]
+        F = links.F[link]
+        if self.open_tolerance is None or not len(link):
+            return owner, src, V, fl
+        limit = self.open_tolerance * self.open_scale[leaves]
+        parts = []
+        for _ in range(64):
+            err = F * V * self.variation[src]
+            op = (err > limit[owner]) & (nd.child_start[src] >= 0) \
+                & ((self.kind[src] == ELEMENT) | (self.kind[src] == CLUSTER))
+            if not op.any():
+                break
+            parts.append((owner[~op], src[~op], V[~op], fl[~op]))
+            kids, ow = self.h.children(src[op])
+            i = np.nonzero(op)[0][ow]
+            F = F[i] * nd.area[kids] / np.where(nd.area[src[i]] > 0, nd.area[src[i]], 1.0)
+            owner, src, V, fl = owner[i], kids, V[i], fl[i]
+        parts.append((owner, src, V, fl))
+        o = np.concatenate([p[0] for p in parts])
+        srt = np.argsort(o, kind="stable")
+        return (o[srt], np.concatenate([p[1] for p in parts])[srt],
+                np.concatenate([p[2] for p in parts])[srt], np.concatenate([p[3] for p in parts])[srt])
 
     # ------------------------------------------------------------------ locate
     def locate(self, points, normals, polygons):
@@ -356,7 +432,9 @@ class LocalPass:
         cnt = np.zeros(len(leaves_sorted), np.int64)
         if len(leaves_sorted):
             ul, inv = np.unique(leaves_sorted, return_inverse=True)
-            cnt = self._leaf_link_counts(ul)[inv]
+            lo, ll = self.chain_links(ul)
+            lo = self.expand_sources(lo, ll, ul)[0]
+            cnt = np.bincount(lo, minlength=len(ul))[inv]
         cum = np.cumsum(cnt)
         out = []
         a = 0
@@ -377,24 +455,24 @@ class LocalPass:
         times = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
         ul, inv = np.unique(leaves, return_inverse=True)
         lo, ll = self.chain_links(ul)
+        lo, lsrc, lV, lfl = self.expand_sources(lo, ll, ul)
         per_leaf = np.bincount(lo, minlength=len(ul))
         leaf_start = np.concatenate([[0], np.cumsum(per_leaf)])
         cnt = per_leaf[inv]
         pp = np.repeat(np.arange(len(x)), cnt)
-        li = ll[_ranges(leaf_start[inv], leaf_start[inv] + cnt)]
+        li = _ranges(leaf_start[inv], leaf_start[inv] + cnt)
         M = len(li)
         H = np.zeros((len(x), 3))
         times["links"] += time.perf_counter() - t
         if M == 0:
             return H, 0, 0, 0, times
         t = time.perf_counter()
-        src = links.src[li]
-        nudge = nd.centroid[leaves] - x
-        FF, nfast = self.point_form_factors(x, nrm, pp, src, nudge)
+        src = lsrc[li]
+        FF, nfast = self._pair_form_factors(x, nrm, leaves, ul, inv, pp, li, lo, lsrc)
         times["form_factors"] += time.perf_counter() - t
         t = time.perf_counter()
-        Vst = links.V[li]
-        flags = links.flags[li]
+        Vst = lV[li]
+        flags = lfl[li]
         live = FF > 0
         nrays = 0
         if method == "B":
@@ -458,6 +536,93 @@ class LocalPass:
         return H, nrays, M, nfast, times
 
     # ------------------------------------------------------------------ form factors
+    def _pair_form_factors(self, x, nrm, leaves, ul, inv, pp, li, lo, lsrc):
+        """FF for every (point, entry) pair of a chunk: interpolated where a fit over the leaf
+        is proven accurate, exact elsewhere. Returns FF (M,) and the number of pairs that did not
+        take the general (clipping) path."""
+        nd = self.h.nodes
+        M = len(li)
+        FF = np.zeros(M)
+        todo = np.ones(M, bool)
+        ninterp = 0
+        if INTERP_TOLERANCE is not None:
+            per_leaf_pts = np.bincount(inv, minlength=len(ul))
+            flat = np.einsum("ij,ij->i", nrm, nd.normal[leaves]) > 1.0 - 1e-9
+            leaf_flat = np.ones(len(ul), bool)
+            np.logical_and.at(leaf_flat, inv, flat)
+            elig = np.nonzero((self.kind[lsrc] == ELEMENT) & (per_leaf_pts[lo] >= INTERP_MIN_POINTS)
+                              & leaf_flat[lo])[0]
+            if len(elig):
+                coef, good, frame = self._fit_entries(ul, lo[elig], lsrc[elig])
+                ok_entry = np.zeros(len(lo), bool)
+                ok_entry[elig[good]] = True
+                ce = np.zeros((len(lo), 6))
+                ce[elig] = coef
+                pm = np.nonzero(ok_entry[li])[0]
+                if len(pm):
+                    mono = _monomials(x, inv, *frame)
+                    e = li[pm]
+                    pt = pp[pm]
+                    f = mono[pt, 0] * ce[e, 0]
+                    for k in range(1, 6):
+                        f += mono[pt, k] * ce[e, k]
+                    FF[pm] = np.clip(f, 0.0, 1.0)
+                    todo[pm] = False
+                    ninterp = len(pm)
+        rest = np.nonzero(todo)[0]
+        nudge = nd.centroid[leaves] - x
+        F2, nfast = self.point_form_factors(x, nrm, pp[rest], lsrc[li[rest]], nudge)
+        FF[rest] = F2
+        return FF, nfast + ninterp
+
+    def _fit_entries(self, ul, lo, src):
+        """Quadratic fits of FF(x, src) over receiving leaves ``ul[lo]`` (entries (E,)).
+
+        FF is evaluated exactly at 9 nodes of the leaf (corners, edge midpoints, centre; for a
+        triangle its 3 corners, 3 edge midpoints and centroid) and fitted by least squares with
+        ``1, a, b, a^2, ab, b^2`` in the leaf's own frame; the fit is *accepted* only if it
+        matches the exact values at those nodes and at 4 check points (quarter points; triangle:
+        the centroids of the corner sub-triangles) within ``INTERP_TOLERANCE`` of the entry's
+        largest node value, or within ``INTERP_ABS`` of the leaf's irradiance in radiosity terms.
+        Returns coefficients (E, 6), accepted (E,), and the frame (centre, e1, e2, scale) per
+        unique leaf for :func:`_monomials`."""
+        nd = self.h.nodes
+        lv = ul
+        V = nd.verts[lv]
+        nv = nd.nverts[lv]
+        quad = nv == 4
+        S = np.where(quad[:, None], _NODES_QUAD[None, :, 0], _NODES_TRI[None, :, 0])
+        T = np.where(quad[:, None], _NODES_QUAD[None, :, 1], _NODES_TRI[None, :, 1])
+        K = S.shape[1]
+        P = _polygon_point(np.repeat(V, K, axis=0), np.repeat(nv, K), S.ravel(), T.ravel())
+        cen = nd.centroid[lv]
+        nrm = nd.normal[lv]
+        e1 = V[:, 1] - V[:, 0]
+        e1 = e1 / np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
+        e2 = np.cross(nrm, e1)
+        sc = np.maximum(self.size[lv], 1e-300)
+        frame = (cen, e1, e2, sc)
+        A = _monomials(P, np.repeat(np.arange(len(lv)), K), *frame).reshape(len(lv), K, 6)
+        pinv = np.linalg.pinv(A[:, :9])                        # (L, 6, 9)
+        E = len(lo)
+        node_idx = (lo[:, None] * K + np.arange(K)[None]).ravel()
+        Pn = P
+        Nn = np.repeat(nrm, K, axis=0)
+        nudge = np.repeat(cen, K, axis=0) - Pn
+        Fn = np.zeros(E * K)
+        ssrc = np.repeat(src, K)
+        for a in range(0, E * K, BLOCK):
+            b = slice(a, a + BLOCK)
+            Fn[b], _ = self._element_ff(Pn, Nn, node_idx[b], ssrc[b], nudge)
+        Fn = Fn.reshape(E, K)
+        coef = np.einsum("ekn,en->ek", pinv[lo], Fn[:, :9])
+        fit = np.einsum("enk,ek->en", A[lo], coef)
+        err = np.abs(fit - Fn).max(axis=1)
+        lum = np.maximum(self.lum[src], 1e-300)
+        tol = np.maximum(INTERP_TOLERANCE * Fn.max(axis=1),
+                         INTERP_ABS * self.open_scale[lv[lo]] / lum)
+        return coef, err <= tol, frame
+
     def point_form_factors(self, x, n, pp, src, nudge=None):
         """FF(x[pp], src) (M,) for (point, link source) pairs, by source kind; and the number of
         pairs that took the fast unclipped path. ``nudge`` (N, 3): directions into each point's
@@ -615,6 +780,27 @@ class LocalPass:
             t = np.where(over, t / np.where(over, st, 1), t)
             acc += self.sol.H_down[self.h.locate(side, s, t)]
         return acc / 4.0
+
+
+#: Parametric nodes (9 fit nodes, then 4 check points) of a quad leaf and of a triangle leaf.
+_NODES_QUAD = np.array([[0, 0], [.5, 0], [1, 0], [0, .5], [.5, .5], [1, .5], [0, 1], [.5, 1], [1, 1],
+                        [.25, .25], [.75, .25], [.25, .75], [.75, .75]], float)
+_NODES_TRI = np.array([[0, 0], [1, 0], [0, 1], [.5, 0], [.5, .5], [0, .5], [1 / 3, 1 / 3],
+                       [1 / 3, 1 / 3], [1 / 3, 1 / 3],
+                       [1 / 6, 1 / 6], [2 / 3, 1 / 6], [1 / 6, 2 / 3], [1 / 3, 1 / 3]], float)
+
+
+def _polygon_point(verts, nverts, s, t):
+    from .geometry import polygon_point
+    return polygon_point(verts, nverts, s, t)
+
+
+def _monomials(p, leaf_pos, cen, e1, e2, sc):
+    """``1, a, b, a^2, ab, b^2`` (N, 6) of points in their leaf's frame (a, b in leaf sizes)."""
+    r = p - cen[leaf_pos]
+    a = np.einsum("ij,ij->i", r, e1[leaf_pos]) / sc[leaf_pos]
+    b = np.einsum("ij,ij->i", r, e2[leaf_pos]) / sc[leaf_pos]
+    return np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)
 
 
 def _nearest_positive(p, k, lo, hi):

@@ -40,8 +40,9 @@ from .local_pass import inverse_parametric, shade_points, texture_reflectance
 from .settings import LocalPassSettings, check_cancel, report
 from .visibility import RayCaster
 
-#: Camera samples per edge pixel (a 16 x 16 jittered grid).
-EDGE_SAMPLES = 256
+#: Camera samples per edge pixel (an 8 x 8 jittered grid): they find the polygons and decide
+#: occlusion; unoccluded polygons get their exact share.
+EDGE_SAMPLES = 64
 
 #: Samples closer than this (in pixels) to a projected polygon's outline are not used to decide
 #: whether the polygon is occluded within a pixel (Embree's float32 hits near an edge may land on
@@ -311,7 +312,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
         for s in range(0, len(edge), estep):
             check_cancel(cancel)
             report(progress, "edges", s / len(edge))
-            res = _edge_groups(tr, edge[s:s + estep], es, rng, W, H)
+            res = _edge_groups(tr, edge[s:s + estep], es, rng, W, H, kmin, kmax)
             n_exact += res["exact"]
             n_edge_samples += res["samples"]
             g_pix.append(res["pix"]); g_key.append(res["key"]); g_w.append(res["w"])
@@ -360,20 +361,40 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     return img.reshape(H, W, 3).astype(np.float32), stats
 
 
-def _edge_groups(tr, pixels, es, rng, W, H):
-    """Groups (pixel, key) of edge pixels with their shares, film centroids, sky and texture."""
+def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
+    """Groups (pixel, key) of edge pixels with their shares, film centroids, sky and texture.
+
+    The candidate keys of a pixel are those its samples hit plus those the coverage pass found in
+    it and its 8 neighbours: a sliver of a polygon too thin for any sample still gets its exact
+    area when nothing occludes it."""
     sc = tr.scene
     u, v, pix = pixel_samples(W, H, es, rng, pixels)
     key, d, rho = tr.trace(u, v)
-    # Groups: unique (pixel, key); samples are contiguous per pixel, keys sorted within.
-    gk = pix * np.int64(2 * sc.n_polygons + 2) + (key + 1)
-    ug, inv, cnt = np.unique(gk, return_inverse=True, return_counts=True)
+    base = np.int64(2 * sc.n_polygons + 2)
+    gk = pix * base + (key + 1)
+    # Neighbour keys (surfaces only) as extra candidates.
+    py, px = pixels // W, pixels % W
+    extra = []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            qy, qx = py + dy, px + dx
+            inside = (qy >= 0) & (qy < H) & (qx >= 0) & (qx < W)
+            q = np.where(inside, qy * W + qx, 0)
+            for kk in (kmin, kmax):
+                k2 = np.where(inside, kk[q], -1)
+                keep = k2 >= 0
+                extra.append(pixels[keep] * base + (k2[keep] + 1))
+    ug = np.unique(np.concatenate([gk] + extra))
+    inv = np.searchsorted(ug, gk)
     G = len(ug)
-    gpix = ug // np.int64(2 * sc.n_polygons + 2)
-    gkey = ug % np.int64(2 * sc.n_polygons + 2) - 1
+    cnt = np.bincount(inv, minlength=G).astype(np.float64)
+    gpix = ug // base
+    gkey = ug % base - 1
     U = u * W; V = v * H
-    mean_u = np.bincount(inv, weights=U, minlength=G) / cnt
-    mean_v = np.bincount(inv, weights=V, minlength=G) / cnt
+    has = cnt > 0
+    cs = np.where(has, cnt, 1.0)
+    mean_u = np.where(has, np.bincount(inv, weights=U, minlength=G) / cs, gpix % W + 0.5)
+    mean_v = np.where(has, np.bincount(inv, weights=V, minlength=G) / cs, gpix // W + 0.5)
     film = np.stack([mean_u, mean_v], 1)
     share = cnt / float(es)
     # Exact coverage of unoccluded polygons.
@@ -396,11 +417,37 @@ def _edge_groups(tr, pixels, es, rng, W, H):
         good = ok & ~occluded & np.isfinite(area)
         exact[cand[good]] = True
         ex_area = np.zeros(G); ex_area[cand[good]] = area[good]
-        film[cand[good]] = cen[good]
-        # Per pixel: exact groups take their area; the rest share the remainder by samples.
+        cen_g = film.copy(); cen_g[cand] = cen
         pid = np.unique(gpix, return_inverse=True)[1]
         P = pid.max() + 1
-        sum_exact = np.bincount(pid, weights=ex_area, minlength=P)
+        # Exact areas that overfill a pixel overlap in projection: the nearer polygon occludes
+        # the farther one where no sample showed it. Compare depths along one ray per pixel,
+        # through the centroid of its smallest exact group (inside the overlap, typically), and
+        # demote the deepest until the areas fit.
+        for _ in range(8):
+            sum_exact = np.bincount(pid, weights=np.where(exact, ex_area, 0.0), minlength=P)
+            over = sum_exact > 1.0 + 1e-6
+            if not over.any():
+                break
+            co = np.nonzero(exact & over[pid])[0]
+            am = np.full(P, np.inf)
+            np.minimum.at(am, pid[co], ex_area[co])
+            small = co[ex_area[co] <= am[pid[co]]]
+            ref_film = np.zeros((P, 2))
+            ref_film[pid[small]] = cen_g[small]
+            rf = ref_film[pid[co]]
+            o, dr = camera_rays(tr.camera, rf[:, 0] / W, rf[:, 1] / H)
+            pc = gkey[co] // 2
+            nn = tr.normal[pc]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tt = np.einsum("ij,ij->i", nn, sc.poly_vertices[pc, 0] - o) \
+                    / np.einsum("ij,ij->i", nn, dr)
+            tt = np.where(np.isfinite(tt), tt, np.inf)
+            dm = np.full(P, -np.inf)
+            np.maximum.at(dm, pid[co], tt)
+            exact[co[tt >= dm[pid[co]]]] = False
+        # Per pixel: exact groups take their area; the rest share the remainder by samples.
+        sum_exact = np.bincount(pid, weights=np.where(exact, ex_area, 0.0), minlength=P)
         n_other = np.bincount(pid, weights=np.where(exact, 0.0, cnt), minlength=P)
         rem = 1.0 - sum_exact
         fallback = rem < -1e-6
@@ -414,6 +461,7 @@ def _edge_groups(tr, pixels, es, rng, W, H):
         new = share_ex + share_ot
         share = np.where(fallback[pid], share, new)
         exact &= ~fallback[pid]
+        film = np.where(exact[:, None], cen_g, film)
     sky = None
     if not sc.sky.is_black:
         sky = np.zeros((G, 3))
@@ -422,13 +470,16 @@ def _edge_groups(tr, pixels, es, rng, W, H):
             L = sky_mod.radiance(sc.sky, d[miss])
             for c in range(3):
                 sky[:, c] = np.bincount(inv[miss], weights=L[:, c], minlength=G)
-        sky /= cnt[:, None]
+        sky /= cs[:, None]
     rho_g = None
     if rho is not None:
         rho_g = np.stack([np.bincount(inv, weights=rho[:, c], minlength=G) for c in range(3)], 1)
-        rho_g /= cnt[:, None]
-    return {"pix": gpix, "key": gkey, "w": share, "film": film, "sky": sky, "rho": rho_g,
-            "exact": int(exact.sum()), "samples": int(len(u))}
+        rho_g /= cs[:, None]
+        rho_g[~has] = sc.poly_reflectance[np.maximum(gkey[~has], 0) // 2]
+    keep = share > 0
+    return {"pix": gpix[keep], "key": gkey[keep], "w": share[keep], "film": film[keep],
+            "sky": None if sky is None else sky[keep], "rho": None if rho_g is None else rho_g[keep],
+            "exact": int((exact & keep).sum()), "samples": int(len(u))}
 
 
 def _film_points(tr, camera, film, poly, back):
