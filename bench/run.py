@@ -31,7 +31,7 @@ and one for the scaling table; time a block does not use passes on to the next).
 a setting whose predicted time (from the same method at fewer rays, or Cycles at fewer samples)
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
 through the core's ``cancel`` protocol: both are recorded with a ``status`` other than "ok",
-never hidden. Order inside a scene: Cycles; solve; A, B, then D/E/F at 4, 16, 64 rays; C last.
+never hidden. Order inside a scene: Cycles; solve; A, B, then F/E/D at 4, 16, 64 rays; C last.
 
 Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
 has exactly the issue's fields plus ``status``), ``latest.md`` (tables), ``error_vs_time.png``
@@ -73,8 +73,8 @@ CYCLES_SPP = (16, 64, 256)
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
-WEIGHTS = {"cornell_box": 1.0, "cornell_sphere": 1.0, "roomfront": 1.2, "classroom": 1.6,
-           "scaling": 0.8}
+WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 1.5,
+           "scaling": 0.9}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
                "p99", "status")
@@ -217,13 +217,7 @@ def worker_cycles(a, out):
     for spp in a.spp:
         rec = dict(spp=spp, width=W, height=H)
         if done:
-            # Linear in samples through the last two points (or through 0 with one).
-            if len(done) >= 2:
-                (s0, t0), (s1, t1) = done[-2], done[-1]
-                slope = max((t1 - t0) / (s1 - s0), 0.0)
-                pred = t1 + slope * (spp - s1)
-            else:
-                pred = done[-1][1] * spp / done[-1][0]
+            pred = predict(done, spp)
             if time.time() + pred > deadline:
                 out("record", **record(a.scene, "cycles", **rec, status=(
                     f"skipped: predicted {pred:.0f} s, {max(deadline - time.time(), 0):.0f} s "
@@ -237,7 +231,8 @@ def worker_cycles(a, out):
         bpy.data.images["Render Result"].save_render(path)
         s = score.score(score.read_rgb(path), ref)
         done.append((spp, secs))
-        out("record", **record(a.scene, "cycles", **rec, seconds_total=secs, **error_fields(s)))
+        out("record", **record(a.scene, "cycles", **rec, seconds_total=secs, **error_fields(s)),
+            bias=s["bias"])
 
 
 def worker_radiosity(a, out):
@@ -286,21 +281,24 @@ def worker_radiosity(a, out):
         if m in "AB":
             plan.append((m, None))
     for r in a.rays:
-        for m in a.methods:
-            if m in "DEF":
+        for m in "FED":                            # the paper's best first
+            if m in a.methods:
                 plan.append((m, r))
     plan += [("C", r) for r in a.rays if "C" in a.methods]
     local_start = time.time()
     cap = max(0.4 * (a.deadline - local_start), 20.0)
-    measured = {}                                  # method -> (rays, seconds)
+    measured = {}                                  # method -> [(rays, seconds), ...]
+    ray_cost = {}                                  # method -> [(shadow rays, seconds), ...]
+    base_pairs = {}                                # B's time and (point, link) pairs
     for m, r in plan:
         rec = dict(method=m, rays=r, spp=spp_default, width=W, height=H,
                    seconds_global=seconds_global)
         left = a.deadline - time.time()
         pred = None
-        if m in measured and r is not None:
-            r0, t0 = measured[m]
-            pred = t0 * r / r0
+        if measured.get(m) and r is not None:
+            pred = predict(measured[m], r)
+        elif m == "C" and r is not None:
+            pred = predict_rays(ray_cost, base_pairs, r)
         if left < 3 or (pred is not None and pred > min(left, cap)):
             why = (f"predicted {pred:.0f} s" if pred is not None else "no time") + \
                 f", {max(left, 0):.0f} s left in this scene's budget (cap {cap:.0f} s per render)"
@@ -314,7 +312,7 @@ def worker_radiosity(a, out):
             secs = time.perf_counter() - t
             out("record", **record(a.scene, "radiosity", **rec, status=(
                 f"timeout: cancelled after {secs:.0f} s (per-render cap {min(left, cap):.0f} s)")))
-            measured[m] = (r or 1, secs * 1.5)            # at least that slow
+            measured.setdefault(m, []).append((r or 1, secs * 1.5))    # at least that slow
             continue
         except Exception as e:
             out("record", **record(a.scene, "radiosity", **rec, status=f"error: {_exc(e)}"),
@@ -322,7 +320,10 @@ def worker_radiosity(a, out):
             continue
         secs = time.perf_counter() - t
         if r is not None:
-            measured[m] = (r, secs)
+            measured.setdefault(m, []).append((r, secs))
+            ray_cost.setdefault(m, []).append((float(rs.get("shadow_rays", 0)), secs))
+        elif m == "B":
+            base_pairs.update(seconds=secs, pairs=float(rs.get("pairs", 0)))
         img = np.asarray(img, np.float64)
         if a.keep_images:
             np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}.npy"),
@@ -332,8 +333,36 @@ def worker_radiosity(a, out):
                                seconds_total=seconds_global + secs,
                                shadow_rays_per_pixel=float(rs.get("shadow_rays_per_pixel", 0.0)),
                                **error_fields(s)),
-            render_stats={k: v for k, v in rs.items() if isinstance(v, (int, float, str))})
+            bias=s["bias"], render_stats={k: v for k, v in rs.items() if isinstance(v, (int, float, str))})
         del img
+
+
+def predict(points, x):
+    """Time at ``x`` (rays or samples) from measured (x, seconds): affine through the last two
+    points (slope >= 0), or proportional through the origin from one point (an upper bound when
+    there is a fixed cost)."""
+    if len(points) >= 2:
+        (x0, t0), (x1, t1) = points[-2], points[-1]
+        slope = max((t1 - t0) / (x1 - x0), 0.0) if x1 != x0 else 0.0
+        return max(t1 + slope * (x - x1), t1)
+    x0, t0 = points[-1]
+    return t0 * x / x0
+
+
+def predict_rays(ray_cost, base, rays):
+    """Time of method C at ``rays`` per link: B's time (the same form factors, no rays) plus
+    ``rays`` x B's (point, link) pairs shadow rays at the cost per ray measured between two ray
+    budgets of D, E or F (the median over those methods). None when not measured yet."""
+    slopes = []
+    for pts in ray_cost.values():
+        if len(pts) >= 2:
+            (r0, t0), (r1, t1) = pts[0], pts[-1]
+            if r1 > r0:
+                slopes.append(max(t1 - t0, 0.0) / (r1 - r0))
+    if not slopes or not base.get("pairs"):
+        return None
+    slopes.sort()
+    return base["seconds"] + slopes[len(slopes) // 2] * rays * base["pairs"]
 
 
 def _maxrss_mb():
@@ -542,7 +571,7 @@ def run_benchmark(args):
     machine["load_average_start"] = list(os.getloadavg())
     print(f"benchmark: {', '.join(args.scenes)}; budget {args.budget_minutes:g} min; "
           f"load average {machine['load_average_start']}; work folder {run.work}", flush=True)
-    records, globals_, scaling, gathers, problems = [], {}, [], {}, []
+    records, globals_, scaling, gathers, problems, details = [], {}, [], {}, [], []
     # The scaling table runs before the last scene, so the last (classroom: the slowest and
     # least predictable) gets whatever the others left.
     blocks = list(args.scenes)
@@ -578,6 +607,7 @@ def run_benchmark(args):
         d_cycles = time.time() + args.cycles_share * (d_scene - time.time())
         lines, st = run.worker("cycles", d_cycles, scene=name, spp=args.spp)
         recs = [x for x in lines if x["type"] == "record"]
+        details += [_detail(x) for x in recs]
         got = {r["spp"] for r in recs}
         for spp in args.spp:
             if spp not in got:
@@ -599,6 +629,7 @@ def run_benchmark(args):
             problems.append(f"{name}: global pass: {gl['status']}")
         recs = [x for x in lines if x["type"] == "record"]
         for x in recs:
+            details.append(_detail(x))
             if x["status"].startswith("error") and x.get("traceback"):
                 problems.append(f"{name} {x['method']}{x['rays'] or ''}: {x['status']}")
         have = {(r["method"], r["rays"]) for r in recs}
@@ -611,6 +642,8 @@ def run_benchmark(args):
                                        height=g["height"], status=f"not run: {why}"))
         records += [_clean(r) for r in recs]
 
+    problems += [f"scaling, procedural room of {x['polygons']} polygons: {x['status']}"
+                 for x in scaling if not x["status"].startswith(("ok", "skipped"))]
     machine["load_average_end"] = list(os.getloadavg())
     wall = time.time() - t0
     result = {
@@ -627,6 +660,7 @@ def run_benchmark(args):
         "gather": [{k: v for k, v in gathers[s].items() if k not in ("type", "time")}
                    for s in args.scenes if s in gathers],
         "problems": problems,
+        "record_details": details,
     }
     result["speedup"] = speedups(result)
     out_dir = Path(args.out)
@@ -647,6 +681,16 @@ def run_benchmark(args):
     for p in problems:
         print("PROBLEM: " + p)
     return 0
+
+
+def _detail(x):
+    """What a record line says beyond the record: the load average when it ended, the local
+    pass's own statistics (camera / shading seconds, shading points, links per pixel ...)."""
+    d = {k: x.get(k) for k in ("scene", "renderer", "method", "rays", "spp", "status")}
+    d["load"] = x.get("load")
+    d["bias"] = x.get("bias")            # score.py's mean(img) / mean(ref) - 1
+    d.update(x.get("render_stats") or {})
+    return d
 
 
 def _clean(r):
@@ -729,10 +773,10 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
         ref = "–" if s["cycles_spp"] is None else \
             f"{s['cycles_spp']} spp, {s['cycles_seconds']:.1f} s, {_pct(s['cycles_rrmse_4x4'])}"
         b, a = s.get("best"), s.get("most_accurate")
-        bs = "–" if not b else (f"**{b['speedup']:.2f}×** ({_setting(b)}, "
+        bs = "–" if not b else (f"**{_x(b['speedup'])}** ({_setting(b)}, "
                                 f"{_pct(b['rrmse_4x4'])}, {b['seconds_total']:.1f} s)")
         acc = "–" if not a else (f"{_setting(a)}: {_pct(a['rrmse_4x4'])}, "
-                                 f"{a['seconds_total']:.1f} s, {a['speedup']:.2f}×")
+                                 f"{a['seconds_total']:.1f} s, {_x(a['speedup'])}")
         if a is None and s.get("min_rrmse_4x4") is not None:
             acc = _pct(s["min_rrmse_4x4"])
         reach = "–" if s["reaches_2_percent"] is None else (
@@ -814,6 +858,11 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
     return "\n".join(md)
 
 
+def _x(v):
+    """A speed-up with two significant digits: 0.0031×, 0.24×, 3.1×, 45×."""
+    return f"{v:.2g}×" if v < 100 else f"{v:.0f}×"
+
+
 def _setting(s):
     return s["method"] + ("" if s["rays"] is None else f"{s['rays']}")
 
@@ -875,7 +924,7 @@ def plot(result, path):
             title = scene if i == 0 else f"{scene}: 4×4-block error"
             s = sp.get(scene)
             if i == 1 and s and s.get("best"):
-                title += f"\nbest speed-up {s['best']['speedup']:.2f}× ({_setting(s['best'])})"
+                title += f"\nbest speed-up {_x(s['best']['speedup'])} ({_setting(s['best'])})"
             ax.set_title(title, fontsize=9)
             ax.set_xlabel("seconds (global + local / Cycles render)", fontsize=8)
             ax.set_ylabel(key, fontsize=8)
@@ -926,7 +975,7 @@ def main(argv=None):
     ap.add_argument("--scaling-sizes", type=_csv(int), default=list(SCALING_SIZES))
     ap.add_argument("--no-scaling", dest="scaling", action="store_false")
     ap.add_argument("--budget-minutes", type=float, default=27.0)
-    ap.add_argument("--cycles-share", type=float, default=0.5,
+    ap.add_argument("--cycles-share", type=float, default=0.6,
                     help="most of a scene's block Cycles may use")
     ap.add_argument("--solve-share", type=float, default=0.6,
                     help="most of the rest of a scene's block the global pass may use")
