@@ -58,7 +58,7 @@ import types
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+SHARED = Path(os.environ.get("RADIOSITY_SHARED", REPO.parent / "shared"))
 SCENES_DIR = SHARED / "scenes"
 SCORE_PY = SHARED / "tools" / "score.py"
 RESULTS = REPO / "bench" / "results"
@@ -515,6 +515,22 @@ def summary_line(d):
     return json.dumps(d)[:200]
 
 
+def source_info():
+    """Which code was measured: the commit, and the core / operators files modified in the
+    work tree (uncommitted work of others is measured too when there is any)."""
+    info = {"commit": os.environ.get("BENCH_COMMIT")}
+    try:
+        info["commit"] = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"],
+                                        capture_output=True, text=True,
+                                        check=True).stdout.strip()
+        st = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "core",
+                             "operators"], capture_output=True, text=True, check=True).stdout
+        info["modified"] = [x[3:] for x in st.splitlines() if x.strip()]
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return info
+
+
 def machine_info():
     info = {"platform": platform.platform(), "python": platform.python_version(),
             "cpu_count": os.cpu_count()}
@@ -651,6 +667,7 @@ def run_benchmark(args):
         "date": datetime.datetime.now(datetime.timezone.utc).astimezone().isoformat(
             timespec="seconds"),
         "command": " ".join(["python", "bench/run.py"] + sys.argv[1:]),
+        "source": source_info(),
         "wall_seconds": wall,
         "budget_seconds": budget,
         "cycles_seed": CYCLES_SEED,
@@ -747,7 +764,10 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               f"{m.get('memory_gb', '?')} GB), {m.get('platform')}, Python {m.get('python')}, "
               f"numpy {m.get('numpy')}, Cycles from bpy {m.get('bpy')}. "
               f"Whole run: {result['wall_seconds'] / 60:.1f} min (budget "
-              f"{result['budget_seconds'] / 60:.0f} min).")
+              f"{result['budget_seconds'] / 60:.0f} min). Code: commit "
+              f"{(result.get('source') or {}).get('commit') or '?'}"
+              + (f" with uncommitted changes to {', '.join(result['source']['modified'])}"
+                 if (result.get('source') or {}).get('modified') else "") + ".")
     md.append("")
     md.append(f"**Load average** (1/5/15 min) at the start {_load(L0)}, at the end {_load(L1)}"
               + (f", after each global pass {', '.join(f'{x[0]:.1f}' for x in loads)}"
