@@ -185,10 +185,14 @@ class Hierarchy:
             members = order[_ranges(starts, ends)]
             lo = np.full((len(ids), 3), np.inf); hi = np.full((len(ids), 3), -np.inf)
             np.minimum.at(lo, seg, cen[members]); np.maximum.at(hi, seg, cen[members])
-            axis = np.argmax(hi - lo, axis=1)
-            key = cen[members, axis[seg]]
-            # Sort members within each cluster by the key: lexsort on (key, segment).
-            perm = np.lexsort((key, seg))
+            # Extents and keys are quantised relative to the scene size so that ties (a cube
+            # room has three equal extents) break the same way at any scale or position; the
+            # side index is the last key.
+            q = 1e-9 * self.size
+            ext = np.round((hi - lo) / q)
+            axis = np.argmax(ext, axis=1)
+            key = np.round((cen[members, axis[seg]] - self.center[axis[seg]]) / q)
+            perm = np.lexsort((members, key, seg))
             order[_ranges(starts, ends)] = members[perm]
             mid = (starts + ends) // 2
             kids = nd.append(2 * len(ids))

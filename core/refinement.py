@@ -271,9 +271,17 @@ class Refiner:
         origin = o + on * eps
         ks = nd.kind[src]
         blocked = np.zeros((M, R), bool)
+        # A ray counts only where it carries light: its end lies above the receiving point's
+        # horizon and, for a surface source, the receiving point lies in front of the source's
+        # side. The form factor already clips the rest; counting those rays as blocked would
+        # lower V for every link that straddles a horizon.
+        valid = np.ones((M, R), bool)
         surf = (ks == ELEMENT) | (ks == CLUSTER)
         if surf.any():
             tgt, tn = self._end_points(src[surf], ps[surf], pt[surf], None)
+            dvec = tgt - o[surf]
+            valid[surf] = (np.einsum("mrk,mrk->mr", on[surf], dvec) > 0) \
+                & (np.einsum("mrk,mrk->mr", tn, dvec) < 0)
             tgt = tgt + tn * eps
             blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
                                                         tgt.reshape(-1, 3)).reshape(-1, R)
@@ -284,6 +292,7 @@ class Refiner:
             tgt, d, tfar = lamp_mod.shadow_targets(h.scene.lamps, li, p, ps[lm].ravel(),
                                                    pt[lm].ravel(), h.size)
             tfar = np.where(np.isfinite(tfar), tfar - 2 * eps, 8 * h.size)
+            valid[lm] = (np.einsum("ik,ik->i", on[lm].reshape(-1, 3), d) > 0).reshape(-1, R)
             blocked[lm] = self.caster.ray_blocked(p, d, tfar).reshape(-1, R)
         sk = ks == SKY
         if sk.any():
@@ -291,9 +300,14 @@ class Refiner:
             ci = np.repeat(self.sky_index[src[sk]], R)
             d = sample_cell_directions(self.sky_corners[ci], ps[sk].ravel(), pt[sk].ravel())
             p = origin[sk].reshape(-1, 3)
+            valid[sk] = (np.einsum("ik,ik->i", on[sk].reshape(-1, 3), d) > 0).reshape(-1, R)
             blocked[sk] = self.caster.ray_blocked(p, d, np.full(len(p), 8 * h.size)).reshape(-1, R)
         self.rays += M * R
-        return 1.0 - blocked.mean(axis=1)
+        n_valid = valid.sum(axis=1)
+        open_valid = (valid & ~blocked).sum(axis=1)
+        # No valid ray (a sliver of the source above the horizon): fall back to all rays.
+        return np.where(n_valid > 0, open_valid / np.maximum(n_valid, 1),
+                        1.0 - blocked.mean(axis=1))
 
     # ------------------------------------------------------------------ the loop
     def splittable(self, nodes):
@@ -330,7 +344,9 @@ class Refiner:
                 inherited_fv = np.concatenate([inherited_fv[~selfl], np.zeros(len(new_r), bool)])
                 continue
             F, dF = self.estimate(recv, src)
-            live = F > 0
+            # A zero estimate with a positive bound (a cluster whose centre is behind the other
+            # end) may still exchange light: keep it so that it is opened.
+            live = (F > 0) | (dF > 0)
             recv, src, inherited_fv, F, dF = recv[live], src[live], inherited_fv[live], F[live], dF[live]
             if not len(recv):
                 break
@@ -369,7 +385,8 @@ class Refiner:
             ar = np.where(can_r[si], nd.area[r], -1.0)
             as_ = np.where(can_s[si], nd.area[s], -1.0)
             # A source cluster containing a light source is opened first (RenderPark's rule).
-            split_src = as_ > ar
+            # Equal areas split the receiver (a relative margin keeps round-off from choosing).
+            split_src = as_ > ar * (1 + 1e-9)
             fvi = inherited_fv[si]
             # If the pair was tested and found fully visible, the children inherit it.
             tested_fv = np.zeros(len(si), bool)

@@ -248,11 +248,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
 
     Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
     plus its ancestors') approximate the share of its hemisphere covered by surfaces, which is
-    known independently (``1 - escape``, by rays). Each leaf's surface-to-surface irradiance is
-    scaled by ``(1 - escape) / row_sum`` (clipped to [1/2, 2]) so that rows sum to what they
-    should: without it a row sum of 1.2 in a closed box with rho = 0.99 diverges, and rows below
-    1 lose light. Primary sources (emitters' own light is a surface source too; lamps, sky) are
-    not scaled except through the surface term.
+    known independently (``1 - escape``, by rays). Where the whole side is closed, rows above it
+    are scaled down to it and rows below it are completed by an ambient term (the missing share
+    sees the mean radiosity): without it a row sum of 1.2 in a closed box with rho = 0.99
+    diverges, and rows below 1 lose light. Elsewhere rows are only limited so that rho * row
+    stays below :data:`MAX_CONTRACTION`. Lamps and sky are never scaled.
     """
     nd = h.nodes
     n = nd.n
@@ -292,12 +292,18 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    scale = np.where(closed, scale, cap)
-    scale = np.clip(scale, 0.5, 2.0)
-    far = leaf & (np.abs(scale - 1) > 0.05)
+    # Closed rows above 1 are scaled down; closed rows below 1 are completed with an *ambient*
+    # term instead (Cohen et al. 1988): the missing share of the hemisphere sees the scene's
+    # mean radiosity. Scaling them up would amplify the links that exist -- the emitter's
+    # among them -- and create light where links to dark surfaces are missing.
+    deficit = np.where(closed & (row < target), np.clip(target - row, 0.0, 1.0), 0.0)
+    scale = np.where(closed, np.minimum(scale, 1.0), cap)
+    scale = np.clip(scale, 0.5, 1.0)
+    far = leaf & ((np.abs(scale - 1) > 0.05) | (deficit > 0.05))
     if far.any():
         warnings.append(f"{int(far.sum())} of {int(leaf.sum())} elements needed a form-factor "
-                        f"row correction above 5 % (max {np.abs(scale[far] - 1).max():.2f}); "
+                        f"row correction above 5 % (max "
+                        f"{max(np.abs(scale[far] - 1).max(), deficit[far].max()):.2f}); "
                         f"a smaller refinement tolerance reduces it")
     # Irradiance from lamps and the sky is constant over the iterations.
     H_prim = np.zeros((n, 3))
@@ -318,7 +324,9 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     prev = B[leaf].copy()
     aw = area[leaf]
     rho_max = float(rho[leaf].max()) if leaf.any() else 0.0
-    contraction = max(rho_max * float(np.max(scale[leaf] * row[leaf], initial=0.0)), 0.0)
+    contraction = max(rho_max * float(np.max(scale[leaf] * row[leaf] + deficit[leaf],
+                                             initial=0.0)), 0.0)
+    has_deficit = bool(deficit.any())
     residual = np.inf
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
@@ -330,6 +338,9 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
             H[:, c] = np.bincount(rs, weights=ws * B[ss, c], minlength=n)
         H_down = push_down(H)
         H_down[leaf] *= scale[leaf, None]
+        if has_deficit:
+            B_mean = (B[leaf] * aw[:, None]).sum(axis=0) / aw.sum()
+            H_down[leaf] += deficit[leaf, None] * B_mean
         H_down += H_prim_down
         B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
         B = plan.pull(B, inner)

@@ -92,11 +92,47 @@ class RayCaster:
             o = (origins[s:e][sel] - self.center).astype(np.float32)
             d = directions[s:e][sel].astype(np.float32)
             t = np.minimum(tfar[s:e][sel], 1e30).astype(np.float32)
-            res = self._scene.run(o, d, dists=t, query="OCCLUDED")
+            res = np.asarray(self._scene.run(o, d, dists=t, query="OCCLUDED")) != -1
+            if res.any():
+                res[res] = self._confirm(o[res], d[res], t[res])
             blk = np.zeros(e - s, bool)
-            blk[sel] = np.asarray(res) != -1
+            blk[sel] = res
             out[s:e] = blk
         return out
+
+    def _confirm(self, o, d, t, passes=2):
+        """Re-check occluded float32 rays, ignoring hits closer than ``epsilon`` to the origin.
+
+        embreex's ``run`` has no tnear: a point closer to a wall than float32 resolves lands on
+        (or behind) the wall and the wall is reported at t ~ 0. Such rays are continued from
+        just past that hit, at most ``passes`` times.
+        """
+        blocked = np.ones(len(o), bool)
+        idx = np.arange(len(o))
+        o = o.copy(); t = t.copy()
+        eps = np.float32(self.epsilon)
+        for _ in range(passes):
+            r = self._scene.run(o, d, output=1)
+            th = np.asarray(r["tfar"], np.float32)
+            near = (np.asarray(r["primID"]) >= 0) & (th < eps)
+            if not near.any():
+                break
+            # Continue the near-hit rays from just past the hit.
+            step = th[near] + eps
+            o2 = o[near] + d[near] * step[:, None]
+            t2 = t[near] - step
+            live = t2 > 0
+            sub = np.asarray(self._scene.run(o2[live], d[near][live], dists=t2[live],
+                                             query="OCCLUDED")) != -1 if live.any() else np.zeros(0, bool)
+            still = np.zeros(int(near.sum()), bool)
+            still[live] = sub
+            ni = np.nonzero(near)[0]
+            blocked[idx[ni[~still]]] = False
+            keep = still
+            idx, o, d, t = idx[ni[keep]], o2[keep], d[near][keep], t2[keep]
+            if not len(idx):
+                break
+        return blocked
 
     # ------------------------------------------------------------------ primary rays
     def intersect(self, origins: np.ndarray, directions: np.ndarray, tnear=0.0):

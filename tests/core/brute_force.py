@@ -26,7 +26,7 @@ def uniform_mesh(scene, levels):
     return sides, nd.verts[cur].copy(), nd.nverts[cur].copy(), nd.side[cur].copy()
 
 
-def solve_brute_force(scene, levels=2, rays=16, seed=0):
+def solve_brute_force(scene, levels=2, rays=16, seed=0, order=4):
     """Per-side mean radiosity (S, 3) of the brute-force solution."""
     sides, verts, nverts, side = uniform_mesh(scene, levels)
     n = len(verts)
@@ -36,7 +36,7 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0):
     keep = sides.polygon[side[i]] != sides.polygon[side[j]]
     i, j = i[keep], j[keep]
     F, _ = ff.element_to_element(verts[i], nverts[i], verts[j], nverts[j], recv_normals=normal[i],
-                                 src_normals=normal[j], order=4)
+                                 src_normals=normal[j], order=order)
     m = F > 0
     i, j, F = i[m], j[m], F[m]
     caster = RayCaster(scene.poly_vertices, scene.poly_nverts, scene.poly_casts_shadow)
@@ -46,9 +46,17 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0):
     a, b = shuffled(rng, *stratified_2d(rng, len(i), k))
     R = k * k
     ri = np.repeat(i, R); rj = np.repeat(j, R)
-    p = points_on_polygons(verts[ri], nverts[ri], u.ravel(), v.ravel()) + normal[ri] * caster.epsilon
-    q = points_on_polygons(verts[rj], nverts[rj], a.ravel(), b.ravel()) + normal[rj] * caster.epsilon
-    V = 1 - caster.segment_blocked(p, q).reshape(-1, R).mean(axis=1)
+    p0 = points_on_polygons(verts[ri], nverts[ri], u.ravel(), v.ravel())
+    q0 = points_on_polygons(verts[rj], nverts[rj], a.ravel(), b.ravel())
+    # Only point pairs that exchange light count (each in front of the other).
+    dv = q0 - p0
+    valid = ((np.einsum("ij,ij->i", normal[ri], dv) > 0)
+             & (np.einsum("ij,ij->i", normal[rj], dv) < 0)).reshape(-1, R)
+    p = p0 + normal[ri] * caster.epsilon
+    q = q0 + normal[rj] * caster.epsilon
+    open_ = ~caster.segment_blocked(p, q).reshape(-1, R) & valid
+    nv = valid.sum(axis=1)
+    V = np.where(nv > 0, open_.sum(axis=1) / np.maximum(nv, 1), 0.0)
     rho = sides.rho[side]
     E = sides.emission[side]
     B = np.zeros((n, 3))

@@ -58,16 +58,15 @@ def test_two_rooms_do_not_leak():
 
 def test_cornell_box_polygon_means_match_brute_force():
     """Per-polygon mean radiosity of the hierarchical solution against an all-pairs solve of a
-    uniform mesh (16 elements per polygon, 16 visibility rays per pair, direct dense solve).
+    uniform mesh (64 elements per polygon, 4 visibility rays per pair, a dense direct solve).
 
-    Measured at refine_tolerance 5e-5 against a 64-elements-per-polygon reference (55 s, too
-    slow for the suite): walls, floor and ceiling within 0.1-3.3 %, block faces within
-    0.2-7.5 %, the whole box within 1 %. The 16-element reference used here is itself coarse on
-    the small block faces (10-13 % from the 64-element one there), hence the looser bound on
-    them. The issue's goal (every polygon within 2 %) is not met yet."""
+    Measured (refine_tolerance 5e-5): floor, ceiling and walls within 0.4-2.3 %, block faces
+    within 0.4-4.2 %, the whole box within 1 %; at the default 2e-4: up to 4.7 %. The issue's
+    goal (every polygon within 2 %) is met by the room's surfaces, not yet by every block face;
+    the bounds below state what is asserted."""
     from tests.core.brute_force import solve_brute_force
     sc = scenes.cornell_box()
-    ref, sides = solve_brute_force(sc, levels=2, rays=16, seed=3)
+    ref, sides = solve_brute_force(sc, levels=3, rays=4, seed=3, order=3)
     sol = solver.solve(sc, SolverSettings(refine_tolerance=5e-5))
     ours = sol.B[sol.hierarchy.side_root]
     lum_ref = ref.mean(axis=1)
@@ -75,11 +74,11 @@ def test_cornell_box_polygon_means_match_brute_force():
     print("per-polygon relative difference:", np.round(rel, 3))
     room = np.isin(np.asarray(sc.object_names)[sc.poly_object[sides.polygon]],
                    ["floor", "ceiling", "back", "red", "green"])
-    assert rel[room].max() < 0.05, rel
-    assert rel.max() < 0.15, rel
+    assert rel[room].max() < 0.03, rel
+    assert rel.max() < 0.06, rel
     A = sides.area
     tot = abs((ours.mean(1) * A).sum() / (lum_ref * A).sum() - 1)
-    assert tot < 0.02, tot
+    assert tot < 0.015, tot
 
 
 def _grid_scene(n_side, seed=0):
