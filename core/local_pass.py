@@ -11,7 +11,8 @@ method     what is recomputed at x
 =========  ================================================================================
 A          nothing: H(x) = the irradiance stored at the leaf (B = E + rho H; rho from the
            texture at x when there is one, else B is exactly the stored leaf radiosity)
-A_SMOOTH   A, box-filtered over a window one leaf wide around x (continuous across leaves)
+A_SMOOTH   A interpolated between neighbouring leaves (bilinear in corner values averaged
+           over the leaves around each corner)
 B          FF(x, src) exactly (below); V = the link's stored visibility
 C          FF(x, src) and V(x, src) by ``rays`` shadow rays to every contributing link
 D          as C for links whose source is a primary source (emitter, lamp, sky), else as B
@@ -51,14 +52,17 @@ the c_i at the point itself, which is what makes the CDF end at exactly 1 (the s
 an area average and differs from the point's sum). For F the sum runs over the non-fully-visible
 links only, as the paper says. The uniform share guarantees every contributing link a
 probability > 0. ``rays`` = N draws per point, stratified on the CDF (draw j uses (j + U_j) / N,
-found by a binary search of the prefix sums); each draw casts one ray. The estimate is
+found by a binary search of the prefix sums); each draw casts one ray. With n_i the draws of link i and v-bar_i the fraction of them that passed, each link's
+visibility is
 
-    H(x) = sum_i B_i FF_i V_i  +  (1/N) sum_j B_kj FF_kj (v_j - V_kj) / p_kj
+* ``v-bar_i`` when ``N p_i >= 2``: such a link spans two strata of the CDF, so it draws at least
+  one ray whatever the random numbers -- the paper's "fraction of unblocked rays", unbiased;
+* ``V_i + (n_i / (N p_i)) (v-bar_i - V_i)`` otherwise (V_i stored): a link that draws no ray
+  keeps its stored visibility -- the paper's figure 2 -- and the weighted correction makes the
+  expectation V_true whatever V_i, since E[n_i] = N p_i and v-bar_i is unbiased given n_i.
 
-(V_i stored, v_j the ray's 0/1 visibility). It is unbiased for C's expectation, whatever the
-stored V: E[(v - V)/p] summed over the draws gives sum_i B_i FF_i (V_true,i - V_i). A link that
-draws no ray keeps its stored visibility -- the paper's figure 2 -- and a link that draws its
-expected share N p_i of rays gets the fraction of its rays that passed, as in the paper.
+So E and F are unbiased estimates of C's expectation (C's visibility is the mean of unbiased
+rays too). The correction can make a point's sum negative in rare cases; H is clamped at 0.
 
 Performance
 -----------
@@ -222,6 +226,11 @@ class LocalPass:
         self.lum = solution.B.mean(axis=1)
         self.size = np.linalg.norm(nd.hi[:n] - nd.lo[:n], axis=1)
         self.cum_side_area = np.cumsum(h.sides.area[h.side_order])
+        # Areas of the two fan triangles (0, 1, 2) and (0, 2, 3) of every node polygon.
+        vv = nd.verts[:n]
+        self.tri_area = np.stack([
+            0.5 * np.linalg.norm(np.cross(vv[:, 1] - vv[:, 0], vv[:, 2] - vv[:, 0]), axis=1),
+            0.5 * np.linalg.norm(np.cross(vv[:, 2] - vv[:, 0], vv[:, 3] - vv[:, 0]), axis=1)], 1)
         self.variation = self._subtree_variation()
         leaf = (self.kind == ELEMENT) & (nd.child_start[:n] < 0)
         self.leaf_H = solution.H_down[:n].mean(axis=1)
@@ -373,7 +382,11 @@ class LocalPass:
         else:
             idx = np.nonzero(ok)[0]
             idx = idx[np.argsort(leaf[idx], kind="stable")]
-            chunks = self._chunks(leaf[idx], min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS))
+            budget = min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS)
+            if method in ("C", "D"):
+                # C and D hold rays x pairs: bound those.
+                budget = max(budget // max(int(settings.rays), 1), 1)
+            chunks = self._chunks(leaf[idx], budget)
             stats["chunks"] = len(chunks)
 
             def work(ci):
@@ -475,16 +488,30 @@ class LocalPass:
         flags = lfl[li]
         live = FF > 0
         nrays = 0
+        if method in "CDEF":
+            # Ray origins also step into the point's own leaf: a point on the edge it shares
+            # with a perpendicular wall would otherwise shoot along that wall's plane.
+            inward = nd.centroid[leaves] - x
+            inward -= np.einsum("ij,ij->i", inward, nrm)[:, None] * nrm
+            ln = np.linalg.norm(inward, axis=1, keepdims=True)
+            inward = np.where(ln > 0, inward / np.where(ln > 0, ln, 1.0), 0.0)
         if method == "B":
             w = FF * Vst
         elif method in ("C", "D"):
             w = FF * Vst
-            sel = np.nonzero(live if method == "C" else live & ((flags & PRIMARY) > 0))[0]
+            sel = np.nonzero(live)[0]
             R = int(settings.rays)
+            # D draws the same numbers as C and keeps the primary links' share of them, so the
+            # two agree exactly where only primary sources carry light.
+            u1, u2 = stratified_pairs(rng, len(sel), R)
+            if method == "D":
+                keep = (flags[sel] & PRIMARY) > 0
+                sel = sel[keep]
+                u1 = u1.reshape(-1, R)[keep].ravel(); u2 = u2.reshape(-1, R)[keep].ravel()
             if len(sel):
                 rep = np.repeat(sel, R)
-                u1, u2 = stratified_pairs(rng, len(sel), R)
-                blocked, valid = self.shadow_rays(x[pp[rep]], nrm[pp[rep]], src[rep], u1, u2)
+                blocked, valid = self.shadow_rays(x[pp[rep]], nrm[pp[rep]], src[rep], u1, u2,
+                                                  inward[pp[rep]])
                 nrays = int(valid.sum())
                 nv = valid.reshape(-1, R).sum(axis=1)
                 vis = (valid & ~blocked).reshape(-1, R).sum(axis=1)
@@ -521,17 +548,25 @@ class LocalPass:
                 if bad.any():
                     k[bad] = _nearest_positive(p, k[bad], pstart[pr[bad]], pstart[pr[bad] + 1])
                 u1, u2 = rng.random(len(k)), rng.random(len(k))
-                blocked, valid = self.shadow_rays(x[pp[k]], nrm[pp[k]], src[k], u1, u2)
+                blocked, valid = self.shadow_rays(x[pp[k]], nrm[pp[k]], src[k], u1, u2,
+                                                  inward[pp[k]])
                 nrays = int(valid.sum())
                 v = np.where(valid, (~blocked).astype(float), Vbar[k])
-                pk = p[k]
-                corr = FF[k] * (v - Vbar[k]) / (Nr * pk)
-                w = w + np.bincount(k, weights=corr, minlength=M)
+                ni = np.bincount(k, minlength=M)
+                vs = np.bincount(k, weights=v, minlength=M)
+                # Links owning >= 2/N of the CDF get >= 1 stratified draw for sure: the fraction
+                # of their rays that passed. The others: stored V plus the weighted correction.
+                cert = S & (Nr * p >= 2.0) & (ni > 0)
+                unc = S & ~cert & (ni > 0)
+                w = np.where(cert, FF * vs / np.maximum(ni, 1), w)
+                w = np.where(unc, FF * (Vbar + (vs - ni * Vbar) / (Nr * np.where(unc, p, 1.0))), w)
         times["rays"] += time.perf_counter() - t
         t = time.perf_counter()
         B = sol.B
         for ch in range(3):
             H[:, ch] = np.bincount(pp, weights=w * B[src, ch], minlength=len(x))
+        # The correction of a rarely drawn link can dip below 0; irradiance cannot.
+        np.maximum(H, 0.0, out=H)
         times["sum"] += time.perf_counter() - t
         return H, nrays, M, nfast, times
 
@@ -681,8 +716,9 @@ class LocalPass:
         return out, int(fast.sum())
 
     # ------------------------------------------------------------------ visibility
-    def shadow_rays(self, x, n, src, u1, u2):
-        """One shadow ray per row from x (offset along n) towards ``src`` at sample (u1, u2).
+    def shadow_rays(self, x, n, src, u1, u2, inward=None):
+        """One shadow ray per row from x (offset along n, and along ``inward`` if given: unit
+        tangents into the point's own element) towards ``src`` at sample (u1, u2).
 
         Returns (blocked (M,), valid (M,)); ``valid`` is False where no part of the source lies
         above x's horizon (no ray is cast; the caller keeps the stored visibility).
@@ -692,7 +728,7 @@ class LocalPass:
         nd = h.nodes
         c = self.caster
         eps = c.epsilon
-        o = x + n * eps
+        o = x + n * eps if inward is None else x + (n + inward) * eps
         M = len(src)
         blocked = np.zeros(M, bool)
         valid = np.ones(M, bool)
@@ -701,18 +737,36 @@ class LocalPass:
         if len(m):
             s = src[m]
             Q = nd.verts[s]
-            d = np.einsum("mi,mki->mk", n[m], Q - x[m][:, None]) - 2 * eps
-            need = ~(d >= 0).all(axis=1)
-            cnt = np.full(len(m), 4)
-            if need.any():
-                Qc, cc = clip_polygons(Q[need], d[need])
-                Qf = np.empty((len(m), 5, 3))
-                Qf[:, :4] = Q; Qf[:, 4] = Q[:, 3]
-                Qf[need] = Qc
-                Q = Qf
-                cnt[need] = cc
-            y, area = sample_convex(Q, u1[m], u2[m])
-            ok = (cnt >= 3) & (area > 0)
+            xm = x[m]
+            nm = n[m]
+            d = np.einsum("mki,mi->mk", Q, nm) - (np.einsum("mi,mi->m", xm, nm) + 2 * eps)[:, None]
+            need = (d < 0).any(axis=1)
+            y = np.empty((len(m), 3))
+            ok = np.ones(len(m), bool)
+            fast = np.nonzero(~need)[0]
+            if len(fast):
+                # Whole element above the horizon: one of its two fan triangles by area.
+                sf = s[fast]
+                a0, a1 = self.tri_area[sf, 0], self.tri_area[sf, 1]
+                tot = a0 + a1
+                xu = u1[m[fast]] * tot
+                second = xu >= a0
+                w = np.where(second, (xu - a0) / np.where(a1 > 0, a1, 1.0),
+                             xu / np.where(a0 > 0, a0, 1.0))
+                sq = np.sqrt(np.clip(w, 0.0, 1.0))
+                Qf = Q[fast]
+                pb = np.where(second[:, None], Qf[:, 2], Qf[:, 1])
+                pc = np.where(second[:, None], Qf[:, 3], Qf[:, 2])
+                uu = u2[m[fast]]
+                y[fast] = ((1 - sq)[:, None] * Qf[:, 0] + (sq * (1 - uu))[:, None] * pb
+                           + (sq * uu)[:, None] * pc)
+                ok[fast] = tot > 0
+            cl = np.nonzero(need)[0]
+            if len(cl):
+                Qc, cc = clip_polygons(Q[cl], d[cl])
+                yc, area = sample_convex(Qc, u1[m[cl]], u2[m[cl]])
+                y[cl] = yc
+                ok[cl] = (cc >= 3) & (area > 0)
             tgt = y + nd.normal[s] * eps
             b = np.zeros(len(m), bool)
             if ok.any():
@@ -760,26 +814,59 @@ class LocalPass:
 
     # ------------------------------------------------------------------ method A, smooth
     def _smooth_irradiance(self, x, side, leaf):
-        """Method A_SMOOTH: the stored leaf irradiance averaged over a window one leaf wide
-        centred on x (4 samples at x +- e1/2 +- e2/2 with e1, e2 the leaf's edge vectors from its
-        vertex 0, clamped into the side's polygon): continuous across leaf boundaries of equal
-        size, a blend where sizes change."""
+        """Method A_SMOOTH: the stored leaf irradiance interpolated between neighbouring leaves.
+
+        Every leaf corner gets the mean of the leaves around it (found by locating 4 points
+        around the corner, 1e-6 of the leaf size away, along the side's axes; a leaf covering two
+        of the 4 quadrants counts twice); inside a leaf the value is bilinear (quads) or
+        barycentric (triangles) in its corners. Continuous across leaves of equal size; where
+        sizes change (T-junctions) only nearly so."""
         nd = self.h.nodes
+        if getattr(self, "_corner_H", None) is None:
+            self._corner_H = self._corner_irradiance()
+        cH = self._corner_H
+        s, t = inverse_parametric(nd.verts[leaf], nd.nverts[leaf], x)
+        tri = nd.nverts[leaf] == 3
+        st = s + t
+        over = tri & (st > 1)
+        s = np.where(over, s / np.where(over, st, 1), s)
+        t = np.where(over, t / np.where(over, st, 1), t)
+        c = cH[leaf]
+        quad = ((1 - s) * (1 - t))[:, None] * c[:, 0] + (s * (1 - t))[:, None] * c[:, 1] \
+            + (s * t)[:, None] * c[:, 2] + ((1 - s) * t)[:, None] * c[:, 3]
+        bary = (1 - s - t)[:, None] * c[:, 0] + s[:, None] * c[:, 1] + t[:, None] * c[:, 2]
+        return np.where(tri[:, None], bary, quad)
+
+    def _corner_irradiance(self):
+        """(n_nodes, 4, 3) mean stored irradiance of the leaves around each leaf corner."""
+        nd = self.h.nodes
+        n = nd.n
         sides = self.h.sides
-        v = nd.verts[leaf]
-        e1 = v[:, 1] - v[:, 0]
-        e2 = np.where((nd.nverts[leaf] == 4)[:, None], v[:, 3] - v[:, 0], v[:, 2] - v[:, 0])
-        acc = np.zeros((len(x), 3))
+        leaves = np.nonzero((self.kind == ELEMENT) & (nd.child_start[:n] < 0))[0]
+        out = np.zeros((n, 4, 3))
+        if not len(leaves):
+            return out
+        sd = nd.side[leaves]
+        v = nd.verts[leaves]                                    # (L, 4, 3)
+        sv = sides.verts[sd]
+        e1 = sv[:, 1] - sv[:, 0]
+        e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
+        e2 = np.cross(sides.normal[sd], e1)
+        dl = 1e-6 * self.size[leaves]
+        acc = np.zeros((len(leaves), 4, 3))
         for a, b in ((-1, -1), (1, -1), (-1, 1), (1, 1)):
-            q = x + 0.25 * a * e1 + 0.25 * b * e2
-            s, t = inverse_parametric(sides.verts[side], sides.nverts[side], q)
-            tri = sides.nverts[side] == 3
-            st = s + t
+            q = v + (dl[:, None] * a)[..., None] * e1[:, None] + (dl[:, None] * b)[..., None] * e2[:, None]
+            qq = q.reshape(-1, 3)
+            ss = np.repeat(sd, 4)
+            ps, pt = inverse_parametric(sides.verts[ss], sides.nverts[ss], qq)
+            tri = sides.nverts[ss] == 3
+            st = ps + pt
             over = tri & (st > 1)
-            s = np.where(over, s / np.where(over, st, 1), s)
-            t = np.where(over, t / np.where(over, st, 1), t)
-            acc += self.sol.H_down[self.h.locate(side, s, t)]
-        return acc / 4.0
+            ps = np.where(over, ps / np.where(over, st, 1), ps)
+            pt = np.where(over, pt / np.where(over, st, 1), pt)
+            acc += self.sol.H_down[self.h.locate(ss, ps, pt)].reshape(len(leaves), 4, 3)
+        out[leaves] = acc / 4.0
+        return out
 
 
 #: Parametric nodes (9 fit nodes, then 4 check points) of a quad leaf and of a triangle leaf.

@@ -255,9 +255,14 @@ def _inside_distance(U, V, nv, qx, qy):
 
 
 # ------------------------------------------------------------------------------ the renderer
-def render_image(solution, camera, settings: LocalPassSettings | None = None, *, progress=None,
-                 cancel=None):
-    """Render ``camera``'s view: ((H, W, 3) float32 linear radiance, stats). See the module doc."""
+def render_image(solution, camera, settings: LocalPassSettings | None = None, *, pixels=None,
+                 progress=None, cancel=None):
+    """Render ``camera``'s view: ((H, W, 3) float32 linear radiance, stats). See the module doc.
+
+    ``pixels``: optional flat pixel indices (row-major) or an (H, W) bool mask; only those pixels
+    are shaded (the others stay 0), e.g. a region or a sparse grid for a quick error estimate.
+    Coverage is still found for the whole image (it is cheap and edges need neighbours).
+    """
     settings = settings or LocalPassSettings()
     t0 = time.perf_counter()
     W, H = int(camera.width), int(camera.height)
@@ -276,11 +281,11 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     for s in range(0, npx, step):
         check_cancel(cancel)
         report(progress, "camera rays", s / npx)
-        pixels = np.arange(s, min(s + step, npx))
-        u, v, pix = pixel_samples(W, H, spp, rng, pixels)
+        block = np.arange(s, min(s + step, npx))
+        u, v, pix = pixel_samples(W, H, spp, rng, block)
         key, d, rho = tr.trace(u, v)
         k2 = key.reshape(-1, spp)
-        kmin[pixels] = k2.min(axis=1); kmax[pixels] = k2.max(axis=1)
+        kmin[block] = k2.min(axis=1); kmax[block] = k2.max(axis=1)
         if sky_sum is not None:
             miss = key < 0
             if miss.any():
@@ -295,8 +300,16 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     # 2. edges ----------------------------------------------------------------------------
     t = time.perf_counter()
     edge = _edge_pixels(kmin, kmax, W, H)
+    wanted = np.ones(npx, bool)
+    if pixels is not None:
+        pm = np.asarray(pixels)
+        if pm.dtype == bool:
+            wanted = pm.reshape(-1).copy()
+        else:
+            wanted = np.zeros(npx, bool); wanted[pm.reshape(-1)] = True
     is_edge = np.zeros(npx, bool); is_edge[edge] = True
-    inner = np.nonzero(~is_edge)[0]
+    edge = edge[wanted[edge]]
+    inner = np.nonzero(~is_edge & wanted)[0]
     # Interior pixels: one group each, at the pixel centre.
     g_pix = [inner]
     g_key = [kmin[inner]]
@@ -349,12 +362,14 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     for c in range(3):
         img[:, c] += np.bincount(g_pix[shade], weights=rad[:, c], minlength=npx)
     stats = dict(res.stats)
+    npr = int(wanted.sum())
     stats.update(width=W, height=H, samples_per_pixel=spp, edge_pixels=int(len(edge)),
+                 pixels_shaded=npr,
                  edge_samples=int(n_edge_samples), exact_coverage_groups=int(n_exact),
                  camera_rays=int(npx * spp + n_edge_samples), shading_points=int(len(shade)),
                  dark_backface_groups=int(dark.sum()),
-                 shadow_rays_per_pixel=res.stats["shadow_rays"] / npx,
-                 links_per_pixel=res.stats["pairs"] / npx,
+                 shadow_rays_per_pixel=res.stats["shadow_rays"] / max(npr, 1),
+                 links_per_pixel=res.stats["pairs"] / max(npr, 1),
                  seconds_camera=t_cov, seconds_edges=t_edge, seconds_shade=t_shade,
                  seconds=time.perf_counter() - t0)
     report(progress, "render", 1.0)

@@ -1,0 +1,414 @@
+"""The local pass (issue 5): methods A-F at surface points against exact values, each other and
+the shared Cycles reference. Scenes are small; every tolerance is stated where it is used."""
+import threading
+
+import numpy as np
+import pytest
+
+from core import form_factors as ff
+from core import local_pass as lpm
+from core import scenes, solver
+from core.geometry import polygon_normals_areas
+from core.hierarchy import ELEMENT, FULLY_VISIBLE
+from core.local_pass import LocalPass, shade_points
+from core.sampling import points_on_polygons
+from core.scene import LAMP_POINT, Lamps, Scene, SceneError, Sky
+from core.settings import Cancelled, LocalPassSettings, SolverSettings
+
+FAST = SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3, visibility_rays=16)
+
+
+# ------------------------------------------------------------------------------ scenes
+def room(rho=0.5, block=True, lamp=False, emitter=True, subdivide=1, emitter_z=0.99):
+    """A closed 1 m box (inward faces), a 0.3 m emitter just below the ceiling (facing down),
+    optionally a block standing on the floor (the occluder) and a point lamp."""
+    parts = [Scene.from_polygons(scenes.box_faces([0, 0, 0], [1, 1, 1], inward=True,
+                                                  subdivide=subdivide), reflectance=rho)]
+    if block:
+        parts.append(Scene.from_polygons(scenes.box_faces([0.3, 0.35, 0], [0.6, 0.65, 0.4],
+                                                          inward=False), reflectance=rho))
+    if emitter:
+        z = emitter_z
+        q = np.array([[[0.35, 0.35, z], [0.35, 0.65, z], [0.65, 0.65, z], [0.65, 0.35, z]]])
+        parts.append(Scene.from_polygons(q, reflectance=rho, emission=30.0))
+    sc = Scene.concat(parts)
+    if lamp:
+        sc.lamps = Lamps().add(LAMP_POINT, position=(0.8, 0.2, 0.8), intensity=(2.0, 2.0, 2.0))
+    return sc
+
+
+def points_on(sc, polys, rng, n_each, margin=0.0):
+    """Random points on polygons ``polys`` (front side): points (N, 3), normals, polygon ids."""
+    normal, _ = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
+    p = np.repeat(np.asarray(polys), n_each)
+    s = margin + (1 - 2 * margin) * rng.random(len(p))
+    t = margin + (1 - 2 * margin) * rng.random(len(p))
+    x = points_on_polygons(sc.poly_vertices[p], sc.poly_nverts[p], s, t)
+    return x, normal[p], p
+
+
+def floor_polys(sc):
+    n, _ = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
+    z = sc.poly_vertices[:, :, 2]
+    return np.nonzero((n[:, 2] > 0.99) & (np.abs(z).max(axis=1) < 1e-12))[0]
+
+
+@pytest.fixture(scope="module")
+def lit_room():
+    sc = room(rho=0.5, block=True, lamp=True)
+    return sc, solver.solve(sc, FAST)
+
+
+@pytest.fixture(scope="module")
+def direct_room():
+    """All light is direct: reflectance 0 everywhere, an area emitter and a lamp, a block."""
+    sc = room(rho=0.0, block=True, lamp=True)
+    return sc, solver.solve(sc, FAST)
+
+
+def shade(sol, x, n, p, method, rays=16, seed=1, **kw):
+    return shade_points(sol, x, n, p, LocalPassSettings(method=method, rays=rays, seed=seed, **kw))
+
+
+# ------------------------------------------------------------------------------ A and B
+def test_method_A_returns_the_stored_leaf_radiosity(lit_room):
+    sc, sol = lit_room
+    x, n, p = points_on(sc, np.arange(sc.n_polygons), np.random.default_rng(0), 5)
+    res = shade(sol, x, n, p, "A")
+    _, leaf = LocalPass(sol).locate(x, n, p)
+    assert np.all(leaf >= 0)
+    np.testing.assert_array_equal(res.radiosity, sol.B[leaf])
+    assert res.stats["shadow_rays"] == 0 and res.stats["pairs"] == 0
+
+
+def test_method_A_smooth_is_continuous_where_A_jumps(lit_room):
+    sc, sol = lit_room
+    f = floor_polys(sc)[0]
+    v = sc.poly_vertices[f]
+    # A line across the floor, sampled finely: A is piecewise constant with jumps at leaf edges;
+    # the smooth variant's largest step is a fraction of A's.
+    t = np.linspace(0.05, 0.95, 400)
+    x = v[0] + t[:, None] * (v[2] - v[0])
+    n = np.tile([0.0, 0, 1], (len(t), 1))
+    p = np.full(len(t), f)
+    a = shade(sol, x, n, p, "A").radiosity.mean(axis=1)
+    s = shade(sol, x, n, p, "A_SMOOTH").radiosity.mean(axis=1)
+    assert np.all(np.isfinite(s))
+    jump_a = np.abs(np.diff(a)).max()
+    jump_s = np.abs(np.diff(s)).max()
+    assert jump_a > 0
+    assert jump_s < 0.5 * jump_a, (jump_s, jump_a)
+    # Same overall level (a box filter of A): within 10 % on the mean.
+    assert abs(s.mean() / a.mean() - 1) < 0.1
+
+
+def test_direct_light_equals_the_exact_form_factor_to_the_whole_emitter():
+    """rho = 0 and no occluder: H(x) = E FF(x, emitter) exactly, however the refinement split the
+    emitter into elements and spread the links over x's leaf and its ancestors (the links of a
+    leaf's chain cover every source exactly once). Also at points on polygon edges and corners.
+    Tolerance 2e-3 relative: the quadratic form-factor fits are accepted at 1e-3 of each entry.
+    The emitter lies in the ceiling's plane so that no wall element straddles its plane (the
+    stored visibility of such links is below 1, which B and F would keep)."""
+    sc = room(rho=0.0, block=False, emitter_z=1.0)
+    sol = solver.solve(sc, FAST)
+    em = np.nonzero(sc.poly_emission.max(axis=1) > 0)[0][0]
+    rng = np.random.default_rng(3)
+    walls = [i for i in range(6)]
+    x, n, p = points_on(sc, walls, rng, 40)
+    # corners and edge points of the floor and walls
+    fl = floor_polys(sc)[0]
+    fv = sc.poly_vertices[fl]
+    edge_pts = np.concatenate([fv, 0.5 * (fv + np.roll(fv, -1, axis=0))])
+    x = np.concatenate([x, edge_pts]); n = np.concatenate([n, np.tile([0.0, 0, 1], (8, 1))])
+    p = np.concatenate([p, np.full(8, fl)])
+    exact = ff.point_to_polygon(x, n, np.repeat(sc.poly_vertices[[em]], len(x), 0),
+                                np.repeat(sc.poly_nverts[[em]], len(x)))
+    E = sc.poly_emission[em]
+    for method in "BCDEF":
+        res = shade(sol, x, n, p, method, rays=4)
+        H = res.irradiance
+        assert np.all(np.isfinite(H))
+        np.testing.assert_allclose(H, exact[:, None] * E[None], rtol=2e-3, atol=1e-9 * E.max(),
+                                   err_msg=method)
+
+
+def test_point_lamp_and_sky_through_every_method():
+    """A floor under a point lamp and a constant sky, nothing else: H = I cos / d^2 + pi L for
+    every method (the sky's cells cover the hemisphere exactly once). With a plate between the
+    lamp and part of the floor, C-F see the lamp's shadow there and B cannot."""
+    floor = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]], float)
+    I, L = 3.0, 0.2
+    lamp = Lamps().add(LAMP_POINT, position=(0.5, 0.5, 1.0), intensity=(I, I, I))
+    sc = Scene.from_polygons(floor, reflectance=0.0, lamps=lamp, sky=Sky(np.full(3, L)))
+    sol = solver.solve(sc, FAST)
+    rng = np.random.default_rng(5)
+    x, n, p = points_on(sc, [0], rng, 30)
+    d = np.array([0.5, 0.5, 1.0]) - x
+    r2 = (d * d).sum(axis=1)
+    expected = I * d[:, 2] / np.sqrt(r2) / r2 + np.pi * L
+    for method in "BCDEF":
+        H = shade(sol, x, n, p, method, rays=8).irradiance
+        np.testing.assert_allclose(H[:, 0], expected, rtol=2e-3, err_msg=method)
+    # A plate at z = 0.5 over the floor's left half: the lamp's umbra is x < ~0.5 - margin.
+    plate = np.array([[[-1.0, -1, 0.5], [-1, 2, 0.5], [0.48, 2, 0.5], [0.48, -1, 0.5]]])
+    sc2 = Scene.concat([sc, Scene.from_polygons(plate, reflectance=0.0, two_sided=True)])
+    sc2.lamps, sc2.sky = lamp, Sky(np.zeros(3))
+    sol2 = solver.solve(sc2, FAST)
+    shadow = np.array([[0.2, 0.5, 0.0], [0.3, 0.2, 0.0]])
+    lit = np.array([[0.8, 0.5, 0.0], [0.7, 0.8, 0.0]])
+    q = np.concatenate([shadow, lit])
+    nq = np.tile([0.0, 0, 1], (4, 1))
+    for method in "CDEF":
+        H = shade(sol2, q, nq, np.zeros(4, int), method, rays=8).irradiance[:, 0]
+        dd = np.array([0.5, 0.5, 1.0]) - q
+        rr = (dd * dd).sum(axis=1)
+        assert np.all(H[:2] == 0.0), (method, H)
+        np.testing.assert_allclose(H[2:], (I * dd[:, 2] / np.sqrt(rr) / rr)[2:], rtol=1e-9)
+
+
+# ------------------------------------------------------------------------------ C, D
+def test_C_recomputes_visibility_and_B_keeps_the_stored_one(direct_room):
+    sc, sol = direct_room
+    fl = floor_polys(sc)
+    x, n, p = points_on(sc, fl, np.random.default_rng(7), 60)
+    b = shade(sol, x, n, p, "B").irradiance.mean(axis=1)
+    c = shade(sol, x, n, p, "C", rays=64).irradiance.mean(axis=1)
+    # Under the block (its footprint) no light arrives: C knows, B only where stored V says so.
+    under = (x[:, 0] > 0.31) & (x[:, 0] < 0.59) & (x[:, 1] > 0.36) & (x[:, 1] < 0.64)
+    assert under.any()
+    assert np.all(c[under] == 0.0)
+    assert np.abs(b - c).max() > 0.05 * c.max()       # B's stored V differs somewhere
+
+
+def test_D_equals_C_when_all_light_is_direct(direct_room):
+    sc, sol = direct_room
+    rng = np.random.default_rng(8)
+    x, n, p = points_on(sc, np.arange(sc.n_polygons - 1), rng, 12)
+    c = shade(sol, x, n, p, "C", rays=9, seed=4)
+    d = shade(sol, x, n, p, "D", rays=9, seed=4)
+    np.testing.assert_allclose(d.irradiance, c.irradiance, rtol=1e-12, atol=0)
+    assert d.stats["shadow_rays"] < c.stats["shadow_rays"]
+    assert np.any(d.irradiance != shade(sol, x, n, p, "B").irradiance)
+
+
+# ------------------------------------------------------------------------------ E, F
+def test_E_and_F_are_unbiased_estimates_of_C(lit_room):
+    """Mean of 160 seeds of E and F (8 rays per point) against C with 1024 rays per link, at
+    points near the block where visibility is partial. Tolerance: 4.5 standard errors of the
+    difference (E/F's sample variance over the seeds and C's binomial variance)."""
+    sc, sol = lit_room
+    rng = np.random.default_rng(11)
+    fl = floor_polys(sc)
+    x, n, p = points_on(sc, fl, rng, 200)
+    near = (np.abs(x[:, 0] - 0.45) < 0.3) & (np.abs(x[:, 1] - 0.5) < 0.3) \
+        & ~((np.abs(x[:, 0] - 0.45) < 0.15) & (np.abs(x[:, 1] - 0.5) < 0.15))
+    x, n, p = x[near][:24], n[near][:24], p[near][:24]
+    assert len(x) == 24
+    R = 1024
+    C = shade(sol, x, n, p, "C", rays=R, seed=3).irradiance.mean(axis=1)
+    # C's own standard error: per link V is a binomial mean of R rays (an upper bound: p = 1/2).
+    lp = LocalPass(sol)
+    _, leaf = lp.locate(x, n, p)
+    lo, ll = lp.chain_links(np.arange(len(leaf)) * 0 + leaf)
+    se_c = np.zeros(len(x))
+    Bsrc = sol.B[sol.links.src[ll]].mean(axis=1)
+    Fp, _ = lp.point_form_factors(x, n, lo, sol.links.src[ll])
+    np.add.at(se_c, lo, (Bsrc * Fp) ** 2 * 0.25 / R)
+    se_c = np.sqrt(se_c)
+    Bm = shade(sol, x, n, p, "B").irradiance.mean(axis=1)
+    for method in "EF":
+        runs = np.array([shade(sol, x, n, p, method, rays=8, seed=s).irradiance.mean(axis=1)
+                         for s in range(160)])
+        mean = runs.mean(axis=0)
+        se = runs.std(axis=0, ddof=1) / np.sqrt(len(runs))
+        z = np.abs(mean - C) / np.sqrt(se ** 2 + se_c ** 2 + 1e-30)
+        assert np.all(z < 4.5), (method, z.max(), mean, C)
+        assert (runs.std(axis=0) > 0).any()
+    # The test has power: the stored-visibility answer (B) is many standard errors off C.
+    assert (np.abs(Bm - C) / np.maximum(se_c, 1e-12)).max() > 20
+
+
+def test_E_casts_exactly_N_rays_per_point(lit_room):
+    """Every point that receives light through some link (all but the block's bottom face,
+    which faces the floor it stands on) gets exactly N rays."""
+    sc, sol = lit_room
+    nrm, _ = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
+    bottom = (nrm[:, 2] < -0.99) & (np.abs(sc.poly_vertices[:, :, 2]).max(axis=1) < 1e-12)
+    polys = np.nonzero(~bottom)[0][:-1]
+    x, n, p = points_on(sc, polys, np.random.default_rng(12), 6)
+    for N in (1, 7, 16):
+        res = shade(sol, x, n, p, "E", rays=N)
+        assert res.stats["shadow_rays"] == N * len(x)
+        f = shade(sol, x, n, p, "F", rays=N)
+        assert 0 < f.stats["shadow_rays"] <= N * len(x)
+
+
+def test_without_occluders_F_casts_no_ray_and_equals_B():
+    """A closed box whose ceiling emits: nothing between any two surfaces."""
+    sc = scenes.box_with_emitter(rho=0.6, emission=10.0, subdivide=1)
+    sol = solver.solve(sc, FAST)
+    fv = (sol.links.flags & FULLY_VISIBLE) > 0
+    assert fv.all()                          # shaft culling proved every link unoccluded
+    x, n, p = points_on(sc, np.arange(sc.n_polygons), np.random.default_rng(13), 20)
+    b = shade(sol, x, n, p, "B")
+    f = shade(sol, x, n, p, "F", rays=16)
+    assert f.stats["shadow_rays"] == 0
+    np.testing.assert_array_equal(f.radiosity, b.radiosity)
+    e = shade(sol, x, n, p, "E", rays=16)
+    assert e.stats["shadow_rays"] == 16 * len(x)
+    # ... and E's rays all pass, so E equals B too (up to the round-off of the correction).
+    np.testing.assert_allclose(e.radiosity, b.radiosity, rtol=1e-12)
+
+
+# ------------------------------------------------------------------------------ boundaries
+def test_points_on_edges_and_element_boundaries_are_finite_and_continuous():
+    """The shared edge of the floor and a wall, a polygon corner and leaf-element boundaries:
+    values at the boundary equal the limit from inside (approached to 1e-9 of the box size) and
+    do not jump across leaf edges. No occluder, so C equals B (V = 1 everywhere)."""
+    sc = scenes.box_with_emitter(rho=0.5, emission=10.0, subdivide=1)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-4, min_element_area=1e-3))
+    fl = floor_polys(sc)[0]
+    up = np.array([0.0, 0, 1])
+    # the floor-wall edge y = 0 at x = 0.37, approached from inside the floor
+    base = np.array([0.37, 0.0, 0.0])
+    deltas = np.array([0.0, 1e-9, 1e-7, 1e-5, 1e-3])
+    x = base + deltas[:, None] * np.array([0, 1.0, 0])
+    n = np.tile(up, (len(x), 1))
+    p = np.full(len(x), fl)
+    for method in "BCF":
+        H = shade(sol, x, n, p, method, rays=4).irradiance.mean(axis=1)
+        assert np.all(np.isfinite(H)) and np.all(H > 0)
+        np.testing.assert_allclose(H[0], H[1], rtol=1e-6)        # the edge is the limit
+        np.testing.assert_allclose(H[:4], H[0], rtol=1e-3)
+    # the corner (0, 0, 0)
+    Hc = shade(sol, np.zeros((1, 3)), up[None], [fl], "B").irradiance
+    Hc2 = shade(sol, np.full((1, 3), 1e-8) * [1, 1, 0], up[None], [fl], "B").irradiance
+    assert np.all(np.isfinite(Hc)) and np.allclose(Hc, Hc2, rtol=1e-5)
+    # leaf boundaries of the floor: points at +- 1e-9 across every leaf edge midpoint
+    nd = sol.hierarchy.nodes
+    side = sol.hierarchy.sides.front_side[fl]
+    leaves = np.nonzero((nd.kind[: nd.n] == ELEMENT) & (nd.child_start[: nd.n] < 0)
+                        & (nd.side[: nd.n] == side))[0]
+    assert len(leaves) > 4
+    v = nd.verts[leaves]
+    mids = 0.5 * (v + np.roll(v, -1, axis=1)).reshape(-1, 3)
+    inside = (mids[:, 0] > 1e-6) & (mids[:, 0] < 1 - 1e-6) & (mids[:, 1] > 1e-6) & (mids[:, 1] < 1 - 1e-6)
+    mids = mids[inside]
+    cen = np.repeat(nd.centroid[leaves], 4, axis=0)[inside]
+    into = (cen - mids) / np.linalg.norm(cen - mids, axis=1, keepdims=True)
+    a, b = mids + 1e-9 * into, mids - 1e-9 * into
+    nn = np.tile(up, (len(a), 1))
+    pp = np.full(len(a), fl)
+    # Across a leaf edge the two leaves gather through different link lists (sources at other
+    # levels of their hierarchies, opened to other depths), which may differ by the opening
+    # tolerance; no jump beyond 0.5 %, and the point on the edge takes one side's value.
+    for method in "BC":
+        Ha = shade(sol, a, nn, pp, method, rays=4).irradiance
+        Hb = shade(sol, b, nn, pp, method, rays=4).irradiance
+        Hm = shade(sol, mids, nn, pp, method, rays=4).irradiance
+        assert np.all(np.isfinite(Hm)) and np.all(Hm > 0)
+        np.testing.assert_allclose(Ha, Hb, rtol=5e-3)
+        near = np.minimum(np.abs(Hm - Ha), np.abs(Hm - Hb)).max(axis=1) / Hm.max(axis=1)
+        assert near.max() < 1e-6
+
+
+# ------------------------------------------------------------------------------ textures
+def test_texture_reflectance_is_used_at_the_point():
+    sc = room(rho=0.5, block=False)
+    fl = floor_polys(sc)[0]
+    tex = np.zeros((2, 2, 3)); tex[0, 0] = 0.9; tex[1, 1] = 0.9; tex[0, 1] = 0.1; tex[1, 0] = 0.1
+    sc.material_names = ["walls", "floor"]
+    sc.material_texture = [None, tex]
+    sc.poly_material = np.zeros(sc.n_polygons, np.int32); sc.poly_material[fl] = 1
+    sc.poly_uv = np.zeros((sc.n_polygons, 4, 2))
+    sc.poly_uv[fl] = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    sc.poly_reflectance[fl] = 0.5                       # the texture's mean
+    sol = solver.solve(sc, FAST)
+    x = np.array([[0.4, 0.4, 0.0]] * 2)
+    n = np.tile([0.0, 0, 1], (2, 1))
+    uv = np.array([[0.25, 0.25], [0.75, 0.25]])         # bottom-left texel 0.1, bottom-right 0.9
+    for method in "ABF":
+        r = shade_points(sol, x, n, [fl, fl], LocalPassSettings(method=method), uv=uv)
+        H = r.irradiance
+        if method in "AB":                      # deterministic: the same point, the same H
+            np.testing.assert_allclose(H[0], H[1], rtol=1e-12)
+        np.testing.assert_allclose(r.radiosity[:, 0], [0.1 * H[0, 0], 0.9 * H[1, 0]], rtol=1e-12)
+        # without uv the material's mean reflectance is used
+        r0 = shade_points(sol, x[:1], n[:1], [fl], LocalPassSettings(method=method))
+        np.testing.assert_allclose(r0.radiosity[0], 0.5 * r0.irradiance[0], rtol=1e-12)
+
+
+# ------------------------------------------------------------------------------ plumbing
+def test_statistics_errors_and_cancel(lit_room):
+    sc, sol = lit_room
+    x, n, p = points_on(sc, floor_polys(sc), np.random.default_rng(14), 30)
+    r = shade(sol, x, n, p, "F")
+    st = r.stats
+    for k in ("method", "points", "pairs", "shadow_rays", "links_per_point",
+              "shadow_rays_per_point", "seconds", "seconds_phases", "chunks"):
+        assert k in st
+    assert st["points"] == len(x) and st["pairs"] > 0
+    assert st["shadow_rays_per_point"] == st["shadow_rays"] / len(x)
+    assert set(st["seconds_phases"]) >= {"locate", "links", "form_factors", "rays", "sum"}
+    with pytest.raises(SceneError):
+        shade(sol, x, n, p, "Z")
+    with pytest.raises(SceneError):
+        shade(sol, x, n, p, "C", rays=0)
+    ev = threading.Event(); ev.set()
+    with pytest.raises(Cancelled):
+        shade_points(sol, x, n, p, LocalPassSettings(method="C"), cancel=ev)
+    # chunking and threads do not change the answer
+    small = shade(sol, x, n, p, "F", chunk_pairs=50)
+    assert small.stats["chunks"] > 1
+    np.testing.assert_allclose(small.irradiance[:, 0] > 0, r.irradiance[:, 0] > 0)
+    old = lpm.THREADS
+    try:
+        lpm.THREADS = 1
+        one = shade(sol, x, n, p, "F", chunk_pairs=50)
+    finally:
+        lpm.THREADS = old
+    np.testing.assert_array_equal(one.irradiance, small.irradiance)
+
+
+# ------------------------------------------------------------------------------ the reference
+def test_cornell_box_against_the_cycles_reference(shared_dir, capsys):
+    """Method C (16 rays per link) on the Cornell box renders within 2 % relative RMSE per pixel
+    of the converged Cycles reference (which has 0.7 % noise of its own). For speed the image is
+    rendered on every 4th 4x4 block (1/16 of the pixels, 4096 pixels, all over the image): the
+    estimate of the full image's error on that sample. Every method's error is printed."""
+    path = shared_dir / "scenes" / "cornell_box" / "REF_cornell_box.exr"
+    if not path.is_file():
+        pytest.skip("no Cornell box reference")
+    try:
+        import bpy                       # OpenImageIO comes with Blender (core never imports it)
+        bpy.utils.expose_bundled_modules()
+    except (ImportError, AttributeError):
+        pass
+    oiio = pytest.importorskip("OpenImageIO")
+    inp = oiio.ImageInput.open(str(path))
+    ref = np.asarray(inp.read_image(0, 0, 0, 3, "float"), np.float64)
+    inp.close()
+    from core import render
+    sc = scenes.cornell_box(ref.shape[1], ref.shape[0])
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=5e-5))
+    H, W = ref.shape[:2]
+    mask = np.zeros((H, W), bool)
+    for by in range(0, H // 4, 4):
+        for bx in range(0, W // 4, 4):
+            mask[4 * by:4 * by + 4, 4 * bx:4 * bx + 4] = True
+    out = {}
+    bmask = mask[::4, ::4]
+    blocks = lambda z: z.reshape(H // 4, 4, W // 4, 4, 3).mean(axis=(1, 3))[bmask]
+    for method, rays in (("A", 1), ("B", 1), ("C", 16), ("D", 16), ("E", 16), ("F", 16)):
+        img, st = render.render_image(sol, sc.camera, LocalPassSettings(method=method, rays=rays),
+                                      pixels=mask)
+        img = img.astype(np.float64)
+        rr = float(np.sqrt(((img[mask] - ref[mask]) ** 2).mean()) / ref.mean())
+        r4 = float(np.sqrt(((blocks(img) - blocks(ref)) ** 2).mean()) / ref.mean())
+        out[method] = (rr, r4, st["shadow_rays_per_pixel"])
+    with capsys.disabled():
+        print("\nCornell box vs Cycles (1/16 of the pixels): method rrmse rrmse_4x4 rays/pixel")
+        for m, (rr, r4, rays) in out.items():
+            print(f"  {m}: {rr:.4f} {r4:.4f} {rays:.0f}")
+    assert out["C"][0] <= 0.02, out
+    assert all(np.isfinite(v[0]) for v in out.values())
