@@ -197,6 +197,9 @@ def _node_bmax(h, B):
 
 #: Largest rho * (form-factor row sum) a leaf may keep; above it the row is scaled down.
 MAX_CONTRACTION = 0.995
+#: Largest share of a closed leaf's hemisphere the ambient term may complete (a larger deficit
+#: means links are missing, not rounding).
+MAX_AMBIENT = 0.3
 
 
 def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
@@ -296,7 +299,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     # term instead (Cohen et al. 1988): the missing share of the hemisphere sees the scene's
     # mean radiosity. Scaling them up would amplify the links that exist -- the emitter's
     # among them -- and create light where links to dark surfaces are missing.
-    deficit = np.where(closed & (row < target), np.clip(target - row, 0.0, 1.0), 0.0)
+    deficit = np.where(closed & (row < target), np.clip(target - row, 0.0, MAX_AMBIENT), 0.0)
     scale = np.where(closed, np.minimum(scale, 1.0), cap)
     scale = np.clip(scale, 0.5, 1.0)
     far = leaf & ((np.abs(scale - 1) > 0.05) | (deficit > 0.05))
@@ -339,7 +342,9 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         H_down = push_down(H)
         H_down[leaf] *= scale[leaf, None]
         if has_deficit:
-            B_mean = (B[leaf] * aw[:, None]).sum(axis=0) / aw.sum()
+            # The mean over closed leaves only: light outside (a sunlit facade) must not be
+            # injected into enclosed spaces.
+            B_mean = (B[closed] * area[closed, None]).sum(axis=0) / area[closed].sum()
             H_down[leaf] += deficit[leaf, None] * B_mean
         H_down += H_prim_down
         B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
