@@ -200,6 +200,8 @@ def _clip_square(px, py, U, V, nv):
                    np.stack([px + 1, py + 1], 1), np.stack([px, py + 1], 1)], 1)
     Q[:, :4] = sq
     Q[:, 4:] = sq[:, 3:4]                       # padding repeats the last vertex
+    nq = np.full(G, 4)                          # real vertices; slots >= nq are padding
+    slot = np.arange(K)[None]
     for i in range(4):
         j = (i + 1) % 4
         ax, ay = U[:, i], V[:, i]
@@ -218,7 +220,9 @@ def _clip_square(px, py, U, V, nv):
         cand[:, 0::2] = Q
         cand[:, 1::2] = Q + t[..., None] * (Qn - Q)
         valid = np.empty((G, 2 * K), bool)
-        valid[:, 0::2] = ins
+        # A padding slot repeats the last real vertex: it emits no vertex of its own; only the
+        # closing edge (last slot -> slot 0) can cross, and it emits that crossing.
+        valid[:, 0::2] = ins & (slot < nq[:, None])
         valid[:, 1::2] = cross
         # Compact the valid vertices to the front (stable), pad with the last valid one.
         order = np.argsort(~valid, axis=1, kind="stable")
@@ -227,6 +231,7 @@ def _clip_square(px, py, U, V, nv):
         idx = np.take_along_axis(order, take, axis=1)
         Q = np.take_along_axis(cand, idx[..., None], axis=1)
         Q[cnt == 0] = 0.0
+        nq = np.minimum(cnt, K)
         # Consecutive duplicates (zero-length edges) are harmless for the shoelace sums below.
     x, y = Q[..., 0], Q[..., 1]
     xn, yn = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)

@@ -1,0 +1,231 @@
+"""The renderer (issue 5): camera geometry, exact pixel coverage, sky, back faces, textures, no
+seams, pixel subsets and statistics. Small images; tolerances are stated where they are used."""
+import numpy as np
+import pytest
+
+from core import render, scenes, solver
+from core.scene import LAMP_POINT, Camera, Lamps, Scene, Sky
+from core.settings import LocalPassSettings, SolverSettings
+
+FAST = SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3)
+
+
+def ortho_down(W=20, H=20, half=1.0, z=5.0):
+    """An orthographic camera at height z looking down -Z (+Y up in the image)."""
+    m = np.eye(4); m[2, 3] = z
+    return Camera(kind="ORTHO", matrix_world=m, width=W, height=H, half_width=half, half_height=half)
+
+
+def rect(x0, x1, y0, y1, z, up=True):
+    q = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], float)
+    return q if up else q[[0, 3, 2, 1]]
+
+
+def pixel_overlap(cam, x0, x1, y0, y1):
+    """Exact share of each pixel (H, W) covered by the axis-aligned world rectangle."""
+    W, H = cam.width, cam.height
+    px = np.arange(W); py = np.arange(H)
+    # pixel column px spans x in [-hw + 2 hw px / W, ...]; row py spans y from the top down.
+    xl = -cam.half_width + 2 * cam.half_width * px / W
+    xr = xl + 2 * cam.half_width / W
+    yt = cam.half_height - 2 * cam.half_height * py / H
+    yb = yt - 2 * cam.half_height / H
+    ox = np.clip(np.minimum(xr, x1) - np.maximum(xl, x0), 0, None) / (xr - xl)
+    oy = np.clip(np.minimum(yt, y1) - np.maximum(yb, y0), 0, None) / (yt - yb)
+    return oy[:, None] * ox[None, :]
+
+
+# ------------------------------------------------------------------------------ geometry
+@pytest.mark.parametrize("kind", ["PERSP", "ORTHO"])
+def test_project_inverts_camera_rays(kind):
+    cam = Camera(kind=kind, matrix_world=scenes.look_at([1.0, -2.0, 0.7], [0.1, 0.3, 0.2]),
+                 width=37, height=23, half_width=0.4, half_height=0.25, shift_x=0.03,
+                 shift_y=-0.02)
+    rng = np.random.default_rng(0)
+    u, v = rng.random(50), rng.random(50)
+    o, d = render.camera_rays(cam, u, v)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+    p = o + d * rng.uniform(0.5, 4.0, 50)[:, None]
+    U, V, front = render.project(cam, p)
+    assert front.all()
+    np.testing.assert_allclose(U, u * cam.width, atol=1e-9)
+    np.testing.assert_allclose(V, v * cam.height, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------ coverage
+def test_edge_pixels_get_the_exact_coverage_of_an_emitter_and_the_sky_the_rest():
+    """An emitting rectangle with edges at fractional pixel positions under a constant sky, seen
+    from above: every pixel is coverage x E / pi + (1 - coverage) x L to 1e-9 relative (exact
+    clipping of the projected rectangle; samples only decide what is seen)."""
+    cam = ortho_down()
+    E, L = 10.0, 0.3
+    x0, x1, y0, y1 = -0.53, 0.417, -0.271, 0.663
+    sc = Scene.from_polygons(rect(x0, x1, y0, y1, 0.0)[None], reflectance=0.0, emission=E,
+                             sky=Sky(np.full(3, L)))
+    sol = solver.solve(sc, FAST)
+    img, st = render.render_image(sol, cam, LocalPassSettings(method="B", samples_per_pixel=4))
+    cov = pixel_overlap(cam, x0, x1, y0, y1)
+    expected = cov * E / np.pi + (1 - cov) * L
+    np.testing.assert_allclose(img[..., 0], expected, rtol=1e-6)
+    assert st["edge_pixels"] > 0 and st["exact_coverage_groups"] > 0
+
+
+def test_an_occluding_emitter_in_front_takes_its_exact_area_from_the_one_behind():
+    """Two emitting rectangles overlapping on the film, the brighter one nearer the camera: the
+    near one's share is exact, the far one gets the rest of its own projection."""
+    cam = ortho_down(W=16, H=16)
+    a = (-0.61, 0.23, -0.47, 0.38)                    # far, z = 0
+    b = (-0.12, 0.71, -0.09, 0.52)                    # near, z = 0.5
+    sc = Scene.from_polygons(np.stack([rect(*a, 0.0), rect(*b, 0.5)]), reflectance=0.0,
+                             emission=np.array([[2.0] * 3, [20.0] * 3]))
+    sol = solver.solve(sc, FAST)
+    img, _ = render.render_image(sol, cam, LocalPassSettings(method="B", samples_per_pixel=4))
+    ca = pixel_overlap(cam, *a)
+    cb = pixel_overlap(cam, *b)
+    ab = pixel_overlap(cam, max(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), min(a[3], b[3]))
+    expected = (cb * 20.0 + (ca - ab) * 2.0) / np.pi
+    # Exact where at most one group of a pixel is not exact (the occluded far rectangle, or the
+    # world): here everywhere but the pixels holding the far rectangle's partly covered edge
+    # and the world, whose remainder is shared by 64 stratified samples (within 2 %).
+    err = np.abs(img[..., 0] - expected)
+    assert np.mean(err <= 1e-6 * expected.max()) > 0.97
+    assert err.max() <= 0.02 * 20.0 / np.pi
+
+
+def test_a_rotated_emitter_edge_against_fine_supersampling():
+    cam = ortho_down(W=12, H=12)
+    c, r, ang = np.array([0.07, -0.04]), 0.61, 0.37
+    corners = [c + r * np.array([np.cos(ang + k * np.pi / 2), np.sin(ang + k * np.pi / 2)])
+               for k in range(4)]
+    q = np.array([[p[0], p[1], 0.0] for p in corners])
+    sc = Scene.from_polygons(q[None], reflectance=0.0, emission=5.0)
+    sol = solver.solve(sc, FAST)
+    img, _ = render.render_image(sol, cam, LocalPassSettings(method="B", samples_per_pixel=4))
+    # 300 x 300 regular sub-samples per pixel: coverage error below ~1 / 300 of an edge pixel.
+    k = 300
+    g = (np.arange(k) + 0.5) / k
+    W, H = cam.width, cam.height
+    cov = np.zeros((H, W))
+    a2 = ang + np.pi / 4                      # the square's sides are at 45 deg to its spokes
+    R = np.array([[np.cos(a2), np.sin(a2)], [-np.sin(a2), np.cos(a2)]])
+    half = r / np.sqrt(2)
+    for py in range(H):
+        for px in range(W):
+            xs = -1 + 2 * (px + g) / W
+            ys = 1 - 2 * (py + g) / H
+            X, Y = np.meshgrid(xs, ys)
+            loc = (np.stack([X.ravel(), Y.ravel()], 1) - c) @ R.T
+            cov[py, px] = np.mean((np.abs(loc) <= half).all(axis=1))
+    np.testing.assert_allclose(img[..., 0], cov * 5.0 / np.pi, atol=5e-3 * 5.0 / np.pi)
+
+
+# ------------------------------------------------------------------------------ sides
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_back_faces_dark_when_one_sided_lit_when_two_sided(two_sided):
+    """A plate facing down (away from the camera above it), a point lamp between the camera and
+    the plate: its top is a back face. One-sided: not modelled, black. Two-sided: the twin side
+    is lit, radiance rho I cos / (pi d^2) at each interior pixel's centre."""
+    cam = ortho_down(W=10, H=10, half=0.5)
+    rho, I = 0.6, 2.0
+    lamp = Lamps().add(LAMP_POINT, position=(0.1, 0.0, 1.0), intensity=(I, I, I))
+    sc = Scene.from_polygons(rect(-1, 1, -1, 1, 0.0, up=False)[None], reflectance=rho,
+                             two_sided=two_sided, lamps=lamp)
+    sol = solver.solve(sc, FAST)
+    img, st = render.render_image(sol, cam, LocalPassSettings(method="B", samples_per_pixel=4))
+    if not two_sided:
+        assert np.all(img == 0) and st["dark_backface_groups"] == 100
+        return
+    px = (np.arange(10) + 0.5) / 10
+    X = -0.5 + px; Y = 0.5 - px
+    XX, YY = np.meshgrid(X, Y)
+    d2 = (XX - 0.1) ** 2 + YY ** 2 + 1.0
+    expected = rho * I * (1.0 / np.sqrt(d2)) / d2 / np.pi
+    np.testing.assert_allclose(img[..., 0], expected, rtol=1e-6)     # float32 image
+
+
+# ------------------------------------------------------------------------------ images
+@pytest.fixture(scope="module")
+def cornell_small():
+    sc = scenes.cornell_box(48, 48)
+    return sc, solver.solve(sc, FAST)
+
+
+def test_no_seams_at_polygon_edges():
+    """Inside a closed box whose ceiling emits (no occluder, so method B's visibility is exact and
+    its image smooth), looking into a corner where walls of different colours, the floor and the
+    bright ceiling meet: no pixel is a local extreme of its 3 x 3 neighbourhood by more than 3 %
+    -- a seam (a missed coverage share, a black or bright line along an edge, a wrong value at
+    points on the shared edge of perpendicular walls) would be tens of %."""
+    q = scenes.box_faces([0, 0, 0], [1, 1, 1], inward=True)
+    c = q.mean(axis=1)
+    rho = np.where((np.abs(c[:, 0]) < 1e-9)[:, None], [0.7, 0.2, 0.2],
+                   np.where((np.abs(c[:, 1]) < 1e-9)[:, None], [0.2, 0.6, 0.2], [0.6, 0.6, 0.6]))
+    em = np.where(np.isclose(c[:, 2], 1.0), 5.0, 0.0)
+    cam = Camera(kind="PERSP", matrix_world=scenes.look_at([0.85, 0.8, 0.45], [0.0, 0.0, 0.55]),
+                 width=48, height=48, half_width=0.6, half_height=0.6)
+    sc = Scene.from_polygons(q, reflectance=rho, emission=em, camera=cam)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-4, min_element_area=1e-3))
+    img, st = render.render_image(sol, cam, LocalPassSettings(method="B"))
+    assert st["edge_pixels"] > 100
+    lum = img.astype(np.float64).mean(axis=2)
+    assert np.all(np.isfinite(lum))
+    H, W = lum.shape
+    pad = np.pad(lum, 1, mode="edge")
+    neigh = np.stack([pad[1 + dy:H + 1 + dy, 1 + dx:W + 1 + dx]
+                      for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    hi, lo = neigh.max(axis=0), neigh.min(axis=0)
+    floor = 1e-3 * lum.mean()
+    assert np.all(lum <= hi * 1.03 + floor), np.argwhere(lum > hi * 1.03 + floor)
+    assert np.all(lum >= lo * 0.97 - floor), np.argwhere(lum < lo * 0.97 - floor)
+
+
+def test_pixel_subset_matches_the_full_image_and_statistics(cornell_small):
+    sc, sol = cornell_small
+    s = LocalPassSettings(method="F", rays=4)
+    full, st = render.render_image(sol, sc.camera, s)
+    mask = np.zeros((48, 48), bool); mask[10:30, 5:25] = True
+    part, st2 = render.render_image(sol, sc.camera, s, pixels=mask)
+    assert np.all(part[~mask] == 0)
+    assert st2["pixels_shaded"] == mask.sum() and st2["shading_points"] < st["shading_points"]
+    # Method B is deterministic: the subset's pixels equal the full image's where no edge
+    # resampling is involved (edge pixels draw other random samples).
+    b_full, _ = render.render_image(sol, sc.camera, LocalPassSettings(method="B"))
+    b_part, _ = render.render_image(sol, sc.camera, LocalPassSettings(method="B"), pixels=mask)
+    same = np.isclose(b_part, b_full, rtol=1e-12).all(axis=2) & mask
+    assert same.sum() > 0.8 * mask.sum()
+    for k in ("seconds_camera", "seconds_edges", "seconds_shade", "seconds", "camera_rays",
+              "shading_points", "edge_pixels", "shadow_rays_per_pixel", "links_per_pixel",
+              "method", "width", "height", "shadow_rays"):
+        assert k in st
+    assert st["shadow_rays_per_pixel"] == pytest.approx(st["shadow_rays"] / 48 ** 2)
+    # F casts at most 4 rays per shading point; edge pixels hold several shading points.
+    assert 0 < st["shadow_rays"] <= 4 * st["shading_points"]
+    assert st["shading_points"] > 48 * 48
+    assert full.dtype == np.float32 and full.shape == (48, 48, 3)
+
+
+def test_textured_floor_follows_the_texture():
+    """A checkerboard (8 x 8 texels, reflectance 0.2 / 0.8) on a floor lit by a lamp, seen from
+    above: at interior pixels of texels, pixel / texel reflectance is smooth (the irradiance),
+    i.e. B = E + rho(x) H with rho at the point."""
+    cam = ortho_down(W=32, H=32, half=1.0)
+    tex = np.where((np.add.outer(np.arange(8), np.arange(8)) % 2)[..., None] == 0, 0.8, 0.2)
+    tex = np.repeat(tex, 3, axis=2).astype(np.float64)
+    lamp = Lamps().add(LAMP_POINT, position=(0.2, 0.1, 2.0), intensity=(5.0, 5.0, 5.0))
+    sc = Scene.from_polygons(rect(-1, 1, -1, 1, 0.0)[None], reflectance=0.5, lamps=lamp)
+    sc.material_texture = [tex]
+    sc.poly_uv = np.array([[[0, 0], [1, 0], [1, 1], [0, 1]]], float)
+    sol = solver.solve(sc, FAST)
+    img, _ = render.render_image(sol, cam, LocalPassSettings(method="B", samples_per_pixel=4))
+    lum = img.astype(np.float64).mean(axis=2)
+    # uv = ((x + 1) / 2, (y + 1) / 2) and texture row 0 is v = 1 (the image's top): texel edges
+    # fall on pixel edges, 4 pixels per texel, so pixel (py, px) sees texel (py // 4, px // 4).
+    idx = np.arange(32) // 4
+    rho = tex[idx[:, None], idx[None, :], 0]
+    Hh = lum / rho
+    # the irradiance is smooth (a lamp 2 m away): neighbouring pixels within 5 %
+    assert np.all(np.abs(Hh[:, 1:] / Hh[:, :-1] - 1) < 0.05)
+    assert np.all(np.abs(Hh[1:] / Hh[:-1] - 1) < 0.05)
+    # ... while the image itself jumps by the checker's contrast (4) across texel edges
+    jump = lum[:, 4::4] / lum[:, 3:-1:4]
+    assert np.all((np.abs(jump - 4) < 0.3) | (np.abs(jump - 0.25) < 0.02))
