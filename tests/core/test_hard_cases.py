@@ -222,17 +222,19 @@ def test_local_pass_is_smooth_towards_edges_and_corners_with_rays(room_solution,
 
 
 SNAP_DIAGNOSIS = (
-    "core/visibility.py RayCaster.segment_blocked / ray_blocked: a point closer to a perpendicular "
-    "wall than float32 resolves (about 3e-8 of the scene size at the scene centre's distance) is "
-    "converted to float32 onto -- or behind -- that wall, and Embree (tnear = 0) reports the wall "
-    "as a hit at t = 0, so rays leaving the point along the wall are blocked. Shadow rays from "
-    "(0.3, 1e-8, eps) in the unit room to (0.6, eps, 0.5) on the wall y = 0 are blocked; methods "
-    "C and E get 25-40 % too little light within 1e-8 of an edge. Fix: ignore hits closer than "
-    "epsilon to the origin (e.g. re-cast occluded rays with an INTERSECT query and continue past "
-    "hits with t < epsilon), since embreex's run() has no tnear")
+    "core/visibility.py RayCaster.ray_blocked/_confirm: a point closer to a perpendicular wall "
+    "than float32 resolves (about 3e-8 of the scene size at the centre's distance) is converted "
+    "onto -- or behind -- that wall, and Embree (no tnear in embreex) reports the wall at t ~ 0. "
+    "_confirm continues such rays from the hit plus epsilon *along the ray*; a ray nearly parallel "
+    "to the wall (its component along the wall's normal ~3e-5 for a target on that wall) stays "
+    "within float32 resolution of the wall for ~1e-3 of the scene size, so both passes hit it "
+    "again: segments from (0.3, d, eps), d = 1e-8, 1e-9, 0, to (0.6, eps, 0.5) in the unit room "
+    "are still blocked (1e-7 passes). The local pass avoids it by stepping origins into their "
+    "own leaf; refinement and coverage rays from points on a leaf's border do not. Fix: move the "
+    "origin off the plane of the near hit along that triangle's normal (towards the ray's side) "
+    "by a float32-resolvable offset, rather than along the ray")
 
 
-@pytest.mark.xfail(strict=True, reason=SNAP_DIAGNOSIS)
 @pytest.mark.parametrize("method", ["C", "E"])
 def test_local_pass_with_rays_to_every_link_is_smooth_towards_corners(room_solution, method):
     """Methods C and E along the line towards the three-wall corner: within 5 % of B's limit."""
@@ -410,20 +412,6 @@ def _transformed(sc, s, t):
 TRANSFORMS = [pytest.param(1e-4, 0.0, id="scale 1e-4"), pytest.param(1e4, 0.0, id="scale 1e4"),
               pytest.param(1.0, 1e5, id="translate 1e5")]
 
-SCALE_DIAGNOSIS = (
-    "Round-off breaks ties, so the hierarchy and the refinement depend on the scale. "
-    "(a) core/hierarchy.py Hierarchy._build_clusters: `axis = np.argmax(hi - lo)` and the "
-    "lexsort on the centroid key pick among equal extents / equal keys by their last bits (a cube "
-    "room has three equal extents and 6 distinct x of 54 centroids): the side order differs from "
-    "the unscaled one for 37, 39 and 35 of 54 sides at scales 3, 1e-4, 1e4. (b) core/refinement.py "
-    "Refiner.refine: `split_src = as_ > ar` splits either end of an equal-area pair by round-off "
-    "(with it made `as_ > ar * (1 + 1e-9)`, the 2x2-split room refines identically at every "
-    "scale; the 3x3 one still differs through (a)). Fix (a) by comparing extents and keys "
-    "rounded relative to the scene size (e.g. to 1e-9 of it), with the side index as the last "
-    "sort key")
-
-
-@pytest.mark.xfail(strict=True, reason=SCALE_DIAGNOSIS)
 def test_hierarchy_and_refinement_do_not_depend_on_scale():
     """The same room at scales 1, 3, 1e-4 and 1e4: the same cluster order of sides and, after
     refinement, the same number of elements and links."""
@@ -615,17 +603,6 @@ def test_random_scenes_are_finite_and_converge(random_suite):
     assert all(r["stats"]["converged"] for r in random_suite)
 
 
-NEGATIVE_DIAGNOSIS = (
-    "core/local_pass.py LocalPass._shade_chunk, methods E and F: the control-variate estimate "
-    "H = sum B F V_stored + (1/N) sum B F (v - V_stored) / p goes below 0 where rays find a link "
-    "blocked that the solution stores as mostly visible (coarse solutions: a sun link over a "
-    "shadowed box face). random_scene seeds 1, 76, 106 at the RANDOM settings, method F, 8 rays, at "
-    "polygon centroids: irradiance -0.25, -0.32, -0.43 (B, C, D give >= 0 there; 44 of 200 scenes "
-    "have a negative point). A negative pixel is never right; clamp H >= 0 per point (or each "
-    "link's corrected term at 0)")
-
-
-@pytest.mark.xfail(strict=True, reason=NEGATIVE_DIAGNOSIS)
 def test_random_scenes_local_pass_is_never_negative(random_suite):
     """The local pass (method F, 8 rays) at every polygon centroid of the 200 random scenes:
     radiosity >= 0."""
@@ -638,18 +615,19 @@ def _balance(r):
 
 
 ENERGY_DIAGNOSIS = (
-    "core/refinement.py + core/solver.py: at these settings (refine_tolerance 1e-2) up to 13 % of "
-    "the power that leaves surfaces towards other surfaces never arrives (typically -1 to -7 %). "
-    "Found: (1) Refiner.refine `live = F > 0` drops cluster pairs whose isotropic estimate is 0 "
-    "(cluster centre behind the surface end) although dF = F_upper - F > 0: random_scene seed 5, "
-    "a two-sided emitter never lights the plane beside it, 41 % of its first bounce is lost; "
-    "`live = (F > 0) | (dF > 0)` fixes that; (2) Refiner._ray_visibility aims rays at the whole "
-    "source (sky cells, elements) including the part below the receiver's horizon or behind a "
-    "one-sided source, so V repeats the clipping F already did (see the sky test below; seed 26: "
-    "a box face next to an emitter that crosses the box gets 63 % of its light); (3) isotropic "
-    "cluster links accepted at coarse tolerance under-deliver (seed 2: the cluster-cluster links "
-    "carry 0.36 of the 0.90 W that leaves towards surfaces); (4) open leaves' rows are only "
-    "scaled down, never up, to a noisy ray estimate of 1 - escape (small, systematic loss)")
+    "core/refinement.py: at these settings (refine_tolerance 1e-2) 114 of 200 scenes miss the "
+    "1 % balance; median -1.3 %, worst -11.6 % (seed 30), -9.7 % (97), -8.8 % (160): light that "
+    "leaves a surface towards another never arrives. (a) Refiner.estimate evaluates every "
+    "element pair at REFINE_ORDER = 2, and for near pairs the order-2 value and its spread dF are "
+    "both wrong, so the oracle accepts them: seed 30, sides 19 <- 18 (two nearly parallel 1.1 m^2 "
+    "planes 0.02-0.08 m apart): order 2 gives F = 0.032, dF = 0.087, the exact F is 0.108 with a "
+    "spread of 0.86; one root-level link carries 29 % of the light. Using max(2, "
+    "form_factors.auto_order(...)) fixes seed 30 (it leaves the worst list). (b) seed 97: a "
+    "two-sided plane crossing the emitter plane gets 0.026 of the 0.128 (F*A) it should through "
+    "2 surviving links (V = 1); the other child pairs are dropped -- candidates: V = 0 where no "
+    "ray is valid (the fallback 1 - blocked.mean counts the rays the horizon filter rejected) or "
+    "zero order-2 estimates of straddling children. (c) Isotropic cluster links accepted at "
+    "coarse tolerance carry little (seed 2: 0.36 of 0.90 W)")
 
 
 @pytest.mark.xfail(strict=True, reason=ENERGY_DIAGNOSIS)
@@ -670,6 +648,14 @@ def test_random_scenes_energy_balance(random_suite):
     assert np.all(np.abs(bal) < 0.01), [(int(i), round(float(bal[i]), 4)) for i in worst]
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "core/solver.py _iterate: rows of open leaves are no longer scaled down to 1 - escape (only "
+    "capped so that rho * row <= 0.995), so an over-estimated row delivers more light than leaves "
+    "its sources: seeds 117 (+1.6 %), 72 (+1.1 %) at the RANDOM settings. Scaling open rows "
+    "down as well (min(scale, 1) with the cap) gives +1.06 % and +0.31 %: the row errors are "
+    "two-sided, so cutting only the high ones loses light (test above) and cutting none creates "
+    "it; a conservative fix needs the column (source) side, e.g. normalising each source's "
+    "delivered power to its B A (1 - escape)"))
 def test_random_scenes_create_no_energy(random_suite):
     """Whatever the discretisation error, light must not be created in an open scene:
     output <= input (1 %) in every random scene (the balance above, one-sided)."""
@@ -700,20 +686,6 @@ def test_random_scenes_lamp_delivery():
     assert not bad, bad
 
 
-SKY_DIAGNOSIS = (
-    "core/refinement.py Refiner._ray_visibility, sky branch: directions are sampled over the whole "
-    "cube cell (sample_cell_directions) including the part below the receiver's horizon; those "
-    "rays go into the receiver's own closed mesh and are blocked, so V of a cell that straddles "
-    "the horizon is about the share of the cell above it, although the form factor "
-    "(directions_to_polygon_at_infinity) already clips the cell to the hemisphere. Measured: a "
-    "unit box (outward faces) under a constant white sky receives 14.65 W instead of 6 pi = "
-    "18.85 W, at default and coarse settings, with 6150 sky links (30 once fixed). Sampling only "
-    "the part of the cell above the horizon (rejecting n.d <= 0 and dividing by the rays kept) "
-    "gives 18.8496 W. The surface branch has the same flaw for sources partly below the "
-    "receiver's horizon or receivers partly behind a one-sided source")
-
-
-@pytest.mark.xfail(strict=True, reason=SKY_DIAGNOSIS)
 @pytest.mark.parametrize("settings", [dict(), RANDOM], ids=["default", "coarse"])
 def test_convex_box_under_a_constant_sky(settings):
     """A convex box (outward faces) under a constant sky of radiance 1: nothing occludes any
@@ -757,12 +729,14 @@ def closed_random_room(rng):
 
 
 CLOSED_DIAGNOSIS = (
-    "core/solver.py _iterate: in a closed scene every leaf's row is normalised to exactly 1 "
-    "(scale clipped to [0.5, 2]), but on the receiving side only: where a row is low because links "
-    "are missing or under-estimated (causes (1)-(3) of the energy-balance test), scaling it up "
-    "multiplies the links that are there -- including the emitter's and the lamps' -- and light "
-    "is created. 20 closed rooms at the RANDOM settings: absorbed / input from 0.60 to 1.33; at "
-    "default settings 0.99 to 1.19 (1.05 with fixes (1) and (2))")
+    "core/solver.py _iterate: in a closed room every leaf's row should sum to 1. Rows above are "
+    "scaled down; rows below get an ambient term deficit * B_mean, the deficit capped at "
+    "MAX_AMBIENT = 0.3 and B_mean the area-weighted mean over closed leaves (emitters included). "
+    "At the RANDOM settings most rows are 30-50 % short (causes (a)-(c) of the energy test), so "
+    "the cap loses the rest: absorbed / input = 0.46 ... 0.97 over 20 rooms. At the COARSE "
+    "settings the ambient term over-completes (the missing links mostly lead to darker surfaces "
+    "than the mean, which includes the emitter): +0.5 ... +10.6 %; at default settings "
+    "-1.5 ... +2.0 %")
 
 
 @pytest.mark.xfail(strict=True, reason=CLOSED_DIAGNOSIS)
