@@ -45,6 +45,7 @@ import datetime
 import importlib
 import importlib.util
 import json
+import math
 import os
 import platform
 import resource
@@ -295,8 +296,8 @@ def worker_radiosity(a, out):
                    seconds_global=seconds_global)
         left = a.deadline - time.time()
         pred = None
-        if measured.get(m) and r is not None:
-            pred = predict(measured[m], r)
+        if r is not None and any(x > 0 for x, _ in measured.get(m, [])):
+            pred = predict(measured[m], r)      # for D/E/F through B's time at 0 rays
         elif m == "C" and r is not None:
             pred = predict_rays(ray_cost, base_pairs, r)
         if left < 3 or (pred is not None and pred > min(left, cap)):
@@ -324,6 +325,9 @@ def worker_radiosity(a, out):
             ray_cost.setdefault(m, []).append((float(rs.get("shadow_rays", 0)), secs))
         elif m == "B":
             base_pairs.update(seconds=secs, pairs=float(rs.get("pairs", 0)))
+            # B is D/E/F without rays: their time at 0 rays, for affine predictions.
+            for k in "DEF":
+                measured.setdefault(k, []).insert(0, (0, secs))
         img = np.asarray(img, np.float64)
         if a.keep_images:
             np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}.npy"),
@@ -559,9 +563,17 @@ def run_scaling(run, args, d_sc, scaling):
     print(f"scaling: {d_sc - time.time():.0f} s of budget", flush=True)
     for i, n in enumerate(args.scaling_sizes):
         left = d_sc - time.time()
-        if left < 5:
-            scaling.append({"scene": f"procedural room {n}", "polygons": n,
-                            "status": "skipped: no time left in the scaling budget"})
+        done = [x for x in scaling if x["status"] == "ok"]
+        pred = None
+        if done:
+            n0, t0 = done[-1]["polygons"], done[-1]["seconds"]["total"]
+            pred = t0 * (n * math.log(n)) / (n0 * math.log(n0))
+        if left < 5 or (pred is not None and pred > left):
+            scaling.append({"scene": f"procedural room {n}", "polygons": n, "status": (
+                f"skipped: predicted {pred:.0f} s (n log n from the previous size), "
+                if pred is not None else "skipped: ") + f"{max(left, 0):.0f} s left in the "
+                "scaling budget"})
+            print(f"    scaling {n:>7} polygons: {scaling[-1]['status']}", flush=True)
             continue
         # Each size may use the rest of the block; a size that does not finish ends the table.
         lines, st = run.worker("scaling", d_sc, size=n)
@@ -666,7 +678,7 @@ def run_benchmark(args):
         "machine": machine,
         "date": datetime.datetime.now(datetime.timezone.utc).astimezone().isoformat(
             timespec="seconds"),
-        "command": " ".join(["python", "bench/run.py"] + sys.argv[1:]),
+        "command": " ".join(["python", "bench/run.py"] + _measuring_args(sys.argv[1:])),
         "source": source_info(),
         "wall_seconds": wall,
         "budget_seconds": budget,
@@ -698,6 +710,22 @@ def run_benchmark(args):
     for p in problems:
         print("PROBLEM: " + p)
     return 0
+
+
+def _measuring_args(argv):
+    """The command-line options that change what is measured (not where it is written)."""
+    out, skip = [], False
+    for x in argv:
+        if skip:
+            skip = False
+            continue
+        if x in ("--out", "--keep-images"):
+            skip = True
+            continue
+        if x == "--no-readme" or x.startswith(("--out=", "--keep-images=")):
+            continue
+        out.append(x)
+    return out
 
 
 def _detail(x):
@@ -995,7 +1023,7 @@ def main(argv=None):
     ap.add_argument("--scaling-sizes", type=_csv(int), default=list(SCALING_SIZES))
     ap.add_argument("--no-scaling", dest="scaling", action="store_false")
     ap.add_argument("--budget-minutes", type=float, default=27.0)
-    ap.add_argument("--cycles-share", type=float, default=0.6,
+    ap.add_argument("--cycles-share", type=float, default=0.7,
                     help="most of a scene's block Cycles may use")
     ap.add_argument("--solve-share", type=float, default=0.6,
                     help="most of the rest of a scene's block the global pass may use")
