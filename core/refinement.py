@@ -43,6 +43,9 @@ PRIMARY_CLUSTER_SHARE = 1e-3
 MAX_FRONTIER_PRIMARY = 16
 MAX_FRONTIER_OTHER = 4
 
+#: Visibility rays per chunk (each ray holds ~0.3 kB of temporaries).
+VISIBILITY_CHUNK = 1 << 20
+
 #: Receiver quadrature order of element-to-element estimates during refinement.
 REFINE_ORDER = 2
 
@@ -259,6 +262,19 @@ class Refiner:
         return pts, nrm
 
     def _ray_visibility(self, recv, src):
+        """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
+        memory, a cancel check per chunk)."""
+        k = max(int(round(np.sqrt(self.settings.visibility_rays))), 1)
+        per = max(VISIBILITY_CHUNK // (k * k), 1)
+        if len(recv) <= per:
+            return self._ray_visibility_chunk(recv, src)
+        out = np.empty(len(recv))
+        for s in range(0, len(recv), per):
+            check_cancel(self.cancel)
+            out[s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per])
+        return out
+
+    def _ray_visibility_chunk(self, recv, src):
         h = self.h
         nd = h.nodes
         M = len(recv)

@@ -117,9 +117,15 @@ class RayCaster:
             near = (np.asarray(r["primID"]) >= 0) & (th < eps)
             if not near.any():
                 break
-            # Continue the near-hit rays from just past the hit.
+            # Continue the near-hit rays from just past the hit, pushed off the hit triangle's
+            # plane to the side the ray leaves towards: a ray grazing a wall would otherwise stay
+            # within float32 resolution of it and hit it again.
             step = th[near] + eps
-            o2 = o[near] + d[near] * step[:, None]
+            ng = np.asarray(r["Ng"], np.float64)[near]
+            ngn = ng / np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-30)
+            side = np.sign(np.einsum("ij,ij->i", ngn, d[near])).astype(np.float32)
+            side = np.where(side == 0, np.float32(1), side)
+            o2 = o[near] + d[near] * step[:, None] + (ngn * (side * eps)[:, None]).astype(np.float32)
             t2 = t[near] - step
             live = t2 > 0
             sub = np.asarray(self._scene.run(o2[live], d[near][live], dists=t2[live],

@@ -365,7 +365,9 @@ def summarize(prep: Prepared, res: Result) -> dict:
            "iterations": st.get("iterations"), "residual": st.get("residual"),
            "converged": st.get("converged"),
            "solver_seconds": st.get("seconds"),
-           "warnings": list(prep.warnings)}
+           # Gather warnings first, then the solver's own (memory budget, row corrections...).
+           "warnings": list(prep.warnings) + [w for w in st.get("warnings", [])
+                                              if w not in prep.warnings]}
     seconds = dict(prep.seconds)
     seconds.update(res.seconds)
     out["seconds"] = {k: round(float(v), 4) for k, v in seconds.items()}

@@ -327,11 +327,6 @@ def test_absurd_cli_options_exit_1_with_a_message(ext, room, tmp_path, capsys, a
     assert files_in(tmp_path / "cli") == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "operators/pipeline.py summarize: `\"warnings\": list(prep.warnings)` leaves out the "
-    "solver's own warnings (solution.stats['warnings']), so the operator never reports "
-    "'refinement stopped at the memory budget (1 MB) ...' nor the row-correction warning: the "
-    "stop is silent in Blender. Append the solution's warnings when it was solved in this run"))
 def test_tiny_memory_budget_stops_cleanly(ext, room):
     """A 1 MB budget (the CLI allows it) with settings that would refine a lot: the refinement
     stops, the user is told (a warning in the run's statistics, which the operator reports), and

@@ -243,8 +243,8 @@ def test_local_pass_with_rays_to_every_link_is_smooth_towards_corners(room_solut
     _assert_smooth(v, b[-2], 0.05)
 
 
-@pytest.mark.xfail(strict=True, reason=SNAP_DIAGNOSIS)
 def test_shadow_rays_from_points_next_to_a_wall_are_not_blocked():
+    # Was SNAP_DIAGNOSIS (kept above as the record of the bug); fixed in RayCaster._confirm.
     """The root cause of the case above, on the ray caster alone: segments inside an empty room
     from points at 1e-7 ... 0 of the wall y = 0 (offset by epsilon along the floor normal) to
     points on that wall (offset by epsilon into the room) pass."""
