@@ -74,6 +74,22 @@ class LocalPassSettings:
     chunk_pairs: int = 4_000_000
 
 
+def validate_local(settings: "LocalPassSettings") -> None:
+    """Raise :class:`core.scene.SceneError` for local-pass settings that cannot be used."""
+    from .scene import SceneError
+    problems = []
+    if str(settings.method).upper() not in METHODS + ("A_SMOOTH",):
+        problems.append(f"unknown local-pass method {settings.method!r}; use one of A-F")
+    if int(settings.samples_per_pixel) < 1:
+        problems.append("samples per pixel must be at least 1")
+    if str(settings.method).upper() in "CDEF" and int(settings.rays) < 1:
+        problems.append("the local pass needs at least 1 ray per point for methods C-F")
+    if not (0.0 <= float(settings.uniform_share) <= 1.0):
+        problems.append("the uniform share must be between 0 and 1")
+    if problems:
+        raise SceneError("; ".join(problems))
+
+
 def report(progress, phase: str, fraction: float) -> None:
     """Call ``progress(phase, fraction)`` if a callback was given."""
     if progress is not None:

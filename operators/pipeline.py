@@ -177,6 +177,8 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
             setattr(target, k, type(getattr(target, k))(ov[k]))
         if hit:
             ov.pop(k)
+    from ..core.settings import validate_local
+    validate_local(local)
     if depsgraph is None:
         depsgraph = _depsgraph_of(context, scene)
     core_scene, warnings = gather_scene(depsgraph if context is None else context, scene,
@@ -235,10 +237,13 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
             raise SceneError(f"no lightmap UV map on {', '.join(no_uv)}: add one, or let Bake "
                              f"Lightmaps create '{LIGHTMAP_UV_DEFAULT}' with Lightmap Pack")
         res_override = ov.pop("lightmap_resolution", None)
+        if res_override is not None and int(res_override) < 4:
+            raise SceneError(f"lightmap resolution must be at least 4 texels, got {res_override}")
         for ob in obs:
             lm = ob.radiosity_lightmap
             prep.lightmaps.append((read_mesh(ob, depsgraph, uv_name=lightmap_uv_name(ob)),
-                                   int(res_override or lm.resolution), int(lm.margin)))
+                                   int(lm.resolution if res_override is None else res_override),
+                                   int(lm.margin)))
     if ov:
         raise ValueError(f"unknown settings: {', '.join(sorted(ov))}")
     prep.seconds["gather"] = time.perf_counter() - t0

@@ -284,10 +284,8 @@ RES_DIAGNOSIS = ("operators/pipeline.py prepare: `int(res_override or lm.resolut
     ({"refine_tolerance": 0.0}, "refinement tolerance"),
     ({"iteration_tolerance": -1.0}, "iteration tolerance"),
     ({"memory_budget_mb": -1.0}, "memory budget"),
-    pytest.param({"samples_per_pixel": 0}, "samples per pixel",
-                 marks=pytest.mark.xfail(strict=True, reason=SPP_DIAGNOSIS)),
-    pytest.param({"samples_per_pixel": -2}, "samples per pixel",
-                 marks=pytest.mark.xfail(strict=True, reason=SPP_DIAGNOSIS)),
+    ({"samples_per_pixel": 0}, "samples per pixel"),
+    ({"samples_per_pixel": -2}, "samples per pixel"),
 ])
 def test_absurd_overrides_are_clear_errors(ext, room, tmp_path, override, expect):
     """Settings given to the service directly (the CLI's options) bypass the panel's limits: each
@@ -308,10 +306,8 @@ def test_absurd_overrides_are_clear_errors(ext, room, tmp_path, override, expect
     (["render", "--rays", "0"], "at least 1 ray"),
     (["render", "--visibility-rays", "-1"], "visibility rays"),
     (["render", "--min-element-area", "-0.5"], "minimum element"),
-    pytest.param(["render", "--spp", "0"], "samples per pixel",
-                 marks=pytest.mark.xfail(strict=True, reason=SPP_DIAGNOSIS)),
-    pytest.param(["bake-lightmaps", "--lightmap-resolution", "0"], "resolution",
-                 marks=pytest.mark.xfail(strict=True, reason=RES_DIAGNOSIS)),
+    (["render", "--spp", "0"], "samples per pixel"),
+    (["bake-lightmaps", "--lightmap-resolution", "0"], "resolution"),
     (["bake-lightmaps", "--lightmap-resolution", "-8"], "resolution"),
 ])
 def test_absurd_cli_options_exit_1_with_a_message(ext, room, tmp_path, capsys, args, expect):
