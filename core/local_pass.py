@@ -42,17 +42,23 @@ the cell above the horizon; lamps a point of the lamp's disc.
 
 E and F (paper eq. 5)
 ---------------------
-Over the sampled links S of x (E: every link with FF(x) > 0; F: those not flagged fully visible)
-the contributions ``c_i = lum(B_src,i) FF_i(x) V_i`` (stored V) define the discrete distribution
+As in the paper the distribution belongs to the node -- here the receiving leaf, shared by all
+its points. Over the leaf's sampled entries S (E: every entry whose form factor is > 0 somewhere
+on the leaf; F: those not flagged fully visible) the contributions
+``c_i = lum(B_src,i) FFbar_i V_i`` (stored V, FFbar the entry's mean form factor over the leaf)
+define
 
     p_i = (1 - u) c_i / sum_S c  +  u / |S|        (u = ``uniform_share``)
 
 The paper's CDF divides by the radiosity stored at the node; here the denominator is the sum of
-the c_i at the point itself, which is what makes the CDF end at exactly 1 (the stored value is
-an area average and differs from the point's sum). For F the sum runs over the non-fully-visible
-links only, as the paper says. The uniform share guarantees every contributing link a
+the c_i, which is what makes the CDF end at exactly 1 (the stored value is an average and differs
+from the sum). For F the sum runs over the non-fully-visible links only, as the paper says. The
+uniform share guarantees every contributing link a
 probability > 0. ``rays`` = N draws per point, stratified on the CDF (draw j uses (j + U_j) / N,
-found by a binary search of the prefix sums); each draw casts one ray. With n_i the draws of link i and v-bar_i the fraction of them that passed, each link's
+found by a binary search of the prefix sums); each draw casts one ray -- except a draw on a link
+whose source faces away from that particular point (FF(x) = 0 although not over the whole leaf,
+which happens only where the source's plane crosses the leaf): it contributes nothing and needs no
+ray (``stats['draws_without_ray']``). With n_i the draws of link i and v-bar_i the fraction of them that passed, each link's
 visibility is
 
 * ``v-bar_i`` when ``N p_i >= 2``: such a link spans two strata of the CDF, so it draws at least
@@ -73,6 +79,7 @@ timing).
 """
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -103,8 +110,9 @@ OPEN_FLOOR = 1e-2
 INTERP_TOLERANCE = 1e-3
 #: ... or within this fraction of the leaf's irradiance (divided by the source's radiosity).
 INTERP_ABS = 1e-4
-#: Fits are tried for leaves with at least this many points in a chunk.
-INTERP_MIN_POINTS = 16
+#: Fits are tried for leaves with at least this many points in a chunk (a fit costs 13
+#: evaluations per entry; an exact pair one).
+INTERP_MIN_POINTS = 8
 #: A point closer than this fraction of a source's size to the source's plane takes the exact
 #: (clipped, on-edge) path rather than the fast unclipped one.
 ON_PLANE_REL = 1e-6
@@ -232,11 +240,68 @@ class LocalPass:
             0.5 * np.linalg.norm(np.cross(vv[:, 1] - vv[:, 0], vv[:, 2] - vv[:, 0]), axis=1),
             0.5 * np.linalg.norm(np.cross(vv[:, 2] - vv[:, 0], vv[:, 3] - vv[:, 0]), axis=1)], 1)
         self.variation = self._subtree_variation()
-        leaf = (self.kind == ELEMENT) & (nd.child_start[:n] < 0)
-        self.leaf_H = solution.H_down[:n].mean(axis=1)
-        floor = OPEN_FLOOR * (float(self.leaf_H[leaf].mean()) if leaf.any() else 0.0)
-        self.open_scale = np.maximum(self.leaf_H, floor)
+        self.open_scale = self._irradiance_scale()
         self.open_tolerance = OPEN_TOLERANCE
+        # Frames of element nodes (centre, e1, e2 in the plane, size) for the form-factor fits.
+        e1 = vv[:, 1] - vv[:, 0]
+        e1 = e1 / np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
+        self.frames = (nd.centroid[:n].copy(), e1, np.cross(nd.normal[:n], e1),
+                       np.maximum(self.size, 1e-300))
+        self._virtual = None
+        self._walk = None
+        self._fit_keys = np.zeros(0, np.int64)
+        self._fit_coef = np.zeros((0, 6))
+        self._fit_ok = np.zeros(0, bool)
+
+    def _irradiance_scale(self):
+        """Per node: the area-weighted mean stored irradiance of the leaves below it (channel
+        mean), floored at OPEN_FLOOR x the mean over all leaves (dark corners): the scale that
+        opening and fit tolerances are relative to."""
+        nd = self.h.nodes
+        n = nd.n
+        leaf = (self.kind == ELEMENT) & (nd.child_start[:n] < 0)
+        Hl = self.sol.H_down[:n].mean(axis=1)
+        acc = np.where(leaf, Hl * nd.area[:n], 0.0)
+        area = np.where(leaf, nd.area[:n], 0.0)
+        for lv in reversed(self.h.ancestors_levels()[1:]):
+            lv = lv[nd.parent[lv] >= 0]
+            np.add.at(acc, nd.parent[lv], acc[lv])
+            np.add.at(area, nd.parent[lv], area[lv])
+        scale = np.where(area > 0, acc / np.where(area > 0, area, 1.0), 0.0)
+        floor = OPEN_FLOOR * (float(Hl[leaf].mean()) if leaf.any() else 0.0)
+        return np.maximum(scale, floor)
+
+    def virtual_links(self):
+        """The links with their sources opened for their receiver (see the module docstring):
+        a dict of arrays ``recv, src, V, flags`` sorted by receiver and the CSR ``start``."""
+        if self._virtual is not None:
+            return self._virtual
+        links = self.sol.links
+        nd = self.h.nodes
+        recv, src, V, fl, F = links.recv, links.src, links.V, links.flags, links.F
+        parts = []
+        if self.open_tolerance is not None and len(recv):
+            limit = self.open_tolerance * self.open_scale
+            for _ in range(64):
+                err = F * V * self.variation[src]
+                op = (err > limit[recv]) & (nd.child_start[src] >= 0) \
+                    & ((self.kind[src] == ELEMENT) | (self.kind[src] == CLUSTER))
+                if not op.any():
+                    break
+                parts.append((recv[~op], src[~op], V[~op], fl[~op]))
+                kids, ow = self.h.children(src[op])
+                i = np.nonzero(op)[0][ow]
+                F = F[i] * nd.area[kids] / np.where(nd.area[src[i]] > 0, nd.area[src[i]], 1.0)
+                recv, src, V, fl = recv[i], kids, V[i], fl[i]
+        parts.append((recv, src, V, fl))
+        r = np.concatenate([p[0] for p in parts])
+        srt = np.argsort(r, kind="stable")
+        vl = {"recv": r[srt], "src": np.concatenate([p[1] for p in parts])[srt],
+              "V": np.concatenate([p[2] for p in parts])[srt],
+              "flags": np.concatenate([p[3] for p in parts])[srt]}
+        vl["start"] = np.searchsorted(vl["recv"], np.arange(nd.n + 1))
+        self._virtual = vl
+        return vl
 
     def _subtree_variation(self):
         """Per node, how far the radiosity of the leaves below it may be from the node's own
@@ -260,39 +325,116 @@ class LocalPass:
         delta[cl] = lum[cl]
         return delta
 
-    def expand_sources(self, owner, link, leaves):
-        """The (owner, source) list of the leaves' links with sources opened where the source's
-        radiosity is not uniform enough for this receiver (see the module docstring).
+    def prepare(self, leaves, cancel=None):
+        """Form-factor fits for every virtual link reaching ``leaves`` (unique leaf ids).
 
-        Returns owner (K,), src (K,), stored V (K,), flags (K,), sorted by owner. A child of an
-        opened source inherits its link's V and flags (the children of a fully visible link are
-        fully visible)."""
-        links = self.sol.links
+        A link is fitted over its receiver; where the fit fails (near field) or the receiver is
+        a cluster, the link is pushed down to the receiver's children on the way to the leaves
+        -- a link at a node is the same link at each of its children for the points below --
+        and fitted there, down to the leaves, where a failed fit means exact evaluation per
+        point. Fits are kept per (virtual link, node) for the solution; this call builds the
+        list of (link, node, fitted) the chunks walk, as a CSR over nodes (``self._walk``)."""
+        vl = self.virtual_links()
         nd = self.h.nodes
-        src = links.src[link]
-        V = links.V[link]
-        fl = links.flags[link]
-        F = links.F[link]
-        if self.open_tolerance is None or not len(link):
-            return owner, src, V, fl
-        limit = self.open_tolerance * self.open_scale[leaves]
-        parts = []
-        for _ in range(64):
-            err = F * V * self.variation[src]
-            op = (err > limit[owner]) & (nd.child_start[src] >= 0) \
-                & ((self.kind[src] == ELEMENT) | (self.kind[src] == CLUSTER))
-            if not op.any():
-                break
-            parts.append((owner[~op], src[~op], V[~op], fl[~op]))
-            kids, ow = self.h.children(src[op])
-            i = np.nonzero(op)[0][ow]
-            F = F[i] * nd.area[kids] / np.where(nd.area[src[i]] > 0, nd.area[src[i]], 1.0)
-            owner, src, V, fl = owner[i], kids, V[i], fl[i]
-        parts.append((owner, src, V, fl))
-        o = np.concatenate([p[0] for p in parts])
+        n = nd.n
+        need = np.zeros(n, bool)
+        cur = np.unique(leaves)
+        while len(cur):
+            need[cur] = True
+            cur = nd.parent[cur]
+            cur = np.unique(cur[(cur >= 0)])
+            cur = cur[~need[cur]]
+        st = vl["start"]
+        recv = np.nonzero(need[:n] & (st[1:n + 1] > st[:n]))[0]
+        fv = _ranges(st[recv], st[recv + 1])                      # virtual links
+        fa = vl["recv"][fv]                                       # at their receivers
+        out_v, out_a, out_f = [], [], []
+        while len(fv):
+            check_cancel(cancel)
+            el = self.kind[fa] == ELEMENT
+            ok = np.zeros(len(fv), bool)
+            if el.any() and INTERP_TOLERANCE is not None:
+                ok[el] = self._stored_fits(fv[el], fa[el])
+            leafn = nd.child_start[fa] < 0
+            done = ok | leafn | ~((self.kind[fa] == ELEMENT) | (self.kind[fa] == CLUSTER))
+            out_v.append(fv[done]); out_a.append(fa[done]); out_f.append(ok[done])
+            pv, pa = fv[~done], fa[~done]
+            kids, ow = self.h.children(pa)
+            keep = need[kids]
+            fv, fa = pv[ow][keep], kids[keep]
+        wv = np.concatenate(out_v) if out_v else np.zeros(0, np.int64)
+        wa = np.concatenate(out_a) if out_a else np.zeros(0, np.int64)
+        wf = np.concatenate(out_f) if out_f else np.zeros(0, bool)
+        srt = np.argsort(wa, kind="stable")
+        wv, wa, wf = wv[srt], wa[srt], wf[srt]
+        coef = np.zeros((len(wv), 6))
+        if wf.any():
+            key = wv[wf] * np.int64(n) + wa[wf]
+            coef[wf] = self._fit_coef[np.searchsorted(self._fit_keys, key)]
+        self._walk = {"v": wv, "node": wa, "fitted": wf, "coef": coef,
+                      "start": np.searchsorted(wa, np.arange(n + 1))}
+        return self._walk
+
+    def _stored_fits(self, v, a):
+        """Accepted (bool per pair) fits of virtual links v over element nodes a; computes and
+        stores the missing ones."""
+        n = self.h.nodes.n
+        key = v * np.int64(n) + a
+        keys = self._fit_keys
+        pos = np.searchsorted(keys, key)
+        have = (pos < len(keys)) & (keys[np.minimum(pos, len(keys) - 1)] == key) if len(keys) \
+            else np.zeros(len(key), bool)
+        miss = np.nonzero(~have)[0]
+        if len(miss):
+            uk, first = np.unique(key[miss], return_index=True)
+            mv, ma = v[miss][first], a[miss][first]
+            coef = np.zeros((len(uk), 6)); okk = np.zeros(len(uk), bool)
+            ua, lo = np.unique(ma, return_inverse=True)
+            vl = self.virtual_links()
+            # Two halves on two threads (numpy releases the GIL in the heavy parts).
+            parts = np.array_split(np.arange(len(uk)), max(1, min(THREADS, len(uk) // 4096)))
+
+            def fit(ix):
+                c, g, _, _ = self._fit_entries(ua, lo[ix], vl["src"][mv[ix]])
+                return ix, c, g
+
+            if len(parts) > 1:
+                with ThreadPoolExecutor(max_workers=len(parts)) as pool:
+                    res = list(pool.map(fit, parts))
+            else:
+                res = [fit(parts[0])]
+            for ix, c, g in res:
+                coef[ix] = c; okk[ix] = g
+            allk = np.concatenate([keys, uk])
+            order = np.argsort(allk)
+            self._fit_keys = allk[order]
+            self._fit_coef = np.concatenate([self._fit_coef, coef])[order]
+            self._fit_ok = np.concatenate([self._fit_ok, okk])[order]
+            keys = self._fit_keys
+            pos = np.searchsorted(keys, key)
+        return self._fit_ok[pos]
+
+    def chain_walk(self, leaves):
+        """Entries of the prepared walk (:meth:`prepare`) reaching each leaf from its ancestors
+        and itself: (owner position (M,), walk index (M,)), sorted by owner."""
+        w = self._walk
+        nd = self.h.nodes
+        st = w["start"]
+        cur = leaves.copy()
+        pos = np.arange(len(leaves))
+        owners, ids = [], []
+        while len(cur):
+            a, b = st[cur], st[cur + 1]
+            owners.append(np.repeat(pos, b - a))
+            ids.append(_ranges(a, b))
+            par = nd.parent[cur]
+            keep = par >= 0
+            cur, pos = par[keep], pos[keep]
+        if not owners:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        o = np.concatenate(owners); v = np.concatenate(ids)
         srt = np.argsort(o, kind="stable")
-        return (o[srt], np.concatenate([p[1] for p in parts])[srt],
-                np.concatenate([p[2] for p in parts])[srt], np.concatenate([p[3] for p in parts])[srt])
+        return o[srt], v[srt]
 
     # ------------------------------------------------------------------ locate
     def locate(self, points, normals, polygons):
@@ -372,7 +514,7 @@ class LocalPass:
         E[ok] = sides.emission[side[ok]]
         H = np.zeros((N, 3))
         stats = {"method": method, "points": int(N), "shadow_rays": 0, "pairs": 0,
-                 "pairs_fast_ff": 0, "chunks": 0}
+                 "pairs_interpolated": 0, "pairs_fast_ff": 0, "pairs_clipped_ff": 0, "chunks": 0}
         t_locate = time.perf_counter() - t0
         phase = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
         if method in ("A", "A_SMOOTH"):
@@ -382,6 +524,9 @@ class LocalPass:
         else:
             idx = np.nonzero(ok)[0]
             idx = idx[np.argsort(leaf[idx], kind="stable")]
+            t = time.perf_counter()
+            self.prepare(np.unique(leaf[idx]), cancel)
+            phase["prepare_fits"] = time.perf_counter() - t
             budget = min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS)
             if method in ("C", "D"):
                 # C and D hold rays x pairs: bound those.
@@ -424,6 +569,9 @@ class LocalPass:
             B[plain] = sol.B[leaf[plain]]
         stats["seconds"] = time.perf_counter() - t0
         stats["seconds_phases"] = {"locate": t_locate, **phase}
+        if self._walk is not None and method not in ("A", "A_SMOOTH"):
+            stats["walk_entries"] = int(len(self._walk["v"]))
+            stats["walk_fitted_share"] = float(self._walk["fitted"].mean()) if len(self._walk["v"]) else 0.0
         stats["links_per_point"] = stats["pairs"] / max(N, 1)
         stats["shadow_rays_per_point"] = stats["shadow_rays"] / max(N, 1)
         stats["unlocated_points"] = int((~ok).sum())
@@ -432,11 +580,14 @@ class LocalPass:
 
     @staticmethod
     def _collect(H, stats, phase, sel, res):
-        Hc, nrays, npairs, nfast, times = res
+        Hc, nrays, npairs, nff, times = res
         H[sel] = Hc
+        stats["pairs_exact"] = stats.get("pairs_exact", 0) + int(nff.get("pairs_fast_ff", 0)
+                                                                 + nff.get("pairs_clipped_ff", 0))
         stats["shadow_rays"] += int(nrays)
         stats["pairs"] += int(npairs)
-        stats["pairs_fast_ff"] += int(nfast)
+        for k, v in nff.items():
+            stats[k] = stats.get(k, 0) + int(v)
         for k, v in times.items():
             phase[k] += v
 
@@ -445,8 +596,7 @@ class LocalPass:
         cnt = np.zeros(len(leaves_sorted), np.int64)
         if len(leaves_sorted):
             ul, inv = np.unique(leaves_sorted, return_inverse=True)
-            lo, ll = self.chain_links(ul)
-            lo = self.expand_sources(lo, ll, ul)[0]
+            lo, _ = self.chain_walk(ul)
             cnt = np.bincount(lo, minlength=len(ul))[inv]
         cum = np.cumsum(cnt)
         out = []
@@ -461,33 +611,126 @@ class LocalPass:
         return out
 
     def _shade_chunk(self, x, nrm, leaves, method, settings, rng):
+        """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.
+
+        Work per point: the fitted entries of its leaf enter through the leaf's summed
+        polynomial (18 multiply-adds whatever their number); the other entries are evaluated
+        exactly per point; rays add per-(point, entry) corrections."""
         sol = self.sol
         nd = self.h.nodes
-        links = sol.links
-        t = time.perf_counter()
+        B = sol.B
         times = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
+        t = time.perf_counter()
+        n = len(x)
         ul, inv = np.unique(leaves, return_inverse=True)
-        lo, ll = self.chain_links(ul)
-        lo, lsrc, lV, lfl = self.expand_sources(lo, ll, ul)
-        per_leaf = np.bincount(lo, minlength=len(ul))
-        leaf_start = np.concatenate([[0], np.cumsum(per_leaf)])
-        cnt = per_leaf[inv]
-        pp = np.repeat(np.arange(len(x)), cnt)
-        li = _ranges(leaf_start[inv], leaf_start[inv] + cnt)
-        M = len(li)
-        H = np.zeros((len(x), 3))
+        vl = self.virtual_links()
+        wk = self._walk
+        lo, wi = self.chain_walk(ul)
+        ev = wk["v"][wi]
+        esrc, eV, efl, erecv = vl["src"][ev], vl["V"][ev], vl["flags"][ev], wk["node"][wi]
+        Ne = len(lo)
+        ecount = np.bincount(lo, minlength=len(ul))
+        estart = np.concatenate([[0], np.cumsum(ecount)])
+        H = np.zeros((n, 3))
+        counts = {"pairs_interpolated": 0, "pairs_fast_ff": 0, "pairs_clipped_ff": 0,
+                  "entries": int(Ne), "entries_fitted": 0, "draws": 0, "draws_without_ray": 0}
         times["links"] += time.perf_counter() - t
-        if M == 0:
-            return H, 0, 0, 0, times
+        if Ne == 0:
+            return H, 0, 0, counts, times
+        M = int(ecount[inv].sum())                       # (point, entry) pairs in all
+        fully = (efl & FULLY_VISIBLE) > 0
+        Vbar = np.where(fully, 1.0, eV) if method == "F" else eV
+        # ---- form factors: fitted over the entry's node (prepared), else exact per pair
         t = time.perf_counter()
-        src = lsrc[li]
-        FF, nfast = self._pair_form_factors(x, nrm, leaves, ul, inv, pp, li, lo, lsrc)
+        fmean = np.zeros(Ne)
+        fmax = np.zeros(Ne)
+        frames = self.frames
+        ecoef = wk["coef"][wi]
+        flat = np.einsum("ij,ij->i", nrm, nd.normal[leaves]) > 1.0 - 1e-9
+        leaf_flat = np.ones(len(ul), bool)
+        np.logical_and.at(leaf_flat, inv, flat)
+        rfit = wk["fitted"][wi] & leaf_flat[lo]
+        fitted = rfit
+        counts["entries_fitted"] = int(fitted.sum())
+        # exact pairs: (point, entry) for the entries not fitted
+        xe = np.nonzero(~fitted)[0]
+        nx = np.bincount(lo[xe], minlength=len(ul))
+        xs = np.concatenate([[0], np.cumsum(nx)])
+        rank = np.full(Ne, -1, np.int64)
+        rank[xe] = np.arange(len(xe)) - xs[lo[xe]]
+        cnt = nx[inv]
+        pstart = np.concatenate([[0], np.cumsum(cnt)])           # first exact pair of a point
+        pp = np.repeat(np.arange(n), cnt)
+        pe = xe[_ranges(xs[inv], xs[inv] + cnt)]
+        nudge = nd.centroid[leaves] - x
+        FFx, nfast = self.point_form_factors(x, nrm, pp, esrc[pe], nudge)
+        counts["pairs_fast_ff"] = int(nfast)
+        counts["pairs_clipped_ff"] = int(len(pe) - nfast)
+        counts["pairs_interpolated"] = int(M - len(pe))
+        if len(pe):
+            sums = np.bincount(pe, weights=FFx, minlength=Ne)
+            fmean[xe] = (sums / np.maximum(np.bincount(pe, minlength=Ne), 1))[xe]
+            mx = np.zeros(Ne)
+            np.maximum.at(mx, pe, FFx)
+            fmax[xe] = mx[xe]
+        # Receiver-fitted entries: their polynomial at the leaf's nodes (importance of E/F).
+        re_ = np.nonzero(rfit)[0]
+        if len(re_):
+            cen = nd.centroid[ul[lo[re_]]]
+            mc = _monomials(cen, erecv[re_], *frames)
+            fc = np.einsum("mk,mk->m", mc, ecoef[re_])
+            fmean[re_] = np.maximum(fc, 0.0)
+            fmax[re_] = np.maximum(fc, 0.0) + 1e-300           # treated as possibly > 0
         times["form_factors"] += time.perf_counter() - t
+        # ---- base sum with the stored (F: fully visible = 1) visibility
         t = time.perf_counter()
-        Vst = lV[li]
-        flags = lfl[li]
-        live = FF > 0
+        wB = Vbar[:, None] * B[esrc]                              # (Ne, 3)
+        mono = None
+        if fitted.any():
+            mono = _monomials(x, leaves, *frames)                 # in each point's leaf frame
+            G = np.zeros((len(ul), 6, 3))
+            if len(re_):
+                # Sum per (leaf, receiver) in the receiver's frame, then re-express each
+                # quadratic in the leaf's frame (exactly: through the leaf's 9 nodes).
+                key = lo[re_] * np.int64(nd.n) + erecv[re_]
+                uk, gi = np.unique(key, return_inverse=True)
+                gl, ga = uk // nd.n, uk % nd.n
+                Ga = np.zeros((len(uk), 6, 3))
+                rc = ecoef[re_]
+                for k in range(6):
+                    for ch in range(3):
+                        Ga[:, k, ch] = np.bincount(gi, weights=rc[:, k] * wB[re_, ch],
+                                                   minlength=len(uk))
+                Pn, pinv = self._leaf_nodes(ul)
+                Pl = Pn[gl]                                        # (g, 9, 3)
+                ma = _monomials(Pl.reshape(-1, 3), np.repeat(ga, 9), *frames).reshape(-1, 9, 6)
+                vals = np.einsum("gnk,gkc->gnc", ma, Ga)
+                Gl = np.einsum("gkn,gnc->gkc", pinv[gl], vals)
+                for k in range(6):
+                    for ch in range(3):
+                        G[:, k, ch] += np.bincount(gl, weights=Gl[:, k, ch], minlength=len(ul))
+            H += np.einsum("nk,nkc->nc", mono, G[inv])
+        if len(pe):
+            w = FFx * Vbar[pe]
+            for ch in range(3):
+                H[:, ch] += np.bincount(pp, weights=w * B[esrc[pe], ch], minlength=n)
+        times["sum"] += time.perf_counter() - t
+
+        def ff_at(pt, e):
+            """FF of entries e at points pt (arrays of equal length)."""
+            out = np.zeros(len(e))
+            f = rfit[e]
+            if f.any():
+                mr = _monomials(x[pt[f]], erecv[e[f]], *frames)
+                out[f] = np.clip(np.einsum("mk,mk->m", mr, ecoef[e[f]]), 0.0, 1.0)
+            g = ~fitted[e]
+            if g.any():
+                out[g] = FFx[pstart[pt[g]] + rank[e[g]]]
+            return out
+
         nrays = 0
+        t = time.perf_counter()
+        inward = None
         if method in "CDEF":
             # Ray origins also step into the point's own leaf: a point on the edge it shares
             # with a perpendicular wall would otherwise shoot along that wall's plane.
@@ -495,120 +738,107 @@ class LocalPass:
             inward -= np.einsum("ij,ij->i", inward, nrm)[:, None] * nrm
             ln = np.linalg.norm(inward, axis=1, keepdims=True)
             inward = np.where(ln > 0, inward / np.where(ln > 0, ln, 1.0), 0.0)
-        if method == "B":
-            w = FF * Vst
-        elif method in ("C", "D"):
-            w = FF * Vst
-            sel = np.nonzero(live)[0]
+        if method in ("C", "D"):
             R = int(settings.rays)
-            # D draws the same numbers as C and keeps the primary links' share of them, so the
-            # two agree exactly where only primary sources carry light.
-            u1, u2 = stratified_pairs(rng, len(sel), R)
+            # (point, entry) pairs that get rays: C every entry, D the primary ones. D draws the
+            # same numbers as C and keeps the primary pairs' share, so the two agree exactly
+            # where only primary sources carry light.
+            rp = np.repeat(np.arange(n), ecount[inv])
+            re = _ranges(estart[inv], estart[inv] + ecount[inv])
+            f = ff_at(rp, re)
+            live = f > 0
+            rp, re, f = rp[live], re[live], f[live]
+            u1, u2 = stratified_pairs(rng, len(re), R)
             if method == "D":
-                keep = (flags[sel] & PRIMARY) > 0
-                sel = sel[keep]
+                keep = (efl[re] & PRIMARY) > 0
+                rp, re, f = rp[keep], re[keep], f[keep]
                 u1 = u1.reshape(-1, R)[keep].ravel(); u2 = u2.reshape(-1, R)[keep].ravel()
-            if len(sel):
-                rep = np.repeat(sel, R)
-                blocked, valid = self.shadow_rays(x[pp[rep]], nrm[pp[rep]], src[rep], u1, u2,
-                                                  inward[pp[rep]])
+            if len(re):
+                rep = np.repeat(np.arange(len(re)), R)
+                blocked, valid = self.shadow_rays(x[rp[rep]], nrm[rp[rep]], esrc[re[rep]], u1, u2,
+                                                  inward[rp[rep]])
                 nrays = int(valid.sum())
                 nv = valid.reshape(-1, R).sum(axis=1)
                 vis = (valid & ~blocked).reshape(-1, R).sum(axis=1)
-                V = np.where(nv > 0, vis / np.maximum(nv, 1), Vst[sel])
-                w[sel] = FF[sel] * V
-        else:  # E, F
-            fully = (flags & FULLY_VISIBLE) > 0
-            S = live if method == "E" else live & ~fully
-            Vbar = np.where(fully, 1.0, Vst) if method == "F" else Vst
-            w = FF * Vbar
-            c = np.where(S, self.lum[src] * FF * Vst, 0.0)
-            n = len(x)
-            nS = np.bincount(pp, weights=S, minlength=n)
-            D = np.bincount(pp, weights=c, minlength=n)
-            u = float(settings.uniform_share)
-            Dp = D[pp]; nSp = nS[pp]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                p = np.where(S, np.where(Dp > 0, (1 - u) * c / np.where(Dp > 0, Dp, 1.0)
-                                         + u / np.maximum(nSp, 1), 1.0 / np.maximum(nSp, 1)),
-                             0.0)
-            pts = np.nonzero(nS > 0)[0]
+                V = np.where(nv > 0, vis / np.maximum(nv, 1), Vbar[re])
+                d = f * (V - Vbar[re])
+                for ch in range(3):
+                    H[:, ch] += np.bincount(rp, weights=d * B[esrc[re], ch], minlength=n)
+        elif method in ("E", "F"):
             Nr = int(settings.rays)
+            # Leaf-level distribution over the sampled entries (the paper's: per node).
+            S = (fmax > 0) if method == "E" else (fmax > 0) & ~fully
+            c = np.where(S, self.lum[esrc] * fmean * eV, 0.0)
+            nS = np.bincount(lo, weights=S, minlength=len(ul))
+            Dl = np.bincount(lo, weights=c, minlength=len(ul))
+            u = float(settings.uniform_share)
+            Dp, nSp = Dl[lo], nS[lo]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                prob = np.where(S, np.where(Dp > 0, (1 - u) * c / np.where(Dp > 0, Dp, 1.0)
+                                            + u / np.maximum(nSp, 1), 1.0 / np.maximum(nSp, 1)),
+                                0.0)
+            pts = np.nonzero(nS[inv] > 0)[0]
             if len(pts):
-                cdf = np.cumsum(p)
-                pstart = np.concatenate([[0], np.cumsum(np.bincount(pp, minlength=n))])
-                before = np.where(pstart[:-1] > 0, cdf[np.maximum(pstart[:-1] - 1, 0)], 0.0)
-                total = cdf[pstart[1:] - 1] - before
+                cdf = np.cumsum(prob)
+                before = np.where(estart[:-1] > 0, cdf[np.maximum(estart[:-1] - 1, 0)], 0.0)
+                total = np.where(ecount > 0, cdf[np.maximum(estart[1:] - 1, 0)] - before, 0.0)
                 pr = np.repeat(pts, Nr)
+                lu = inv[pr]
                 j = np.tile(np.arange(Nr), len(pts))
-                r = before[pr] + (j + rng.random(len(pr))) / Nr * total[pr]
+                r = before[lu] + (j + rng.random(len(pr))) / Nr * total[lu]
                 k = np.searchsorted(cdf, r, side="right")
-                k = np.clip(k, pstart[pr], pstart[pr + 1] - 1)
-                bad = p[k] <= 0
+                k = np.clip(k, estart[lu], estart[lu + 1] - 1)
+                bad = prob[k] <= 0
                 if bad.any():
-                    k[bad] = _nearest_positive(p, k[bad], pstart[pr[bad]], pstart[pr[bad] + 1])
-                u1, u2 = rng.random(len(k)), rng.random(len(k))
-                blocked, valid = self.shadow_rays(x[pp[k]], nrm[pp[k]], src[k], u1, u2,
-                                                  inward[pp[k]])
-                nrays = int(valid.sum())
-                v = np.where(valid, (~blocked).astype(float), Vbar[k])
-                ni = np.bincount(k, minlength=M)
-                vs = np.bincount(k, weights=v, minlength=M)
-                # Links owning >= 2/N of the CDF get >= 1 stratified draw for sure: the fraction
-                # of their rays that passed. The others: stored V plus the weighted correction.
-                cert = S & (Nr * p >= 2.0) & (ni > 0)
-                unc = S & ~cert & (ni > 0)
-                w = np.where(cert, FF * vs / np.maximum(ni, 1), w)
-                w = np.where(unc, FF * (Vbar + (vs - ni * Vbar) / (Nr * np.where(unc, p, 1.0))), w)
+                    k[bad] = _nearest_positive(prob, k[bad], estart[lu[bad]], estart[lu[bad] + 1])
+                f = ff_at(pr, k)
+                cast = f > 0
+                counts["draws"] = int(len(k))
+                counts["draws_without_ray"] = int((~cast).sum())
+                v = Vbar[k].copy()
+                if cast.any():
+                    ci = np.nonzero(cast)[0]
+                    u1, u2 = rng.random(len(ci)), rng.random(len(ci))
+                    blocked, valid = self.shadow_rays(x[pr[ci]], nrm[pr[ci]], esrc[k[ci]], u1, u2,
+                                                      inward[pr[ci]])
+                    nrays = int(valid.sum())
+                    v[ci] = np.where(valid, (~blocked).astype(float), Vbar[k[ci]])
+                # Per (point, entry): draws n and passed rays; the estimator's correction.
+                # Draws are sorted by point and, within a point, by CDF position: equal keys
+                # are adjacent, so runs give the groups without a sort.
+                key = pr * np.int64(Ne) + k
+                brk = np.concatenate([[True], key[1:] != key[:-1]])
+                gi = np.cumsum(brk) - 1
+                uk = key[brk]
+                ni = np.bincount(gi)
+                vs = np.bincount(gi, weights=v, minlength=len(uk))
+                gp = uk // Ne
+                ge = uk % Ne
+                gf = np.bincount(gi, weights=f, minlength=len(uk)) / ni
+                pk = prob[ge]
+                cert = Nr * pk >= 2.0
+                vb = Vbar[ge]
+                d = np.where(cert, gf * (vs / ni - vb), gf * (vs - ni * vb) / (Nr * pk))
+                for ch in range(3):
+                    H[:, ch] += np.bincount(gp, weights=d * B[esrc[ge], ch], minlength=n)
         times["rays"] += time.perf_counter() - t
-        t = time.perf_counter()
-        B = sol.B
-        for ch in range(3):
-            H[:, ch] = np.bincount(pp, weights=w * B[src, ch], minlength=len(x))
         # The correction of a rarely drawn link can dip below 0; irradiance cannot.
         np.maximum(H, 0.0, out=H)
-        times["sum"] += time.perf_counter() - t
-        return H, nrays, M, nfast, times
+        return H, nrays, M, counts, times
 
     # ------------------------------------------------------------------ form factors
-    def _pair_form_factors(self, x, nrm, leaves, ul, inv, pp, li, lo, lsrc):
-        """FF for every (point, entry) pair of a chunk: interpolated where a fit over the leaf
-        is proven accurate, exact elsewhere. Returns FF (M,) and the number of pairs that did not
-        take the general (clipping) path."""
+    def _leaf_nodes(self, ul):
+        """The 9 fit nodes (L, 9, 3) of elements ``ul`` and the pseudo-inverse (L, 6, 9) of
+        their quadratic design matrix in each element's own frame."""
         nd = self.h.nodes
-        M = len(li)
-        FF = np.zeros(M)
-        todo = np.ones(M, bool)
-        ninterp = 0
-        if INTERP_TOLERANCE is not None:
-            per_leaf_pts = np.bincount(inv, minlength=len(ul))
-            flat = np.einsum("ij,ij->i", nrm, nd.normal[leaves]) > 1.0 - 1e-9
-            leaf_flat = np.ones(len(ul), bool)
-            np.logical_and.at(leaf_flat, inv, flat)
-            elig = np.nonzero((self.kind[lsrc] == ELEMENT) & (per_leaf_pts[lo] >= INTERP_MIN_POINTS)
-                              & leaf_flat[lo])[0]
-            if len(elig):
-                coef, good, frame = self._fit_entries(ul, lo[elig], lsrc[elig])
-                ok_entry = np.zeros(len(lo), bool)
-                ok_entry[elig[good]] = True
-                ce = np.zeros((len(lo), 6))
-                ce[elig] = coef
-                pm = np.nonzero(ok_entry[li])[0]
-                if len(pm):
-                    mono = _monomials(x, inv, *frame)
-                    e = li[pm]
-                    pt = pp[pm]
-                    f = mono[pt, 0] * ce[e, 0]
-                    for k in range(1, 6):
-                        f += mono[pt, k] * ce[e, k]
-                    FF[pm] = np.clip(f, 0.0, 1.0)
-                    todo[pm] = False
-                    ninterp = len(pm)
-        rest = np.nonzero(todo)[0]
-        nudge = nd.centroid[leaves] - x
-        F2, nfast = self.point_form_factors(x, nrm, pp[rest], lsrc[li[rest]], nudge)
-        FF[rest] = F2
-        return FF, nfast + ninterp
+        V = nd.verts[ul]
+        nv = nd.nverts[ul]
+        quad = nv == 4
+        S = np.where(quad[:, None], _NODES_QUAD[None, :9, 0], _NODES_TRI[None, :9, 0])
+        T = np.where(quad[:, None], _NODES_QUAD[None, :9, 1], _NODES_TRI[None, :9, 1])
+        P = _polygon_point(np.repeat(V, 9, axis=0), np.repeat(nv, 9), S.ravel(), T.ravel())
+        A = _monomials(P, np.repeat(ul, 9), *self.frames).reshape(len(ul), 9, 6)
+        return P.reshape(len(ul), 9, 3), np.linalg.pinv(A)
 
     def _fit_entries(self, ul, lo, src):
         """Quadratic fits of FF(x, src) over receiving leaves ``ul[lo]`` (entries (E,)).
@@ -619,8 +849,9 @@ class LocalPass:
         matches the exact values at those nodes and at 4 check points (quarter points; triangle:
         the centroids of the corner sub-triangles) within ``INTERP_TOLERANCE`` of the entry's
         largest node value, or within ``INTERP_ABS`` of the leaf's irradiance in radiosity terms.
-        Returns coefficients (E, 6), accepted (E,), and the frame (centre, e1, e2, scale) per
-        unique leaf for :func:`_monomials`."""
+        Any source kind (surface, cluster, lamp, sky cell). Returns coefficients (E, 6),
+        accepted (E,), the frame (centre, e1, e2, scale) per unique leaf for
+        :func:`_monomials`, and the node values (E, 13)."""
         nd = self.h.nodes
         lv = ul
         V = nd.verts[lv]
@@ -630,33 +861,31 @@ class LocalPass:
         T = np.where(quad[:, None], _NODES_QUAD[None, :, 1], _NODES_TRI[None, :, 1])
         K = S.shape[1]
         P = _polygon_point(np.repeat(V, K, axis=0), np.repeat(nv, K), S.ravel(), T.ravel())
-        cen = nd.centroid[lv]
-        nrm = nd.normal[lv]
-        e1 = V[:, 1] - V[:, 0]
-        e1 = e1 / np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
-        e2 = np.cross(nrm, e1)
-        sc = np.maximum(self.size[lv], 1e-300)
-        frame = (cen, e1, e2, sc)
-        A = _monomials(P, np.repeat(np.arange(len(lv)), K), *frame).reshape(len(lv), K, 6)
+        frame = self.frames
+        A = _monomials(P, np.repeat(lv, K), *frame).reshape(len(lv), K, 6)
         pinv = np.linalg.pinv(A[:, :9])                        # (L, 6, 9)
         E = len(lo)
-        node_idx = (lo[:, None] * K + np.arange(K)[None]).ravel()
-        Pn = P
-        Nn = np.repeat(nrm, K, axis=0)
-        nudge = np.repeat(cen, K, axis=0) - Pn
-        Fn = np.zeros(E * K)
-        ssrc = np.repeat(src, K)
-        for a in range(0, E * K, BLOCK):
-            b = slice(a, a + BLOCK)
-            Fn[b], _ = self._element_ff(Pn, Nn, node_idx[b], ssrc[b], nudge)
-        Fn = Fn.reshape(E, K)
+        Nn = np.repeat(nd.normal[lv], K, axis=0)
+        nudge = np.repeat(nd.centroid[lv], K, axis=0) - P
+        Fn = np.zeros((E, K))
+        Nl = nd.normal[lv]
+        el = np.nonzero(self.kind[src] == ELEMENT)[0]
+        step = max(BLOCK // K, 1)
+        for a in range(0, len(el), step):
+            b = el[a:a + step]
+            Fn[b] = self._element_ff_nodes(P.reshape(len(lv), K, 3), Nl, lo[b], src[b], nudge)
+        other = np.nonzero(self.kind[src] != ELEMENT)[0]
+        if len(other):
+            ix = (lo[other][:, None] * K + np.arange(K)[None]).ravel()
+            f, _ = self.point_form_factors(P, Nn, ix, np.repeat(src[other], K), nudge)
+            Fn[other] = f.reshape(-1, K)
         coef = np.einsum("ekn,en->ek", pinv[lo], Fn[:, :9])
         fit = np.einsum("enk,ek->en", A[lo], coef)
         err = np.abs(fit - Fn).max(axis=1)
         lum = np.maximum(self.lum[src], 1e-300)
         tol = np.maximum(INTERP_TOLERANCE * Fn.max(axis=1),
                          INTERP_ABS * self.open_scale[lv[lo]] / lum)
-        return coef, err <= tol, frame
+        return coef, err <= tol, frame, Fn
 
     def point_form_factors(self, x, n, pp, src, nudge=None):
         """FF(x[pp], src) (M,) for (point, link source) pairs, by source kind; and the number of
@@ -691,6 +920,47 @@ class LocalPass:
             F[m] = ff.directions_to_polygon_at_infinity(n[pp[m]],
                                                         sol.sky_corners[sol.sky_index[src[m]]])
         return F, nfast
+
+    def _element_ff_nodes(self, P, Nl, lo, s, nudge):
+        """FF (e, K) from the K nodes P[lo[i]] (L, K, 3) of receiving elements (normals Nl) to element
+        sources s (e,): the fast unclipped formula where it applies, the exact clipped one at
+        the other nodes. The source's vertices are gathered once per entry, not per node."""
+        nd = self.h.nodes
+        L, K, _ = P.shape
+        e = len(s)
+        Pc = P[lo].transpose(2, 0, 1)                           # (3, e, K)
+        Vc = nd.verts[s].transpose(2, 0, 1)                     # (3, e, 4)
+        nx = Nl[lo].T[:, :, None]                               # (3, e, 1)
+        ns = nd.normal[s].T[:, :, None]
+        R = [[Vc[c, :, i, None] - Pc[c] for c in range(3)] for i in range(4)]   # 4 x 3 x (e, K)
+        n0, n1, n2 = nx[0], nx[1], nx[2]
+        d = [n0 * r[0] + n1 * r[1] + n2 * r[2] for r in R]     # heights above the horizon
+        h = -(ns[0] * R[0][0] + ns[1] * R[0][1] + ns[2] * R[0][2])   # x in front of the source
+        tol = ON_PLANE_REL * self.size[s][:, None]
+        above = (d[0] >= 0) & (d[1] >= 0) & (d[2] >= 0) & (d[3] >= 0)
+        fast = above & (h > tol)
+        S = np.zeros((e, K))
+        for i in range(4):
+            a, b = R[i], R[(i + 1) % 4]
+            c0 = a[1] * b[2] - a[2] * b[1]
+            c1 = a[2] * b[0] - a[0] * b[2]
+            c2 = a[0] * b[1] - a[1] * b[0]
+            nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            g = np.arctan2(nc, a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+            proj = n0 * c0 + n1 * c1 + n2 * c2
+            pos = nc > 0
+            S += np.where(pos, g * proj / np.where(pos, nc, 1.0), 0.0)
+        out = np.clip(-S / _TWO_PI, 0.0, 1.0)
+        some = (d[0] > 0) | (d[1] > 0) | (d[2] > 0) | (d[3] > 0)
+        slow = ~fast & (h > -tol) & some
+        out[~fast & ~slow] = 0.0
+        if slow.any():
+            ei, ki = np.nonzero(slow)
+            x = P[lo[ei], ki]
+            out[ei, ki] = ff.point_to_polygon(
+                x, Nl[lo[ei]], nd.verts[s[ei]], nd.nverts[s[ei]],
+                poly_normals=nd.normal[s[ei]], nudge=nudge[lo[ei] * K + ki])
+        return out
 
     def _element_ff(self, x, n, p, s, nudge):
         nd = self.h.nodes

@@ -40,9 +40,14 @@ from .local_pass import inverse_parametric, shade_points, texture_reflectance
 from .settings import LocalPassSettings, check_cancel, report
 from .visibility import RayCaster
 
-#: Camera samples per edge pixel (an 8 x 8 jittered grid): they find the polygons and decide
-#: occlusion; unoccluded polygons get their exact share.
-EDGE_SAMPLES = 64
+#: Camera samples per edge pixel (a 4 x 4 jittered grid): they find the polygons and decide
+#: occlusion; unoccluded polygons get their exact share, so few are needed (on the Cornell box
+#: 16 and 64 differ from 1024 by 0.35 % and 0.22 % RMS of the image mean).
+EDGE_SAMPLES = 16
+
+#: Camera samples of edge pixels whose remaining share is split among two or more groups by
+#: their samples alone (an occluded polygon beside the world, say): a 16 x 16 grid.
+MIXED_SAMPLES = 256
 
 #: Samples closer than this (in pixels) to a projected polygon's outline are not used to decide
 #: whether the polygon is occluded within a pixel (Embree's float32 hits near an edge may land on
@@ -324,6 +329,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     g_rho = [rho_sum[inner] / spp] if rho_sum is not None else None
     n_exact = 0
     n_edge_samples = 0
+    n_mixed = 0
     if len(edge):
         es = EDGE_SAMPLES if EDGE_SAMPLES > spp else spp
         estep = max(SAMPLE_BATCH // es, 1)
@@ -331,14 +337,25 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
             check_cancel(cancel)
             report(progress, "edges", s / len(edge))
             res = _edge_groups(tr, edge[s:s + estep], es, rng, W, H, kmin, kmax)
-            n_exact += res["exact"]
-            n_edge_samples += res["samples"]
-            g_pix.append(res["pix"]); g_key.append(res["key"]); g_w.append(res["w"])
-            g_film.append(res["film"])
-            if g_sky is not None:
-                g_sky.append(res["sky"])
-            if g_rho is not None:
-                g_rho.append(res["rho"])
+            results = [res]
+            if len(res["mixed"]) and MIXED_SAMPLES > es:
+                # Resample the pixels whose shares rest on samples alone, more densely.
+                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, rng, W, H, kmin, kmax)
+                drop = np.isin(res["pix"], res["mixed"])
+                for k_ in ("pix", "key", "w", "film", "sky", "rho"):
+                    if res[k_] is not None:
+                        res[k_] = res[k_][~drop]
+                results.append(res2)
+                n_mixed += len(res["mixed"])
+            for r_ in results:
+                n_exact += r_["exact"]
+                n_edge_samples += r_["samples"]
+                g_pix.append(r_["pix"]); g_key.append(r_["key"]); g_w.append(r_["w"])
+                g_film.append(r_["film"])
+                if g_sky is not None:
+                    g_sky.append(r_["sky"])
+                if g_rho is not None:
+                    g_rho.append(r_["rho"])
     g_pix = np.concatenate(g_pix); g_key = np.concatenate(g_key); g_w = np.concatenate(g_w)
     g_film = np.concatenate(g_film)
     t_edge = time.perf_counter() - t
@@ -371,6 +388,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     stats.update(width=W, height=H, samples_per_pixel=spp, edge_pixels=int(len(edge)),
                  pixels_shaded=npr,
                  edge_samples=int(n_edge_samples), exact_coverage_groups=int(n_exact),
+                 mixed_pixels=int(n_mixed),
                  camera_rays=int(npx * spp + n_edge_samples), shading_points=int(len(shade)),
                  dark_backface_groups=int(dark.sum()),
                  shadow_rays_per_pixel=res.stats["shadow_rays"] / max(npr, 1),
@@ -386,7 +404,8 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
 
     The candidate keys of a pixel are those its samples hit plus those the coverage pass found in
     it and its 8 neighbours: a sliver of a polygon too thin for any sample still gets its exact
-    area when nothing occludes it."""
+    area when nothing occludes it, and the rest of a pixel no sample saw goes to the others (by
+    their projected area; the world counts as behind everything)."""
     sc = tr.scene
     u, v, pix = pixel_samples(W, H, es, rng, pixels)
     key, d, rho = tr.trace(u, v)
@@ -401,8 +420,8 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
             inside = (qy >= 0) & (qy < H) & (qx >= 0) & (qx < W)
             q = np.where(inside, qy * W + qx, 0)
             for kk in (kmin, kmax):
-                k2 = np.where(inside, kk[q], -1)
-                keep = k2 >= 0
+                k2 = np.where(inside, kk[q], -2)
+                keep = k2 >= -1                     # surfaces and the world
                 extra.append(pixels[keep] * base + (k2[keep] + 1))
     ug = np.unique(np.concatenate([gk] + extra))
     inv = np.searchsorted(ug, gk)
@@ -468,12 +487,20 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
             exact[co[tt >= dm[pid[co]]]] = False
         # Per pixel: exact groups take their area; the rest share the remainder by samples.
         sum_exact = np.bincount(pid, weights=np.where(exact, ex_area, 0.0), minlength=P)
-        n_other = np.bincount(pid, weights=np.where(exact, 0.0, cnt), minlength=P)
+        # The remainder goes to the other groups by their samples; where none of them was
+        # sampled (a thin strip of an occluded polygon), by their projected areas.
+        proj = np.zeros(G); proj[cand] = np.where(np.isfinite(area), area, 0.0)
+        proj[gkey < 0] = 1.0                       # the world: behind everything
+        wt = np.where(exact, 0.0, cnt)
+        n_other = np.bincount(pid, weights=wt, minlength=P)
+        wt = np.where(n_other[pid] > 0, wt, np.where(exact, 0.0, proj))
+        n_other = np.bincount(pid, weights=wt, minlength=P)
         rem = 1.0 - sum_exact
         fallback = rem < -1e-6
         share_ex = np.where(exact, ex_area, 0.0)
         share_ot = np.where(exact, 0.0,
-                            np.where(n_other[pid] > 0, cnt / np.maximum(n_other[pid], 1), 0.0)
+                            np.where(n_other[pid] > 0, wt / np.where(n_other[pid] > 0,
+                                                                     n_other[pid], 1.0), 0.0)
                             * np.maximum(rem[pid], 0.0))
         # No other group: normalise the exact ones (adjacent polygons tiling the pixel).
         only = (n_other[pid] == 0) & (sum_exact[pid] > 0)
@@ -491,15 +518,24 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
             for c in range(3):
                 sky[:, c] = np.bincount(inv[miss], weights=L[:, c], minlength=G)
         sky /= cs[:, None]
+        lone = (gkey < 0) & ~has                    # the world, unsampled: the pixel centre's
+        if lone.any():
+            _, dc = camera_rays(tr.camera, (gpix[lone] % W + 0.5) / W, (gpix[lone] // W + 0.5) / H)
+            sky[lone] = sky_mod.radiance(sc.sky, dc)
     rho_g = None
     if rho is not None:
         rho_g = np.stack([np.bincount(inv, weights=rho[:, c], minlength=G) for c in range(3)], 1)
         rho_g /= cs[:, None]
         rho_g[~has] = sc.poly_reflectance[np.maximum(gkey[~has], 0) // 2]
     keep = share > 0
+    # Pixels whose remainder is shared by two or more sampled groups (e.g. an occluded polygon
+    # and the world): their shares are only as good as the samples.
+    pid_all = np.unique(gpix, return_inverse=True)[1]
+    n_sampled = np.bincount(pid_all, weights=(~exact & keep & (cnt > 0)), minlength=len(pixels))
+    mixed = np.unique(gpix)[n_sampled > 1]
     return {"pix": gpix[keep], "key": gkey[keep], "w": share[keep], "film": film[keep],
             "sky": None if sky is None else sky[keep], "rho": None if rho_g is None else rho_g[keep],
-            "exact": int((exact & keep).sum()), "samples": int(len(u))}
+            "exact": int((exact & keep).sum()), "samples": int(len(u)), "mixed": mixed}
 
 
 def _film_points(tr, camera, film, poly, back):
