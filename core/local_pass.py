@@ -89,8 +89,7 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .scene import SceneError
-from .settings import METHODS, LocalPassSettings, check_cancel, report
+from .settings import LocalPassSettings, check_cancel, report, validate_local
 
 #: Worker threads for the shading chunks.
 THREADS = 2
@@ -485,13 +484,8 @@ class LocalPass:
     def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
               reflectance=None, progress=None, cancel=None) -> ShadeResult:
         t0 = time.perf_counter()
+        validate_local(settings)
         method = str(settings.method).upper()
-        if method not in METHODS and method != "A_SMOOTH":
-            raise SceneError(f"unknown local-pass method {settings.method!r}; use one of A-F")
-        if method in "CDEF" and settings.rays < 1:
-            raise SceneError("the local pass needs at least 1 ray per point for methods C-F")
-        if not (0.0 <= settings.uniform_share <= 1.0):
-            raise SceneError("the uniform share of the ray budget must be between 0 and 1")
         points = np.asarray(points, np.float64).reshape(-1, 3)
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         polygons = np.asarray(polygons, np.int64).reshape(-1)
@@ -795,22 +789,26 @@ class LocalPass:
                 cast = f > 0
                 counts["draws"] = int(len(k))
                 counts["draws_without_ray"] = int((~cast).sum())
-                v = Vbar[k].copy()
-                if cast.any():
-                    ci = np.nonzero(cast)[0]
-                    u1, u2 = rng.random(len(ci)), rng.random(len(ci))
-                    blocked, valid = self.shadow_rays(x[pr[ci]], nrm[pr[ci]], esrc[k[ci]], u1, u2,
-                                                      inward[pr[ci]])
-                    nrays = int(valid.sum())
-                    v[ci] = np.where(valid, (~blocked).astype(float), Vbar[k[ci]])
-                # Per (point, entry): draws n and passed rays; the estimator's correction.
                 # Draws are sorted by point and, within a point, by CDF position: equal keys
-                # are adjacent, so runs give the groups without a sort.
+                # are adjacent, so runs give the (point, entry) groups without a sort.
                 key = pr * np.int64(Ne) + k
                 brk = np.concatenate([[True], key[1:] != key[:-1]])
                 gi = np.cumsum(brk) - 1
                 uk = key[brk]
                 ni = np.bincount(gi)
+                # The draws of one group aim at a randomly shifted Fibonacci lattice on the
+                # source (each target uniform: unbiased; together well spread).
+                rank = np.arange(len(k)) - np.flatnonzero(brk)[gi]
+                sh = rng.random((len(uk), 2))
+                u1a = np.mod((rank + 0.5) / ni[gi] + sh[gi, 0], 1.0)
+                u2a = np.mod(rank * 0.6180339887498949 + sh[gi, 1], 1.0)
+                v = Vbar[k].copy()
+                if cast.any():
+                    ci = np.nonzero(cast)[0]
+                    blocked, valid = self.shadow_rays(x[pr[ci]], nrm[pr[ci]], esrc[k[ci]],
+                                                      u1a[ci], u2a[ci], inward[pr[ci]])
+                    nrays = int(valid.sum())
+                    v[ci] = np.where(valid, (~blocked).astype(float), Vbar[k[ci]])
                 vs = np.bincount(gi, weights=v, minlength=len(uk))
                 gp = uk // Ne
                 ge = uk % Ne
