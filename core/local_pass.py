@@ -749,12 +749,14 @@ class LocalPass:
                 u1 = u1.reshape(-1, R)[keep].ravel(); u2 = u2.reshape(-1, R)[keep].ravel()
             if len(re):
                 rep = np.repeat(np.arange(len(re)), R)
-                blocked, valid = self.shadow_rays(x[rp[rep]], nrm[rp[rep]], esrc[re[rep]], u1, u2,
-                                                  inward[rp[rep]])
+                blocked, valid, wr = self.shadow_rays(x[rp[rep]], nrm[rp[rep]], esrc[re[rep]],
+                                                      u1, u2, inward[rp[rep]])
                 nrays = int(valid.sum())
-                nv = valid.reshape(-1, R).sum(axis=1)
-                vis = (valid & ~blocked).reshape(-1, R).sum(axis=1)
-                V = np.where(nv > 0, vis / np.maximum(nv, 1), Vbar[re])
+                wv = np.where(valid, wr, 0.0)
+                nv = wv.reshape(-1, R).sum(axis=1)
+                vis = np.where(blocked, 0.0, wv).reshape(-1, R).sum(axis=1)
+                # the (weighted) fraction of unblocked rays
+                V = np.where(nv > 0, vis / np.where(nv > 0, nv, 1.0), Vbar[re])
                 d = f * (V - Vbar[re])
                 for ch in range(3):
                     H[:, ch] += np.bincount(rp, weights=d * B[esrc[re], ch], minlength=n)
@@ -805,10 +807,11 @@ class LocalPass:
                 v = Vbar[k].copy()
                 if cast.any():
                     ci = np.nonzero(cast)[0]
-                    blocked, valid = self.shadow_rays(x[pr[ci]], nrm[pr[ci]], esrc[k[ci]],
-                                                      u1a[ci], u2a[ci], inward[pr[ci]])
+                    blocked, valid, wr = self.shadow_rays(x[pr[ci]], nrm[pr[ci]], esrc[k[ci]],
+                                                          u1a[ci], u2a[ci], inward[pr[ci]])
                     nrays = int(valid.sum())
-                    v[ci] = np.where(valid, (~blocked).astype(float), Vbar[k[ci]])
+                    # 1 - weight x blocked: unbiased, and exactly 1 when nothing blocks
+                    v[ci] = np.where(valid, 1.0 - np.where(blocked, wr, 0.0), Vbar[k[ci]])
                 vs = np.bincount(gi, weights=v, minlength=len(uk))
                 gp = uk // Ne
                 ge = uk % Ne
@@ -988,8 +991,12 @@ class LocalPass:
         """One shadow ray per row from x (offset along n, and along ``inward`` if given: unit
         tangents into the point's own element) towards ``src`` at sample (u1, u2).
 
-        Returns (blocked (M,), valid (M,)); ``valid`` is False where no part of the source lies
-        above x's horizon (no ray is cast; the caller keeps the stored visibility).
+        Returns (blocked (M,), valid (M,), weight (M,)); ``valid`` is False where no part of the
+        source lies above x's horizon (no ray is cast; the caller keeps the stored visibility).
+        ``weight`` is the ray's share of the source's cosine-weighted solid angle relative to its
+        mean (1 for surfaces, lamps and clusters, whose rays count equally as in the paper; for the
+        large sky cells the density of the chord-polygon samples varies across the cell): the mean
+        of ``weight * unblocked`` is an unbiased estimate of the cell's visibility.
         """
         sol = self.sol
         h = self.h
@@ -1000,6 +1007,7 @@ class LocalPass:
         M = len(src)
         blocked = np.zeros(M, bool)
         valid = np.ones(M, bool)
+        weight = np.ones(M)
         kind = self.kind[src]
         m = np.nonzero(kind == ELEMENT)[0]
         if len(m):
@@ -1072,13 +1080,24 @@ class LocalPass:
             Qc, cc = clip_polygons(cor, d)
             y, area = sample_convex(Qc, u1[m], u2[m])
             ok = (cc >= 3) & (area > 0)
-            dirs = y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-300)
+            ly = np.maximum(np.linalg.norm(y, axis=1), 1e-300)
+            dirs = y / ly[:, None]
             b = np.zeros(len(m), bool)
             if ok.any():
                 b[ok] = c.ray_blocked(o[m[ok]], dirs[ok], np.full(int(ok.sum()), 8 * h.size))
             blocked[m] = b
             valid[m] = ok
-        return blocked, valid
+            # A cell is large: the ray's share of the cell's cosine-weighted solid angle,
+            # cos_x dOmega/dA over its mean pi FF / A (uniform points on the chord polygon).
+            nq = np.cross(Qc[:, 1] - Qc[:, 0], Qc[:, 2] - Qc[:, 0])
+            nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-300)
+            dom = np.abs(np.einsum("ij,ij->i", nq, dirs)) / (ly * ly)
+            cosx = np.maximum(np.einsum("ij,ij->i", n[m], dirs), 0.0)
+            fcell = ff.directions_to_polygon_at_infinity(n[m], cor)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                wsky = np.where(fcell > 0, cosx * dom * area / (np.pi * fcell), 0.0)
+            weight[m] = np.where(ok & np.isfinite(wsky), wsky, 0.0)
+        return blocked, valid, weight
 
     # ------------------------------------------------------------------ method A, smooth
     def _smooth_irradiance(self, x, side, leaf):
