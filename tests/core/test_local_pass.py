@@ -230,7 +230,9 @@ def test_E_and_F_are_unbiased_estimates_of_C(lit_room):
 
 def test_E_casts_exactly_N_rays_per_point(lit_room):
     """Every point that receives light through some link (all but the block's bottom face,
-    which faces the floor it stands on) gets exactly N rays."""
+    which faces the floor it stands on) draws exactly N times; every draw casts a ray except the
+    rare draws on a link whose source faces away from that point (its plane crosses the leaf),
+    which need none."""
     sc, sol = lit_room
     nrm, _ = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
     bottom = (nrm[:, 2] < -0.99) & (np.abs(sc.poly_vertices[:, :, 2]).max(axis=1) < 1e-12)
@@ -238,7 +240,10 @@ def test_E_casts_exactly_N_rays_per_point(lit_room):
     x, n, p = points_on(sc, polys, np.random.default_rng(12), 6)
     for N in (1, 7, 16):
         res = shade(sol, x, n, p, "E", rays=N)
-        assert res.stats["shadow_rays"] == N * len(x)
+        st = res.stats
+        assert st["draws"] == N * len(x)
+        assert st["shadow_rays"] == st["draws"] - st["draws_without_ray"]
+        assert st["draws_without_ray"] <= 0.02 * st["draws"]
         f = shade(sol, x, n, p, "F", rays=N)
         assert 0 < f.stats["shadow_rays"] <= N * len(x)
 
