@@ -395,7 +395,9 @@ def test_cornell_box_against_the_cycles_reference(shared_dir, capsys):
     inp.close()
     from core import render
     sc = scenes.cornell_box(ref.shape[1], ref.shape[0])
-    sol = solver.solve(sc, SolverSettings(refine_tolerance=5e-5))
+    # The global solution limits C (its indirect light was 2-4 % low at the default tolerance):
+    # a finer one.
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-5))
     H, W = ref.shape[:2]
     mask = np.zeros((H, W), bool)
     for by in range(0, H // 4, 4):
