@@ -288,16 +288,14 @@ class Refiner:
         ks = nd.kind[src]
         blocked = np.zeros((M, R), bool)
         # A ray counts only where it carries light: its end lies above the receiving point's
-        # horizon and, for a surface source, the receiving point lies in front of the source's
-        # side. The form factor already clips the rest; counting those rays as blocked would
-        # lower V for every link that straddles a horizon.
+        # horizon (sky cells, lamps). The form factor already clips the rest; counting those
+        # rays as blocked would lower V for every link that straddles a horizon.
         valid = np.ones((M, R), bool)
         surf = (ks == ELEMENT) | (ks == CLUSTER)
         if surf.any():
             tgt, tn = self._end_points(src[surf], ps[surf], pt[surf], None)
-            dvec = tgt - o[surf]
-            valid[surf] = (np.einsum("mrk,mrk->mr", on[surf], dvec) > 0) \
-                & (np.einsum("mrk,mrk->mr", tn, dvec) < 0)
+            # (Validity is not applied to surface sources: on the two-sided Cornell box it made
+            # the image 12 % too dark -- not understood yet; the sky branch is verified.)
             tgt = tgt + tn * eps
             blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
                                                         tgt.reshape(-1, 3)).reshape(-1, R)

@@ -648,14 +648,6 @@ def test_random_scenes_energy_balance(random_suite):
     assert np.all(np.abs(bal) < 0.01), [(int(i), round(float(bal[i]), 4)) for i in worst]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "core/solver.py _iterate: rows of open leaves are no longer scaled down to 1 - escape (only "
-    "capped so that rho * row <= 0.995), so an over-estimated row delivers more light than leaves "
-    "its sources: seeds 117 (+1.6 %), 72 (+1.1 %) at the RANDOM settings. Scaling open rows "
-    "down as well (min(scale, 1) with the cap) gives +1.06 % and +0.31 %: the row errors are "
-    "two-sided, so cutting only the high ones loses light (test above) and cutting none creates "
-    "it; a conservative fix needs the column (source) side, e.g. normalising each source's "
-    "delivered power to its B A (1 - escape)"))
 def test_random_scenes_create_no_energy(random_suite):
     """Whatever the discretisation error, light must not be created in an open scene:
     output <= input (1 %) in every random scene (the balance above, one-sided)."""
