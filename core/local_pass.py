@@ -324,7 +324,7 @@ class LocalPass:
         delta[cl] = lum[cl]
         return delta
 
-    def prepare(self, leaves, cancel=None):
+    def prepare(self, leaves, cancel=None, counts=None):
         """Form-factor fits for every virtual link reaching ``leaves`` (unique leaf ids).
 
         A link is fitted over its receiver; where the fit fails (near field) or the receiver is
@@ -337,12 +337,20 @@ class LocalPass:
         nd = self.h.nodes
         n = nd.n
         need = np.zeros(n, bool)
+        below = np.zeros(n)                       # points under each node
+        leaves = np.asarray(leaves)
+        np.add.at(below, leaves, 1.0 if counts is None else counts)
         cur = np.unique(leaves)
         while len(cur):
             need[cur] = True
             cur = nd.parent[cur]
             cur = np.unique(cur[(cur >= 0)])
             cur = cur[~need[cur]]
+        for lv in reversed(self.h.ancestors_levels()[1:]):
+            lv = lv[(nd.parent[lv] >= 0) & need[lv]]
+            np.add.at(below, nd.parent[lv], below[lv])
+        if counts is None:
+            below[:] = np.inf
         st = vl["start"]
         recv = np.nonzero(need[:n] & (st[1:n + 1] > st[:n]))[0]
         fv = _ranges(st[recv], st[recv + 1])                      # virtual links
@@ -350,12 +358,15 @@ class LocalPass:
         out_v, out_a, out_f = [], [], []
         while len(fv):
             check_cancel(cancel)
-            el = self.kind[fa] == ELEMENT
+            # A fit costs 13 evaluations: not worth it for fewer points than that below a node
+            # that has no children to share it with (the points take exact values instead).
+            few = below[fa] < 13
+            el = (self.kind[fa] == ELEMENT) & ~few
             ok = np.zeros(len(fv), bool)
             if el.any() and INTERP_TOLERANCE is not None:
                 ok[el] = self._stored_fits(fv[el], fa[el])
             leafn = nd.child_start[fa] < 0
-            done = ok | leafn | ~((self.kind[fa] == ELEMENT) | (self.kind[fa] == CLUSTER))
+            done = ok | leafn | few | ~((self.kind[fa] == ELEMENT) | (self.kind[fa] == CLUSTER))
             out_v.append(fv[done]); out_a.append(fa[done]); out_f.append(ok[done])
             pv, pa = fv[~done], fa[~done]
             kids, ow = self.h.children(pa)
@@ -519,7 +530,8 @@ class LocalPass:
             idx = np.nonzero(ok)[0]
             idx = idx[np.argsort(leaf[idx], kind="stable")]
             t = time.perf_counter()
-            self.prepare(np.unique(leaf[idx]), cancel)
+            ulv, ucnt = np.unique(leaf[idx], return_counts=True)
+            self.prepare(ulv, cancel, counts=ucnt)
             phase["prepare_fits"] = time.perf_counter() - t
             budget = min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS)
             if method in ("C", "D"):

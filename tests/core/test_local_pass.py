@@ -306,7 +306,8 @@ def test_points_on_edges_and_element_boundaries_are_finite_and_continuous():
     pp = np.full(len(a), fl)
     # Across a leaf edge the two leaves gather through different link lists (sources at other
     # levels of their hierarchies, opened to other depths), which may differ by the opening
-    # tolerance; no jump beyond 0.5 %, and the point on the edge takes one side's value.
+    # tolerance; no jump beyond 0.5 %, and the point on the edge takes one side's value (to the
+    # form-factor fits' tolerance, 1e-3: each call decides from its own points where to fit).
     for method in "BC":
         Ha = shade(sol, a, nn, pp, method, rays=4).irradiance
         Hb = shade(sol, b, nn, pp, method, rays=4).irradiance
@@ -314,7 +315,7 @@ def test_points_on_edges_and_element_boundaries_are_finite_and_continuous():
         assert np.all(np.isfinite(Hm)) and np.all(Hm > 0)
         np.testing.assert_allclose(Ha, Hb, rtol=5e-3)
         near = np.minimum(np.abs(Hm - Ha), np.abs(Hm - Hb)).max(axis=1) / Hm.max(axis=1)
-        assert near.max() < 1e-6
+        assert near.max() < 2e-3
 
 
 # ------------------------------------------------------------------------------ textures

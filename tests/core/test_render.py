@@ -188,10 +188,11 @@ def test_pixel_subset_matches_the_full_image_and_statistics(cornell_small):
     assert np.all(part[~mask] == 0)
     assert st2["pixels_shaded"] == mask.sum() and st2["shading_points"] < st["shading_points"]
     # Method B is deterministic: the subset's pixels equal the full image's where no edge
-    # resampling is involved (edge pixels draw other random samples).
+    # resampling is involved (edge pixels draw other random samples), to the form-factor fits'
+    # tolerance (1e-3; which links are fitted depends on how many points a call has per leaf).
     b_full, _ = render.render_image(sol, sc.camera, LocalPassSettings(method="B"))
     b_part, _ = render.render_image(sol, sc.camera, LocalPassSettings(method="B"), pixels=mask)
-    same = np.isclose(b_part, b_full, rtol=1e-12).all(axis=2) & mask
+    same = np.isclose(b_part, b_full, rtol=2e-3).all(axis=2) & mask
     assert same.sum() > 0.8 * mask.sum()
     for k in ("seconds_camera", "seconds_edges", "seconds_shade", "seconds", "camera_rays",
               "shading_points", "edge_pixels", "shadow_rays_per_pixel", "links_per_pixel",
