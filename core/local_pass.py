@@ -854,29 +854,39 @@ class LocalPass:
         return P.reshape(len(ul), 9, 3), np.linalg.pinv(A)
 
     def _fit_entries(self, ul, lo, src):
-        """Quadratic fits of FF(x, src) over receiving leaves ``ul[lo]`` (entries (E,)).
+        """Quadratic fits of FF(x, src) over receiving elements ``ul[lo]`` (entries (E,)).
 
-        FF is evaluated exactly at 9 nodes of the leaf (corners, edge midpoints, centre; for a
-        triangle its 3 corners, 3 edge midpoints and centroid) and fitted by least squares with
-        ``1, a, b, a^2, ab, b^2`` in the leaf's own frame; the fit is *accepted* only if it
-        matches the exact values at those nodes and at 4 check points (quarter points; triangle:
-        the centroids of the corner sub-triangles) within ``INTERP_TOLERANCE`` of the entry's
-        largest node value, or within ``INTERP_ABS`` of the leaf's irradiance in radiosity terms.
-        Any source kind (surface, cluster, lamp, sky cell). Returns coefficients (E, 6),
-        accepted (E,), the frame (centre, e1, e2, scale) per unique leaf for
-        :func:`_monomials`, and the node values (E, 13)."""
+        FF is evaluated exactly at the element's nodes -- quads: the 9 of a 3 x 3 grid (corners,
+        edge midpoints, centre); triangles: 3 corners, 3 edge midpoints and the centroid -- and
+        fitted by least squares with ``1, a, b, a^2, ab, b^2`` in the element's own frame; the fit
+        is *accepted* only if it matches the exact values at those nodes and at check points
+        (quads: the 4 quarter points; triangles: the centroids of the 3 corner sub-triangles)
+        within ``INTERP_TOLERANCE`` of the entry's largest node value, or within ``INTERP_ABS``
+        of the element's irradiance scale in radiosity terms. Any source kind (surface, cluster,
+        lamp, sky cell). Returns coefficients (E, 6), accepted (E,), the frames (as
+        :func:`_monomials` takes them) and the node values' maximum (E,)."""
         nd = self.h.nodes
-        lv = ul
+        E = len(lo)
+        coef = np.zeros((E, 6)); ok = np.zeros(E, bool); fmx = np.zeros(E)
+        quad = nd.nverts[ul] == 4
+        for is_quad, nodes, nfit in ((True, _NODES_QUAD, 9), (False, _NODES_TRI10, 7)):
+            sel = np.nonzero(quad[lo] == is_quad)[0]
+            if not len(sel):
+                continue
+            lv, lo2 = np.unique(ul[lo[sel]], return_inverse=True)
+            c, g, m = self._fit_group(lv, lo2, src[sel], nodes, nfit)
+            coef[sel], ok[sel], fmx[sel] = c, g, m
+        return coef, ok, self.frames, fmx
+
+    def _fit_group(self, lv, lo, src, nodes, nfit):
+        nd = self.h.nodes
         V = nd.verts[lv]
         nv = nd.nverts[lv]
-        quad = nv == 4
-        S = np.where(quad[:, None], _NODES_QUAD[None, :, 0], _NODES_TRI[None, :, 0])
-        T = np.where(quad[:, None], _NODES_QUAD[None, :, 1], _NODES_TRI[None, :, 1])
-        K = S.shape[1]
-        P = _polygon_point(np.repeat(V, K, axis=0), np.repeat(nv, K), S.ravel(), T.ravel())
-        frame = self.frames
-        A = _monomials(P, np.repeat(lv, K), *frame).reshape(len(lv), K, 6)
-        pinv = np.linalg.pinv(A[:, :9])                        # (L, 6, 9)
+        K = len(nodes)
+        P = _polygon_point(np.repeat(V, K, axis=0), np.repeat(nv, K),
+                           np.tile(nodes[:, 0], len(lv)), np.tile(nodes[:, 1], len(lv)))
+        A = _monomials(P, np.repeat(lv, K), *self.frames).reshape(len(lv), K, 6)
+        pinv = np.linalg.pinv(A[:, :nfit])                     # (L, 6, nfit)
         E = len(lo)
         Nn = np.repeat(nd.normal[lv], K, axis=0)
         nudge = np.repeat(nd.centroid[lv], K, axis=0) - P
@@ -892,13 +902,13 @@ class LocalPass:
             ix = (lo[other][:, None] * K + np.arange(K)[None]).ravel()
             f, _ = self.point_form_factors(P, Nn, ix, np.repeat(src[other], K), nudge)
             Fn[other] = f.reshape(-1, K)
-        coef = np.einsum("ekn,en->ek", pinv[lo], Fn[:, :9])
+        coef = np.einsum("ekn,en->ek", pinv[lo], Fn[:, :nfit])
         fit = np.einsum("enk,ek->en", A[lo], coef)
         err = np.abs(fit - Fn).max(axis=1)
         lum = np.maximum(self.lum[src], 1e-300)
-        tol = np.maximum(INTERP_TOLERANCE * Fn.max(axis=1),
-                         INTERP_ABS * self.open_scale[lv[lo]] / lum)
-        return coef, err <= tol, frame, Fn
+        fmx = Fn.max(axis=1)
+        tol = np.maximum(INTERP_TOLERANCE * fmx, INTERP_ABS * self.open_scale[lv[lo]] / lum)
+        return coef, err <= tol, fmx
 
     def point_form_factors(self, x, n, pp, src, nudge=None):
         """FF(x[pp], src) (M,) for (point, link source) pairs, by source kind; and the number of
@@ -1174,6 +1184,9 @@ _NODES_QUAD = np.array([[0, 0], [.5, 0], [1, 0], [0, .5], [.5, .5], [1, .5], [0,
 _NODES_TRI = np.array([[0, 0], [1, 0], [0, 1], [.5, 0], [.5, .5], [0, .5], [1 / 3, 1 / 3],
                        [1 / 3, 1 / 3], [1 / 3, 1 / 3],
                        [1 / 6, 1 / 6], [2 / 3, 1 / 6], [1 / 6, 2 / 3], [1 / 3, 1 / 3]], float)
+#: Triangles without repeats: 7 fit nodes, then the 3 check points.
+_NODES_TRI10 = np.array([[0, 0], [1, 0], [0, 1], [.5, 0], [.5, .5], [0, .5], [1 / 3, 1 / 3],
+                         [1 / 6, 1 / 6], [2 / 3, 1 / 6], [1 / 6, 2 / 3]], float)
 
 
 def _polygon_point(verts, nverts, s, t):
