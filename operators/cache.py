@@ -25,10 +25,32 @@ def cache_dir() -> str:
                                                                  "radiosity_cache")
 
 
+_CODE_DIGEST = None
+#: The core modules a solution depends on: a cached solution made by other code is not reused.
+_SOLUTION_MODULES = ("scene", "geometry", "sampling", "form_factors", "hierarchy", "refinement",
+                     "shafts", "visibility", "lamps", "sky", "solver", "settings")
+
+
+def _code_digest() -> str:
+    global _CODE_DIGEST
+    if _CODE_DIGEST is None:
+        h = hashlib.sha1()
+        core_dir = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "core")
+        for name in _SOLUTION_MODULES:
+            try:
+                with open(os.path.join(core_dir, name + ".py"), "rb") as f:
+                    h.update(f.read())
+            except OSError:
+                h.update(name.encode())
+        _CODE_DIGEST = h.hexdigest()
+    return _CODE_DIGEST
+
+
 def solution_key(scene, solver_settings) -> str:
     h = hashlib.sha1()
     h.update(scene.content_hash().encode())
     h.update(solver_settings.to_json().encode())
+    h.update(_code_digest().encode())
     return h.hexdigest()[:20]
 
 
