@@ -1034,11 +1034,21 @@ class LocalPass:
         m = np.nonzero(kind == ELEMENT)[0]
         if len(m):
             s = src[m]
-            Q = nd.verts[s]
             xm = x[m]
             nm = n[m]
-            d = np.einsum("mki,mi->mk", Q, nm) - (np.einsum("mi,mi->m", xm, nm) + 2 * eps)[:, None]
-            need = (d < 0).any(axis=1)
+            # Wholly above x's horizon? First by the element's bounding sphere (cheap), then by
+            # its vertices for the uncertain ones.
+            hc = np.einsum("mi,mi->m", nd.centroid[s] - xm, nm) - 2 * eps
+            need = hc <= self.size[s]            # vertices lie within size of the centroid
+            unc = np.nonzero(need)[0]
+            d = None
+            if len(unc):
+                Qu = nd.verts[s[unc]]
+                d = np.einsum("mki,mi->mk", Qu, nm[unc]) \
+                    - (np.einsum("mi,mi->m", xm[unc], nm[unc]) + 2 * eps)[:, None]
+                clip = (d < 0).any(axis=1)
+                need[unc[~clip]] = False
+                unc, d, Qu = unc[clip], d[clip], Qu[clip]
             y = np.empty((len(m), 3))
             ok = np.ones(len(m), bool)
             fast = np.nonzero(~need)[0]
@@ -1052,19 +1062,17 @@ class LocalPass:
                 w = np.where(second, (xu - a0) / np.where(a1 > 0, a1, 1.0),
                              xu / np.where(a0 > 0, a0, 1.0))
                 sq = np.sqrt(np.clip(w, 0.0, 1.0))
-                Qf = Q[fast]
-                pb = np.where(second[:, None], Qf[:, 2], Qf[:, 1])
-                pc = np.where(second[:, None], Qf[:, 3], Qf[:, 2])
+                vv = nd.verts
+                sec = second.astype(np.int64)
                 uu = u2[m[fast]]
-                y[fast] = ((1 - sq)[:, None] * Qf[:, 0] + (sq * (1 - uu))[:, None] * pb
-                           + (sq * uu)[:, None] * pc)
+                y[fast] = ((1 - sq)[:, None] * vv[sf, 0] + (sq * (1 - uu))[:, None] * vv[sf, 1 + sec]
+                           + (sq * uu)[:, None] * vv[sf, 2 + sec])
                 ok[fast] = tot > 0
-            cl = np.nonzero(need)[0]
-            if len(cl):
-                Qc, cc = clip_polygons(Q[cl], d[cl])
-                yc, area = sample_convex(Qc, u1[m[cl]], u2[m[cl]])
-                y[cl] = yc
-                ok[cl] = (cc >= 3) & (area > 0)
+            if len(unc):
+                Qc, cc = clip_polygons(Qu, d)
+                yc, area = sample_convex(Qc, u1[m[unc]], u2[m[unc]])
+                y[unc] = yc
+                ok[unc] = (cc >= 3) & (area > 0)
             tgt = y + nd.normal[s] * eps
             b = np.zeros(len(m), bool)
             if ok.any():
