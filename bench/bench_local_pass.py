@@ -16,6 +16,11 @@ For each scene (``cornell_box``, ``cornell_sphere``, ``roomfront`` of ``../share
    not square when the reference is not) and a render at the **reference's resolution** for the
    errors of ``../shared/tools/score.py`` (rrmse, rrmse_4x4, p99, bias) against
    ``REF_<scene>.exr``. Rays: 16 per point for D, E, F (the paper's), ``--rays-c`` per link for C.
+   C casts rays x links per pixel (hundreds to thousands): it is rendered on every
+   ``--subset``-th pixel in x and y, its time scaled to the full image (marked as estimated) and
+   its rrmse taken on that sample of pixels (an unbiased estimate; no 4x4 blocks).
+4. ``--extra F:64 F:256 C:1``: more settings, for "F at least 3x faster than C at equal or lower
+   error".
 
 Prints a Markdown table per scene (seconds, shadow rays per pixel, links per pixel, errors) and
 writes every number to ``out/bench-local-pass/results.json``. The machine has 2 cores shared
@@ -109,6 +114,12 @@ def main(argv=None):
     ap.add_argument("--methods", default="ABCDEF")
     ap.add_argument("--rays", type=int, default=16, help="rays per point for D (per link), E, F")
     ap.add_argument("--rays-c", type=int, default=4, help="rays per link for C")
+    ap.add_argument("--extra", nargs="*", default=[],
+                    help="more method:rays settings, e.g. F:64 F:256 C:1 (for F against C)")
+    ap.add_argument("--subset", type=int, default=4,
+                    help="C (and --extra C) render every k-th pixel in x and y (1/k^2 of them); "
+                         "seconds are scaled by k^2 and marked as estimated, errors are those of "
+                         "the sample; 1 renders every pixel")
     ap.add_argument("--size", type=int, default=512, help="timing render is size x size")
     ap.add_argument("--tolerance", type=float, default=None, help="SolverSettings.refine_tolerance")
     ap.add_argument("--no-timing", action="store_true", help="only the reference-size renders")
@@ -132,26 +143,45 @@ def main(argv=None):
         cam_t.width = cam_t.height = a.size
         cam_e = copy.copy(sc.camera)
         cam_e.width, cam_e.height = ref.shape[1], ref.shape[0]
-        for m in a.methods:
-            rays = a.rays_c if m == "C" else a.rays
+        runs = [(m, a.rays_c if m == "C" else a.rays) for m in a.methods]
+        runs += [(e.split(":")[0], int(e.split(":")[1])) for e in a.extra]
+        for m, rays in runs:
             s = LocalPassSettings(method=m, rays=rays)
+            label = m if (m, rays) in runs[:len(a.methods)] else f"{m}{rays}"
             row = {"rays_setting": rays if m in "CDEF" else None}
+            k = a.subset if m == "C" else 1
             if not a.no_timing:
-                img, st = render.render_image(sol, cam_t, s)
-                row.update(seconds=st["seconds"], shadow_rays_per_pixel=st["shadow_rays_per_pixel"],
+                mask = None
+                if k > 1:
+                    mask = np.zeros((a.size, a.size), bool); mask[k // 2::k, k // 2::k] = True
+                img, st = render.render_image(sol, cam_t, s, pixels=mask)
+                f = (a.size * a.size) / st["pixels_shaded"]
+                row.update(seconds=st["seconds"] if k == 1 else
+                           st["seconds_camera"] + st["seconds_edges"] + f * st["seconds_shade"],
+                           seconds_estimated=k > 1,
+                           shadow_rays_per_pixel=st["shadow_rays_per_pixel"],
                            links_per_pixel=st["links_per_pixel"],
                            seconds_camera=st["seconds_camera"], seconds_edges=st["seconds_edges"],
-                           seconds_shade=st["seconds_shade"],
-                           phases={k: float(v) for k, v in st["seconds_phases"].items()})
+                           seconds_shade=st["seconds_shade"] * f,
+                           phases={kk: float(v) for kk, v in st["seconds_phases"].items()})
             if not a.no_error:
-                img, st = render.render_image(sol, cam_e, s)
-                sc_ = score.score(img.astype(np.float64), ref)
-                row.update({k: float(v) for k, v in sc_.items()})
+                mask = None
+                if k > 1:
+                    mask = np.zeros(ref.shape[:2], bool); mask[k // 2::k, k // 2::k] = True
+                img, st = render.render_image(sol, cam_e, s, pixels=mask)
+                if mask is None:
+                    sc_ = score.score(img.astype(np.float64), ref)
+                else:
+                    d = img.astype(np.float64)[mask] - ref[mask]
+                    sc_ = {"rrmse": float(np.sqrt((d ** 2).mean()) / ref.mean()),
+                           "bias": float(img[mask].mean() / ref[mask].mean() - 1)}
+                row.update({kk: float(v) for kk, v in sc_.items()})
+                row["error_on_pixel_sample"] = mask is not None
                 row["seconds_at_reference_size"] = st["seconds"]
                 if a.no_timing:
                     row.update(shadow_rays_per_pixel=st["shadow_rays_per_pixel"],
                                links_per_pixel=st["links_per_pixel"])
-            rec["methods"][m] = row
+            rec["methods"][label] = row
             print(f"  {name} {m}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items()
                                                 if isinstance(v, float)), flush=True)
         results["scenes"][name] = rec
@@ -171,7 +201,11 @@ def print_table(name, rec, a):
         return f"| {label} | " + " | ".join("-" if v is None else fmt.format(v) for v in vals) + " |"
     print("| | " + " | ".join(ms) + " |")
     print("|---|" + "---|" * len(ms))
-    print(line(f"seconds ({a.size}x{a.size})", "seconds", "{:.1f}"))
+    print(line(f"seconds ({a.size}x{a.size}; * = from 1/{a.subset}^2 of the pixels)", "seconds",
+               "{:.1f}").replace("| ", "| ", 1))
+    est = [m for m in ms if rec["methods"][m].get("seconds_estimated")]
+    if est:
+        print(f"(estimated from a pixel sample: {', '.join(est)}; their rrmse too)")
     print(line("shadow rays / pixel", "shadow_rays_per_pixel", "{:.0f}"))
     print(line("links / pixel", "links_per_pixel", "{:.0f}"))
     print(line("rrmse", "rrmse", "{:.4f}"))
