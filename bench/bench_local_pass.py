@@ -18,7 +18,8 @@ For each scene (``cornell_box``, ``cornell_sphere``, ``roomfront`` of ``../share
    ``REF_<scene>.exr``. Rays: 16 per point for D, E, F (the paper's), ``--rays-c`` per link for C.
    C casts rays x links per pixel (hundreds to thousands): it is rendered on every
    ``--subset``-th pixel in x and y, its time scaled to the full image (marked as estimated) and
-   its rrmse taken on that sample of pixels (an unbiased estimate; no 4x4 blocks).
+   its error taken on that sample of pixels (no 4x4 blocks); every method's error on the same
+   sample is reported too (``rrmse_sample``, ``bias_sample``), the comparison to make with C.
 4. ``--extra F:64 F:256 C:1``: more settings, for "F at least 3x faster than C at equal or lower
    error".
 
@@ -172,9 +173,13 @@ def main(argv=None):
                 if mask is None:
                     sc_ = score.score(img.astype(np.float64), ref)
                 else:
-                    d = img.astype(np.float64)[mask] - ref[mask]
-                    sc_ = {"rrmse": float(np.sqrt((d ** 2).mean()) / ref.mean()),
-                           "bias": float(img[mask].mean() / ref[mask].mean() - 1)}
+                    sc_ = {}
+                # the error on C's pixel sample too, so that every method compares with C
+                smask = np.zeros(ref.shape[:2], bool)
+                smask[a.subset // 2::a.subset, a.subset // 2::a.subset] = True
+                d = img.astype(np.float64)[smask] - ref[smask]
+                sc_["rrmse_sample"] = float(np.sqrt((d ** 2).mean()) / ref.mean())
+                sc_["bias_sample"] = float(img[smask].mean() / ref[smask].mean() - 1)
                 row.update({kk: float(v) for kk, v in sc_.items()})
                 row["error_on_pixel_sample"] = mask is not None
                 row["seconds_at_reference_size"] = st["seconds"]
@@ -211,6 +216,8 @@ def print_table(name, rec, a):
     print(line("rrmse", "rrmse", "{:.4f}"))
     print(line("rrmse 4x4", "rrmse_4x4", "{:.4f}"))
     print(line("bias", "bias", "{:+.4f}"))
+    print(line(f"rrmse on 1/{a.subset}^2 of the pixels", "rrmse_sample", "{:.4f}"))
+    print(line(f"bias on 1/{a.subset}^2 of the pixels", "bias_sample", "{:+.4f}"))
     print()
 
 

@@ -20,6 +20,18 @@ E          a budget of ``rays`` rays per point importance-sampled over the links
 F          as E over the links not flagged fully visible; fully visible links use V = 1
 =========  ================================================================================
 
+Sources opened for a receiver
+-----------------------------
+A link's source radiosity is an area average; the exact point form factor only pays off if the
+radiosity under the source is uniform. Each link (receiver r, source s) is replaced by links to
+s's children, recursively, while ``F V Delta_s > OPEN_TOLERANCE * Hbar_r`` (Delta_s: the
+area-weighted deviation of the leaf radiosities below s from s's, accumulated down its subtree;
+clusters count their whole radiosity, their form factor being an isotropic estimate; Hbar_r: the
+mean stored irradiance of the leaves below r). Children inherit V and the flags (the children of
+a fully visible link are fully visible). On the Cornell box this took C's indirect light from
+3.5 % to 0.7 % below a hemisphere gather of the same stored leaf radiosities. These *virtual
+links* are built once per solution.
+
 Form factors FF(x, src)
 -----------------------
 * surface elements: the exact point-to-polygon form factor (Lambert's contour formula, float64
@@ -31,14 +43,28 @@ Form factors FF(x, src)
 * clusters: the bounded isotropic estimate of :func:`core.form_factors.cluster_form_factor`;
 * lamps: ``cos / d^2`` (times the spot cone); sky cells: Lambert's formula at infinity.
 
+Per point they are not evaluated one by one. :meth:`LocalPass.prepare` fits, per virtual link,
+a quadratic in the plane of its receiver to the exact values at the receiver's nodes
+(:meth:`LocalPass._fit_entries`), accepted only if it matches them and 3-4 check points within
+``INTERP_TOLERANCE`` (1e-3) of the link's largest value (or ``INTERP_ABS`` of the receiver's
+irradiance). Where a fit fails (near field) or the receiver is a cluster, the link is pushed
+down to the receiver's children -- the same link, for the points below each -- and fitted there,
+down to the leaves; where it fails at a leaf, or fewer points than the 13 evaluations of a fit
+lie below, its pairs are exact. Fits are cached per solution. All fitted links of a leaf's chain
+are then summed into one quadratic per leaf (re-expressed in the leaf's frame), so a point costs
+18 multiply-adds plus its exact pairs and its rays, however many links reach it.
+
 Visibility by rays
 ------------------
 A shadow ray goes from x to a uniform random point of the *part of the source above x's
 horizon* (the source clipped by x's tangent plane): the form factor already excludes the part
 below, and rays aimed there would hit x's own surface and bias V low (they did: 5-16 % too little
 indirect light on the Cornell box blocks before this). V = the fraction of unblocked rays, as in
-the paper. Clusters take a point of one of their polygons chosen by area; sky cells a direction in
-the cell above the horizon; lamps a point of the lamp's disc.
+the paper. Clusters take a point of one of their polygons chosen by area; lamps a point of the
+lamp's disc; sky cells a direction in the cell above the horizon, each ray weighted by its share
+of the cell's cosine-weighted solid angle (the cells are large). Ray origins step off the surface
+along the normal and into the point's own leaf (a point on the edge it shares with a
+perpendicular wall would otherwise shoot along that wall's plane).
 
 E and F (paper eq. 5)
 ---------------------
@@ -73,13 +99,12 @@ rays too). The correction can make a point's sum negative in rare cases; H is cl
 Performance
 -----------
 Points are sorted by leaf; a chunk takes consecutive points until ``settings.chunk_pairs``
-(point, link) pairs; chunks run on :data:`THREADS` threads (numpy and Embree release the GIL),
-each with its own random stream (``default_rng([seed, chunk])``: reproducible whatever the thread
-timing).
+(point, link) pairs (C and D: pairs x rays); chunks run on :data:`THREADS` threads (numpy and
+Embree release the GIL), each with its own random stream (``default_rng([seed, chunk])``:
+reproducible whatever the thread timing).
 """
 from __future__ import annotations
 
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -97,21 +122,17 @@ THREADS = 2
 BLOCK = 1 << 14
 #: Largest chunk in pairs regardless of ``settings.chunk_pairs`` (several chunks feed the threads).
 MAX_CHUNK_PAIRS = 1 << 20
-#: Source opening: a link's source is replaced by its children for a receiving leaf when
-#: ``F V Delta_src > OPEN_TOLERANCE * H_leaf`` (Delta: how far the leaves under the source may be
-#: from its radiosity; clusters: all of it). None disables opening.
+#: Source opening: a link's source is replaced by its children when
+#: ``F V Delta_src > OPEN_TOLERANCE * Hbar_recv`` (see the module docstring). None disables it.
 OPEN_TOLERANCE = 2e-3
-#: Floor of H_leaf in that test, as a fraction of the mean leaf irradiance (dark leaves).
+#: Floor of Hbar in that test, as a fraction of the mean leaf irradiance (dark leaves).
 OPEN_FLOOR = 1e-2
-#: Form-factor fits over a leaf (see :meth:`LocalPass._fit_entries`): accepted when the fit is
-#: within this fraction of the entry's largest node value at 13 nodes and check points; None
-#: disables the fits (every pair exact).
+#: Form-factor fits (see :meth:`LocalPass._fit_entries`): accepted when within this fraction of
+#: the link's largest node value at the nodes and check points; None disables the fits (every
+#: pair exact, slow).
 INTERP_TOLERANCE = 1e-3
-#: ... or within this fraction of the leaf's irradiance (divided by the source's radiosity).
+#: ... or within this fraction of the receiver's irradiance scale (over the source's radiosity).
 INTERP_ABS = 1e-4
-#: Fits are tried for leaves with at least this many points in a chunk (a fit costs 13
-#: evaluations per entry; an exact pair one).
-INTERP_MIN_POINTS = 8
 #: A point closer than this fraction of a source's size to the source's plane takes the exact
 #: (clipped, on-edge) path rather than the fast unclipped one.
 ON_PLANE_REL = 1e-6
@@ -480,16 +501,6 @@ class LocalPass:
         o = np.concatenate(owners); l = np.concatenate(links)
         srt = np.argsort(o, kind="stable")
         return o[srt], l[srt]
-
-    def _leaf_link_counts(self, leaves):
-        nd = self.h.nodes
-        cnt = np.zeros(len(leaves), np.int64)
-        cur = leaves.copy(); pos = np.arange(len(leaves))
-        while len(cur):
-            cnt[pos] += self.start[cur + 1] - self.start[cur]
-            par = nd.parent[cur]; keep = par >= 0
-            cur, pos = par[keep], pos[keep]
-        return cnt
 
     # ------------------------------------------------------------------ shading
     def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
@@ -1298,8 +1309,12 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     ``solution.scene``; uv (N, 2) texture coordinates for textured materials, or reflectance
     (N, 3) to use instead of the material's (e.g. a texture averaged over a pixel).
 
-    Returns a :class:`ShadeResult`; ``stats`` holds the method, points, pairs (point, link),
-    shadow rays, per-point means and seconds per phase.
+    Returns a :class:`ShadeResult`; ``stats`` holds the method, points, pairs (point, link)
+    and how their form factors were found (``pairs_interpolated`` through the fits,
+    ``pairs_fast_ff`` / ``pairs_clipped_ff`` exactly), shadow rays, E/F's ``draws`` and
+    ``draws_without_ray``, per-point means, the walk's size and fitted share, and seconds per
+    phase (``seconds_phases``: locate, prepare_fits, links, form_factors, rays, sum; the last four
+    summed over the worker threads).
     """
     lp = getattr(solution, "_local_pass", None)
     if lp is None or lp.sol is not solution:

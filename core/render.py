@@ -552,14 +552,29 @@ def _film_points(tr, camera, film, poly, back):
     bad = ~np.isfinite(p).all(axis=1)
     if bad.any():
         p[bad] = sc.poly_vertices[poly[bad]].mean(axis=1)
-    p = clamp_to_polygons(sc.poly_vertices[poly], sc.poly_nverts[poly], p)
+    p, s, t = clamp_to_polygons(sc.poly_vertices[poly], sc.poly_nverts[poly], p, params=True)
+    vn = getattr(sc, "poly_vertex_normals", None)
+    if vn is not None:
+        # Smooth shading: the vertex normals interpolated like the position (bilinear on quads,
+        # barycentric on triangles); the local pass then evaluates such points exactly.
+        q = np.asarray(vn, np.float64)[poly]
+        tri = (sc.poly_nverts[poly] == 3)[:, None]
+        sm = np.where(tri, (1 - s - t)[:, None] * q[:, 0] + s[:, None] * q[:, 1] + t[:, None] * q[:, 2],
+                      ((1 - s) * (1 - t))[:, None] * q[:, 0] + (s * (1 - t))[:, None] * q[:, 1]
+                      + (s * t)[:, None] * q[:, 2] + ((1 - s) * t)[:, None] * q[:, 3])
+        ln = np.linalg.norm(sm, axis=1, keepdims=True)
+        sm = np.where(ln > 0, sm / np.where(ln > 0, ln, 1.0), n)
+        # keep it on the geometric normal's side (the side being shaded)
+        n = np.where((np.einsum("ij,ij->i", sm, n) > 0)[:, None], sm, n)
     nrm = np.where(back[:, None], -n, n)
     return p, nrm
 
 
-def clamp_to_polygons(verts, nverts, p):
+def clamp_to_polygons(verts, nverts, p, params=False):
     """The points of the polygons (N, 4, 3) nearest (in parameter space) to p (N, 3): points on
-    the plane inside the polygon stay where they are (to round-off)."""
+    the plane inside the polygon stay where they are (to round-off). With ``params`` also their
+    parameters (s, t) (bilinear for quads, barycentric weights of vertices 1 and 2 for
+    triangles)."""
     s, t = inverse_parametric(verts, nverts, p, clip=False)
     tri = nverts == 3
     s = np.clip(s, 0.0, 1.0); t = np.clip(t, 0.0, 1.0)
@@ -567,4 +582,5 @@ def clamp_to_polygons(verts, nverts, p):
     over = tri & (st > 1)
     s = np.where(over, s / np.where(over, st, 1.0), s)
     t = np.where(over, t / np.where(over, st, 1.0), t)
-    return polygon_point(verts, nverts, s, t)
+    q = polygon_point(verts, nverts, s, t)
+    return (q, s, t) if params else q

@@ -230,3 +230,35 @@ def test_textured_floor_follows_the_texture():
     # ... while the image itself jumps by the checker's contrast (4) across texel edges
     jump = lum[:, 4::4] / lum[:, 3:-1:4]
     assert np.all((np.abs(jump - 4) < 0.3) | (np.abs(jump - 0.25) < 0.02))
+
+
+def test_smooth_vertex_normals_remove_the_crease_of_a_folded_floor():
+    """Two quads folded by 20 degrees along x = 0, lit by a lamp off to one side. Flat shading
+    jumps across the fold (different normals); with ``poly_vertex_normals`` (the averaged normal
+    on the fold, the faces' own at the far edges) the jump nearly vanishes, and the image away
+    from the fold is unchanged where the interpolated normal is the face's."""
+    a = np.radians(10.0)
+    z = np.tan(a)
+    left = np.array([[-1, -1, z], [0, -1, 0], [0, 1, 0], [-1, 1, z]], float)
+    right = np.array([[0, -1, 0], [1, -1, z], [1, 1, z], [0, 1, 0]], float)
+    lamp = Lamps().add(LAMP_POINT, position=(0.6, 0.0, 1.0), intensity=(4.0, 4.0, 4.0))
+    sc = Scene.from_polygons(np.stack([left, right]), reflectance=0.5, lamps=lamp)
+    sol = solver.solve(sc, FAST)
+    cam = ortho_down(W=40, H=8, half=1.0)
+    cam.half_height = 0.2
+    flat, _ = render.render_image(sol, cam, LocalPassSettings(method="B"))
+    nrm, _ = sc.poly_normals_areas()
+    up = np.array([0.0, 0, 1])
+    vn = np.zeros((2, 4, 3))
+    vn[0] = [nrm[0], up, up, nrm[0]]           # left quad: its own normal at x = -1, up at x = 0
+    vn[1] = [up, nrm[1], nrm[1], up]
+    sc.poly_vertex_normals = vn
+    smooth, _ = render.render_image(sol, cam, LocalPassSettings(method="B"))
+    row_f = flat[4, :, 0].astype(np.float64)
+    row_s = smooth[4, :, 0].astype(np.float64)
+    assert np.all(np.isfinite(row_s)) and np.all(row_s > 0)
+    # the step across the fold against the steps beside it (the light's own gradient)
+    def kink(r):
+        return abs((r[20] - r[19]) - 0.5 * ((r[19] - r[18]) + (r[21] - r[20])))
+    assert kink(row_f) > 0.1 * row_f[19]
+    assert kink(row_s) < 0.1 * kink(row_f), (kink(row_s), kink(row_f))
