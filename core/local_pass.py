@@ -171,6 +171,27 @@ def lambert_unclipped(R, nx):
     return np.clip(-term.sum(axis=0) / _TWO_PI, 0.0, 1.0)
 
 
+def _ancestor_entries(parent, start, leaves):
+    """CSR entries ``start[n]:start[n+1]`` of every leaf and of all its ancestors, walking all
+    leaves up one level per step: (owner position (M,), entry index (M,)), sorted by owner."""
+    cur = np.asarray(leaves).copy()
+    pos = np.arange(len(cur))
+    owners, ids = [], []
+    while len(cur):
+        a, b = start[cur], start[cur + 1]
+        owners.append(np.repeat(pos, b - a))
+        ids.append(_ranges(a, b))
+        par = parent[cur]
+        keep = par >= 0
+        cur, pos = par[keep], pos[keep]
+    if not owners:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    o = np.concatenate(owners)
+    v = np.concatenate(ids)
+    srt = np.argsort(o, kind="stable")
+    return o[srt], v[srt]
+
+
 def clip_polygons(Q, d):
     """Clip convex polygons (m, K, 3) to ``d >= 0`` (d (m, K) per vertex); Sutherland-Hodgman.
 
@@ -448,24 +469,7 @@ class LocalPass:
     def chain_walk(self, leaves):
         """Entries of the prepared walk (:meth:`prepare`) reaching each leaf from its ancestors
         and itself: (owner position (M,), walk index (M,)), sorted by owner."""
-        w = self._walk
-        nd = self.h.nodes
-        st = w["start"]
-        cur = leaves.copy()
-        pos = np.arange(len(leaves))
-        owners, ids = [], []
-        while len(cur):
-            a, b = st[cur], st[cur + 1]
-            owners.append(np.repeat(pos, b - a))
-            ids.append(_ranges(a, b))
-            par = nd.parent[cur]
-            keep = par >= 0
-            cur, pos = par[keep], pos[keep]
-        if not owners:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        o = np.concatenate(owners); v = np.concatenate(ids)
-        srt = np.argsort(o, kind="stable")
-        return o[srt], v[srt]
+        return _ancestor_entries(self.h.nodes.parent, self._walk["start"], leaves)
 
     # ------------------------------------------------------------------ locate
     def locate(self, points, normals, polygons):
@@ -484,23 +488,8 @@ class LocalPass:
     def chain_links(self, leaves):
         """Links received by each leaf and its ancestors: (owner position (M,), link (M,)),
         sorted by owner. Walks all leaves up the hierarchy one level per step."""
-        nd = self.h.nodes
-        cur = leaves.copy()
-        pos = np.arange(len(leaves))
-        owners, links = [], []
-        while len(cur):
-            a, b = self.start[cur], self.start[cur + 1]
-            li = _ranges(a, b)
-            owners.append(np.repeat(pos, b - a))
-            links.append(self.order[li])
-            par = nd.parent[cur]
-            keep = par >= 0
-            cur, pos = par[keep], pos[keep]
-        if not owners:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        o = np.concatenate(owners); l = np.concatenate(links)
-        srt = np.argsort(o, kind="stable")
-        return o[srt], l[srt]
+        o, idx = _ancestor_entries(self.h.nodes.parent, self.start, leaves)
+        return o, self.order[idx]
 
     # ------------------------------------------------------------------ shading
     def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
