@@ -10,44 +10,12 @@ from __future__ import annotations
 
 import math
 
-WHITE = (0.725, 0.71, 0.68)
-RED = (0.63, 0.065, 0.05)
-GREEN = (0.14, 0.45, 0.091)
+#: Blender object name and material of each group of ``core.scenes.cornell_box()``.
+OBJECTS = {"floor": ("Floor", "White"), "ceiling": ("Ceiling", "White"),
+           "back": ("BackWall", "White"), "green": ("RightWall_Green", "Green"),
+           "red": ("LeftWall_Red", "Red"), "short": ("ShortBlock", "White"),
+           "tall": ("TallBlock", "White"), "light": ("Light", "Light")}
 LIGHT_REFLECTANCE = (0.78, 0.78, 0.78)
-LIGHT_RADIANCE = (17.0, 12.0, 4.0)
-
-OBJECTS = {
-    "Floor": ("White", [[(0.5528, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, -0.5592, 0.0),
-                         (0.5496, -0.5592, 0.0)]]),
-    "Ceiling": ("White", [[(0.556, 0.0, 0.5488), (0.556, -0.5592, 0.5488),
-                           (0.0, -0.5592, 0.5488), (0.0, 0.0, 0.5488)]]),
-    "BackWall": ("White", [[(0.5496, -0.5592, 0.0), (0.0, -0.5592, 0.0),
-                            (0.0, -0.5592, 0.5488), (0.556, -0.5592, 0.5488)]]),
-    "RightWall_Green": ("Green", [[(0.0, -0.5592, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.5488),
-                                   (0.0, -0.5592, 0.5488)]]),
-    "LeftWall_Red": ("Red", [[(0.5528, 0.0, 0.0), (0.5496, -0.5592, 0.0),
-                              (0.556, -0.5592, 0.5488), (0.556, 0.0, 0.5488)]]),
-    "ShortBlock": ("White", [
-        [(0.29, -0.114, 0.165), (0.29, -0.114, 0.0), (0.13, -0.065, 0.0), (0.13, -0.065, 0.165)],
-        [(0.13, -0.065, 0.165), (0.13, -0.065, 0.0), (0.082, -0.225, 0.0),
-         (0.082, -0.225, 0.165)],
-        [(0.082, -0.225, 0.165), (0.082, -0.225, 0.0), (0.24, -0.272, 0.0),
-         (0.24, -0.272, 0.165)],
-        [(0.24, -0.272, 0.165), (0.29, -0.114, 0.165), (0.13, -0.065, 0.165),
-         (0.082, -0.225, 0.165)],
-        [(0.24, -0.272, 0.165), (0.24, -0.272, 0.0), (0.29, -0.114, 0.0), (0.29, -0.114, 0.165)],
-    ]),
-    "TallBlock": ("White", [
-        [(0.314, -0.456, 0.33), (0.314, -0.456, 0.0), (0.472, -0.406, 0.0), (0.472, -0.406, 0.33)],
-        [(0.265, -0.296, 0.33), (0.265, -0.296, 0.0), (0.314, -0.456, 0.0), (0.314, -0.456, 0.33)],
-        [(0.423, -0.247, 0.33), (0.423, -0.247, 0.0), (0.265, -0.296, 0.0), (0.265, -0.296, 0.33)],
-        [(0.314, -0.456, 0.33), (0.472, -0.406, 0.33), (0.423, -0.247, 0.33),
-         (0.265, -0.296, 0.33)],
-        [(0.472, -0.406, 0.33), (0.472, -0.406, 0.0), (0.423, -0.247, 0.0), (0.423, -0.247, 0.33)],
-    ]),
-    "Light": ("Light", [[(0.343, -0.227, 0.5483), (0.343, -0.332, 0.5483),
-                         (0.213, -0.332, 0.5483), (0.213, -0.227, 0.5483)]]),
-}
 
 
 def _principled(bpy, name, color):
@@ -63,15 +31,20 @@ def _principled(bpy, name, color):
     return mat, b
 
 
-def build(bpy):
-    """Replace the current file's content with the Cornell box; returns the scene."""
+def build(bpy, scenes):
+    """Replace the current file's content with the Cornell box; returns the scene.
+
+    ``scenes`` is the extension's ``core.scenes`` module: the geometry, colours and light are
+    its numbers (one source of truth for the box built in code).
+    """
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    mats = {n: _principled(bpy, n, c)[0] for n, c in (("White", WHITE), ("Red", RED),
-                                                        ("Green", GREEN))}
+    mats = {n: _principled(bpy, n, c)[0] for n, c in (("White", scenes.WHITE), ("Red", scenes.RED),
+                                                        ("Green", scenes.GREEN))}
     light, b = _principled(bpy, "Light", LIGHT_REFLECTANCE)
-    peak = max(LIGHT_RADIANCE)
-    b.inputs["Emission Color"].default_value = (*(c / peak for c in LIGHT_RADIANCE), 1.0)
+    radiance = scenes.LIGHT_RADIANCE
+    peak = max(radiance)
+    b.inputs["Emission Color"].default_value = (*(c / peak for c in radiance), 1.0)
     b.inputs["Emission Strength"].default_value = peak
     nt = light.node_tree
     geo = nt.nodes.new("ShaderNodeNewGeometry")
@@ -85,10 +58,13 @@ def build(bpy):
     nt.links.new(sub.outputs[0], mul.inputs[0])
     nt.links.new(mul.outputs[0], b.inputs["Emission Strength"])
     mats["Light"] = light
-    for name, (mat, quads) in OBJECTS.items():
+    box = scenes.cornell_box()
+    for i, group in enumerate(box.object_names):
+        name, mat = OBJECTS[group]
+        quads = box.poly_vertices[box.poly_object == i]
         me = bpy.data.meshes.new(name)
-        verts = [v for q in quads for v in q]
-        me.from_pydata(verts, [], [tuple(range(4 * i, 4 * i + 4)) for i in range(len(quads))])
+        verts = [tuple(v) for q in quads for v in q]
+        me.from_pydata(verts, [], [tuple(range(4 * k, 4 * k + 4)) for k in range(len(quads))])
         me.materials.append(mats[mat])
         me.update()
         ob = bpy.data.objects.new(name, me)

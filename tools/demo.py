@@ -78,7 +78,7 @@ def main() -> int:
     else:
         sys.path.insert(0, str(REPO / "tools"))
         import cornell_box
-        cornell_box.build(bpy)
+        cornell_box.build(bpy, importlib.import_module(PACKAGE + ".core.scenes"))
         print(f"{BLEND} not found: built the Cornell box in code")
     scene = bpy.context.scene
     s = scene.radiosity
@@ -89,27 +89,6 @@ def main() -> int:
     s.write_png = True
     print(f"settings: method {s.method}, {s.rays} rays per point, {s.samples_per_pixel} "
           f"samples per pixel, {scene.render.resolution_x}x{scene.render.resolution_y} pixels")
-
-    base = PACKAGE + ".core."
-    missing = (["operators.gather"] if pipeline.missing_gatherer() else []) + \
-        pipeline.missing_core_modules("solve_and_render") + \
-        (["core.imageio"] if importlib.util.find_spec(base + "imageio") is None else [])
-    if missing:
-        print(f"NOT YET IN THE TREE: {', '.join(missing)}.")
-    if "operators.gather" in missing or "core.solver" in missing:
-        print("Solve and Render will run here once these exist; nothing else to do. "
-              f"({time.perf_counter() - t_start:.1f} s)")
-        return 0
-    if "core.render" in missing:
-        print("running Solve (the global pass) only ...")
-        bpy.ops.radiosity.solve()
-        st = s.stats()
-        print(f"  elements {st.get('elements')}, links {st.get('links')}, rays "
-              f"{st.get('rays')}, {st.get('total_seconds')} s")
-        return 0
-    if "core.imageio" in missing:
-        print("no EXR writer yet: rendering without out/cornell_box.exr (PNG only)")
-        s.write_exr = False
 
     t = time.perf_counter()
     try:
