@@ -89,52 +89,42 @@ class RADIOSITY_PT_render(bpy.types.Panel):
         draw_settings(self.layout, settings)
 
 
-class RADIOSITY_PT_render_solver(bpy.types.Panel):
+def _prop_list(*names):
+    """A panel ``draw`` listing scene settings, split-property style."""
+    def draw(self, context):
+        s = context.scene.radiosity
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        col = layout.column()
+        for name in names:
+            col.prop(s, name)
+    return draw
+
+
+class _RenderSubPanel:
+    """A closed-by-default sub-panel of Properties > Render > Radiosity."""
+
+    bl_parent_id = "RADIOSITY_PT_render"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "render"
+    bl_options = {'DEFAULT_CLOSED'}
+
+
+class RADIOSITY_PT_render_solver(_RenderSubPanel, bpy.types.Panel):
     bl_idname = "RADIOSITY_PT_render_solver"
     bl_label = "Global Pass"
-    bl_parent_id = "RADIOSITY_PT_render"
-    bl_space_type = 'PROPERTIES'
-    bl_region_type = 'WINDOW'
-    bl_context = "render"
-    bl_options = {'DEFAULT_CLOSED'}
-
-    def draw(self, context):
-        s = context.scene.radiosity
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
-        col = layout.column()
-        col.prop(s, "refine_tolerance")
-        col.prop(s, "min_element_area")
-        col.prop(s, "visibility_rays")
-        col.prop(s, "iteration_tolerance")
-        col.prop(s, "max_iterations")
-        col.prop(s, "memory_budget_mb")
-        col.prop(s, "cache_to_file")
+    draw = _prop_list("refine_tolerance", "min_element_area", "visibility_rays",
+                      "iteration_tolerance", "max_iterations", "memory_budget_mb",
+                      "cache_to_file")
 
 
-class RADIOSITY_PT_render_output(bpy.types.Panel):
+class RADIOSITY_PT_render_output(_RenderSubPanel, bpy.types.Panel):
     bl_idname = "RADIOSITY_PT_render_output"
     bl_label = "Output"
-    bl_parent_id = "RADIOSITY_PT_render"
-    bl_space_type = 'PROPERTIES'
-    bl_region_type = 'WINDOW'
-    bl_context = "render"
-    bl_options = {'DEFAULT_CLOSED'}
-
-    def draw(self, context):
-        s = context.scene.radiosity
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
-        col = layout.column()
-        col.prop(s, "output_dir")
-        col.prop(s, "output_name")
-        col.prop(s, "write_exr")
-        col.prop(s, "write_png")
-        col.prop(s, "lightmap_preview")
-        col.prop(s, "lightmap_hdr")
-        col.prop(s, "lightmap_png")
+    draw = _prop_list("output_dir", "output_name", "write_exr", "write_png", "lightmap_preview",
+                      "lightmap_hdr", "lightmap_png")
 
 
 class RADIOSITY_PT_render_stats(bpy.types.Panel):
