@@ -98,14 +98,16 @@ class Refiner:
             r, s = recv[m], src[m]
             rc = nd.kind[r] == CLUSTER
             sc = nd.kind[s] == CLUSTER
+            # Box centres with half the box diagonals: radii that really bound each end, as the
+            # upper bound requires (an element's area centroid is not its box centre).
             f, fu = ff.cluster_form_factor(
-                nd.centroid[r], nd.normal[r], nd.area[r], rc, nd.centroid[s], nd.normal[s],
-                nd.area[s], sc, src_radius=0.5 * np.linalg.norm(nd.hi[s] - nd.lo[s], axis=1),
+                0.5 * (nd.lo[r] + nd.hi[r]), nd.normal[r], nd.area[r], rc,
+                0.5 * (nd.lo[s] + nd.hi[s]), nd.normal[s], nd.area[s], sc,
+                src_radius=0.5 * np.linalg.norm(nd.hi[s] - nd.lo[s], axis=1),
                 recv_radius=0.5 * np.linalg.norm(nd.hi[r] - nd.lo[r], axis=1))
             F[m] = f
-            dF[m] = np.maximum(fu - f, 0.0) + 0.0 * f
             # A cluster estimate is an approximation even when bounds agree: keep it refinable.
-            dF[m] = np.maximum(dF[m], f)
+            dF[m] = np.maximum(np.maximum(fu - f, 0.0), f)
         # Lamps.
         m = ks == LAMP
         if m.any():

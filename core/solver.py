@@ -362,10 +362,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     if contraction >= 1:
         warnings.append("the iteration may not converge: a reflectance times a form-factor row "
                         "sum reaches 1")
-    H = H_prim + np.zeros_like(H) if False else H
-    nd_H = H.copy()
-    nd_H[:, :] += H_prim
-    return B, nd_H, H_down, it, float(residual), warnings
+    return B, H + H_prim, H_down, it, float(residual), warnings
 
 
 def _extend(B0, n):
