@@ -293,11 +293,34 @@ class Refiner:
         # horizon (sky cells, lamps). The form factor already clips the rest; counting those
         # rays as blocked would lower V for every link that straddles a horizon.
         valid = np.ones((M, R), bool)
+        weight = None
         surf = (ks == ELEMENT) | (ks == CLUSTER)
         if surf.any():
             tgt, tn = self._end_points(src[surf], ps[surf], pt[surf], None)
-            # (Validity is not applied to surface sources: on the two-sided Cornell box it made
-            # the image 12 % too dark -- not understood yet; the sky branch is verified.)
+            # Each ray counts with the point-to-point kernel cos(theta_r) cos(theta_s) / r^2 of
+            # its two ends: V is then the share of the *transfer* that is unblocked, the factor
+            # the link's form factor is multiplied by. Counting rays uniformly underestimates
+            # it: long, grazing paths (small kernel) are blocked more often than short, direct
+            # ones (Cornell box: stored indirect light was 5-11 % below method C's). Pairs below
+            # an element end's horizon carry no light and weigh 0. r^2 is clamped at a share of
+            # the larger end's area so that adjacent elements' near-singular pairs cannot
+            # dominate the ratio. A cluster end's form factor is an isotropic estimate, so its
+            # cosine is not part of the kernel: weighting it too left cluster links with no
+            # valid ray, which were dropped as occluded (the 'valid-ray rule' that once made the
+            # two-sided Cornell box 12 % dark).
+            d = tgt - o[surf]
+            r2 = np.einsum("mrk,mrk->mr", d, d)
+            cr = np.einsum("mrk,mrk->mr", on[surf], d)
+            cs = -np.einsum("mrk,mrk->mr", tn, d)
+            a_end = np.maximum(nd.area[recv[surf]], nd.area[src[surf]])[:, None]
+            r_el = (nd.kind[recv[surf]] == ELEMENT)[:, None]
+            s_el = (ks[surf] == ELEMENT)[:, None]
+            dist = np.sqrt(np.maximum(r2, 0.05 * a_end))
+            g = np.where(r_el, np.maximum(cr, 0) / dist, 1.0) \
+                * np.where(s_el, np.maximum(cs, 0) / dist, 1.0) / np.maximum(r2, 0.05 * a_end)
+            weight = np.ones((M, R))
+            weight[surf] = g
+            valid[surf] = g > 0
             tgt = tgt + tn * eps
             blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
                                                         tgt.reshape(-1, 3)).reshape(-1, R)
@@ -319,10 +342,13 @@ class Refiner:
             valid[sk] = (np.einsum("ik,ik->i", on[sk].reshape(-1, 3), d) > 0).reshape(-1, R)
             blocked[sk] = self.caster.ray_blocked(p, d, np.full(len(p), 8 * h.size)).reshape(-1, R)
         self.rays += M * R
-        n_valid = valid.sum(axis=1)
-        open_valid = (valid & ~blocked).sum(axis=1)
+        if weight is None:
+            weight = np.ones((M, R))
+        weight = np.where(valid, weight, 0.0)
+        w_all = weight.sum(axis=1)
+        w_open = np.where(blocked, 0.0, weight).sum(axis=1)
         # No valid ray (a sliver of the source above the horizon): fall back to all rays.
-        return np.where(n_valid > 0, open_valid / np.maximum(n_valid, 1),
+        return np.where(w_all > 0, w_open / np.where(w_all > 0, w_all, 1.0),
                         1.0 - blocked.mean(axis=1))
 
     # ------------------------------------------------------------------ the loop

@@ -60,8 +60,8 @@ def test_cornell_box_polygon_means_match_brute_force():
     """Per-polygon mean radiosity of the hierarchical solution against an all-pairs solve of a
     uniform mesh (64 elements per polygon, 4 visibility rays per pair, a dense direct solve).
 
-    Measured (refine_tolerance 5e-5): floor, ceiling and walls within 0.6-3.4 %, block faces
-    within 0.6-6.3 %, the whole box within 1.5 %. The issue's goal (every polygon within 2 %)
+    Measured (refine_tolerance 5e-5, kernel-weighted link visibility): floor, ceiling and walls
+    within 0.6-3.3 %, block faces within 0.3-5.1 %, the whole box within 1.5 %. The issue's goal (every polygon within 2 %)
     is not met yet; the bounds below state what is asserted."""
     from tests.core.brute_force import solve_brute_force
     sc = scenes.cornell_box()
@@ -73,8 +73,8 @@ def test_cornell_box_polygon_means_match_brute_force():
     print("per-polygon relative difference:", np.round(rel, 3))
     room = np.isin(np.asarray(sc.object_names)[sc.poly_object[sides.polygon]],
                    ["floor", "ceiling", "back", "red", "green"])
-    assert rel[room].max() < 0.045, rel
-    assert rel.max() < 0.08, rel
+    assert rel[room].max() < 0.04, rel
+    assert rel.max() < 0.065, rel
     A = sides.area
     tot = abs((ours.mean(1) * A).sum() / (lum_ref * A).sum() - 1)
     assert tot < 0.015, tot
