@@ -19,6 +19,9 @@ Units and conventions
   one-sided: their inside is never lit and never modelled.
 * ``poly_emission`` is what the front side emits. ``poly_emits_back`` says whether the back side
   emits the same (Cycles' plain Emission does; ``strength * (1 - Backfacing)`` does not).
+* ``poly_vertex_normals`` (optional) are shading normals at the polygon corners (Blender's smooth
+  / custom normals). They only change how the renderer shades points (interpolated like the
+  position); the global solution uses the flat polygons and does not depend on them.
 """
 from __future__ import annotations
 
@@ -165,6 +168,11 @@ class Scene:
     material_texture : list of M entries, None or an (H, W, 3) float64 linear reflectance image
         (row 0 at the top, sampled with ``uv`` in [0, 1], repeat); its mean is in
         ``poly_reflectance`` already
+    poly_vertex_normals : (P, 4, 3) float64 or None, unit shading normals at each polygon corner,
+        in the order of ``poly_vertices`` (triangles repeat slot 2 in slot 3), on the front side
+        of the polygon; the renderer interpolates them (barycentric / bilinear) for smooth
+        shading. None: flat shading everywhere (each polygon's own normal). Not part of
+        :meth:`content_hash`: the global solution does not depend on them.
     """
 
     poly_vertices: np.ndarray
@@ -181,6 +189,7 @@ class Scene:
     material_names: list = field(default_factory=list)
     material_texture: list = field(default_factory=list)
     poly_uv: Optional[np.ndarray] = None
+    poly_vertex_normals: Optional[np.ndarray] = None
     lamps: Lamps = field(default_factory=Lamps)
     sky: Sky = field(default_factory=Sky)
     camera: Optional[Camera] = None
@@ -244,6 +253,11 @@ class Scene:
         if any(s.poly_uv is not None for s in scenes):
             kw["poly_uv"] = np.concatenate([s.poly_uv if s.poly_uv is not None
                                             else np.zeros((s.n_polygons, 4, 2)) for s in scenes])
+        if any(s.poly_vertex_normals is not None for s in scenes):
+            # polygons of scenes without them shade flat: their own normal in every corner
+            kw["poly_vertex_normals"] = np.concatenate([
+                np.asarray(s.poly_vertex_normals, np.float64) if s.poly_vertex_normals is not None
+                else np.repeat(s.poly_normals_areas()[0][:, None], 4, axis=1) for s in scenes])
         return Scene(**kw, lamps=Lamps.concat([s.lamps for s in scenes]), sky=first.sky,
                      camera=first.camera)
 
@@ -292,6 +306,15 @@ class Scene:
             a = getattr(self, n)
             if not np.all(np.isfinite(a)) or np.any(a < 0):
                 raise SceneError(f"{n} must be finite and non-negative")
+        vn = self.poly_vertex_normals
+        if vn is not None:
+            vn = np.asarray(vn)
+            if vn.shape != (self.n_polygons, 4, 3):
+                raise SceneError(f"poly_vertex_normals must hold one shading normal per polygon "
+                                 f"corner, shape ({self.n_polygons}, 4, 3); got {vn.shape}")
+            if not np.all(np.isfinite(vn)):
+                raise SceneError("poly_vertex_normals (smooth shading normals) contain NaN or "
+                                 "infinite values")
 
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:
@@ -302,6 +325,8 @@ class Scene:
             "poly_material")}
         if self.poly_uv is not None:
             arrays["poly_uv"] = self.poly_uv
+        if self.poly_vertex_normals is not None:
+            arrays["poly_vertex_normals"] = np.asarray(self.poly_vertex_normals, np.float64)
         for f in dataclasses.fields(Lamps):
             if f.name != "name":
                 arrays["lamps_" + f.name] = getattr(self.lamps, f.name)
@@ -344,13 +369,19 @@ class Scene:
                 object_names=meta["object_names"], material_names=meta["material_names"],
                 material_texture=[z[f"texture_{i}"] if f"texture_{i}" in z else None
                                   for i in range(nmat)],
-                poly_uv=z["poly_uv"] if "poly_uv" in z else None, lamps=lamps,
+                poly_uv=z["poly_uv"] if "poly_uv" in z else None,
+                # optional: files written before smooth shading have none (flat shading)
+                poly_vertex_normals=(z["poly_vertex_normals"] if "poly_vertex_normals" in z
+                                     else None),
+                lamps=lamps,
                 sky=Sky(z["sky_radiance"]), camera=camera, warnings=meta.get("warnings", []))
 
     def content_hash(self) -> str:
         """A hash of everything a solution depends on (geometry, materials, lamps, sky).
 
-        The camera is left out on purpose: a solution is view-independent.
+        The camera is left out on purpose: a solution is view-independent. The shading normals
+        ``poly_vertex_normals`` are left out too: they change the rendered image, not the
+        solution.
         """
         import hashlib
         h = hashlib.sha1()

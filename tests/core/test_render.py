@@ -262,3 +262,50 @@ def test_smooth_vertex_normals_remove_the_crease_of_a_folded_floor():
         return abs((r[20] - r[19]) - 0.5 * ((r[19] - r[18]) + (r[21] - r[20])))
     assert kink(row_f) > 0.1 * row_f[19]
     assert kink(row_s) < 0.1 * kink(row_f), (kink(row_s), kink(row_f))
+
+
+def test_poly_vertex_normals_is_a_scene_field_saved_concatenated_and_validated(tmp_path):
+    """``Scene.poly_vertex_normals`` (the shading normals the test above sets): None by default,
+    saved and loaded exactly, absent from files written without it, filled with the face normal
+    for scenes without it in ``concat``, checked by ``validate`` and left out of the solution's
+    content hash (shading normals do not change the global solution)."""
+    from core.scene import SceneError
+    lamp = Lamps().add(LAMP_POINT, position=(0, 0, 2))
+    tilted = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0.5], [0, 1, 0.5]], float)
+    a = Scene.from_polygons(np.stack([rect(0, 1, 0, 1, 0), tilted]), lamps=lamp)
+    assert a.poly_vertex_normals is None
+    b = Scene.from_polygons(np.stack([rect(2, 3, 0, 1, 0)]), lamps=lamp)
+    h0 = a.content_hash()
+    rng = np.random.default_rng(3)
+    vn = rng.normal(size=(2, 4, 3))
+    vn[..., 2] = np.abs(vn[..., 2]) + 0.1
+    vn /= np.linalg.norm(vn, axis=2, keepdims=True)
+    a.poly_vertex_normals = vn
+    a.validate()
+    assert a.content_hash() == h0
+    a.save(tmp_path / "a.npz")
+    t = Scene.load(tmp_path / "a.npz")
+    assert t.poly_vertex_normals.dtype == np.float64
+    np.testing.assert_array_equal(t.poly_vertex_normals, vn)
+    b.save(tmp_path / "b.npz")                  # written without normals (as older files)
+    assert Scene.load(tmp_path / "b.npz").poly_vertex_normals is None
+    # concat: b's polygon shades flat, its own normal (0, 0, 1) in all four corners
+    c = Scene.concat([b, a])
+    assert c.poly_vertex_normals.shape == (3, 4, 3)
+    np.testing.assert_allclose(c.poly_vertex_normals[0], np.tile([0.0, 0, 1], (4, 1)), atol=1e-15)
+    np.testing.assert_array_equal(c.poly_vertex_normals[1:], vn)
+    c.validate()
+    assert Scene.concat([b, b]).poly_vertex_normals is None
+    # the tilted quad's face normal, for the other order
+    d = Scene.concat([Scene.from_polygons(tilted[None], lamps=lamp), t])
+    np.testing.assert_allclose(d.poly_vertex_normals[0],
+                               np.tile(np.array([0, -0.5, 1]) / np.sqrt(1.25), (4, 1)), atol=1e-12)
+    # validate: wrong shape, NaN
+    a.poly_vertex_normals = vn[:1]
+    with pytest.raises(SceneError, match=r"poly_vertex_normals.*\(2, 4, 3\).*\(1, 4, 3\)"):
+        a.validate()
+    bad = vn.copy()
+    bad[1, 2, 0] = np.nan
+    a.poly_vertex_normals = bad
+    with pytest.raises(SceneError, match="poly_vertex_normals.*NaN"):
+        a.validate()
