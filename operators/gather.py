@@ -55,6 +55,12 @@ is *closed* when every edge is shared by exactly two faces traversed in opposite
 closed meshes are one-sided unless the camera, a lamp or an emitter of another object lies on
 their back side (a room modelled as a cube seen from inside), open ones are two-sided.
 
+Smooth shading: a mesh with smooth faces gives Blender's corner normals (``Mesh.corner_normals``:
+smooth/flat faces, sharp edges, Smooth by Angle, custom normals) to
+``Scene.poly_vertex_normals``, in world space (inverse transpose), permuted with the vertices of
+mirrored objects, and never behind their polygon (such a corner gets the polygon's normal).
+Flat meshes give none; when no mesh is smooth the scene has None (flat shading).
+
 A viewport depsgraph (``context.evaluated_depsgraph_get()``) evaluates viewport settings: objects
 hidden in the viewport are missing and modifiers use their viewport levels; both are reported. A
 render depsgraph (a RenderEngine's) has neither problem.
@@ -89,6 +95,9 @@ DEGENERATE_REL = 1e-7
 DISK_SIDES = 16
 #: At most this many emitter sample points decide whether closed meshes must be two-sided.
 MAX_EMITTER_PROBES = 64
+#: A mesh is smooth-shaded when some corner normal differs from its face normal by more than
+#: this (unit vectors, float32 in Blender): below it the mesh is flat and gathers no normals.
+SMOOTH_TOL = 1e-4
 
 _F32_EPS = float(np.finfo(np.float32).eps)
 #: Coordinates beyond this are treated as infinite: their squares overflow float32 (Embree).
@@ -197,6 +206,8 @@ class _LocalMesh:
     closed: bool                   # every edge is shared by exactly two consistently wound faces
     n_faces: int
     n_triangulated: int            # source faces split into triangles
+    normals: Optional[np.ndarray] = None   # (L, 3) float64 corner normals (index with ``loops``),
+    #                                        None when every face is flat
     _winding_cache: Optional[tuple] = None
 
     def winding_data(self):
@@ -319,7 +330,27 @@ def _read_mesh(me, uv_names) -> Optional[_LocalMesh]:
             layer.data.foreach_get("uv", buf)
         uv[name] = buf.reshape(nl, 2).astype(np.float64)
     return _LocalMesh(verts, np.concatenate(parts_nv), mi[face], face, loops, uv, closed,
-                      npoly, n_split)
+                      npoly, n_split, _corner_normals(me, ls, lt, nl))
+
+
+def _corner_normals(me, ls, lt, nl) -> Optional[np.ndarray]:
+    """(L, 3) float64 corner (loop) normals of a mesh with smooth faces, else None.
+
+    Blender's corner normals already account for smooth/flat faces, sharp edges, "Smooth by
+    Angle" and custom normals. A mesh whose corner normals all equal their face's normal
+    (within :data:`SMOOTH_TOL`) is flat: None, so flat meshes shade and cost as before.
+    """
+    if getattr(me, "normals_domain", "CORNER") == "FACE" or nl == 0:
+        return None                 # every face flat, no custom normals: nothing to read
+    coll = getattr(me, "corner_normals", None)
+    if coll is None:                # Blender < 4.1 (not supported): flat shading
+        return None
+    cn = _get(coll, "vector", nl, np.float32, 3)
+    fn = _get(me.polygons, "normal", len(ls), np.float32, 3)
+    d = cn - np.repeat(fn, lt, axis=0)
+    if not np.any(np.abs(d) > SMOOTH_TOL):
+        return None
+    return cn.astype(np.float64)
 
 
 # ------------------------------------------------------------------------------------- parts
@@ -339,6 +370,7 @@ class _Part:
     mesh: Optional[_LocalMesh] = None
     matrix: Optional[np.ndarray] = None
     is_lamp: bool = False
+    normals: Optional[np.ndarray] = None   # (P, 4, 3) world corner normals, None = flat
 
 
 _FLIP = {3: np.array([0, 2, 1, 1]), 4: np.array([0, 3, 2, 1])}
@@ -352,7 +384,8 @@ def _transform_part(local: _LocalMesh, M: np.ndarray, mat_map: np.ndarray, textu
                          "vertices or transform")
     nverts = local.nverts
     loops = local.loops
-    if np.linalg.det(M[:3, :3]) < 0:       # mirrored: keep the front where Blender's normal is
+    det = np.linalg.det(M[:3, :3])
+    if det < 0:                            # mirrored: keep the front where Blender's normal is
         perm = np.where((nverts == 4)[:, None], _FLIP[4], _FLIP[3])
         v = np.take_along_axis(v, perm[:, :, None], axis=1)
         loops = np.take_along_axis(loops, perm, axis=1)
@@ -366,6 +399,9 @@ def _transform_part(local: _LocalMesh, M: np.ndarray, mat_map: np.ndarray, textu
         np.maximum(e2, _dot(e, e), out=e2)
     keep = area2 > (2 * DEGENERATE_REL) ** 2 * e2 * e2
     stats["degenerate"] += int((~keep).sum())
+    normals = None
+    if local.normals is not None:
+        normals = _world_normals(local.normals[loops[keep]], M[:3, :3], det, c[keep])
     slots = np.clip(local.slot, 0, len(mat_map) - 1)
     mats = mat_map[slots]
     uv = None
@@ -379,7 +415,31 @@ def _transform_part(local: _LocalMesh, M: np.ndarray, mat_map: np.ndarray, textu
     cam_vis, shadow = flags
     return _Part(v[keep], nverts[keep], mats[keep], local.face[keep],
                  None if uv is None else uv[keep], obj_index, cam_vis, shadow,
-                 not local.closed, local, M)
+                 not local.closed, local, M, normals=normals)
+
+
+def _world_normals(n_local: np.ndarray, A: np.ndarray, det: float,
+                   face_vec: np.ndarray) -> np.ndarray:
+    """Corner normals (P, 4, 3) in object space to world space, unit and on the front side.
+
+    Normals transform with the inverse transpose of ``A`` (the matrix's 3x3 part); the
+    cofactor matrix ``det(A) A^-T`` (columns ``a1 x a2, a2 x a0, a0 x a1``) gives it without an
+    inverse, so a flattened object (det 0) still works. ``face_vec`` (P, 3) is each polygon's
+    geometric normal (any length, winding already corrected for mirroring): a corner normal that
+    is not on its front side (more than 90 degrees away, e.g. a bad custom normal), or has no
+    direction, is replaced by the polygon's own normal.
+    """
+    a0, a1, a2 = A[:, 0], A[:, 1], A[:, 2]
+    cof = np.stack([np.cross(a1, a2), np.cross(a2, a0), np.cross(a0, a1)], axis=1)
+    if det < 0:
+        cof = -cof                                  # = |det| A^-T: keeps the normals' side
+    w = n_local @ cof.T
+    ln = np.linalg.norm(w, axis=2, keepdims=True)
+    w = w / np.where(ln > 0, ln, 1.0)
+    fl = np.linalg.norm(face_vec, axis=1, keepdims=True)
+    f = face_vec / np.where(fl > 0, fl, 1.0)
+    ok = (np.einsum("pkj,pj->pk", w, f) > 0) & (ln[..., 0] > 0) & np.isfinite(w).all(axis=2)
+    return np.where(ok[..., None], w, f[:, None, :])
 
 
 def _winding_numbers(tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -793,6 +853,14 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
     if any(p.uv is not None for p in parts):
         poly_uv = np.concatenate([p.uv if p.uv is not None else np.zeros((len(p.verts), 4, 2))
                                   for p in parts])
+    vertex_normals = None
+    if any(p.normals is not None for p in parts):
+        # flat parts (and area lamps) get their own normal in every corner
+        vertex_normals = np.repeat(polygon_normals_areas(verts, nverts)[0][:, None], 4, axis=1)
+        start = np.cumsum([0] + counts)
+        for p, a in zip(parts, start):
+            if p.normals is not None:
+                vertex_normals[a:a + len(p.verts)] = p.normals
     out = Scene(
         poly_vertices=verts, poly_nverts=nverts,
         poly_reflectance=refl[mat], poly_emission=emis[mat], poly_emits_back=back[mat],
@@ -802,7 +870,8 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
         poly_object=per_part("obj", np.int32), poly_material=mat,
         object_names=names, material_names=[m.name for m in materials],
         material_texture=[m.texture for m in materials], poly_uv=poly_uv,
-        lamps=lamps, sky=sky, camera=camera, warnings=log.warnings)
+        poly_vertex_normals=vertex_normals, lamps=lamps, sky=sky, camera=camera,
+        warnings=log.warnings)
     out.gather_source = GatherSource(
         poly_face=np.concatenate([p.face for p in parts]).astype(np.int32),
         object_original=originals, object_is_instance=is_inst, object_matrix=matrices)

@@ -1115,3 +1115,235 @@ def test_texture_through_a_mapping_uses_its_mean_and_warns(G, fresh):
     np.testing.assert_allclose(s.poly_reflectance[0], 0.5, rtol=1e-6)
     assert s.material_texture[0] is None and s.poly_uv is None
     assert any("'Mapped'" in w and "mean colour" in w for w in warnings)
+
+
+# ----------------------------------------------------------------------------- smooth shading
+def uv_sphere(name, segments=128, rings=64, radius=1.0, smooth=True):
+    """A UV sphere (bmesh, no operator context needed) centred on its origin."""
+    import bmesh
+    me = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    bmesh.ops.create_uvsphere(bm, u_segments=segments, v_segments=rings, radius=radius)
+    bm.to_mesh(me)
+    bm.free()
+    if smooth:
+        me.shade_smooth()
+    ob = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(ob)
+    return ob
+
+
+def _of(s, name):
+    return np.array([s.object_names[o] == name for o in s.poly_object])
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def test_smooth_sphere_gathers_radial_normals_in_world_space(G, fresh):
+    """A 128 x 64 UV sphere of radius 1, shade_smooth, scaled 1.5, rotated and moved: every
+    corner normal is (p - centre) / radius within 1e-3 (Blender's vertex normals of this sphere
+    are radial to 4e-4), while the flat face normals are not (they are off by ~1e-2 and more,
+    so the test tells smooth from flat)."""
+    sun()
+    ob = uv_sphere("Ball")
+    ob.scale = (1.5, 1.5, 1.5)
+    ob.rotation_euler = (0.3, -0.7, 1.1)
+    ob.location = (2.0, -1.0, 0.5)
+    cube("Box", 1.0, (-3, 0, 0))                       # a flat object next to it
+    s, warnings = G.gather_scene(bpy.context)
+    assert warnings == []
+    vn = s.poly_vertex_normals
+    assert vn is not None and vn.shape == (s.n_polygons, 4, 3) and vn.dtype == np.float64
+    s.validate()
+    ball = _of(s, "Ball")
+    assert ball.sum() == 128 * 64
+    p = s.poly_vertices[ball]
+    c = np.array([2.0, -1.0, 0.5])
+    np.testing.assert_allclose(np.linalg.norm(p - c, axis=2), 1.5, rtol=1e-5)
+    expected = (p - c) / 1.5
+    err = np.abs(vn[ball] - expected).max()
+    assert err < 1e-3, err
+    np.testing.assert_allclose(np.linalg.norm(vn, axis=2), 1.0, atol=1e-12)
+    nrm, _ = normals_areas(s)
+    flat_err = np.abs(nrm[ball][:, None] - expected).max()
+    assert flat_err > 1e-2, flat_err
+    # the flat cube: its own face normal in all four slots
+    box = _of(s, "Box")
+    np.testing.assert_allclose(vn[box], np.repeat(nrm[box][:, None], 4, axis=1), atol=1e-12)
+    # triangles (the pole fans) repeat slot 2 in slot 3, like their vertices
+    tri = ball & (s.poly_nverts == 3)
+    assert tri.sum() == 2 * 128
+    np.testing.assert_array_equal(vn[tri][:, 3], vn[tri][:, 2])
+
+
+def test_smooth_normals_of_a_non_uniformly_scaled_sphere_are_the_ellipsoids(G, fresh):
+    """Scale (1.3, 1.0, 0.8) and a rotation: the surface is the ellipsoid
+    |S^-1 R^T (x - c)| = 1, whose normal at x is R S^-2 R^T (x - c) (normalised), computed here
+    from the world positions and the object's rotation and scale alone. Within 1e-3 (the mesh
+    normals' 4e-4 grows by at most the scale ratio 1.6)."""
+    from mathutils import Euler
+    sun()
+    ob = uv_sphere("Egg")
+    scale = np.array([1.3, 1.0, 0.8])
+    ob.scale = tuple(scale)
+    ob.rotation_euler = (0.4, 0.2, -0.9)
+    ob.location = (0.0, 1.0, 2.0)
+    s, _ = G.gather_scene(bpy.context)
+    R = np.array(Euler((0.4, 0.2, -0.9)).to_matrix())
+    x = s.poly_vertices - np.array([0.0, 1.0, 2.0])
+    local = x @ R                                      # R^T x, row-wise
+    np.testing.assert_allclose(np.linalg.norm(local / scale, axis=2), 1.0, rtol=1e-5)
+    expected = _unit((local / scale ** 2) @ R.T)
+    err = np.abs(s.poly_vertex_normals - expected).max()
+    assert err < 1e-3, err
+    # the same points' plain radial direction (no inverse transpose) is far off
+    assert np.abs(_unit(x) - expected).max() > 0.05
+
+
+def test_mirrored_smooth_objects_keep_their_normals_on_the_front(G, fresh):
+    """Negative scales reverse the winding (the vertices are permuted) and the normals must
+    follow: each corner normal is on the front side of its polygon and points outwards. A
+    smooth cube's corner normals are exactly (+-1, +-1, +-1)/sqrt(3) in object space, so in
+    world space they are M^-T of that (normalised); the mirrored sphere's are radial."""
+    sun()
+    ball = uv_sphere("Mirror")
+    ball.scale = (-1.2, 1.2, 1.2)
+    box = cube("Box", 2.0, (0, 0, 0))
+    box.data.shade_smooth()
+    box.scale = (1.0, -2.0, 0.5)
+    box.location = (5.0, 0.0, 0.0)
+    s, _ = G.gather_scene(bpy.context)
+    vn = s.poly_vertex_normals
+    nrm, _ = normals_areas(s)
+    front = np.einsum("pkj,pj->pk", vn, nrm)
+    # the scaled cube's corner normals are (1, 1/2, 2)/2.29 up to signs: cos >= 0.5/2.29
+    assert np.all(front > 0.2), front.min()
+    sel = _of(s, "Mirror")
+    p = s.poly_vertices[sel]
+    err = np.abs(vn[sel] - p / 1.2).max()
+    assert err < 1e-3, err
+    sel = _of(s, "Box")
+    p = s.poly_vertices[sel] - np.array([5.0, 0, 0])
+    sign = np.sign(p / np.array([1.0, -2.0, 0.5]))      # object-space corner (+-1, +-1, +-1)
+    np.testing.assert_allclose(np.abs(sign), 1.0)
+    expected = _unit(sign / np.array([1.0, -2.0, 0.5]))  # M^-T of a diagonal M
+    np.testing.assert_allclose(vn[sel], expected, atol=1e-6)
+    assert np.all(np.einsum("pkj,pkj->pk", vn[sel], p) > 0)   # outwards
+    assert not s.poly_two_sided[sel].any()
+
+
+def test_flat_meshes_gather_no_normals(G, fresh):
+    """A flat cube has none; so have a smooth cube whose edges are all sharp and a smooth flat
+    plane. The plane's normals live on its vertices (Blender's normals domain is not FACE), so
+    there the 'corner normal differs from the face normal' test decides, not the cheap domain
+    check. Making the cube smooth again brings the normals back."""
+    sun()
+    cube("Flat")
+    s, _ = G.gather_scene(bpy.context)
+    assert s.poly_vertex_normals is None
+    pl = plane("Smooth plane", 1.0, z=-2)
+    pl.data.shade_smooth()
+    assert pl.data.normals_domain != "FACE"
+    s, _ = G.gather_scene(bpy.context)
+    assert s.poly_vertex_normals is None
+    ob = cube("Sharp", 1.0, (3, 0, 0))
+    me = ob.data
+    me.shade_smooth()
+    sharp = (me.attributes.get("sharp_edge")
+             or me.attributes.new("sharp_edge", "BOOLEAN", "EDGE"))
+    sharp.data.foreach_set("value", np.ones(len(me.edges), bool))
+    me.update()
+    s, _ = G.gather_scene(bpy.context)
+    assert s.poly_vertex_normals is None
+    sharp.data.foreach_set("value", np.zeros(len(me.edges), bool))    # smooth again
+    me.update()
+    s, _ = G.gather_scene(bpy.context)
+    assert s.poly_vertex_normals is not None
+    nrm, _ = normals_areas(s)
+    flat = ~_of(s, "Sharp")
+    np.testing.assert_allclose(s.poly_vertex_normals[flat],
+                               np.repeat(nrm[flat][:, None], 4, axis=1), atol=1e-12)
+    cos = np.einsum("pkj,pj->pk", s.poly_vertex_normals[~flat], nrm[~flat])
+    np.testing.assert_allclose(cos, 1 / np.sqrt(3), atol=1e-6)
+
+
+def test_smooth_normals_follow_the_vertices_through_split_faces(G, fresh):
+    """A smooth cone with 7-gon caps and a smooth mesh with a non-planar quad: those faces are
+    split along Blender's loop triangles, and every gathered corner still carries the normal of
+    the vertex it sits on (a mesh without sharp edges: corner normal = vertex normal)."""
+    import bmesh
+    sun()
+    me = bpy.data.meshes.new("Cone")
+    bm = bmesh.new()
+    bmesh.ops.create_cone(bm, cap_ends=True, cap_tris=False, segments=7, radius1=1.0,
+                          radius2=0.5, depth=1.0)
+    bm.to_mesh(me)
+    bm.free()
+    me.shade_smooth()
+    cone = bpy.data.objects.new("Cone", me)
+    bpy.context.scene.collection.objects.link(cone)
+    cone.location = (0, 0, 3)
+    roof = mesh_object("Roof", [(0, 0, 0), (1, 0, 0), (1, 1, 0.4), (0, 1, 0), (2, 0, 0.2),
+                                (2, 1, 0)], [(0, 1, 2, 3), (1, 4, 5, 2)])
+    roof.data.shade_smooth()
+    s, _ = G.gather_scene(bpy.context)
+    vn = s.poly_vertex_normals
+    for ob, off in ((cone, np.array([0, 0, 3.0])), (roof, np.zeros(3))):
+        m = ob.data
+        co = np.empty(len(m.vertices) * 3, np.float32)
+        m.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3).astype(float) + off
+        vnorm = np.array([v.normal for v in m.vertices], float)
+        sel = _of(s, ob.name)
+        p = s.poly_vertices[sel].reshape(-1, 3)
+        d = np.linalg.norm(p[:, None] - co[None], axis=2)
+        nearest = d.argmin(axis=1)
+        assert np.all(d.min(axis=1) < 1e-6)
+        np.testing.assert_allclose(vn[sel].reshape(-1, 3), vnorm[nearest], atol=1e-6,
+                                   err_msg=ob.name)
+    assert (s.poly_nverts[_of(s, "Cone")] == 3).sum() == 2 * 5      # two 7-gons, 5 triangles each
+    assert (s.poly_nverts[_of(s, "Roof")] == 3).sum() == 4          # both quads non-planar
+
+
+def test_backward_custom_normals_fall_back_to_the_face_normal(G, fresh):
+    """Custom normals are used as given, except one pointing behind its face (more than 90
+    degrees from it), which becomes the face's own normal."""
+    sun()
+    ob = plane("Custom", 2.0)
+    me = ob.data
+    given = _unit(np.array([[0.6, 0.0, 0.8], [0.3, -0.2, -0.9], [0.0, 0.0, 1.0],
+                            [0.0, 0.6, 0.8]]))
+    me.normals_split_custom_set([tuple(n) for n in given])
+    me.update()
+    got = np.empty(len(me.loops) * 3, np.float32)
+    me.corner_normals.foreach_get("vector", got)
+    got = got.reshape(-1, 3)
+    assert got[1, 2] < 0                                # Blender keeps the backward normal
+    s, _ = G.gather_scene(bpy.context)
+    assert s.n_polygons == 1 and s.poly_nverts[0] == 4
+    vn = s.poly_vertex_normals[0]
+    np.testing.assert_allclose(vn[[0, 2, 3]], got[[0, 2, 3]], atol=1e-6)
+    np.testing.assert_allclose(vn[[0, 3]], given[[0, 3]], atol=2e-3)   # custom-normal encoding
+    np.testing.assert_allclose(vn[1], (0, 0, 1), atol=1e-12)
+
+
+def test_vertex_normals_save_load_and_leave_the_solution_key_alone(G, core_scene, fresh,
+                                                                   tmp_path):
+    sun()
+    ob = uv_sphere("Ball", 32, 16)
+    ob.location = (0, 0, 1)
+    s, _ = G.gather_scene(bpy.context)
+    assert s.poly_vertex_normals is not None
+    path = tmp_path / "smooth.npz"
+    s.save(path)
+    t = core_scene.Scene.load(path)
+    assert t.poly_vertex_normals.dtype == np.float64
+    np.testing.assert_array_equal(t.poly_vertex_normals, s.poly_vertex_normals)
+    # shading normals do not change the global solution: same content hash as flat shading
+    ob.data.shade_flat()
+    f, _ = G.gather_scene(bpy.context)
+    assert f.poly_vertex_normals is None
+    np.testing.assert_array_equal(f.poly_vertices, s.poly_vertices)
+    assert f.content_hash() == s.content_hash() == t.content_hash()
