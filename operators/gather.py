@@ -813,7 +813,10 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
     # ---- emitter probes and closed-mesh sidedness
     refl = np.array([m.reflectance for m in materials]).reshape(-1, 3)
     emis = np.array([m.emission for m in materials]).reshape(-1, 3)
-    back = np.array([m.emits_back for m in materials], bool)
+    # Only emitters emit from the back: a material's emits_back defaults to True (as for plain
+    # Emission), so without this every non-emitting polygon would say "emits back" (harmless,
+    # its emission is 0, but misleading in the saved scene).
+    back = np.array([m.emits_back and m.is_emissive for m in materials], bool)
     probe_pts = list(probes)
     owners = list(probe_owner)
     if camera is not None:

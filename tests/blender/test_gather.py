@@ -258,6 +258,8 @@ def test_cornell_box_gathers_16_quads_with_a_front_only_emitter(G, cornell):
     np.testing.assert_allclose(s.poly_emission[light][0], np.pi * radiance, rtol=1e-5)
     assert not s.poly_emits_back[light][0]
     assert np.all(s.poly_emission[~light] == 0)
+    # the walls emit nothing (Principled, emission strength 0), so nothing emits from the back
+    assert not s.poly_emits_back.any()
     nrm, area = normals_areas(s)
     np.testing.assert_allclose(nrm[light][0], (0, 0, -1), atol=1e-6)      # faces down
     # reflectances: the materials' own record of the data (custom property gi_reflectance)
@@ -575,6 +577,7 @@ def test_principled_diffuse_emission_and_backfacing(G, fresh):
     r, e, b = props("Base")
     np.testing.assert_allclose(r, (0.2, 0.4, 0.6), rtol=1e-6)
     assert np.all(e == 0)
+    assert not b                                # emits nothing, so not from the back either
     r, e, b = props("Glow")
     np.testing.assert_allclose(r, 0.1, rtol=1e-6)
     np.testing.assert_allclose(e, np.pi * 4.0 * np.array([1.0, 0.5, 0.25]), rtol=1e-6)
@@ -588,8 +591,10 @@ def test_principled_diffuse_emission_and_backfacing(G, fresh):
     assert b
     r, e, b = props("Diffuse")
     np.testing.assert_allclose(r, (0.3, 0.6, 0.9), rtol=1e-6)
+    assert np.all(e == 0) and not b
     r, e, b = props("NoMaterial")
     np.testing.assert_allclose(r, 0.8)
+    assert np.all(e == 0) and not b
 
 
 def test_material_without_nodes_uses_the_viewport_colour(G, fresh):
