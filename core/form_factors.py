@@ -736,7 +736,7 @@ ISOTROPIC_COS = 0.25
 
 def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
                         src_center, src_normal, src_area, src_is_cluster, *, src_radius=None,
-                        recv_radius=None, one_sided=True):
+                        recv_radius=None, one_sided=True, src_mean_normal=None):
     """Bounded estimate and conservative upper bound of F receiver <- source, either end a cluster.
 
     Rule (isotropic clustering: F. Sillion, "A unified hierarchical algorithm for global
@@ -775,6 +775,14 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
         None: the most compact shape of that area (``sqrt(A / pi)``: a disc, for a surface;
         ``sqrt(A / (4 pi))``: a sphere, for a cluster); pass the true radii for a guaranteed bound.
     one_sided : bool or (N,) bool, the source surface radiates from its front only
+    src_mean_normal : (N, 3) float64 or None, a source cluster's area-weighted mean normal
+        ``sum A_i n_i / sum A_i`` (length <= 1). When given, the cluster's cosine is its
+        projected area towards the receiver to first order in spherical harmonics,
+        ``k_s = clip(1/4 + (m . w) / 2, 0, 1)`` (``w`` the unit direction to the receiver),
+        instead of 1/4: the expansion of ``sum A_i max(n_i . w, 0)`` that is exact on average
+        over directions and keeps a flat patch of coplanar triangles from looking a quarter
+        as bright face-on as it is (measured on the classroom, whose walls are clusters of
+        triangles). The upper bound is unchanged (a projected area never exceeds the area).
 
     Returns
     -------
@@ -802,7 +810,12 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
     c_s = -np.einsum("ij,ij->i", ns, u)
     c_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), c_s.shape), c_s, np.abs(c_s))
     k_r = np.where(rc, ISOTROPIC_COS, np.maximum(c_r, 0.0))
-    k_s = np.where(sc, ISOTROPIC_COS, np.maximum(c_s, 0.0))
+    if src_mean_normal is None:
+        k_cl = ISOTROPIC_COS
+    else:
+        m_s = np.asarray(src_mean_normal, np.float64)
+        k_cl = np.clip(ISOTROPIC_COS - 0.5 * np.einsum("ij,ij->i", m_s, u), 0.0, 1.0)
+    k_s = np.where(sc, k_cl, np.maximum(c_s, 0.0))
     F = _disc(As, k_r, k_s, d * d)
 
     sep = d > rr + rs

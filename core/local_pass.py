@@ -932,7 +932,8 @@ class LocalPass:
             f, _ = ff.cluster_form_factor(x[pp[m]], n[pp[m]], np.zeros(k), np.zeros(k, bool),
                                           nd.centroid[s], nd.normal[s], nd.area[s],
                                           np.ones(k, bool), src_radius=0.5 * self.size[s],
-                                          recv_radius=np.zeros(k))
+                                          recv_radius=np.zeros(k),
+                                          src_mean_normal=self.h.mean_normals(s))
             F[m] = f
         m = kind == LAMP
         if m.any():

@@ -680,3 +680,31 @@ def test_cluster_overlap_and_degenerate_inputs():
     assert np.isfinite(F).all() and np.isfinite(Fu).all()
     assert (F >= 0).all() and (F <= Fu).all() and (Fu <= 1).all()
     np.testing.assert_array_equal(Fu, 1.0)                  # all overlapping: force refinement
+
+
+def test_cluster_mean_normal_gives_a_flat_cluster_its_projected_area():
+    """A cluster of coplanar triangles (mean normal m = its unit normal) seen head-on radiates
+    with cosine 1/4 + 1/2 = 3/4 (the exact value is 1; isotropic 1/4), edge-on 1/4, from behind
+    0; a cluster whose sides face all ways (m = 0) keeps the isotropic 1/4."""
+    recv = [[0, 0, 0]] * 4
+    up = [UP] * 4
+    src = [[0, 0, 10]] * 4
+    down = np.array([[0, 0, -1.0]] * 4)
+    means = np.array([[0, 0, -1.0], [1.0, 0, 0], [0, 0, 1.0], [0, 0, 0]])
+    # (radii of a flat square of area 2 and of a point receiver, so the bound does not cap F)
+    F, Fu = cluster_form_factor(recv, up, [1.0] * 4, [False] * 4, src, down, [2.0] * 4,
+                                [True] * 4, src_mean_normal=means, src_radius=np.ones(4),
+                                recv_radius=np.zeros(4))
+    surface = 2.0 / (np.pi * 100 + 2.0)        # the same source as one facing surface
+    np.testing.assert_allclose(F, surface * np.array([0.75, 0.25, 0.0, 0.25]), rtol=1e-12)
+    assert (F <= Fu).all()
+    # An exact flat cluster: its triangles' summed point-to-polygon form factors.
+    sq = np.array([[-0.7, -0.7, 10], [-0.7, 0.7, 10], [0.7, 0.7, 10], [0.7, -0.7, 10]])
+    exact = point_to_polygon(np.zeros((1, 3)), np.array([UP]), sq[None], np.array([4]))[0]
+    est, _ = cluster_form_factor([[0, 0, 0]], [UP], [1.0], [False], [[0, 0, 10]], [[0, 0, -1]],
+                                 [1.96], [True], src_mean_normal=[[0, 0, -1.0]],
+                                 src_radius=[0.99], recv_radius=[0.0])
+    iso, _ = cluster_form_factor([[0, 0, 0]], [UP], [1.0], [False], [[0, 0, 10]], [[0, 0, -1]],
+                                 [1.96], [True], src_radius=[0.99], recv_radius=[0.0])
+    assert est[0] == pytest.approx(0.75 * exact, rel=0.01)
+    assert iso[0] == pytest.approx(0.25 * exact, rel=0.01)
