@@ -254,6 +254,27 @@ def test_render_after_camera_move_reuses_solution(ext, room):
     assert third["solution"] == "solved" and third["solution_key"] != first["solution_key"]
 
 
+def test_reused_solution_takes_the_shading_normals_just_gathered(ext, room):
+    """Smooth or flat shading does not change the global solution (it is not in the key), so
+    toggling it reuses the solution from memory, and the render uses the new normals."""
+    needs_module(ext, "operators.gather", "core.solver", "core.render")
+    cache = ext_module("operators.cache")
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8, radius=0.2,
+                                         location=(0.0, 0.0, 0.3))
+    ball = bpy.context.active_object
+    ball.data.materials.append(bpy.data.materials["White"])
+    ball.data.shade_smooth()
+    assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
+    first = stats(room)
+    smooth = cache._memory[first["solution_key"]].scene.poly_vertex_normals
+    assert smooth is not None
+    ball.data.shade_flat()
+    assert bpy.ops.radiosity.render() == {'FINISHED'}
+    second = stats(room)
+    assert second["solution"] == "memory" and second["solution_key"] == first["solution_key"]
+    assert cache._memory[second["solution_key"]].scene.poly_vertex_normals is None
+
+
 # ------------------------------------------------------------------------------ vertex bake
 def test_bake_vertex_matches_core(ext, empty_scene, tmp_path):
     needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
