@@ -294,7 +294,7 @@ class Refiner:
         # horizon (sky cells, lamps). The form factor already clips the rest; counting those
         # rays as blocked would lower V for every link that straddles a horizon.
         valid = np.ones((M, R), bool)
-        weight = None
+        weight = np.ones((M, R))
         surf = (ks == ELEMENT) | (ks == CLUSTER)
         if surf.any():
             tgt, tn = self._end_points(src[surf], ps[surf], pt[surf], None)
@@ -313,15 +313,12 @@ class Refiner:
             r2 = np.einsum("mrk,mrk->mr", d, d)
             cr = np.einsum("mrk,mrk->mr", on[surf], d)
             cs = -np.einsum("mrk,mrk->mr", tn, d)
-            a_end = np.maximum(nd.area[recv[surf]], nd.area[src[surf]])[:, None]
+            r2 = np.maximum(r2, 0.05 * np.maximum(nd.area[recv[surf]], nd.area[src[surf]])[:, None])
+            dist = np.sqrt(r2)
             r_el = (nd.kind[recv[surf]] == ELEMENT)[:, None]
             s_el = (ks[surf] == ELEMENT)[:, None]
-            dist = np.sqrt(np.maximum(r2, 0.05 * a_end))
-            g = np.where(r_el, np.maximum(cr, 0) / dist, 1.0) \
-                * np.where(s_el, np.maximum(cs, 0) / dist, 1.0) / np.maximum(r2, 0.05 * a_end)
-            weight = np.ones((M, R))
-            weight[surf] = g
-            valid[surf] = g > 0
+            weight[surf] = np.where(r_el, np.maximum(cr, 0) / dist, 1.0) \
+                * np.where(s_el, np.maximum(cs, 0) / dist, 1.0) / r2
             tgt = tgt + tn * eps
             blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
                                                         tgt.reshape(-1, 3)).reshape(-1, R)
@@ -343,8 +340,6 @@ class Refiner:
             valid[sk] = (np.einsum("ik,ik->i", on[sk].reshape(-1, 3), d) > 0).reshape(-1, R)
             blocked[sk] = self.caster.ray_blocked(p, d, np.full(len(p), 8 * h.size)).reshape(-1, R)
         self.rays += M * R
-        if weight is None:
-            weight = np.ones((M, R))
         weight = np.where(valid, weight, 0.0)
         w_all = weight.sum(axis=1)
         w_open = np.where(blocked, 0.0, weight).sum(axis=1)
