@@ -24,6 +24,12 @@ def polygon_normals_areas(verts: np.ndarray, nverts: np.ndarray):
     return normal, area
 
 
+def flat_corner_normals(verts: np.ndarray, nverts: np.ndarray) -> np.ndarray:
+    """(N, 4, 3): each polygon's own unit normal in all four corner slots (flat shading in the
+    layout of ``Scene.poly_vertex_normals``)."""
+    return np.repeat(polygon_normals_areas(verts, nverts)[0][:, None], 4, axis=1)
+
+
 def polygon_centroids(verts: np.ndarray, nverts: np.ndarray) -> np.ndarray:
     """Area centroids (N, 3) of triangles and convex quads."""
     tri = (verts[:, 0] + verts[:, 1] + verts[:, 2]) / 3.0

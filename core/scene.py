@@ -33,6 +33,8 @@ from typing import Optional
 
 import numpy as np
 
+from .geometry import flat_corner_normals
+
 SCENE_FORMAT_VERSION = 1
 
 LAMP_POINT = 0
@@ -257,7 +259,7 @@ class Scene:
             # polygons of scenes without them shade flat: their own normal in every corner
             kw["poly_vertex_normals"] = np.concatenate([
                 np.asarray(s.poly_vertex_normals, np.float64) if s.poly_vertex_normals is not None
-                else np.repeat(s.poly_normals_areas()[0][:, None], 4, axis=1) for s in scenes])
+                else flat_corner_normals(s.poly_vertices, s.poly_nverts) for s in scenes])
         return Scene(**kw, lamps=Lamps.concat([s.lamps for s in scenes]), sky=first.sky,
                      camera=first.camera)
 

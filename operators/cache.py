@@ -63,6 +63,9 @@ def lookup(key: str, scene, use_file: bool = True):
     sol = _memory.get(key)
     if sol is not None:
         _memory.move_to_end(key)
+        # Shading normals are not part of the key (they do not change the solution): the
+        # reused solution takes the ones just gathered, so smooth/flat edits show at once.
+        sol.scene.poly_vertex_normals = scene.poly_vertex_normals
         return sol, "memory"
     if use_file:
         path = file_for(key)

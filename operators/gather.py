@@ -77,7 +77,8 @@ import numpy as np
 import bpy
 
 from ..core.scene import Camera, LAMP_POINT, LAMP_SPOT, LAMP_SUN, Lamps, Scene, SceneError
-from ..core.geometry import polygon_normals_areas, polygon_centroids, triangulate
+from ..core.geometry import (flat_corner_normals, polygon_centroids, polygon_normals_areas,
+                             triangulate)
 from .gather_materials import MaterialProps, default_material, read_material
 from .gather_world import gather_world
 
@@ -859,11 +860,9 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
     vertex_normals = None
     if any(p.normals is not None for p in parts):
         # flat parts (and area lamps) get their own normal in every corner
-        vertex_normals = np.repeat(polygon_normals_areas(verts, nverts)[0][:, None], 4, axis=1)
-        start = np.cumsum([0] + counts)
-        for p, a in zip(parts, start):
-            if p.normals is not None:
-                vertex_normals[a:a + len(p.verts)] = p.normals
+        vertex_normals = np.concatenate([
+            p.normals if p.normals is not None else flat_corner_normals(p.verts, p.nverts)
+            for p in parts])
     out = Scene(
         poly_vertices=verts, poly_nverts=nverts,
         poly_reflectance=refl[mat], poly_emission=emis[mat], poly_emits_back=back[mat],

@@ -188,10 +188,6 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     key = cache.solution_key(core_scene, solver)
     use_file = bool(ov.pop("cache_to_file", props.cache_to_file))
     sol, where = cache.lookup(key, core_scene, use_file=use_file)
-    if sol is not None and sol.scene is not core_scene:
-        # Shading normals are left out of the key (they do not change the solution), so a
-        # reused solution takes the ones just gathered: smooth/flat edits show at once.
-        sol.scene.poly_vertex_normals = core_scene.poly_vertex_normals
     prep = Prepared(operation=operation, scene_name=scene.name, core_scene=core_scene,
                     solver=solver, local=local, key=key, solution=sol,
                     solution_source=where or "", use_file_cache=use_file, warnings=warnings)
