@@ -6,7 +6,6 @@ is absent), enables this folder as a real Blender extension (an extension reposi
 temporary, isolated Blender user folder), runs ``bpy.ops.radiosity.solve_and_render()`` and
 writes ``out/cornell_box.exr`` and ``out/cornell_box.png``. Prints elements, links, rays, time and
 the relative RMSE against ``REF_cornell_box.exr`` (``shared/tools/score.py``'s definition).
-Parts of the product that are not in the tree yet are named, and the demo runs what exists.
 """
 from __future__ import annotations
 
