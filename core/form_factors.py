@@ -736,7 +736,8 @@ ISOTROPIC_COS = 0.25
 
 def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
                         src_center, src_normal, src_area, src_is_cluster, *, src_radius=None,
-                        recv_radius=None, one_sided=True, src_mean_normal=None):
+                        recv_radius=None, one_sided=True, src_mean_normal=None,
+                        recv_mean_normal=None):
     """Bounded estimate and conservative upper bound of F receiver <- source, either end a cluster.
 
     Rule (isotropic clustering: F. Sillion, "A unified hierarchical algorithm for global
@@ -783,6 +784,12 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
         over directions and keeps a flat patch of coplanar triangles from looking a quarter
         as bright face-on as it is (measured on the classroom, whose walls are clusters of
         triangles). The upper bound is unchanged (a projected area never exceeds the area).
+    recv_mean_normal : (N, 3) float64 or None, the same for a receiving cluster:
+        ``k_r = clip(1/4 + (m . w) / 2, 0, 1)`` with ``w`` the unit direction to the source. The
+        cluster then receives its projected area's share, spread over all its contents by the
+        push (with 1/4, a wall of coplanar elements facing the source received a quarter of
+        its light; in closed random rooms at coarse settings this alone took the mean energy
+        lost from 22 % to 13 %).
 
     Returns
     -------
@@ -809,7 +816,12 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
     c_r = np.einsum("ij,ij->i", nr, u)
     c_s = -np.einsum("ij,ij->i", ns, u)
     c_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), c_s.shape), c_s, np.abs(c_s))
-    k_r = np.where(rc, ISOTROPIC_COS, np.maximum(c_r, 0.0))
+    if recv_mean_normal is None:
+        k_rc = ISOTROPIC_COS
+    else:
+        m_r = np.asarray(recv_mean_normal, np.float64)
+        k_rc = np.clip(ISOTROPIC_COS + 0.5 * np.einsum("ij,ij->i", m_r, u), 0.0, 1.0)
+    k_r = np.where(rc, k_rc, np.maximum(c_r, 0.0))
     if src_mean_normal is None:
         k_cl = ISOTROPIC_COS
     else:

@@ -48,6 +48,8 @@ VISIBILITY_CHUNK = 1 << 20
 
 #: Receiver quadrature order of element-to-element estimates during refinement.
 REFINE_ORDER = 2
+#: Largest receiver quadrature order for near element pairs during refinement.
+REFINE_ORDER_NEAR = 5
 
 
 class Refiner:
@@ -90,7 +92,7 @@ class Refiner:
             r, s = recv[m], src[m]
             f, df = ff.element_to_element(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s],
                                           recv_normals=nd.normal[r], src_normals=nd.normal[s],
-                                          order=REFINE_ORDER)
+                                          order=self._refine_order(r, s))
             F[m], dF[m] = f, df
         # Any cluster end (surface or cluster source).
         m = ((kr == CLUSTER) & ((ks == CLUSTER) | (ks == ELEMENT))) | ((kr == ELEMENT) & (ks == CLUSTER))
@@ -105,7 +107,7 @@ class Refiner:
                 0.5 * (nd.lo[s] + nd.hi[s]), nd.normal[s], nd.area[s], sc,
                 src_radius=0.5 * np.linalg.norm(nd.hi[s] - nd.lo[s], axis=1),
                 recv_radius=0.5 * np.linalg.norm(nd.hi[r] - nd.lo[r], axis=1),
-                src_mean_normal=h.mean_normals(s))
+                src_mean_normal=h.mean_normals(s), recv_mean_normal=h.mean_normals(r))
             F[m] = f
             # A cluster estimate is an approximation even when bounds agree: keep it refinable.
             dF[m] = np.maximum(np.maximum(fu - f, 0.0), f)
@@ -117,6 +119,15 @@ class Refiner:
         if m.any():
             F[m], dF[m] = self._sky_estimate(recv[m], src[m])
         return F, dF
+
+    def _refine_order(self, r, s):
+        """Receiver quadrature order per element pair: :data:`REFINE_ORDER` for far pairs, more
+        for near ones (:func:`core.form_factors.auto_order`, capped at :data:`REFINE_ORDER_NEAR`).
+        At order 2 a near pair's F and its spread dF are both wrong, and the oracle accepts it:
+        two nearly parallel planes a few centimetres apart got F = 0.03 instead of 0.11."""
+        nd = self.h.nodes
+        o = ff.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
+        return np.clip(o, REFINE_ORDER, REFINE_ORDER_NEAR)
 
     def _quadrature(self, nodes, k=3):
         """k*k receiver points per element (N, k*k, 3) at cell centres of the parameter square."""
@@ -303,22 +314,19 @@ class Refiner:
             # the link's form factor is multiplied by. Counting rays uniformly underestimates
             # it: long, grazing paths (small kernel) are blocked more often than short, direct
             # ones (Cornell box: stored indirect light was 5-11 % below method C's). Pairs below
-            # an element end's horizon carry no light and weigh 0. r^2 is clamped at a share of
-            # the larger end's area so that adjacent elements' near-singular pairs cannot
-            # dominate the ratio. A cluster end's form factor is an isotropic estimate, so its
-            # cosine is not part of the kernel: weighting it too left cluster links with no
-            # valid ray, which were dropped as occluded (the 'valid-ray rule' that once made the
-            # two-sided Cornell box 12 % dark).
+            # either end's horizon carry no light and weigh 0 -- at a cluster end too, whose
+            # form factor counts only its projected area towards the other end: rays from the
+            # far side of a box cluster, blocked by the box itself, made cluster links in a
+            # closed room 20 % too dark. r^2 is clamped at a share of the larger end's area so
+            # that adjacent elements' near-singular pairs cannot dominate the ratio. A link with
+            # no ray above both horizons falls back to the unweighted share of open rays.
             d = tgt - o[surf]
             r2 = np.einsum("mrk,mrk->mr", d, d)
             cr = np.einsum("mrk,mrk->mr", on[surf], d)
             cs = -np.einsum("mrk,mrk->mr", tn, d)
             r2 = np.maximum(r2, 0.05 * np.maximum(nd.area[recv[surf]], nd.area[src[surf]])[:, None])
             dist = np.sqrt(r2)
-            r_el = (nd.kind[recv[surf]] == ELEMENT)[:, None]
-            s_el = (ks[surf] == ELEMENT)[:, None]
-            weight[surf] = np.where(r_el, np.maximum(cr, 0) / dist, 1.0) \
-                * np.where(s_el, np.maximum(cs, 0) / dist, 1.0) / r2
+            weight[surf] = np.maximum(cr, 0) / dist * np.maximum(cs, 0) / dist / r2
             tgt = tgt + tn * eps
             blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
                                                         tgt.reshape(-1, 3)).reshape(-1, R)
@@ -343,7 +351,7 @@ class Refiner:
         weight = np.where(valid, weight, 0.0)
         w_all = weight.sum(axis=1)
         w_open = np.where(blocked, 0.0, weight).sum(axis=1)
-        # No valid ray (a sliver of the source above the horizon): fall back to all rays.
+        # No ray above both horizons: fall back to the unweighted share of open rays.
         return np.where(w_all > 0, w_open / np.where(w_all > 0, w_all, 1.0),
                         1.0 - blocked.mean(axis=1))
 

@@ -82,6 +82,12 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     sky_power = float(np.pi * L_cells.max(axis=1).mean() * total_area / 4.0) if len(lit) else 0.0
     phi = emitted + float(total_power(lamps, total_area).max()) + sky_power
     threshold = settings.refine_tolerance * phi
+    # First pass: non-emitting sources have no radiosity yet, so links between them would all
+    # be accepted at the coarsest level. Guess their radiosity as reflected ambient light
+    # (Cohen et al. 1988): the scene's power spread over its area, reflected 1/(1 - rho) times.
+    rho_mean = float((sides.rho.mean(axis=1) * sides.area).sum() / total_area)
+    H_amb = phi / total_area / max(1.0 - rho_mean, 0.05)
+    _ambient_bmax(ref, h, H_amb)
 
     root = h.root
     cand_r = np.concatenate([[root], np.full(len(lamp_nodes) + len(sky_nodes), root)])
@@ -185,6 +191,14 @@ def _init_refine_state(ref, h, fixed_B):
     ref.link_dF = np.zeros(0)
 
 
+def _ambient_bmax(ref, h, H_amb):
+    """Raise every surface node's refinement radiosity to at least ``rho_max * H_amb``."""
+    nd = h.nodes
+    n = nd.n
+    surf = (nd.kind[:n] == ELEMENT) | (nd.kind[:n] == CLUSTER)
+    ref.bmax[:n] = np.where(surf, np.maximum(ref.bmax[:n], ref.rho_max[:n] * H_amb), ref.bmax[:n])
+
+
 def _node_bmax(h, B):
     """Per-node maximum channel radiosity, clusters taking the max over their contents."""
     nd = h.nodes
@@ -197,7 +211,7 @@ def _node_bmax(h, B):
 
 #: Largest rho * (form-factor row sum) a leaf may keep; above it the row is scaled down.
 MAX_CONTRACTION = 0.995
-#: Largest share of a closed leaf's hemisphere the ambient term may complete (a larger deficit
+#: Largest share of a closed leaf's hemisphere by which its row may be completed (a larger deficit
 #: means links are missing, not rounding).
 MAX_AMBIENT = 0.3
 
@@ -251,11 +265,12 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
 
     Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
     plus its ancestors') approximate the share of its hemisphere covered by surfaces, which is
-    known independently (``1 - escape``, by rays). Where the whole side is closed, rows above it
-    are scaled down to it and rows below it are completed by an ambient term (the missing share
-    sees the mean radiosity): without it a row sum of 1.2 in a closed box with rho = 0.99
-    diverges, and rows below 1 lose light. Elsewhere rows are only limited so that rho * row
-    stays below :data:`MAX_CONTRACTION`. Lamps and sky are never scaled.
+    known independently (``1 - escape``, by rays). Where the whole side is closed, the row is
+    normalised to it: scaled down when above (without it a row sum of 1.2 in a closed box with
+    rho = 0.99 diverges) and up when below, by at most :data:`MAX_AMBIENT` of the hemisphere
+    (the missing share sees what the leaf's links see on average). Elsewhere rows are only
+    limited so that rho * row stays below :data:`MAX_CONTRACTION`. Lamps and sky are never
+    scaled.
     """
     nd = h.nodes
     n = nd.n
@@ -286,27 +301,26 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         # systematically (the hierarchy's row errors are two-sided, only the high ones cut).
         rr = rho.max(axis=1) * row
         cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
+        # A row below its target is completed by at most MAX_AMBIENT of the hemisphere.
+        up = np.where(row > 0, (row + MAX_AMBIENT) / row, 1.0)
     # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
-    # normalised exactly: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the
-    # ray estimate of the covered share is noisy, so rows are left as the hierarchy made them,
+    # normalised: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the ray
+    # estimate of the covered share is noisy, so rows are left as the hierarchy made them,
     # except where rho * row would reach 1 (the iteration would not converge).
     # "Closed" is decided per polygon side, over the rays of all its leaves: a single leaf's 16
     # rays can miss a small opening that its neighbours see.
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    # Closed rows above 1 are scaled down; closed rows below 1 are completed with an *ambient*
-    # term instead (Cohen et al. 1988): the missing share of the hemisphere sees the scene's
-    # mean radiosity. Scaling them up would amplify the links that exist -- the emitter's
-    # among them -- and create light where links to dark surfaces are missing.
-    deficit = np.where(closed & (row < target), np.clip(target - row, 0.0, MAX_AMBIENT), 0.0)
-    scale = np.where(closed, np.minimum(scale, 1.0), cap)
-    scale = np.clip(scale, 0.5, 1.0)
-    far = leaf & ((np.abs(scale - 1) > 0.05) | (deficit > 0.05))
+    # The completion is local (the leaf's own links, scaled), not an ambient term shared by
+    # all closed leaves (Cohen et al. 1988's scene mean): a shared mean lit a closed dark room
+    # next to a lit one with the lit room's light (5 % of it, two-rooms test).
+    scale = np.where(closed, np.minimum(scale, up), cap)
+    scale = np.maximum(scale, 0.5)
+    far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():
         warnings.append(f"{int(far.sum())} of {int(leaf.sum())} elements needed a form-factor "
-                        f"row correction above 5 % (max "
-                        f"{max(np.abs(scale[far] - 1).max(), deficit[far].max()):.2f}); "
+                        f"row correction above 5 % (max {np.abs(scale[far] - 1).max():.2f}); "
                         f"a smaller refinement tolerance reduces it")
     # Irradiance from lamps and the sky is constant over the iterations.
     H_prim = np.zeros((n, 3))
@@ -327,9 +341,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     prev = B[leaf].copy()
     aw = area[leaf]
     rho_max = float(rho[leaf].max()) if leaf.any() else 0.0
-    contraction = max(rho_max * float(np.max(scale[leaf] * row[leaf] + deficit[leaf],
-                                             initial=0.0)), 0.0)
-    has_deficit = bool(deficit.any())
+    contraction = max(rho_max * float(np.max(scale[leaf] * row[leaf], initial=0.0)), 0.0)
     residual = np.inf
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
@@ -341,11 +353,6 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
             H[:, c] = np.bincount(rs, weights=ws * B[ss, c], minlength=n)
         H_down = push_down(H)
         H_down[leaf] *= scale[leaf, None]
-        if has_deficit:
-            # The mean over closed leaves only: light outside (a sunlit facade) must not be
-            # injected into enclosed spaces.
-            B_mean = (B[closed] * area[closed, None]).sum(axis=0) / area[closed].sum()
-            H_down[leaf] += deficit[leaf, None] * B_mean
         H_down += H_prim_down
         B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
         B = plan.pull(B, inner)

@@ -708,3 +708,30 @@ def test_cluster_mean_normal_gives_a_flat_cluster_its_projected_area():
                                  [1.96], [True], src_radius=[0.99], recv_radius=[0.0])
     assert est[0] == pytest.approx(0.75 * exact, rel=0.01)
     assert iso[0] == pytest.approx(0.25 * exact, rel=0.01)
+
+
+def test_receiving_cluster_mean_normal_gives_it_its_projected_area():
+    """The receiver side of the same rule: a flat cluster receiving from a small facing
+    surface 10 m away gets cosine 3/4 head-on, 1/4 edge-on, 0 from behind and 1/4 when its
+    sides face all ways; and the estimate is reciprocal, F_rs A_r = F_sr A_s, when both ends
+    are flat clusters facing each other (each end's cosine comes from its own mean normal)."""
+    src = [[0, 0, 10]] * 4
+    down = [[0, 0, -1.0]] * 4
+    means = np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, -1.0], [0, 0, 0]])
+    F, Fu = cluster_form_factor([[0, 0, 0]] * 4, [UP] * 4, [2.0] * 4, [True] * 4, src, down,
+                                [1.0] * 4, [False] * 4, recv_mean_normal=means,
+                                recv_radius=np.ones(4), src_radius=np.full(4, np.sqrt(1 / np.pi)))
+    facing = 1.0 / (np.pi * 100 + 1.0)         # the source's bounded disc form, cosine 1
+    np.testing.assert_allclose(F, facing * np.array([0.75, 0.25, 0.0, 0.25]), rtol=1e-12)
+    assert (F <= Fu).all()
+    a = dict(recv_is_cluster=[True], src_is_cluster=[True], recv_radius=[1.0], src_radius=[1.0])
+    f_rs, _ = cluster_form_factor([[0, 0, 0]], [UP], [2.0], a["recv_is_cluster"], [[0, 0, 10]],
+                                  [[0, 0, -1]], [3.0], a["src_is_cluster"],
+                                  recv_mean_normal=[[0, 0, 1.0]], src_mean_normal=[[0, 0, -1.0]],
+                                  recv_radius=[1.0], src_radius=[1.0])
+    f_sr, _ = cluster_form_factor([[0, 0, 10]], [[0, 0, -1]], [3.0], [True], [[0, 0, 0]], [UP],
+                                  [2.0], [True], recv_mean_normal=[[0, 0, -1.0]],
+                                  src_mean_normal=[[0, 0, 1.0]], recv_radius=[1.0],
+                                  src_radius=[1.0])
+    # The bounded disc form's "+ A_s" term breaks exact reciprocity by (pi d^2 + A) ratios.
+    assert f_rs[0] * 2.0 == pytest.approx(f_sr[0] * 3.0, rel=2 * (3.0 - 2.0) / (np.pi * 100))

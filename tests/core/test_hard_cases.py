@@ -33,6 +33,11 @@ COARSE = dict(refine_tolerance=1e-3, visibility_rays=4)
 #: The randomised suite's settings (200 scenes must solve in a few seconds).
 RANDOM = dict(refine_tolerance=1e-2, min_element_area=1e-3, visibility_rays=4, refine_passes=1,
               iteration_tolerance=1e-6)
+#: The 200 random open scenes: refined enough that the energy balance measures conservation,
+#: not the coarse discretisation (at RANDOM, 26 of 200 scenes miss 1 %, both ways, up to 3.9 %;
+#: at this tolerance one does, and the excess shrinks further as it is lowered: see
+#: ENERGY_DIAGNOSIS). About 80 s for the 200.
+RANDOM_SUITE = dict(RANDOM, refine_tolerance=5e-4, visibility_rays=16)
 
 
 def leaves(sol):
@@ -553,13 +558,13 @@ def independent_lamp_power(sc, caster, rng, m=256):
 @pytest.fixture(scope="module")
 def random_suite():
     """Solve N_RANDOM random scenes (3 boxes, 2 planes that may emit, 1 lamp, a sky in 30 %) at
-    the RANDOM settings and measure each: finiteness, the energy terms of
+    the RANDOM_SUITE settings and measure each: finiteness, the energy terms of
     :func:`test_random_scenes_energy_balance`, and the local pass (method F) at every polygon
     centroid, on both sides of two-sided polygons."""
     out = []
     for seed in range(N_RANDOM):
         sc = scenes.random_scene(np.random.default_rng(seed))
-        sol = solver.solve(sc, SolverSettings(**RANDOM))
+        sol = solver.solve(sc, SolverSettings(**RANDOM_SUITE))
         caster = RayCaster(sc.poly_vertices, sc.poly_nverts, sc.poly_casts_shadow,
                            scene_size=sc.size)
         rng = np.random.default_rng(10_000 + seed)
@@ -615,19 +620,14 @@ def _balance(r):
 
 
 ENERGY_DIAGNOSIS = (
-    "core/refinement.py: at these settings (refine_tolerance 1e-2) 114 of 200 scenes miss the "
-    "1 % balance; median -1.3 %, worst -11.6 % (seed 30), -9.7 % (97), -8.8 % (160): light that "
-    "leaves a surface towards another never arrives. (a) Refiner.estimate evaluates every "
-    "element pair at REFINE_ORDER = 2, and for near pairs the order-2 value and its spread dF are "
-    "both wrong, so the oracle accepts them: seed 30, sides 19 <- 18 (two nearly parallel 1.1 m^2 "
-    "planes 0.02-0.08 m apart): order 2 gives F = 0.032, dF = 0.087, the exact F is 0.108 with a "
-    "spread of 0.86; one root-level link carries 29 % of the light. Using max(2, "
-    "form_factors.auto_order(...)) fixes seed 30 (it leaves the worst list). (b) seed 97: a "
-    "two-sided plane crossing the emitter plane gets 0.026 of the 0.128 (F*A) it should through "
-    "2 surviving links (V = 1); the other child pairs are dropped -- candidates: V = 0 where no "
-    "ray is valid (the fallback 1 - blocked.mean counts the rays the horizon filter rejected) or "
-    "zero order-2 estimates of straddling children. (c) Isotropic cluster links accepted at "
-    "coarse tolerance carry little (seed 2: 0.36 of 0.90 W)")
+    "core/refinement.py: at RANDOM_SUITE (refine_tolerance 5e-4, 16 rays) 1 of 200 scenes misses "
+    "the 1 % balance: seed 47, -1.03 % (next: seed 33, +0.76 %). The error is discretisation: "
+    "seed 47 is -3.9 % at refine_tolerance 1e-2, -2.1 % at 1e-3 and -0.65 % at 3e-4 (16 rays). "
+    "Causes fixed this session: receiving clusters used 1/4 for their cosine (now their mean "
+    "normal), rays from a cluster's far side counted in its visibility (now kernel-weighted at "
+    "cluster ends too), near element pairs were estimated at quadrature order 2 (now up to 5), "
+    "and the first pass accepted every link between non-emitters unrefined (now an ambient "
+    "radiosity guess drives it). Before them: 114 of 200 missed, worst -11.6 %")
 
 
 @pytest.mark.xfail(strict=True, reason=ENERGY_DIAGNOSIS)
@@ -721,14 +721,12 @@ def closed_random_room(rng):
 
 
 CLOSED_DIAGNOSIS = (
-    "core/solver.py _iterate: in a closed room every leaf's row should sum to 1. Rows above are "
-    "scaled down; rows below get an ambient term deficit * B_mean, the deficit capped at "
-    "MAX_AMBIENT = 0.3 and B_mean the area-weighted mean over closed leaves (emitters included). "
-    "At the RANDOM settings most rows are 30-50 % short (causes (a)-(c) of the energy test), so "
-    "the cap loses the rest: absorbed / input = 0.46 ... 0.97 over 20 rooms. At the COARSE "
-    "settings the ambient term over-completes (the missing links mostly lead to darker surfaces "
-    "than the mean, which includes the emitter): +0.5 ... +10.6 %; at default settings "
-    "-1.5 ... +2.0 %")
+    "core/solver.py _iterate: in a closed room every leaf's row should sum to 1; rows are "
+    "normalised (down, or up by at most MAX_AMBIENT), but the columns are not, and the balance "
+    "needs both (what a source sends must all arrive). At the RANDOM settings the rows now sum "
+    "to 0.93-1.00 before normalisation (0.46-0.52 before this session's refinement fixes) and "
+    "absorbed / input - 1 is -1.6 % ... +5.8 % over the 20 rooms (|mean| 1.4 %; it was "
+    "-50 % ... +6 %); at default settings -1.6 ... -0.3 % on the first 5")
 
 
 @pytest.mark.xfail(strict=True, reason=CLOSED_DIAGNOSIS)
