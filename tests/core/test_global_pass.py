@@ -60,9 +60,10 @@ def test_cornell_box_polygon_means_match_brute_force():
     """Per-polygon mean radiosity of the hierarchical solution against an all-pairs solve of a
     uniform mesh (64 elements per polygon, 4 visibility rays per pair, a dense direct solve).
 
-    Measured (refine_tolerance 5e-5, kernel-weighted link visibility): floor, ceiling and walls
-    within 0.6-3.3 %, block faces within 0.3-5.1 %, the whole box within 1.5 %. The issue's goal (every polygon within 2 %)
-    is not met yet; the bounds below state what is asserted."""
+    Measured (refine_tolerance 5e-5; receiving clusters' mean normals, cluster visibility above
+    both horizons): floor, ceiling and walls within 0.1-1.6 %, block faces within 0.0-4.5 %,
+    the whole box within 0.06 %. The issue's goal (every polygon within 2 %) is met on the
+    room, not on the blocks' faces; the bounds below state what is asserted."""
     from tests.core.brute_force import solve_brute_force
     sc = scenes.cornell_box()
     ref, sides = solve_brute_force(sc, levels=3, rays=4, seed=3, order=3)
@@ -70,14 +71,14 @@ def test_cornell_box_polygon_means_match_brute_force():
     ours = sol.B[sol.hierarchy.side_root]
     lum_ref = ref.mean(axis=1)
     rel = np.abs(ours.mean(axis=1) - lum_ref) / lum_ref
-    print("per-polygon relative difference:", np.round(rel, 3))
+    print("per-polygon relative difference:", np.round(rel, 4))
     room = np.isin(np.asarray(sc.object_names)[sc.poly_object[sides.polygon]],
                    ["floor", "ceiling", "back", "red", "green"])
-    assert rel[room].max() < 0.04, rel
-    assert rel.max() < 0.065, rel
+    assert rel[room].max() < 0.02, rel
+    assert rel.max() < 0.05, rel
     A = sides.area
     tot = abs((ours.mean(1) * A).sum() / (lum_ref * A).sum() - 1)
-    assert tot < 0.015, tot
+    assert tot < 0.005, tot
 
 
 def _grid_scene(n_side, seed=0):
