@@ -48,15 +48,19 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0, order=4):
     ri = np.repeat(i, R); rj = np.repeat(j, R)
     p0 = points_on_polygons(verts[ri], nverts[ri], u.ravel(), v.ravel())
     q0 = points_on_polygons(verts[rj], nverts[rj], a.ravel(), b.ravel())
-    # Only point pairs that exchange light count (each in front of the other).
+    # V is the unblocked share of the transfer, V = int int K v / int int K with the
+    # point-to-point kernel K = cos cos / r^2 (0 for pairs behind either end): the factor the
+    # unoccluded F is multiplied by. (Counting the rays uniformly instead is biased low where
+    # a pair is partly hidden: long grazing paths are blocked more often than short ones.)
     dv = q0 - p0
-    valid = ((np.einsum("ij,ij->i", normal[ri], dv) > 0)
-             & (np.einsum("ij,ij->i", normal[rj], dv) < 0)).reshape(-1, R)
+    r2 = np.maximum(np.einsum("ij,ij->i", dv, dv), 1e-300)
+    K = (np.maximum(np.einsum("ij,ij->i", normal[ri], dv), 0.0)
+         * np.maximum(-np.einsum("ij,ij->i", normal[rj], dv), 0.0) / (r2 * r2)).reshape(-1, R)
     p = p0 + normal[ri] * caster.epsilon
     q = q0 + normal[rj] * caster.epsilon
-    open_ = ~caster.segment_blocked(p, q).reshape(-1, R) & valid
-    nv = valid.sum(axis=1)
-    V = np.where(nv > 0, open_.sum(axis=1) / np.maximum(nv, 1), 0.0)
+    open_ = ~caster.segment_blocked(p, q).reshape(-1, R)
+    kw = K.sum(axis=1)
+    V = np.where(kw > 0, (K * open_).sum(axis=1) / np.where(kw > 0, kw, 1.0), 0.0)
     rho = sides.rho[side]
     E = sides.emission[side]
     B = np.zeros((n, 3))

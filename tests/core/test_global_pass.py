@@ -58,12 +58,14 @@ def test_two_rooms_do_not_leak():
 
 def test_cornell_box_polygon_means_match_brute_force():
     """Per-polygon mean radiosity of the hierarchical solution against an all-pairs solve of a
-    uniform mesh (64 elements per polygon, 4 visibility rays per pair, a dense direct solve).
+    uniform mesh (64 elements per polygon, 4 kernel-weighted visibility rays per pair, a dense
+    direct solve).
 
-    Measured (refine_tolerance 5e-5; receiving clusters' mean normals, cluster visibility above
-    both horizons): floor, ceiling and walls within 0.1-1.6 %, block faces within 0.0-4.5 %,
-    the whole box within 0.06 %. The issue's goal (every polygon within 2 %) is met on the
-    room, not on the blocks' faces; the bounds below state what is asserted."""
+    Measured (refine_tolerance 5e-5): floor, ceiling and walls within 0.05-1.6 %, block faces
+    within 0.1-3.7 %, the whole box's mean within 0.5 %. The issue's goal (every polygon within 2 %) is
+    met on the room; on the blocks much of the difference is the reference's own mesh: with 256
+    elements per polygon (3.5 min, too slow for the test command) every polygon is within
+    2.1 % and the block faces within 1.6 %. The bounds below state what is asserted."""
     from tests.core.brute_force import solve_brute_force
     sc = scenes.cornell_box()
     ref, sides = solve_brute_force(sc, levels=3, rays=4, seed=3, order=3)
