@@ -12,6 +12,9 @@ from core.hierarchy import Hierarchy, Sides
 from core.sampling import points_on_polygons, shuffled, stratified_2d
 from core.visibility import RayCaster
 
+#: Element pairs per chunk (bounds the reference's memory).
+CHUNK = 1 << 20
+
 
 def uniform_mesh(scene, levels):
     """Split every side into 4**levels elements with the hierarchy's own quadtree rule."""
@@ -35,38 +38,44 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0, order=4):
     i = i.ravel(); j = j.ravel()
     keep = sides.polygon[side[i]] != sides.polygon[side[j]]
     i, j = i[keep], j[keep]
-    F, _ = ff.element_to_element(verts[i], nverts[i], verts[j], nverts[j], recv_normals=normal[i],
-                                 src_normals=normal[j], order=order)
-    m = F > 0
-    i, j, F = i[m], j[m], F[m]
     caster = RayCaster(scene.poly_vertices, scene.poly_nverts, scene.poly_casts_shadow)
     rng = np.random.default_rng(seed)
     k = int(np.sqrt(rays))
-    u, v = stratified_2d(rng, len(i), k)
-    a, b = shuffled(rng, *stratified_2d(rng, len(i), k))
     R = k * k
-    ri = np.repeat(i, R); rj = np.repeat(j, R)
-    p0 = points_on_polygons(verts[ri], nverts[ri], u.ravel(), v.ravel())
-    q0 = points_on_polygons(verts[rj], nverts[rj], a.ravel(), b.ravel())
-    # V is the unblocked share of the transfer, V = int int K v / int int K with the
-    # point-to-point kernel K = cos cos / r^2 (0 for pairs behind either end): the factor the
-    # unoccluded F is multiplied by. (Counting the rays uniformly instead is biased low where
-    # a pair is partly hidden: long grazing paths are blocked more often than short ones.)
-    dv = q0 - p0
-    r2 = np.maximum(np.einsum("ij,ij->i", dv, dv), 1e-300)
-    K = (np.maximum(np.einsum("ij,ij->i", normal[ri], dv), 0.0)
-         * np.maximum(-np.einsum("ij,ij->i", normal[rj], dv), 0.0) / (r2 * r2)).reshape(-1, R)
-    p = p0 + normal[ri] * caster.epsilon
-    q = q0 + normal[rj] * caster.epsilon
-    open_ = ~caster.segment_blocked(p, q).reshape(-1, R)
-    kw = K.sum(axis=1)
-    V = np.where(kw > 0, (K * open_).sum(axis=1) / np.where(kw > 0, kw, 1.0), 0.0)
+    keep_i, keep_j, FV = [], [], []
+    # In chunks of pairs: a 256-element-per-polygon Cornell box has 16M of them.
+    for c0 in range(0, len(i), CHUNK):
+        ci, cj = i[c0:c0 + CHUNK], j[c0:c0 + CHUNK]
+        F, _ = ff.element_to_element(verts[ci], nverts[ci], verts[cj], nverts[cj],
+                                     recv_normals=normal[ci], src_normals=normal[cj], order=order)
+        m = F > 0
+        ci, cj, F = ci[m], cj[m], F[m]
+        u, v = stratified_2d(rng, len(ci), k)
+        a, b = shuffled(rng, *stratified_2d(rng, len(ci), k))
+        ri = np.repeat(ci, R); rj = np.repeat(cj, R)
+        p0 = points_on_polygons(verts[ri], nverts[ri], u.ravel(), v.ravel())
+        q0 = points_on_polygons(verts[rj], nverts[rj], a.ravel(), b.ravel())
+        # V is the unblocked share of the transfer, V = int int K v / int int K with the
+        # point-to-point kernel K = cos cos / r^2 (0 for pairs behind either end): the factor
+        # the unoccluded F is multiplied by. (Counting the rays uniformly instead is biased low
+        # where a pair is partly hidden: long grazing paths are blocked more often.)
+        dv = q0 - p0
+        r2 = np.maximum(np.einsum("ij,ij->i", dv, dv), 1e-300)
+        K = (np.maximum(np.einsum("ij,ij->i", normal[ri], dv), 0.0)
+             * np.maximum(-np.einsum("ij,ij->i", normal[rj], dv), 0.0) / (r2 * r2)).reshape(-1, R)
+        p = p0 + normal[ri] * caster.epsilon
+        q = q0 + normal[rj] * caster.epsilon
+        open_ = ~caster.segment_blocked(p, q).reshape(-1, R)
+        kw = K.sum(axis=1)
+        V = np.where(kw > 0, (K * open_).sum(axis=1) / np.where(kw > 0, kw, 1.0), 0.0)
+        keep_i.append(ci); keep_j.append(cj); FV.append(F * V)
+    i, j, FV = np.concatenate(keep_i), np.concatenate(keep_j), np.concatenate(FV)
     rho = sides.rho[side]
     E = sides.emission[side]
     B = np.zeros((n, 3))
     for c in range(3):
         K = np.zeros((n, n))
-        np.add.at(K, (i, j), F * V)
+        np.add.at(K, (i, j), FV)
         A = np.eye(n) - rho[:, c][:, None] * K
         B[:, c] = np.linalg.solve(A, E[:, c])
     S = len(sides)

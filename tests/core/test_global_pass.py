@@ -58,26 +58,23 @@ def test_two_rooms_do_not_leak():
 
 def test_cornell_box_polygon_means_match_brute_force():
     """Per-polygon mean radiosity of the hierarchical solution against an all-pairs solve of a
-    uniform mesh (64 elements per polygon, 4 kernel-weighted visibility rays per pair, a dense
-    direct solve).
+    fine uniform mesh (256 elements per polygon, 4096 in all, every pair with an order-2
+    receiver quadrature of the exact point-to-polygon factor, 4 kernel-weighted visibility rays
+    per pair, a dense direct solve): every polygon within 2 %, the issue's goal.
 
-    Measured (refine_tolerance 5e-5): floor, ceiling and walls within 0.05-1.6 %, block faces
-    within 0.1-3.7 %, the whole box's mean within 0.5 %. The issue's goal (every polygon within 2 %) is
-    met on the room; on the blocks much of the difference is the reference's own mesh: with 256
-    elements per polygon (3.5 min, too slow for the test command) every polygon is within
-    2.1 % and the block faces within 1.6 %. The bounds below state what is asserted."""
+    Measured (refine_tolerance 2e-5, 87k links): every polygon within 1.3 % (the ceiling is
+    the farthest, 1.3 % dark), the whole box's mean within 0.5 %. The reference itself: with
+    64 elements per polygon its block faces differ from this one by up to 3 %, from order 2 to
+    3 by at most 0.03 %. About 2 min and 2 GB, most of it the reference's 16M pairs."""
     from tests.core.brute_force import solve_brute_force
     sc = scenes.cornell_box()
-    ref, sides = solve_brute_force(sc, levels=3, rays=4, seed=3, order=3)
-    sol = solver.solve(sc, SolverSettings(refine_tolerance=5e-5))
+    ref, sides = solve_brute_force(sc, levels=4, rays=4, seed=3, order=2)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-5))
     ours = sol.B[sol.hierarchy.side_root]
     lum_ref = ref.mean(axis=1)
     rel = np.abs(ours.mean(axis=1) - lum_ref) / lum_ref
     print("per-polygon relative difference:", np.round(rel, 4))
-    room = np.isin(np.asarray(sc.object_names)[sc.poly_object[sides.polygon]],
-                   ["floor", "ceiling", "back", "red", "green"])
-    assert rel[room].max() < 0.02, rel
-    assert rel.max() < 0.05, rel
+    assert rel.max() < 0.02, rel
     A = sides.area
     tot = abs((ours.mean(1) * A).sum() / (lum_ref * A).sum() - 1)
     assert tot < 0.005, tot
