@@ -25,8 +25,11 @@ class SolverSettings:
     iteration_tolerance : stop iterating when the relative change of radiosity (max over
         elements, area-weighted) falls below this.
     max_iterations : hard stop for the solve loop (reported as not converged).
-    refine_passes : solve-refine-solve cycles of Hanrahan et al. 1991 (1 = refine once
-        against the emitters' power only).
+    refine_passes : solve-refine-solve cycles of Hanrahan et al. 1991. Pass 1 refines against
+        the emitters' power and an ambient guess for every other surface's radiosity; each
+        later pass solves, then re-refines the links whose error with the solved radiosity
+        still exceeds the threshold. The stopping rule is this count (default 2: on the Cornell
+        box the second pass adds 3.8 % to the links, a third 0.04 %).
     visibility_rays : stratified rays per partially visible surface link.
     memory_budget_mb : refinement stops (with a warning) before links and elements exceed it.
     sky_resolution : cube-map cells per cube face edge for a textured sky (1 for constant).
