@@ -734,6 +734,16 @@ def element_to_element_auto(recv_verts, recv_nverts, src_verts, src_nverts, *, r
 ISOTROPIC_COS = 0.25
 
 
+def _cluster_cosine(mean_normal, w):
+    """A cluster's projected area per unit area towards unit directions ``w`` (N, 3), to first
+    order in spherical harmonics: ``clip(1/4 + (m . w) / 2, 0, 1)``; ``1/4`` (isotropic) when
+    ``mean_normal`` is None."""
+    if mean_normal is None:
+        return ISOTROPIC_COS
+    m = np.asarray(mean_normal, np.float64)
+    return np.clip(ISOTROPIC_COS + 0.5 * np.einsum("ij,ij->i", m, w), 0.0, 1.0)
+
+
 def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
                         src_center, src_normal, src_area, src_is_cluster, *, src_radius=None,
                         recv_radius=None, one_sided=True, src_mean_normal=None,
@@ -816,18 +826,9 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
     c_r = np.einsum("ij,ij->i", nr, u)
     c_s = -np.einsum("ij,ij->i", ns, u)
     c_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), c_s.shape), c_s, np.abs(c_s))
-    if recv_mean_normal is None:
-        k_rc = ISOTROPIC_COS
-    else:
-        m_r = np.asarray(recv_mean_normal, np.float64)
-        k_rc = np.clip(ISOTROPIC_COS + 0.5 * np.einsum("ij,ij->i", m_r, u), 0.0, 1.0)
-    k_r = np.where(rc, k_rc, np.maximum(c_r, 0.0))
-    if src_mean_normal is None:
-        k_cl = ISOTROPIC_COS
-    else:
-        m_s = np.asarray(src_mean_normal, np.float64)
-        k_cl = np.clip(ISOTROPIC_COS - 0.5 * np.einsum("ij,ij->i", m_s, u), 0.0, 1.0)
-    k_s = np.where(sc, k_cl, np.maximum(c_s, 0.0))
+    # Each end faces the other along +u (receiver) or -u (source).
+    k_r = np.where(rc, _cluster_cosine(recv_mean_normal, u), np.maximum(c_r, 0.0))
+    k_s = np.where(sc, _cluster_cosine(src_mean_normal, -u), np.maximum(c_s, 0.0))
     F = _disc(As, k_r, k_s, d * d)
 
     sep = d > rr + rs

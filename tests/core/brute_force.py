@@ -61,13 +61,14 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0, order=4):
         # where a pair is partly hidden: long grazing paths are blocked more often.)
         dv = q0 - p0
         r2 = np.maximum(np.einsum("ij,ij->i", dv, dv), 1e-300)
-        K = (np.maximum(np.einsum("ij,ij->i", normal[ri], dv), 0.0)
-             * np.maximum(-np.einsum("ij,ij->i", normal[rj], dv), 0.0) / (r2 * r2)).reshape(-1, R)
+        cos_r = np.maximum(np.einsum("ij,ij->i", normal[ri], dv), 0.0)
+        cos_s = np.maximum(-np.einsum("ij,ij->i", normal[rj], dv), 0.0)
+        kern = (cos_r * cos_s / (r2 * r2)).reshape(-1, R)
         p = p0 + normal[ri] * caster.epsilon
         q = q0 + normal[rj] * caster.epsilon
         open_ = ~caster.segment_blocked(p, q).reshape(-1, R)
-        kw = K.sum(axis=1)
-        V = np.where(kw > 0, (K * open_).sum(axis=1) / np.where(kw > 0, kw, 1.0), 0.0)
+        kw = kern.sum(axis=1)
+        V = np.where(kw > 0, (kern * open_).sum(axis=1) / np.where(kw > 0, kw, 1.0), 0.0)
         keep_i.append(ci); keep_j.append(cj); FV.append(F * V)
     i, j, FV = np.concatenate(keep_i), np.concatenate(keep_j), np.concatenate(FV)
     rho = sides.rho[side]
