@@ -317,6 +317,10 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     # next to a lit one with the lit room's light (5 % of it, two-rooms test).
     scale = np.where(closed, np.minimum(scale, up), cap)
     scale = np.maximum(scale, 0.5)
+    col = np.ones(n)
+    if closed.any():
+        scale, col, row = _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss,
+                                                    ws, target)
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():
         warnings.append(f"{int(far.sum())} of {int(leaf.sum())} elements needed a form-factor "
@@ -345,12 +349,20 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     residual = np.inf
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
+    balanced = bool(np.any(col[leaf] != 1.0))
     for it in range(1, settings.max_iterations + 1):
         if it % 8 == 0:
             check_cancel(cancel)
             report(progress, "solve", min(0.99, it / max(settings.max_iterations, 1)))
+        if balanced:
+            # What the sources send, with their column scale (pulled like B).
+            Bs = B.copy()
+            Bs[leaf] *= col[leaf, None]
+            Bs = plan.pull(Bs, inner)
+        else:
+            Bs = B
         for c in range(3):
-            H[:, c] = np.bincount(rs, weights=ws * B[ss, c], minlength=n)
+            H[:, c] = np.bincount(rs, weights=ws * Bs[ss, c], minlength=n)
         H_down = push_down(H)
         H_down[leaf] *= scale[leaf, None]
         H_down += H_prim_down
@@ -370,6 +382,60 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         warnings.append("the iteration may not converge: a reflectance times a form-factor row "
                         "sum reaches 1")
     return B, H + H_prim, H_down, it, float(residual), warnings
+
+
+#: Row and column scaling rounds of :func:`_balance_rows_and_columns` at most, and the change of
+#: the scales at which they stop.
+BALANCE_ROUNDS = 50
+BALANCE_TOLERANCE = 1e-4
+
+
+def _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss, ws, target):
+    """Row scales ``x`` and column scales ``d`` (n,) of the leaves' surface transport so that a
+    closed leaf's row sums to its covered share *and* everything a closed leaf sends arrives.
+
+    The transport from leaf s to leaf r is ``K_rs = x_r (sum of the links from an ancestor of s
+    to an ancestor of r) d_s``, as the iteration applies it: gathering pulls ``d * B`` up the
+    hierarchy (area-weighted) and pushes the scaled irradiance down. Exact form factors are
+    reciprocal, ``A_r F_rs = A_s F_sr``, so in a closed side both the row sum_s F_rs and the
+    column sum_r A_r F_rs / A_s are 1; the hierarchy's estimates are not (each link is estimated
+    on its own), and normalising rows alone left closed rooms up to 6 % off energy balance (a
+    source whose column exceeds 1 sends more power than it emits). Both are restored by
+    alternating the two normalisations (Sinkhorn's iteration), on closed leaves only: rows to
+    ``target`` within [0.5, (row + MAX_AMBIENT) / row], columns to 1 within [0.5, 2]. Other
+    leaves keep ``d = 1`` and only the row cap (rho * row < MAX_CONTRACTION).
+
+    Returns (x, d, row) with ``row`` the leaves' row sums with ``d`` (before ``x``)."""
+    n = len(leaf)
+    col = np.ones(n)
+    x = np.ones(n)
+    rho_max = rho.max(axis=1)
+    row = None
+    for _ in range(BALANCE_ROUNDS):
+        # rows with the current column scales
+        D = np.where(leaf, col, 0.0)[:, None].copy()
+        D = plan.pull(D, inner)
+        row = plan.push(np.bincount(rs, weights=ws * D[ss, 0], minlength=n)[:, None])[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pos = row > 0
+            safe = np.where(pos, row, 1.0)
+            xc = np.where(pos, np.clip(target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
+            rr = rho_max * row
+            cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
+        x_new = np.where(closed, xc, np.maximum(cap, 0.5))
+        # columns: the share of each closed leaf's power that arrives, with the row scales
+        R = plan.pull_sum(np.where(leaf, area * x_new, 0.0))
+        U = plan.push_pulled(np.bincount(ss, weights=ws * R[rs], minlength=n))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = np.where(area > 0, col * U / np.where(area > 0, area, 1.0), 1.0)
+            col_new = np.where(closed & (c > 0), np.clip(col / np.where(c > 0, c, 1.0), 0.5, 2.0),
+                               col)
+        change = max(np.abs(x_new - x)[leaf].max(initial=0.0),
+                     np.abs(col_new - col)[leaf].max(initial=0.0))
+        x, col = x_new, col_new
+        if change < BALANCE_TOLERANCE:
+            break
+    return x, col, row
 
 
 def _extend(B0, n):
@@ -398,6 +464,23 @@ class _PullPlan:
         for lv, up, inv, _, _ in self.steps:
             Hd[lv] += Hd[up][inv]
         return Hd
+
+    def pull_sum(self, X):
+        """(n,) values summed into every inner node from its children (bottom-up); leaves
+        keep theirs. The transpose of :meth:`push`."""
+        X = X.copy()
+        for lv, up, inv, _, _ in reversed(self.steps):
+            X[up] = np.bincount(inv, weights=X[lv], minlength=len(up))
+        return X
+
+    def push_pulled(self, Q):
+        """(n,) ``U = Q + (area / parent area) * U_parent`` top-down: the transpose of
+        :meth:`pull`, i.e. ``U_s = sum over s and its ancestors a of Q_a * (the weight of s in
+        a's pulled value)``."""
+        U = Q.copy()
+        for lv, up, inv, a, inv_area in self.steps:
+            U[lv] += U[up][inv] * a[:, 0] * inv_area[inv, 0]
+        return U
 
     def pull(self, B, inner=None):
         """Area-weighted mean of children into every inner node (bottom-up)."""

@@ -720,20 +720,12 @@ def closed_random_room(rng):
     return sc
 
 
-CLOSED_DIAGNOSIS = (
-    "core/solver.py _iterate: in a closed room every leaf's row should sum to 1; rows are "
-    "normalised (down, or up by at most MAX_AMBIENT), but the columns are not, and the balance "
-    "needs both (what a source sends must all arrive). At the RANDOM settings the rows now sum "
-    "to 0.93-1.00 before normalisation (0.46-0.52 before this session's refinement fixes) and "
-    "absorbed / input - 1 is -1.6 % ... +5.8 % over the 20 rooms (|mean| 1.4 %; it was "
-    "-50 % ... +6 %); at default settings -1.6 ... -0.3 % on the first 5")
-
-
-@pytest.mark.xfail(strict=True, reason=CLOSED_DIAGNOSIS)
 def test_closed_random_rooms_absorb_what_enters():
     """Independent conservation check without any ray estimate: in a closed room nothing
     escapes, so absorbed == emitted_by_surfaces + delivered_by_lamps_and_sky within 1 %, for 20
-    random rooms."""
+    random rooms at the coarse RANDOM settings. This needs the columns of the transport
+    balanced as well as the rows (core/solver.py ``_balance_rows_and_columns``): with rows
+    alone the rooms were -1.6 % ... +5.8 % off; with both, measured |.| <= 0.34 %."""
     out = []
     for seed in range(20):
         sol = solver.solve(closed_random_room(np.random.default_rng(seed)), SolverSettings(**RANDOM))
