@@ -34,10 +34,11 @@ COARSE = dict(refine_tolerance=1e-3, visibility_rays=4)
 RANDOM = dict(refine_tolerance=1e-2, min_element_area=1e-3, visibility_rays=4, refine_passes=1,
               iteration_tolerance=1e-6)
 #: The 200 random open scenes: refined enough that the energy balance measures conservation,
-#: not the coarse discretisation (at RANDOM, 26 of 200 scenes miss 1 %, both ways, up to 3.9 %;
-#: at this tolerance one does, and the excess shrinks further as it is lowered: see
-#: ENERGY_DIAGNOSIS). About 80 s for the 200.
-RANDOM_SUITE = dict(RANDOM, refine_tolerance=5e-4, visibility_rays=16)
+#: not the coarse discretisation. The error is discretisation and shrinks with the tolerance:
+#: at RANDOM (1e-2) 26 of 200 scenes miss 1 %, both ways, up to 3.9 %; at 5e-4 one misses
+#: (seed 47, -1.03 %); at 3e-4 none (worst seed 42, +0.77 %; seed 47 -0.65 %). About 140 s for
+#: the 200 (5e-4: 116 s).
+RANDOM_SUITE = dict(RANDOM, refine_tolerance=3e-4, visibility_rays=16)
 
 
 def leaves(sol):
@@ -619,18 +620,6 @@ def _balance(r):
     return (r["absorbed"] + r["lost"]) / r["input"] - 1 if r["input"] > 0 else 0.0
 
 
-ENERGY_DIAGNOSIS = (
-    "core/refinement.py: at RANDOM_SUITE (refine_tolerance 5e-4, 16 rays) 1 of 200 scenes misses "
-    "the 1 % balance: seed 47, -1.03 % (next: seed 33, +0.76 %). The error is discretisation: "
-    "seed 47 is -3.9 % at refine_tolerance 1e-2, -2.1 % at 1e-3 and -0.65 % at 3e-4 (16 rays). "
-    "Causes fixed this session: receiving clusters used 1/4 for their cosine (now their mean "
-    "normal), rays from a cluster's far side counted in its visibility (now kernel-weighted at "
-    "cluster ends too), near element pairs were estimated at quadrature order 2 (now up to 5), "
-    "and the first pass accepted every link between non-emitters unrefined (now an ambient "
-    "radiosity guess drives it). Before them: 114 of 200 missed, worst -11.6 %")
-
-
-@pytest.mark.xfail(strict=True, reason=ENERGY_DIAGNOSIS)
 def test_random_scenes_energy_balance(random_suite):
     """Energy balance within 1 % in every random scene. Defined with stats['energy'] and an
     independent estimate of what escapes:
@@ -642,7 +631,7 @@ def test_random_scenes_energy_balance(random_suite):
     radiating side (nothing, or the inside of a closed mesh), measured here with 256 rays per
     leaf. (stats['energy']['escaped'] is input - absorbed by definition, so it cannot test
     anything.) The identity holds for the exact solution: what leaves a surface either reaches
-    another one or escapes. |output / input - 1| < 1 %."""
+    another one or escapes. |output / input - 1| < 1 % (measured: worst +0.77 %, seed 42)."""
     bal = np.array([_balance(r) for r in random_suite])
     worst = np.argsort(-np.abs(bal))[:5]
     assert np.all(np.abs(bal) < 0.01), [(int(i), round(float(bal[i]), 4)) for i in worst]
