@@ -158,17 +158,59 @@ def lambert_unclipped(R, nx):
     is on or above x's horizon; then ``F = -(1/2 pi) sum_i gamma_i n.c_i/|c_i|`` (see
     :mod:`core.form_factors`), clamped to [0, 1].
     """
-    B = np.roll(R, -1, axis=1)
-    c0 = R[1] * B[2] - R[2] * B[1]
-    c1 = R[2] * B[0] - R[0] * B[2]
-    c2 = R[0] * B[1] - R[1] * B[0]
+    nn = (nx[0], nx[1], nx[2])
+    S = _edge_term(R[:, 0], R[:, 1], nn)
+    for i in (1, 2, 3):
+        S += _edge_term(R[:, i], R[:, (i + 1) % 4], nn)
+    return np.clip(-S / _TWO_PI, 0.0, 1.0)
+
+
+def _edge_term(a, b, n):
+    """``gamma n.c / |c|`` of Lambert's formula for edges a -> b (each a tuple of 3 (m,) arrays
+    relative to the points), n the unit normals (tuple of 3); 0 for zero-length edges."""
+    c0 = a[1] * b[2] - a[2] * b[1]
+    c1 = a[2] * b[0] - a[0] * b[2]
+    c2 = a[0] * b[1] - a[1] * b[0]
     nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-    dt = R[0] * B[0] + R[1] * B[1] + R[2] * B[2]
-    g = np.arctan2(nc, dt)
-    proj = nx[0][None] * c0 + nx[1][None] * c1 + nx[2][None] * c2
+    g = np.arctan2(nc, a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
     pos = nc > 0
-    term = np.where(pos, g * proj / np.where(pos, nc, 1.0), 0.0)
-    return np.clip(-term.sum(axis=0) / _TWO_PI, 0.0, 1.0)
+    return np.where(pos, g * (n[0] * c0 + n[1] * c1 + n[2] * c2) / np.where(pos, nc, 1.0), 0.0)
+
+
+def lambert_horizon_clipped(R, nx, d):
+    """Point-to-polygon form factors of convex polygons that cross the points' horizons.
+
+    R (3, 4, m) component-major vertices relative to x (triangles repeat vertex 2), nx (3, m)
+    unit normals, d (4, m) the vertices' heights ``nx . r`` above the horizon. Valid when x lies
+    strictly in front of the polygon's plane (then no clipped vertex coincides with x). The
+    polygon is clipped to ``d >= 0`` edge by edge: an edge keeps its inside part (from or to its
+    crossing point), and the clipped polygon closes along the horizon from the exit crossing to
+    the entry one (a convex polygon crosses a plane at most twice). Lambert's sum over those at
+    most 5 edges, ``F = -(1/2 pi) sum``, clamped to [0, 1]; a polygon wholly below gives 0.
+    Agrees with :func:`core.form_factors.point_to_polygon` to round-off
+    (tests/core/test_local_pass.py)."""
+    m = R.shape[2]
+    nn = (nx[0], nx[1], nx[2])
+    S = np.zeros(m)
+    ex = [np.zeros(m), np.zeros(m), np.zeros(m)]
+    en = [np.zeros(m), np.zeros(m), np.zeros(m)]
+    for i in range(4):
+        j = (i + 1) % 4
+        da, db = d[i], d[j]
+        ina, inb = da >= 0, db >= 0
+        cross = ina != inb
+        t = np.where(cross, da / np.where(cross, da - db, 1.0), 0.0)
+        a2, b2 = [], []
+        for c in range(3):
+            a, b = R[c, i], R[c, j]
+            pc = a + t * (b - a)
+            a2.append(np.where(ina, a, pc))
+            b2.append(np.where(inb, b, pc))
+            ex[c] = np.where(ina & ~inb, pc, ex[c])
+            en[c] = np.where(~ina & inb, pc, en[c])
+        S += np.where(ina | inb, _edge_term(a2, b2, nn), 0.0)
+    S += _edge_term(ex, en, nn)
+    return np.clip(-S / _TWO_PI, 0.0, 1.0)
 
 
 def _ancestor_entries(parent, start, leaves):
@@ -274,6 +316,9 @@ class LocalPass:
         self.kind = nd.kind[:n].copy()
         self.lum = solution.B.mean(axis=1)
         self.size = np.linalg.norm(nd.hi[:n] - nd.lo[:n], axis=1)
+        # Component-major copies for the form-factor kernels' gathers: (3, 4, n), (3, n).
+        self._verts_cm = np.ascontiguousarray(nd.verts[:n].transpose(2, 1, 0))
+        self._normal_cm = np.ascontiguousarray(nd.normal[:n].T)
         self.cum_side_area = np.cumsum(h.sides.area[h.side_order])
         # Areas of the two fan triangles (0, 1, 2) and (0, 2, 3) of every node polygon.
         vv = nd.verts[:n]
@@ -921,9 +966,10 @@ class LocalPass:
         F = np.zeros(M)
         nfast = 0
         m = np.nonzero(kind == ELEMENT)[0]
+        xT, nT = np.ascontiguousarray(x.T), np.ascontiguousarray(n.T)
         for s in range(0, len(m), BLOCK):
             b = m[s:s + BLOCK]
-            F[b], k = self._element_ff(x, n, pp[b], src[b], nudge)
+            F[b], k = self._element_ff(x, n, pp[b], src[b], nudge, xT, nT)
             nfast += k
         m = kind == CLUSTER
         if m.any():
@@ -978,6 +1024,15 @@ class LocalPass:
         some = (d[0] > 0) | (d[1] > 0) | (d[2] > 0) | (d[3] > 0)
         slow = ~fast & (h > -tol) & some
         out[~fast & ~slow] = 0.0
+        front = slow & (h > tol)
+        if front.any():
+            # In front of the source's plane, crossed by the horizon: clipped cheaply.
+            ei, ki = np.nonzero(front)
+            Rf = np.stack([np.stack([R[i][c][ei, ki] for i in range(4)]) for c in range(3)])
+            df = np.stack([d[i][ei, ki] for i in range(4)])
+            nf = np.stack([nx[c][ei, 0] for c in range(3)])
+            out[ei, ki] = lambert_horizon_clipped(Rf, nf, df)
+            slow &= ~front
         if slow.any():
             ei, ki = np.nonzero(slow)
             x = P[lo[ei], ki]
@@ -986,14 +1041,19 @@ class LocalPass:
                 poly_normals=nd.normal[s[ei]], nudge=nudge[lo[ei] * K + ki])
         return out
 
-    def _element_ff(self, x, n, p, s, nudge):
+    def _element_ff(self, x, n, p, s, nudge, xT=None, nT=None):
+        """FF(x[p], s) (m,) to element sources s, and how many took the unclipped path.
+        ``xT``, ``nT``: x.T and n.T, contiguous (the caller's, shared by its blocks)."""
         nd = self.h.nodes
-        V = nd.verts[s]                                         # (m, 4, 3)
-        R = V.transpose(2, 1, 0) - x[p].T[:, None]              # (3, 4, m)
-        nx = n[p].T
-        ns = nd.normal[s].T
-        d = np.einsum("im,ikm->km", nx, R)                      # heights above x's horizon
-        h = -np.einsum("im,im->m", ns, R[:, 0])                 # height of x in front of src
+        if xT is None:
+            xT, nT = np.ascontiguousarray(x.T), np.ascontiguousarray(n.T)
+        vT, nsT = self._verts_cm, self._normal_cm
+        R = np.take(vT, s, axis=2)                              # (3, 4, m)
+        R -= np.take(xT, p, axis=1)[:, None]                    # relative to the point
+        nx = np.take(nT, p, axis=1)                             # (3, m)
+        d = nx[0] * R[0] + nx[1] * R[1] + nx[2] * R[2]          # (4, m) heights above x's horizon
+        ns = np.take(nsT, s, axis=1)
+        h = -(ns[0] * R[0, 0] + ns[1] * R[1, 0] + ns[2] * R[2, 0])  # height of x in front of src
         tol = ON_PLANE_REL * self.size[s]
         fast = (d >= 0).all(axis=0) & (h > tol)
         out = np.zeros(len(s))
@@ -1001,10 +1061,16 @@ class LocalPass:
             return lambert_unclipped(R, nx), len(s)
         if fast.any():
             out[fast] = lambert_unclipped(R[:, :, fast], nx[:, fast])
-        rest = np.nonzero(~fast & (h > -tol) & (d > 0).any(axis=0))[0]
+        some = ~fast & (d > 0).any(axis=0)
+        # In front of the source's plane: the horizon crosses it (clipped here, cheaply).
+        front = np.nonzero(some & (h > tol))[0]
+        if len(front):
+            out[front] = lambert_horizon_clipped(R[:, :, front], nx[:, front], d[:, front])
+        # On its plane (within round-off): the general routine takes the on-edge limit.
+        rest = np.nonzero(some & (np.abs(h) <= tol))[0]
         if len(rest):
             out[rest] = ff.point_to_polygon(
-                x[p[rest]], n[p[rest]], V[rest], nd.nverts[s[rest]],
+                x[p[rest]], n[p[rest]], nd.verts[s[rest]], nd.nverts[s[rest]],
                 poly_normals=nd.normal[s[rest]],
                 nudge=None if nudge is None else nudge[p[rest]])
         return out, int(fast.sum())

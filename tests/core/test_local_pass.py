@@ -71,6 +71,47 @@ def shade(sol, x, n, p, method, rays=16, seed=1, **kw):
 
 
 # ------------------------------------------------------------------------------ A and B
+def test_form_factor_kernels_agree_with_the_general_routine():
+    """The local pass's fast kernels against core.form_factors.point_to_polygon (clipping by
+    Sutherland-Hodgman, the reference routine) on 20k random (point, polygon) pairs, triangles
+    and quads, each with the point in front of the polygon: ``lambert_unclipped`` where every
+    vertex is above the point's horizon, ``lambert_horizon_clipped`` where the horizon crosses
+    the polygon (including vertices exactly on it). Within 1e-12 absolute and 1e-9 relative."""
+    rng = np.random.default_rng(5)
+    m = 20_000
+    # A convex quad or triangle: a random frame, vertices on an ellipse at sorted angles.
+    ang = np.sort(rng.uniform(0, 2 * np.pi, (m, 4)), axis=1)
+    tri = rng.random(m) < 0.5
+    ang[tri, 3] = ang[tri, 2]
+    e1 = rng.normal(size=(m, 3)); e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(e1, rng.normal(size=(m, 3))); e2 /= np.linalg.norm(e2, axis=1, keepdims=True)
+    ns = np.cross(e1, e2)
+    c = rng.normal(size=(m, 3)) * 2
+    rad = rng.uniform(0.1, 1.5, (m, 2))
+    V = (c[:, None] + (rad[:, :1] * np.cos(ang))[..., None] * e1[:, None]
+         + (rad[:, 1:] * np.sin(ang))[..., None] * e2[:, None])
+    # the point in front of the polygon, its normal random (some snapped so that the horizon
+    # passes exactly through vertex 0)
+    x = c + ns * rng.uniform(0.01, 2, (m, 1)) + rng.normal(size=(m, 3)) * 0.5
+    x = np.where((np.einsum("mi,mi->m", x - V[:, 0], ns) > 1e-3)[:, None], x, c + ns)
+    n = rng.normal(size=(m, 3))
+    snap = rng.random(m) < 0.2
+    r0 = V[snap, 0] - x[snap]
+    n[snap] -= (np.einsum("mi,mi->m", n[snap], r0) / np.einsum("mi,mi->m", r0, r0))[:, None] * r0
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ref = ff.point_to_polygon(x, n, V, np.where(tri, 3, 4), poly_normals=ns)
+    R = V.transpose(2, 1, 0) - x.T[:, None]
+    d = np.einsum("im,ikm->km", n.T, R)
+    above = (d >= 0).all(axis=0)
+    cut = ~above & (d > 0).any(axis=0)
+    assert above.sum() > 3000 and cut.sum() > 3000 and (snap & cut).sum() > 500
+    got = np.zeros(m)
+    got[above] = lpm.lambert_unclipped(R[:, :, above], n.T[:, above])
+    got[cut] = lpm.lambert_horizon_clipped(R[:, :, cut], n.T[:, cut], d[:, cut])
+    err = np.abs(got - ref)
+    assert np.all(err <= 1e-12 + 1e-9 * ref), (err.max(), np.argmax(err))
+
+
 def test_method_A_returns_the_stored_leaf_radiosity(lit_room):
     sc, sol = lit_room
     x, n, p = points_on(sc, np.arange(sc.n_polygons), np.random.default_rng(0), 5)
