@@ -36,10 +36,11 @@ Form factors FF(x, src)
 -----------------------
 * surface elements: the exact point-to-polygon form factor (Lambert's contour formula, float64
   relative to x). Pairs whose source lies wholly above x's horizon and strictly in front of
-  which x lies (nearly all) take a fast path without clipping (:func:`lambert_unclipped`); the
-  rest -- sources straddling the horizon, points on a source's plane or edge -- go through
-  :func:`core.form_factors.point_to_polygon` with clipping and the on-edge limit, nudged into
-  x's own leaf.
+  which x lies (most) take a fast path without clipping (:func:`lambert_unclipped`); sources
+  that straddle the horizon with x strictly in front of them are clipped edge by edge
+  (:func:`lambert_horizon_clipped`, no degeneracy possible there); only points on a source's
+  plane or edge go through :func:`core.form_factors.point_to_polygon` with clipping and the
+  on-edge limit, nudged into x's own leaf.
 * clusters: the bounded isotropic estimate of :func:`core.form_factors.cluster_form_factor`;
 * lamps: ``cos / d^2`` (times the spot cone); sky cells: Lambert's formula at infinity.
 
