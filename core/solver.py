@@ -344,8 +344,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     B = plan.pull(B, inner)
     prev = B[leaf].copy()
     aw = area[leaf]
-    rho_max = float(rho[leaf].max()) if leaf.any() else 0.0
-    contraction = max(rho_max * float(np.max(scale[leaf] * row[leaf], initial=0.0)), 0.0)
+    # The iteration operator is non-negative, so its max-norm is its largest row sum times that
+    # leaf's own reflectance (not the scene's largest reflectance times the largest row: open
+    # rows above 1 are allowed where rho * row stays below MAX_CONTRACTION, and that product
+    # falsely warned "may not converge" on every shared scene).
+    contraction = float(np.max(rho[leaf].max(axis=1) * scale[leaf] * row[leaf], initial=0.0))
     residual = np.inf
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
@@ -410,11 +413,10 @@ def _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss, ws, 
     col = np.ones(n)
     x = np.ones(n)
     rho_max = rho.max(axis=1)
-    row = None
-    for _ in range(BALANCE_ROUNDS):
-        # rows with the current column scales
-        D = np.where(leaf, col, 0.0)[:, None].copy()
-        D = plan.pull(D, inner)
+
+    def rows(col):
+        """Row sums with column scales ``col``, and the row scales that normalise them."""
+        D = plan.pull(np.where(leaf, col, 0.0)[:, None], inner)
         row = plan.push(np.bincount(rs, weights=ws * D[ss, 0], minlength=n)[:, None])[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             pos = row > 0
@@ -422,7 +424,10 @@ def _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss, ws, 
             xc = np.where(pos, np.clip(target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
             rr = rho_max * row
             cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
-        x_new = np.where(closed, xc, np.maximum(cap, 0.5))
+        return row, np.where(closed, xc, np.maximum(cap, 0.5))
+
+    for _ in range(BALANCE_ROUNDS):
+        row, x_new = rows(col)
         # columns: the share of each closed leaf's power that arrives, with the row scales
         R = plan.pull_sum(np.where(leaf, area * x_new, 0.0))
         U = plan.push_pulled(np.bincount(ss, weights=ws * R[rs], minlength=n))
@@ -435,6 +440,9 @@ def _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss, ws, 
         x, col = x_new, col_new
         if change < BALANCE_TOLERANCE:
             break
+    # End on the rows: they bound the iteration's contraction, the columns only need to be
+    # close.
+    row, x = rows(col)
     return x, col, row
 
 
