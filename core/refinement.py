@@ -209,8 +209,13 @@ class Refiner:
             # Proving a shaft empty pays off where the local pass would spend rays: links from
             # primary sources. Others get a small search budget (empty shafts are found fast).
             limit = np.where(self.is_primary[ss], MAX_FRONTIER_PRIMARY, MAX_FRONTIER_OTHER)
+            # The ends' planes bound the shaft too (see shafts.cull): the receiver's always,
+            # the source's when it is a surface element (lamps and sky have none).
+            se = (nd.kind[ss] == ELEMENT)[:, None]
+            b_plane = (np.where(se, nd.normal[ss], 0.0), np.where(se, nd.verts[ss, 0], 0.0))
             empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b,
-                         max_frontier=limit)
+                         max_frontier=limit, a_plane=(nd.normal[rr], nd.verts[rr, 0]),
+                         b_plane=b_plane)
             self.shaft_tests += len(t)
             fv[t[empty]] = True
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)

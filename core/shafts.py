@@ -87,18 +87,18 @@ def _box_outside(normals, offsets, lo, hi, tol, abs_normals=None):
     c = 0.5 * (lo + hi)
     e = 0.5 * (hi - lo)
     an = np.abs(normals) if abs_normals is None else abs_normals
-    m = np.einsum("mpk,mk->mp", normals, c) - np.einsum("mpk,mk->mp", an, e)
+    m = np.matmul(normals, c[:, :, None])[:, :, 0] - np.matmul(an, e[:, :, None])[:, :, 0]
     return np.any(m - offsets > tol[:, None], axis=1)
 
 
 def _poly_outside(normals, offsets, verts, tol):
     """True where all 4 (padded) vertices of a polygon are beyond one plane."""
-    s = np.einsum("mpk,mvk->mpv", normals, verts) - offsets[:, :, None]
+    s = np.matmul(normals, verts.transpose(0, 2, 1)) - offsets[:, :, None]   # (m, P, 4)
     return np.any(np.all(s > -tol[:, None, None], axis=2) & (np.abs(normals).sum(2) > 0), axis=1)
 
 
 def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontier=None,
-         cancel=None):
+         a_plane=None, b_plane=None, cancel=None):
     """Which shafts contain no candidate occluder.
 
     Parameters
@@ -109,6 +109,13 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         polygons (and their twins) never count as occluders
     max_frontier : (N,) int or None, per shaft: give up (not empty) when more nodes than this
         overlap it at one step (default :data:`MAX_FRONTIER`)
+    a_plane, b_plane : None or ((N, 3) unit normals, (N, 3) points): the planes of one-sided
+        planar ends (zero normal: none). Light only travels in front of both ends, so every
+        segment that carries it lies in ``n . (y - p) >= 0`` of each: anything wholly behind an
+        end's plane cannot occlude and is outside the shaft. Without these planes the box
+        shaft of an element of a curved mesh contains its neighbours (which share its vertices
+        and lie behind it on a convex surface), and no such link was ever proven fully visible
+        (cornell_sphere: 0.8 % of surface links flagged, 97.5 % seen unblocked by every ray).
 
     Returns
     -------
@@ -132,6 +139,16 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
     used = np.abs(normals[:, 6:]).sum(axis=2).max(axis=0) > 0
     en = normals[:, 6:][:, used]
     eo = offsets[:, 6:][:, used]
+    extra_n, extra_o = [], []
+    for plane in (a_plane, b_plane):
+        if plane is not None:
+            pn = np.asarray(plane[0], np.float64)
+            pp = np.asarray(plane[1], np.float64) - center
+            # outside = strictly behind: (-n) . y - (-n . p) > 0
+            extra_n.append(-pn[:, None]); extra_o.append(-np.einsum("ij,ij->i", pn, pp)[:, None])
+    if extra_n:
+        en = np.concatenate([en] + extra_n, axis=1)
+        eo = np.concatenate([eo] + extra_o, axis=1)
     aen = np.abs(en)
     u_lo = np.minimum(a_lo, b_lo) - center - tol_abs
     u_hi = np.maximum(a_hi, b_hi) - center + tol_abs

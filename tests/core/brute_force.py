@@ -83,3 +83,53 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0, order=4):
     w = np.bincount(side, weights=area, minlength=S)
     mean = np.stack([np.bincount(side, weights=area * B[:, c], minlength=S) for c in range(3)], 1)
     return mean / np.maximum(w, 1e-300)[:, None], sides
+
+
+# ------------------------------------------------------------------ the stored Cornell reference
+#: The 256-element-per-polygon reference of the code-built Cornell box takes ~3 min and 2 GB,
+#: too long to recompute on every test run: it is stored (32 x 3 numbers) with the fingerprint
+#: of the scene and the parameters it was computed from. Regenerate (and commit the file) with
+#:     .venv/py311/bin/python -m tests.core.brute_force
+CORNELL_REFERENCE = __import__("pathlib").Path(__file__).parent / "data" / "cornell_box_brute_force.npz"
+CORNELL_PARAMS = dict(levels=4, rays=4, seed=3, order=2)
+
+
+def scene_fingerprint(scene):
+    """SHA-256 of what the radiosity depends on: geometry, reflectance, emission, flags."""
+    import hashlib
+    h = hashlib.sha256()
+    for a in (scene.poly_vertices, scene.poly_nverts, scene.poly_reflectance, scene.poly_emission,
+              scene.poly_emits_back, scene.poly_two_sided, scene.poly_casts_shadow):
+        a = np.asarray(a)
+        h.update(np.round(a, 12).tobytes() if a.dtype.kind == "f" else a.astype(np.int64).tobytes())
+    return h.hexdigest()
+
+
+def cornell_reference():
+    """(per-side mean radiosity (S, 3), sides) of the stored reference; raises if it was made
+    from another scene or other parameters than ``core.scenes.cornell_box()`` and
+    :data:`CORNELL_PARAMS` now give."""
+    from core import scenes
+    sc = scenes.cornell_box()
+    with np.load(CORNELL_REFERENCE) as z:
+        B, fp, params = z["B"], str(z["fingerprint"]), str(z["params"])
+    if fp != scene_fingerprint(sc) or params != repr(sorted(CORNELL_PARAMS.items())):
+        raise AssertionError(f"{CORNELL_REFERENCE.name} was made from another Cornell box or other "
+                             f"parameters: regenerate it with python -m tests.core.brute_force")
+    return B, Sides(sc)
+
+
+def _write_cornell_reference():
+    import time
+    from core import scenes
+    sc = scenes.cornell_box()
+    t = time.perf_counter()
+    B, _ = solve_brute_force(sc, **CORNELL_PARAMS)
+    CORNELL_REFERENCE.parent.mkdir(exist_ok=True)
+    np.savez(CORNELL_REFERENCE, B=B, fingerprint=scene_fingerprint(sc),
+             params=repr(sorted(CORNELL_PARAMS.items())))
+    print(f"wrote {CORNELL_REFERENCE} in {time.perf_counter() - t:.0f} s")
+
+
+if __name__ == "__main__":
+    _write_cornell_reference()
