@@ -72,7 +72,8 @@ def empty_scene(ext):
 # ----------------------------------------------------------------------------- scene builders
 def material(name, color=(0.8, 0.8, 0.8), emission=None, strength=1.0):
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True       # 5.x: always on (the property is deprecated there)
     bsdf = mat.node_tree.nodes.get("Principled BSDF")
     bsdf.inputs["Base Color"].default_value = (*color, 1.0)
     bsdf.inputs["Roughness"].default_value = 1.0

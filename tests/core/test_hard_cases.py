@@ -714,7 +714,8 @@ def test_closed_random_rooms_absorb_what_enters():
     escapes, so absorbed == emitted_by_surfaces + delivered_by_lamps_and_sky within 1 %, for 20
     random rooms at the coarse RANDOM settings. This needs the columns of the transport
     balanced as well as the rows (core/solver.py ``_balance_rows_and_columns``): with rows
-    alone the rooms were -1.6 % ... +5.8 % off; with both, measured |.| <= 0.34 %."""
+    alone the rooms were -1.6 % ... +5.8 % off; with both, measured |.| <= 0.47 % (default
+    settings: <= 0.01 % on the first 5)."""
     out = []
     for seed in range(20):
         sol = solver.solve(closed_random_room(np.random.default_rng(seed)), SolverSettings(**RANDOM))
