@@ -293,16 +293,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
 
     push_down = plan.push
 
-    row = push_down(np.bincount(rs, weights=ws, minlength=n)[:, None])[:, 0]
     target = 1.0 - escape
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(leaf & (row > 0), target / row, 1.0)
-        # Convergence only needs rho * row < 1; capping rows at 1 would remove energy
-        # systematically (the hierarchy's row errors are two-sided, only the high ones cut).
-        rr = rho.max(axis=1) * row
-        cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
-        # A row below its target is completed by at most MAX_AMBIENT of the hemisphere.
-        up = np.where(row > 0, (row + MAX_AMBIENT) / row, 1.0)
     # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
     # normalised: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the ray
     # estimate of the covered share is noisy, so rows are left as the hierarchy made them,
@@ -312,15 +303,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    # The completion is local (the leaf's own links, scaled), not an ambient term shared by
-    # all closed leaves (Cohen et al. 1988's scene mean): a shared mean lit a closed dark room
-    # next to a lit one with the lit room's light (5 % of it, two-rooms test).
-    scale = np.where(closed, np.minimum(scale, up), cap)
-    scale = np.maximum(scale, 0.5)
+    rows = _RowScales(plan, leaf, inner, closed, rho, rs, ss, ws, target)
+    row, scale = rows(None)
     col = np.ones(n)
     if closed.any():
-        scale, col, row = _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss,
-                                                    ws, target)
+        scale, col, row = _balance_rows_and_columns(rows, area)
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():
         warnings.append(f"{int(far.sum())} of {int(leaf.sum())} elements needed a form-factor "
@@ -393,7 +380,40 @@ BALANCE_ROUNDS = 50
 BALANCE_TOLERANCE = 1e-4
 
 
-def _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss, ws, target):
+class _RowScales:
+    """``rows(col)``: the leaves' form-factor row sums with column scales ``col`` (None: all 1)
+    and the row scales the iteration applies to them: on closed leaves the row is normalised to
+    ``target`` (the covered share of the hemisphere), down, or up by at most MAX_AMBIENT of the
+    hemisphere -- the completion is local (the leaf's own links, scaled), not an ambient term
+    shared by all closed leaves (Cohen et al. 1988's scene mean), which lit a closed dark room
+    next to a lit one with 5 % of the lit room's light (two-rooms test); elsewhere rows are
+    only capped so that rho * row < MAX_CONTRACTION (convergence needs nothing more, and
+    capping rows at 1 would remove energy systematically: the hierarchy's row errors are
+    two-sided). Every scale is at least 0.5."""
+
+    def __init__(self, plan, leaf, inner, closed, rho, rs, ss, ws, target):
+        self.plan, self.leaf, self.inner, self.closed = plan, leaf, inner, closed
+        self.rho_max = rho.max(axis=1)
+        self.rs, self.ss, self.ws, self.target = rs, ss, ws, target
+
+    def __call__(self, col):
+        n = len(self.leaf)
+        w = self.ws
+        if col is not None:
+            # what a source sends carries its column scale, pulled up like B
+            D = self.plan.pull(np.where(self.leaf, col, 0.0)[:, None], self.inner)
+            w = w * D[self.ss, 0]
+        row = self.plan.push(np.bincount(self.rs, weights=w, minlength=n)[:, None])[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pos = row > 0
+            safe = np.where(pos, row, 1.0)
+            xc = np.where(pos, np.clip(self.target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
+            rr = self.rho_max * row
+            cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
+        return row, np.where(self.closed, xc, np.maximum(cap, 0.5))
+
+
+def _balance_rows_and_columns(rows, area):
     """Row scales ``x`` and column scales ``d`` (n,) of the leaves' surface transport so that a
     closed leaf's row sums to its covered share *and* everything a closed leaf sends arrives.
 
@@ -404,28 +424,14 @@ def _balance_rows_and_columns(plan, leaf, inner, closed, area, rho, rs, ss, ws, 
     column sum_r A_r F_rs / A_s are 1; the hierarchy's estimates are not (each link is estimated
     on its own), and normalising rows alone left closed rooms up to 6 % off energy balance (a
     source whose column exceeds 1 sends more power than it emits). Both are restored by
-    alternating the two normalisations (Sinkhorn's iteration), on closed leaves only: rows to
-    ``target`` within [0.5, (row + MAX_AMBIENT) / row], columns to 1 within [0.5, 2]. Other
-    leaves keep ``d = 1`` and only the row cap (rho * row < MAX_CONTRACTION).
+    alternating the two normalisations (Sinkhorn's iteration), on closed leaves only: rows as
+    :class:`_RowScales` sets them, columns to 1 within [0.5, 2]. Other leaves keep ``d = 1``.
 
     Returns (x, d, row) with ``row`` the leaves' row sums with ``d`` (before ``x``)."""
+    plan, leaf, closed, rs, ss, ws = rows.plan, rows.leaf, rows.closed, rows.rs, rows.ss, rows.ws
     n = len(leaf)
     col = np.ones(n)
     x = np.ones(n)
-    rho_max = rho.max(axis=1)
-
-    def rows(col):
-        """Row sums with column scales ``col``, and the row scales that normalise them."""
-        D = plan.pull(np.where(leaf, col, 0.0)[:, None], inner)
-        row = plan.push(np.bincount(rs, weights=ws * D[ss, 0], minlength=n)[:, None])[:, 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pos = row > 0
-            safe = np.where(pos, row, 1.0)
-            xc = np.where(pos, np.clip(target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
-            rr = rho_max * row
-            cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
-        return row, np.where(closed, xc, np.maximum(cap, 0.5))
-
     for _ in range(BALANCE_ROUNDS):
         row, x_new = rows(col)
         # columns: the share of each closed leaf's power that arrives, with the row scales

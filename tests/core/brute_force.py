@@ -4,6 +4,8 @@ Independent of the hierarchy: each polygon is split into n x n sub-quads (or 4^k
 all pairs get an element-to-element form factor (core.form_factors, high order) and a visibility
 from stratified rays, and the linear system (I - rho F V) B = E is solved directly.
 """
+from pathlib import Path
+
 import numpy as np
 
 from core import form_factors as ff
@@ -90,7 +92,7 @@ def solve_brute_force(scene, levels=2, rays=16, seed=0, order=4):
 #: too long to recompute on every test run: it is stored (32 x 3 numbers) with the fingerprint
 #: of the scene and the parameters it was computed from. Regenerate (and commit the file) with
 #:     .venv/py311/bin/python -m tests.core.brute_force
-CORNELL_REFERENCE = __import__("pathlib").Path(__file__).parent / "data" / "cornell_box_brute_force.npz"
+CORNELL_REFERENCE = Path(__file__).parent / "data" / "cornell_box_brute_force.npz"
 CORNELL_PARAMS = dict(levels=4, rays=4, seed=3, order=2)
 
 
