@@ -114,14 +114,14 @@ def _grid_scene(n_side, seed=0):
 
 
 def test_links_per_polygon_stay_bounded_as_the_scene_grows():
-    """About 1k, 4k and 16k polygons (coarse settings to keep the test short; the benchmark
-    times the solve up to the classroom): links per polygon must not grow with the scene
-    (clustering: O(n) links). Measured: 58, 43 and 14 links per polygon. Bound stated: < 70,
-    and each larger scene no higher than the one before."""
+    """About 1k, 4k and 8k polygons (coarse settings to keep the test short; the benchmark's
+    scaling table goes to 16k and the classroom): links per polygon must not grow with the
+    scene (clustering: O(n) links). Measured: 58, 43 and 24 links per polygon (16k: 14).
+    Bound stated: < 70, and each larger scene no higher than the one before."""
     settings = SolverSettings(refine_tolerance=1e-2, min_element_area=1e-4, refine_passes=1,
                               visibility_rays=4)
     per = []
-    for n_side in (13, 26, 52):        # ~1k, ~4k and ~16k polygons
+    for n_side in (13, 26, 37):        # ~1k, ~4k and ~8k polygons
         sc = _grid_scene(n_side)
         sol = solver.solve(sc, settings)
         per.append(sol.stats["links"] / sc.n_polygons)
