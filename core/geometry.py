@@ -79,3 +79,20 @@ def polygon_point(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.nd
     e3 = np.where(tri, 0.0, v0 - verts[:, 1] + verts[:, 2] - verts[:, 3])
     s = s[:, None]; t = t[:, None]
     return v0 + s * e1 + t * (e2 + s * e3)
+
+
+def shading_normals(corner_normals: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.ndarray,
+                    geometric: np.ndarray) -> np.ndarray:
+    """Smooth-shading normals (N, 3) at parametric (s, t) of polygons (N,): the corner normals
+    (N, 4, 3) interpolated like the position (:func:`polygon_point`: bilinear on quads,
+    barycentric on triangles) and normalised; the geometric normal (N, 3) where they vanish or
+    point to its other side (the side being shaded is the geometric normal's)."""
+    q = np.asarray(corner_normals, np.float64)
+    tri = (nverts == 3)[:, None]
+    s = s[:, None]; t = t[:, None]
+    sm = np.where(tri, (1 - s - t) * q[:, 0] + s * q[:, 1] + t * q[:, 2],
+                  (1 - s) * (1 - t) * q[:, 0] + s * (1 - t) * q[:, 1] + s * t * q[:, 2]
+                  + (1 - s) * t * q[:, 3])
+    ln = np.linalg.norm(sm, axis=1, keepdims=True)
+    sm = np.where(ln > 0, sm / np.where(ln > 0, ln, 1.0), geometric)
+    return np.where((np.einsum("ij,ij->i", sm, geometric) > 0)[:, None], sm, geometric)

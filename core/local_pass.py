@@ -114,6 +114,7 @@ import numpy as np
 
 from . import form_factors as ff
 from . import lamps as lamp_mod
+from .geometry import shading_normals
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
 from .settings import LocalPassSettings, check_cancel, report, validate_local
 
@@ -212,6 +213,11 @@ def lambert_horizon_clipped(R, nx, d):
         S += np.where(ina | inb, _edge_term(a2, b2, nn), 0.0)
     S += _edge_term(ex, en, nn)
     return np.clip(-S / _TWO_PI, 0.0, 1.0)
+
+
+def _same_normal(a, b):
+    """Whether unit normals a and b (N, 3) agree (to 1e-9 in the cosine)."""
+    return np.einsum("ij,ij->i", a, b) > 1.0 - 1e-9
 
 
 def _ancestor_entries(parent, start, leaves):
@@ -339,6 +345,41 @@ class LocalPass:
         self._fit_keys = np.zeros(0, np.int64)
         self._fit_coef = np.zeros((0, 6))
         self._fit_ok = np.zeros(0, bool)
+        self.field_side = self._smooth_sides()
+
+    def _smooth_sides(self):
+        """Per side: whether the scene gives its polygon corner (shading) normals that are not
+        its own normal (smooth shading). There the form factors are fitted with the normals of
+        that field (:meth:`field_normals`), which the renderer gives its points."""
+        sides = self.h.sides
+        vn = getattr(self.sol.scene, "poly_vertex_normals", None)
+        out = np.zeros(len(sides.nverts), bool)
+        if vn is None or not len(out):
+            return out
+        q = np.asarray(vn, np.float64)[sides.polygon]                 # (S, 4, 3)
+        fn = np.where(sides.is_back[:, None], -sides.normal, sides.normal)
+        c = np.einsum("skj,sj->sk", q, fn)
+        used = np.arange(4)[None] < sides.nverts[:, None]
+        return ((c < 1.0 - 1e-9) & used).any(axis=1)
+
+    def field_normals(self, side, p):
+        """The normals (N, 3) at points p (N, 3) of sides ``side`` (N,) that the fits use: the
+        smooth-shading field (:func:`core.geometry.shading_normals`, turned with a back side)
+        on smooth sides, else the side's normal."""
+        sides = self.h.sides
+        out = sides.normal[side].copy()
+        m = self.field_side[side]
+        if m.any():
+            sc = self.sol.scene
+            poly = sides.polygon[side[m]]
+            V, nv = sc.poly_vertices[poly], sc.poly_nverts[poly]
+            st, tt = inverse_parametric(V, nv, p[m])
+            back = sides.is_back[side[m]]
+            fn = np.where(back[:, None], -out[m], out[m])
+            sm = shading_normals(np.asarray(sc.poly_vertex_normals, np.float64)[poly], nv, st, tt,
+                                 fn)
+            out[m] = np.where(back[:, None], -sm, sm)
+        return out
 
     def _irradiance_scale(self):
         """Per node: the area-weighted mean stored irradiance of the leaves below it (channel
@@ -575,6 +616,10 @@ class LocalPass:
         else:
             idx = np.nonzero(ok)[0]
             idx = idx[np.argsort(leaf[idx], kind="stable")]
+            # Points whose normal is the one the fits assume there (the leaf's, or on smooth
+            # sides the shading field's) can use them; the others take exact form factors.
+            on_fit = np.zeros(N, bool)
+            on_fit[idx] = _same_normal(normals[idx], self.field_normals(side[idx], points[idx]))
             t = time.perf_counter()
             ulv, ucnt = np.unique(leaf[idx], return_counts=True)
             self.prepare(ulv, cancel, counts=ucnt)
@@ -591,8 +636,8 @@ class LocalPass:
                 a, b = chunks[ci]
                 sel = idx[a:b]
                 rng = np.random.default_rng([int(settings.seed), ci])
-                return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], method,
-                                              settings, rng)
+                return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
+                                              method, settings, rng)
 
             done = 0
             if THREADS > 1 and len(chunks) > 1:
@@ -662,8 +707,9 @@ class LocalPass:
             a = b
         return out
 
-    def _shade_chunk(self, x, nrm, leaves, method, settings, rng):
+    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, rng):
         """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.
+        ``on_fit`` (n,): the points whose normal is the one the fits were made with.
 
         Work per point: the fitted entries of its leaf enter through the leaf's summed
         polynomial (18 multiply-adds whatever their number); the other entries are evaluated
@@ -698,9 +744,8 @@ class LocalPass:
         fmax = np.zeros(Ne)
         frames = self.frames
         ecoef = wk["coef"][wi]
-        flat = np.einsum("ij,ij->i", nrm, nd.normal[leaves]) > 1.0 - 1e-9
         leaf_flat = np.ones(len(ul), bool)
-        np.logical_and.at(leaf_flat, inv, flat)
+        np.logical_and.at(leaf_flat, inv, on_fit)
         rfit = wk["fitted"][wi] & leaf_flat[lo]
         fitted = rfit
         counts["entries_fitted"] = int(fitted.sum())
@@ -934,10 +979,11 @@ class LocalPass:
         A = _monomials(P, np.repeat(lv, K), *self.frames).reshape(len(lv), K, 6)
         pinv = np.linalg.pinv(A[:, :nfit])                     # (L, 6, nfit)
         E = len(lo)
-        Nn = np.repeat(nd.normal[lv], K, axis=0)
+        # the normal at each node: the element's, or the smooth-shading field's
+        Nn = self.field_normals(np.repeat(nd.side[lv], K), P)
         nudge = np.repeat(nd.centroid[lv], K, axis=0) - P
         Fn = np.zeros((E, K))
-        Nl = nd.normal[lv]
+        Nl = Nn.reshape(len(lv), K, 3)
         el = np.nonzero(self.kind[src] == ELEMENT)[0]
         step = max(BLOCK // K, 1)
         for a in range(0, len(el), step):
@@ -993,7 +1039,7 @@ class LocalPass:
         return F, nfast
 
     def _element_ff_nodes(self, P, Nl, lo, s, nudge):
-        """FF (e, K) from the K nodes P[lo[i]] (L, K, 3) of receiving elements (normals Nl) to element
+        """FF (e, K) from the K nodes P[lo[i]] (L, K, 3) of receiving elements (normals Nl (L, K, 3)) to element
         sources s (e,): the fast unclipped formula where it applies, the exact clipped one at
         the other nodes. The source's vertices are gathered once per entry, not per node."""
         nd = self.h.nodes
@@ -1001,7 +1047,7 @@ class LocalPass:
         e = len(s)
         Pc = P[lo].transpose(2, 0, 1)                           # (3, e, K)
         Vc = nd.verts[s].transpose(2, 0, 1)                     # (3, e, 4)
-        nx = Nl[lo].T[:, :, None]                               # (3, e, 1)
+        nx = Nl[lo].transpose(2, 0, 1)                          # (3, e, K)
         ns = nd.normal[s].T[:, :, None]
         R = [[Vc[c, :, i, None] - Pc[c] for c in range(3)] for i in range(4)]   # 4 x 3 x (e, K)
         n0, n1, n2 = nx[0], nx[1], nx[2]
@@ -1031,14 +1077,14 @@ class LocalPass:
             ei, ki = np.nonzero(front)
             Rf = np.stack([np.stack([R[i][c][ei, ki] for i in range(4)]) for c in range(3)])
             df = np.stack([d[i][ei, ki] for i in range(4)])
-            nf = np.stack([nx[c][ei, 0] for c in range(3)])
+            nf = np.stack([nx[c][ei, ki] for c in range(3)])
             out[ei, ki] = lambert_horizon_clipped(Rf, nf, df)
             slow &= ~front
         if slow.any():
             ei, ki = np.nonzero(slow)
             x = P[lo[ei], ki]
             out[ei, ki] = ff.point_to_polygon(
-                x, Nl[lo[ei]], nd.verts[s[ei]], nd.nverts[s[ei]],
+                x, Nl[lo[ei], ki], nd.verts[s[ei]], nd.nverts[s[ei]],
                 poly_normals=nd.normal[s[ei]], nudge=nudge[lo[ei] * K + ki])
         return out
 

@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from . import sky as sky_mod
-from .geometry import polygon_point
+from .geometry import polygon_point, shading_normals
 from .local_pass import inverse_parametric, shade_points, texture_reflectance
 from .settings import LocalPassSettings, check_cancel, report
 from .visibility import RayCaster
@@ -556,16 +556,9 @@ def _film_points(tr, camera, film, poly, back):
     vn = getattr(sc, "poly_vertex_normals", None)
     if vn is not None:
         # Smooth shading: the vertex normals interpolated like the position (bilinear on quads,
-        # barycentric on triangles); the local pass then evaluates such points exactly.
-        q = np.asarray(vn, np.float64)[poly]
-        tri = (sc.poly_nverts[poly] == 3)[:, None]
-        sm = np.where(tri, (1 - s - t)[:, None] * q[:, 0] + s[:, None] * q[:, 1] + t[:, None] * q[:, 2],
-                      ((1 - s) * (1 - t))[:, None] * q[:, 0] + (s * (1 - t))[:, None] * q[:, 1]
-                      + (s * t)[:, None] * q[:, 2] + ((1 - s) * t)[:, None] * q[:, 3])
-        ln = np.linalg.norm(sm, axis=1, keepdims=True)
-        sm = np.where(ln > 0, sm / np.where(ln > 0, ln, 1.0), n)
-        # keep it on the geometric normal's side (the side being shaded)
-        n = np.where((np.einsum("ij,ij->i", sm, n) > 0)[:, None], sm, n)
+        # barycentric on triangles); the local pass fits its form factors over this same field.
+        # (kept on the geometric normal's side, the side being shaded)
+        n = shading_normals(np.asarray(vn, np.float64)[poly], sc.poly_nverts[poly], s, t, n)
     nrm = np.where(back[:, None], -n, n)
     return p, nrm
 

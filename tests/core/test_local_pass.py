@@ -112,6 +112,63 @@ def test_form_factor_kernels_agree_with_the_general_routine():
     assert np.all(err <= 1e-12 + 1e-9 * ref), (err.max(), np.argmax(err))
 
 
+def smooth_cylinder_room(segments=12):
+    """The lit room with a smooth-shaded 12-sided cylinder (r 0.15, h 0.5) on the floor: its
+    quads carry radial corner normals (``poly_vertex_normals``), the room's are flat."""
+    a = np.linspace(0, 2 * np.pi, segments + 1)
+    c, r, h = np.array([0.7, 0.6]), 0.15, 0.5
+    ring = np.stack([c[0] + r * np.cos(a), c[1] + r * np.sin(a)], 1)
+    quads, normals = [], []
+    for i in range(segments):
+        (x0, y0), (x1, y1) = ring[i], ring[i + 1]
+        quads.append([[x0, y0, 0], [x1, y1, 0], [x1, y1, h], [x0, y0, h]])
+        n0 = np.array([np.cos(a[i]), np.sin(a[i]), 0.0])
+        n1 = np.array([np.cos(a[i + 1]), np.sin(a[i + 1]), 0.0])
+        normals.append([n0, n1, n1, n0])
+    base = room(rho=0.5, block=True, lamp=True)
+    cyl = Scene.from_polygons(np.array(quads, float), reflectance=0.5)
+    sc = Scene.concat([base, cyl])
+    from core.geometry import flat_corner_normals
+    vn = flat_corner_normals(sc.poly_vertices, sc.poly_nverts)
+    vn[base.n_polygons:] = normals
+    sc.poly_vertex_normals = vn
+    return sc, np.arange(base.n_polygons, sc.n_polygons)
+
+
+def test_smooth_shaded_points_use_form_factor_fits_over_the_normal_field(monkeypatch):
+    """On smooth sides the fits are made with the shading-normal field, so points with those
+    normals (what the renderer gives) need exact form factors only where a fit failed; a point
+    with another normal takes exact ones. Against every pair exact (fits disabled), method B at
+    2,400 points of the cylinder: within 3e-3 relative per point (fits accepted at 1e-3 of each
+    link; measured 1.7e-3), with a share of the pairs interpolated (measured 27 %, near field
+    all round in this small room; flat-shaded, the same points get 41 %; off the field: 0)."""
+    from core.geometry import shading_normals
+    sc, cyl = smooth_cylinder_room()
+    sol = solver.solve(sc, FAST)
+    rng = np.random.default_rng(3)
+    p = np.repeat(cyl, 200)
+    s, t = rng.random(len(p)), rng.random(len(p))
+    x = points_on_polygons(sc.poly_vertices[p], sc.poly_nverts[p], s, t)
+    geo, _ = polygon_normals_areas(sc.poly_vertices[p], sc.poly_nverts[p])
+    n = shading_normals(sc.poly_vertex_normals[p], sc.poly_nverts[p], s, t, geo)
+    assert np.mean(np.einsum("ij,ij->i", n, geo) < 1 - 1e-6) > 0.99   # tilted: not the face's
+    # a fresh solution object per run, so no fit is reused across the runs below
+    fitted = shade(sol, x, n, p, "B")
+    assert fitted.stats["pairs_interpolated"] > 0.2 * fitted.stats["pairs"], fitted.stats
+    monkeypatch.setattr(lpm, "INTERP_TOLERANCE", None)
+    exact = shade(solver.solve(sc, FAST), x, n, p, "B")
+    assert exact.stats["pairs_interpolated"] == 0
+    H, He = fitted.irradiance.mean(1), exact.irradiance.mean(1)
+    rel = np.abs(H - He) / He
+    print("fitted against exact on the smooth cylinder: max rel", rel.max(),
+          "interpolated share", fitted.stats["pairs_interpolated"] / fitted.stats["pairs"])
+    assert np.all(He > 0) and rel.max() < 3e-3, rel.max()
+    monkeypatch.undo()
+    # Normals off the field (here the faces' own) match no fit there: all pairs exact.
+    off = shade(sol, x, geo, p, "B")
+    assert off.stats["pairs_interpolated"] == 0
+
+
 def test_method_A_returns_the_stored_leaf_radiosity(lit_room):
     sc, sol = lit_room
     x, n, p = points_on(sc, np.arange(sc.n_polygons), np.random.default_rng(0), 5)
