@@ -852,8 +852,8 @@ class LocalPass:
                 u1 = u1.reshape(-1, R)[keep].ravel(); u2 = u2.reshape(-1, R)[keep].ravel()
             if len(re):
                 rep = np.repeat(np.arange(len(re)), R)
-                blocked, valid, wr = self.shadow_rays(x[rp[rep]], nrm[rp[rep]], esrc[re[rep]],
-                                                      u1, u2, inward[rp[rep]])
+                blocked, valid, wr = self.shadow_rays(x[rp], nrm[rp], esrc[re], u1, u2,
+                                                      inward[rp], rows=rep)
                 nrays = int(valid.sum())
                 wv = np.where(valid, wr, 0.0)
                 nv = wv.reshape(-1, R).sum(axis=1)
@@ -890,10 +890,6 @@ class LocalPass:
                 bad = prob[k] <= 0
                 if bad.any():
                     k[bad] = _nearest_positive(prob, k[bad], estart[lu[bad]], estart[lu[bad] + 1])
-                f = ff_at(pr, k)
-                cast = f > 0
-                counts["draws"] = int(len(k))
-                counts["draws_without_ray"] = int((~cast).sum())
                 # Draws are sorted by point and, within a point, by CDF position: equal keys
                 # are adjacent, so runs give the (point, entry) groups without a sort.
                 key = pr * np.int64(Ne) + k
@@ -901,6 +897,13 @@ class LocalPass:
                 gi = np.cumsum(brk) - 1
                 uk = key[brk]
                 ni = np.bincount(gi)
+                gp = uk // Ne
+                ge = uk % Ne
+                gf = ff_at(gp, ge)                       # the form factor, once per group
+                castg = gf > 0
+                cast = castg[gi]
+                counts["draws"] = int(len(k))
+                counts["draws_without_ray"] = int((~cast).sum())
                 # The draws of one group aim at a randomly shifted Fibonacci lattice on the
                 # source (each target uniform: unbiased; together well spread).
                 rank = np.arange(len(k)) - np.flatnonzero(brk)[gi]
@@ -910,15 +913,15 @@ class LocalPass:
                 v = Vbar[k].copy()
                 if cast.any():
                     ci = np.nonzero(cast)[0]
-                    blocked, valid, wr = self.shadow_rays(x[pr[ci]], nrm[pr[ci]], esrc[k[ci]],
-                                                          u1a[ci], u2a[ci], inward[pr[ci]])
+                    cg = np.nonzero(castg)[0]
+                    at = np.cumsum(castg) - 1            # group -> position among the cast ones
+                    blocked, valid, wr = self.shadow_rays(x[gp[cg]], nrm[gp[cg]], esrc[ge[cg]],
+                                                          u1a[ci], u2a[ci], inward[gp[cg]],
+                                                          rows=at[gi[ci]])
                     nrays = int(valid.sum())
                     # 1 - weight x blocked: unbiased, and exactly 1 when nothing blocks
                     v[ci] = np.where(valid, 1.0 - np.where(blocked, wr, 0.0), Vbar[k[ci]])
                 vs = np.bincount(gi, weights=v, minlength=len(uk))
-                gp = uk // Ne
-                ge = uk % Ne
-                gf = np.bincount(gi, weights=f, minlength=len(uk)) / ni
                 pk = prob[ge]
                 cert = Nr * pk >= 2.0
                 vb = Vbar[ge]
@@ -1123,9 +1126,12 @@ class LocalPass:
         return out, int(fast.sum())
 
     # ------------------------------------------------------------------ visibility
-    def shadow_rays(self, x, n, src, u1, u2, inward=None):
-        """One shadow ray per row from x (offset along n, and along ``inward`` if given: unit
-        tangents into the point's own element) towards ``src`` at sample (u1, u2).
+    def shadow_rays(self, x, n, src, u1, u2, inward=None, rows=None):
+        """Shadow rays from points x (G, 3) (offset along n, and along ``inward`` if given: unit
+        tangents into the point's own element) towards sources ``src`` (G,): one ray per sample
+        (u1, u2) (M,), ray j from the pair ``rows[j]`` (default: one ray per pair, M = G). The
+        pair's part (source clipped to x's horizon, its fan triangles) is worked out once for
+        all its rays.
 
         Returns (blocked (M,), valid (M,), weight (M,)); ``valid`` is False where no part of the
         source lies above x's horizon (no ray is cast; the caller keeps the stored visibility).
@@ -1139,60 +1145,91 @@ class LocalPass:
         nd = h.nodes
         c = self.caster
         eps = c.epsilon
-        o = x + n * eps if inward is None else x + (n + inward) * eps
-        M = len(src)
+        M = len(u1)
+        rows = np.arange(M) if rows is None else np.asarray(rows)
+        og = x + n * eps if inward is None else x + (n + inward) * eps          # (G, 3)
         blocked = np.zeros(M, bool)
         valid = np.ones(M, bool)
         weight = np.ones(M)
-        kind = self.kind[src]
+        kind_g = self.kind[src]
+        kind = kind_g[rows]
+        eg = np.nonzero(kind_g == ELEMENT)[0]
         m = np.nonzero(kind == ELEMENT)[0]
         if len(m):
-            s = src[m]
-            xm = x[m]
-            nm = n[m]
-            # Wholly above x's horizon? First by the element's bounding sphere (cheap), then by
-            # its vertices for the uncertain ones.
-            hc = np.einsum("mi,mi->m", nd.centroid[s] - xm, nm) - 2 * eps
-            need = hc <= self.size[s]            # vertices lie within size of the centroid
-            unc = np.nonzero(need)[0]
-            d = None
+            s = src[eg]
+            ng = n[eg]
+            # The element above x's horizon: the element itself (its two fan triangles, areas
+            # precomputed) or, where it crosses the horizon, the clipped polygon (<= 5 vertices,
+            # fan triangles (0, j+1, j+2), zero-area ones where fewer). Bounding sphere first.
+            xg = x[eg]
+            hc = np.einsum("gi,gi->g", nd.centroid[s] - xg, ng) - 2 * eps
+            unc = np.nonzero(hc <= self.size[s])[0]
+            area = np.zeros((len(eg), 3))
+            area[:, :2] = self.tri_area[s]
+            okg = np.ones(len(eg), bool)
+            clipped = np.zeros(len(eg), bool)
+            Pc = None
             if len(unc):
                 Qu = nd.verts[s[unc]]
-                d = np.einsum("mki,mi->mk", Qu, nm[unc]) \
-                    - (np.einsum("mi,mi->m", xm[unc], nm[unc]) + 2 * eps)[:, None]
-                clip = (d < 0).any(axis=1)
-                need[unc[~clip]] = False
-                unc, d, Qu = unc[clip], d[clip], Qu[clip]
-            y = np.empty((len(m), 3))
-            ok = np.ones(len(m), bool)
-            fast = np.nonzero(~need)[0]
-            if len(fast):
-                # Whole element above the horizon: one of its two fan triangles by area.
-                sf = s[fast]
-                a0, a1 = self.tri_area[sf, 0], self.tri_area[sf, 1]
-                tot = a0 + a1
-                xu = u1[m[fast]] * tot
-                second = xu >= a0
-                w = np.where(second, (xu - a0) / np.where(a1 > 0, a1, 1.0),
-                             xu / np.where(a0 > 0, a0, 1.0))
-                sq = np.sqrt(np.clip(w, 0.0, 1.0))
-                vv = nd.verts
-                sec = second.astype(np.int64)
-                uu = u2[m[fast]]
-                y[fast] = ((1 - sq)[:, None] * vv[sf, 0] + (sq * (1 - uu))[:, None] * vv[sf, 1 + sec]
-                           + (sq * uu)[:, None] * vv[sf, 2 + sec])
-                ok[fast] = tot > 0
+                d = np.einsum("gki,gi->gk", Qu, ng[unc]) \
+                    - (np.einsum("gi,gi->g", xg[unc], ng[unc]) + 2 * eps)[:, None]
+                cl = (d < 0).any(axis=1)
+                unc, d, Qu = unc[cl], d[cl], Qu[cl]
             if len(unc):
-                Qc, cc = clip_polygons(Qu, d)
-                yc, area = sample_convex(Qc, u1[m[unc]], u2[m[unc]])
-                y[unc] = yc
-                ok[unc] = (cc >= 3) & (area > 0)
-            tgt = y + nd.normal[s] * eps
+                Pc, cc = clip_polygons(Qu, d)                                   # (u, 5, 3)
+                area[unc] = 0.5 * np.linalg.norm(
+                    np.cross(Pc[:, 1:4] - Pc[:, :1], Pc[:, 2:5] - Pc[:, :1]), axis=2)
+                okg[unc] = cc >= 3
+                clipped[unc] = True
+            cum = np.cumsum(area, axis=1)
+            okg &= cum[:, 2] > 0
+            # per ray: a fan triangle by area with u1 (rescaled), then uniform inside it
+            at = np.full(len(kind_g), -1, np.int64)
+            at[eg] = np.arange(len(eg))
+            gr = at[rows[m]]
+            cg = cum[gr]
+            xu = u1[m] * cg[:, 2]
+            i = np.minimum((cg[:, 0] <= xu).astype(np.int64) + (cg[:, 1] <= xu), 2)
+            ri = np.arange(len(m))
+            prev = np.where(i > 0, cg[ri, np.maximum(i - 1, 0)], 0.0)
+            ai = area[gr, i]
+            w = np.clip(np.where(ai > 0, (xu - prev) / np.where(ai > 0, ai, 1.0), 0.5), 0.0, 1.0)
+            sq = np.sqrt(w)
+            uu = u2[m]
+            a0, a1, a2 = (1 - sq), sq * (1 - uu), sq * uu
+            NT = np.take(self._normal_cm, s, axis=1)                            # (3, g)
+            tgt = np.empty((len(m), 3))
+            rc = clipped[gr]
+            for part, table in ((~rc, None), (rc, Pc)):
+                j = np.nonzero(part)[0]
+                if not len(j):
+                    continue
+                g_, i_ = gr[j], i[j]
+                if table is None:
+                    # vertex v of element s at v * nn + s of the component-major table
+                    VT = self._verts_cm.reshape(3, -1)
+                    nn = self._verts_cm.shape[2]
+                    sj = s[g_]
+                    i0, i1, i2 = sj, (i_ + 1) * nn + sj, np.minimum(i_ + 2, 3) * nn + sj
+                else:
+                    VT = np.ascontiguousarray(table.reshape(-1, 3).T)            # (3, u * 5)
+                    pos = np.full(len(eg), -1, np.int64)
+                    pos[unc] = np.arange(len(unc)) * 5
+                    b0 = pos[g_]
+                    i0, i1, i2 = b0, b0 + i_ + 1, b0 + i_ + 2
+                for k in range(3):
+                    tgt[j, k] = (a0[j] * VT[k, i0] + a1[j] * VT[k, i1] + a2[j] * VT[k, i2]
+                                 + eps * NT[k, g_])
+            ok = okg[gr]
             b = np.zeros(len(m), bool)
             if ok.any():
-                b[ok] = c.segment_blocked(o[m[ok]], tgt[ok])
+                b[ok] = c.segment_blocked(og[eg][gr[ok]], tgt[ok])
             blocked[m] = b
             valid[m] = ok
+        if not (kind != ELEMENT).any():
+            return blocked, valid, weight
+        # other sources: per ray
+        x, n, src, o = x[rows], n[rows], src[rows], og[rows]
         m = np.nonzero(kind == CLUSTER)[0]
         if len(m):
             s = src[m]
