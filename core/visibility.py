@@ -89,9 +89,15 @@ class RayCaster:
             sel = live[s:e]
             if not sel.any():
                 continue
-            o = (origins[s:e][sel] - self.center).astype(np.float32)
-            d = directions[s:e][sel].astype(np.float32)
-            t = np.minimum(tfar[s:e][sel], 1e30).astype(np.float32)
+            everyone = bool(sel.all())
+            oc, dc, tc = origins[s:e], directions[s:e], tfar[s:e]
+            if not everyone:
+                oc, dc, tc = oc[sel], dc[sel], tc[sel]
+            # one pass each into float32 (Embree's boundary), relative to the scene's centre
+            o = np.empty(oc.shape, np.float32)
+            np.subtract(oc, self.center, out=o, casting="unsafe")
+            d = dc.astype(np.float32)
+            t = np.minimum(tc, 1e30).astype(np.float32)
             res = np.asarray(self._scene.run(o, d, dists=t, query="OCCLUDED")) != -1
             if res.any():
                 res[res] = self._confirm(o[res], d[res], t[res])
