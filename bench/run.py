@@ -11,9 +11,10 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
 * the **global pass** (``core.solver.solve`` with the default ``SolverSettings``): seconds per
   phase, elements, links by kind, fully visible share, rays, peak memory;
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
-  point (A and B cast no rays, so they run once, ``rays = null``), default 4 camera samples per
-  pixel: seconds, shadow rays per pixel and the errors of ``../shared/tools/score.py`` (imported
-  by path: rrmse, rrmse_4x4, p99) against ``REF_<scene>.exr``;
+  point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link),
+  default 4 camera samples per pixel: seconds, shadow rays per pixel and the errors of
+  ``../shared/tools/score.py`` (imported by path: rrmse, rrmse_4x4, p99) against
+  ``REF_<scene>.exr``; and F (or E) against C at equal error;
 * **Cycles** in the same run, from the .blend's own render settings (resolution, box filter 1 px,
   diffuse-only light paths) with CPU, 16 / 64 / 256 samples, no denoising, no adaptive sampling,
   seed 12345 (the references used seeds 1 and 2, so the noise is independent); a discarded
@@ -31,7 +32,8 @@ and one for the scaling table; time a block does not use passes on to the next).
 a setting whose predicted time (from the same method at fewer rays, or Cycles at fewer samples)
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
 through the core's ``cancel`` protocol: both are recorded with a ``status`` other than "ok",
-never hidden. Order inside a scene: Cycles; solve; A, B, then F/E/D at 4, 16, 64 rays; C last.
+never hidden. Order inside a scene: Cycles; solve; A, B, then F and E at 4, 16, 64 rays; C at
+1 ray per link (the cheapest C); D at 4, 16, 64; C at 4, 16, 64.
 
 Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
 has exactly the issue's fields plus ``status``), ``latest.md`` (tables), ``error_vs_time.png``
@@ -71,6 +73,9 @@ SCENES = ("cornell_box", "cornell_sphere", "roomfront", "classroom")
 METHODS = ("A", "B", "C", "D", "E", "F")
 RAYS = (4, 16, 64)
 CYCLES_SPP = (16, 64, 256)
+#: C also at these rays per link, run before D: the cheapest C settings, for the comparison of
+#: F (and E) against C at equal error (issue 5: F at least 3x faster than C).
+C_EXTRA_RAYS = (1,)
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
@@ -276,16 +281,7 @@ def worker_radiosity(a, out):
     out("global", scene=a.scene, status="ok",
         **{**base, **{k: st[k] for k in keep if k in st}},
         warnings=[str(w)[:300] for w in st.get("warnings", [])][:20])
-    # Local pass: settings in priority order; C (rays to every link) last.
-    plan = []
-    for m in a.methods:
-        if m in "AB":
-            plan.append((m, None))
-    for r in a.rays:
-        for m in "FED":                            # the paper's best first
-            if m in a.methods:
-                plan.append((m, r))
-    plan += [("C", r) for r in a.rays if "C" in a.methods]
+    plan = local_plan(a.methods, a.rays)
     local_start = time.time()
     cap = max(0.4 * (a.deadline - local_start), 20.0)
     measured = {}                                  # method -> [(rays, seconds), ...]
@@ -339,6 +335,19 @@ def worker_radiosity(a, out):
                                **error_fields(s)),
             bias=s["bias"], render_stats={k: v for k, v in rs.items() if isinstance(v, (int, float, str))})
         del img
+
+
+def local_plan(methods, rays):
+    """The local-pass settings [(method, rays or None)] of a scene in priority order: A, B; the
+    paper's best, F and E, at every budget; the cheapest C (C_EXTRA_RAYS); D; C (rays to every
+    link, the most expensive) last."""
+    plan = [(m, None) for m in "AB" if m in methods]
+    plan += [(m, r) for r in rays for m in "FE" if m in methods]
+    if "C" in methods:
+        plan += [("C", r) for r in C_EXTRA_RAYS if r not in rays]
+    plan += [("D", r) for r in rays if "D" in methods]
+    plan += [("C", r) for r in rays if "C" in methods]
+    return plan
 
 
 def predict(points, x):
@@ -775,6 +784,34 @@ def speedups(result):
     return out
 
 
+def f_against_c(result):
+    """Per scene and C setting that ran: the fastest E or F setting (local pass seconds) whose
+    rrmse_4x4 is no higher than C's, and the ratios of C's seconds to its (local pass, and
+    global + local). Issue 5's goal: F at least 3x faster than C at equal or lower error."""
+    out = []
+    ok = [r for r in result["records"] if r["renderer"] == "radiosity" and r["status"] == "ok"
+          and r["rrmse_4x4"] is not None]
+    for c in ok:
+        if c["method"] != "C":
+            continue
+        same = [r for r in ok if r["scene"] == c["scene"] and r["method"] in ("E", "F")]
+        good = [r for r in same if r["rrmse_4x4"] <= c["rrmse_4x4"]]
+        row = {"scene": c["scene"], "c_rays": c["rays"], "c_rrmse_4x4": c["rrmse_4x4"],
+               "c_seconds_local": c["seconds_local"], "c_seconds_total": c["seconds_total"],
+               "match": None}
+        if good:
+            f = min(good, key=lambda r: r["seconds_local"])
+            row["match"] = {"method": f["method"], "rays": f["rays"],
+                            "rrmse_4x4": f["rrmse_4x4"], "seconds_local": f["seconds_local"],
+                            "seconds_total": f["seconds_total"],
+                            "ratio_local": c["seconds_local"] / f["seconds_local"],
+                            "ratio_total": c["seconds_total"] / f["seconds_total"]}
+        elif same:
+            row["closest"] = min(same, key=lambda r: r["rrmse_4x4"])["rrmse_4x4"]
+        out.append(row)
+    return out
+
+
 def _f(x, fmt="{:.2f}", none="–"):
     return none if x is None else fmt.format(x)
 
@@ -832,6 +869,31 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
         md.append(f"| {s['scene']} | {ref} | {bs} | {acc} | {reach} |")
     md.append("")
     md.append(f"![error against time]({plot_rel or plot_name})")
+    md.append("")
+    # ---- F against C
+    fc = f_against_c(result)
+    md.append("### F (or E) against C at equal or lower error")
+    md.append("")
+    md.append("For each C setting that ran: the fastest E or F setting of the same scene whose "
+              "rrmse_4x4 is no higher, and how many times faster it is (local pass; global + "
+              "local). Goal of issue 5: at least 3×.")
+    md.append("")
+    if not fc:
+        md.append("No C setting ran in this run (skipped by the budget: see the records).")
+    else:
+        md.append("| scene | C (rays per link, rrmse_4x4, local s) | fastest E/F at ≤ that error "
+                  "(setting, rrmse_4x4, local s) | faster: local | faster: total |")
+        md.append("|---|---|---|---|---|")
+        for r in fc:
+            cdesc = f"C{r['c_rays']}, {_pct(r['c_rrmse_4x4'])}, {r['c_seconds_local']:.1f} s"
+            m = r["match"]
+            if m:
+                md.append(f"| {r['scene']} | {cdesc} | {m['method']}{m['rays']}, "
+                          f"{_pct(m['rrmse_4x4'])}, {m['seconds_local']:.1f} s | "
+                          f"**{m['ratio_local']:.1f}×** | {m['ratio_total']:.1f}× |")
+            else:
+                md.append(f"| {r['scene']} | {cdesc} | none as accurate (closest "
+                          f"{_pct(r.get('closest'))}) | – | – |")
     md.append("")
     # ---- records
     md.append("### Local pass and Cycles: seconds and errors")

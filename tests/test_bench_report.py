@@ -1,0 +1,49 @@
+"""The benchmark's report arithmetic (bench/run.py): which settings it compares and how."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+RUN = Path(__file__).resolve().parents[1] / "bench" / "run.py"
+
+
+@pytest.fixture(scope="module")
+def run():
+    spec = importlib.util.spec_from_file_location("bench_run", RUN)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def rec(method, rays, e, local, scene="s", status="ok"):
+    return {"scene": scene, "renderer": "radiosity", "method": method, "rays": rays,
+            "rrmse_4x4": e, "seconds_local": local,
+            "seconds_total": None if local is None else local + 10.0,
+            "status": status}
+
+
+def test_f_against_c_takes_the_fastest_E_or_F_at_no_higher_error(run):
+    records = [rec("C", 1, 0.020, 30.0), rec("C", 4, 0.017, 90.0),
+               rec("F", 16, 0.021, 3.0),            # faster but less accurate than C1
+               rec("F", 64, 0.019, 9.0),            # <= C1's error, slower than E64
+               rec("E", 64, 0.0195, 8.0),           # also <= C1's error, and faster: the match
+               rec("B", None, 0.010, 1.0),          # not E or F: never the match
+               rec("F", 128, 0.016, 20.0, status="timeout"),   # not ok: ignored
+               rec("C", 16, None, None, status="skipped: predicted")]
+    rows = run.f_against_c({"records": records})
+    assert [r["c_rays"] for r in rows] == [1, 4]
+    m = rows[0]["match"]
+    assert (m["method"], m["rays"]) == ("E", 64)
+    assert m["ratio_local"] == pytest.approx(30.0 / 8.0)
+    assert m["ratio_total"] == pytest.approx(40.0 / 18.0)
+    # nothing reaches C4's 1.7 %: no match, and the closest error is reported
+    assert rows[1]["match"] is None and rows[1]["closest"] == pytest.approx(0.019)
+
+
+def test_the_local_plan_runs_the_cheapest_C_before_D_and_the_rest_of_C_last(run):
+    plan = run.local_plan("ABCDEF", (4, 16, 64))
+    assert plan == [("A", None), ("B", None), ("F", 4), ("E", 4), ("F", 16), ("E", 16),
+                    ("F", 64), ("E", 64), ("C", 1), ("D", 4), ("D", 16), ("D", 64),
+                    ("C", 4), ("C", 16), ("C", 64)]
+    assert run.local_plan("AEF", (4, 16)) == [("A", None), ("F", 4), ("E", 4), ("F", 16),
+                                              ("E", 16)]
