@@ -1228,11 +1228,11 @@ class LocalPass:
             valid[m] = ok
         if not (kind != ELEMENT).any():
             return blocked, valid, weight
-        # other sources: per ray
-        x, n, src, o = x[rows], n[rows], src[rows], og[rows]
+        # other sources, per ray: gather the pair of each ray (never for the element rays)
         m = np.nonzero(kind == CLUSTER)[0]
         if len(m):
-            s = src[m]
+            pm = rows[m]
+            s = src[pm]
             # u1 picks one of the cluster's sides by area, and its remainder the point on it.
             cum = self.cum_side_area
             a, b = nd.side_start[s], nd.side_end[s]
@@ -1247,17 +1247,21 @@ class LocalPass:
             Q = sd.verts[side]
             y, _ = sample_convex(Q, uu, u2[m])
             tgt = y + sd.normal[side] * eps
-            blocked[m] = c.segment_blocked(o[m], tgt)
+            blocked[m] = c.segment_blocked(og[pm], tgt)
         m = np.nonzero(kind == LAMP)[0]
         if len(m):
-            li = sol.lamp_index[src[m]]
-            _, dd, tfar = lamp_mod.shadow_targets(sol.scene.lamps, li, o[m], u1[m], u2[m], h.size)
+            pm = rows[m]
+            li = sol.lamp_index[src[pm]]
+            om = og[pm]
+            _, dd, tfar = lamp_mod.shadow_targets(sol.scene.lamps, li, om, u1[m], u2[m], h.size)
             tfar = np.where(np.isfinite(tfar), tfar - 2 * eps, 8 * h.size)
-            blocked[m] = c.ray_blocked(o[m], dd, tfar)
+            blocked[m] = c.ray_blocked(om, dd, tfar)
         m = np.nonzero(kind == SKY)[0]
         if len(m):
-            cor = sol.sky_corners[sol.sky_index[src[m]]]            # (k, 4, 3) directions
-            d = np.einsum("mi,mki->mk", n[m], cor) - 1e-9
+            pm = rows[m]
+            nm = n[pm]
+            cor = sol.sky_corners[sol.sky_index[src[pm]]]           # (k, 4, 3) directions
+            d = np.einsum("mi,mki->mk", nm, cor) - 1e-9
             Qc, cc = clip_polygons(cor, d)
             y, area = sample_convex(Qc, u1[m], u2[m])
             ok = (cc >= 3) & (area > 0)
@@ -1265,7 +1269,7 @@ class LocalPass:
             dirs = y / ly[:, None]
             b = np.zeros(len(m), bool)
             if ok.any():
-                b[ok] = c.ray_blocked(o[m[ok]], dirs[ok], np.full(int(ok.sum()), 8 * h.size))
+                b[ok] = c.ray_blocked(og[pm[ok]], dirs[ok], np.full(int(ok.sum()), 8 * h.size))
             blocked[m] = b
             valid[m] = ok
             # A cell is large: the ray's share of the cell's cosine-weighted solid angle,
@@ -1273,8 +1277,8 @@ class LocalPass:
             nq = np.cross(Qc[:, 1] - Qc[:, 0], Qc[:, 2] - Qc[:, 0])
             nq /= np.maximum(np.linalg.norm(nq, axis=1, keepdims=True), 1e-300)
             dom = np.abs(np.einsum("ij,ij->i", nq, dirs)) / (ly * ly)
-            cosx = np.maximum(np.einsum("ij,ij->i", n[m], dirs), 0.0)
-            fcell = ff.directions_to_polygon_at_infinity(n[m], cor)
+            cosx = np.maximum(np.einsum("ij,ij->i", nm, dirs), 0.0)
+            fcell = ff.directions_to_polygon_at_infinity(nm, cor)
             with np.errstate(divide="ignore", invalid="ignore"):
                 wsky = np.where(fcell > 0, cosx * dom * area / (np.pi * fcell), 0.0)
             weight[m] = np.where(ok & np.isfinite(wsky), wsky, 0.0)
