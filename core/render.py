@@ -31,6 +31,7 @@ A pixel inside one polygon costs one local-pass evaluation however many samples 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -56,6 +57,8 @@ EXACT_MARGIN = 1e-3
 
 #: Camera samples traced per batch (bounds memory: ~100 bytes per sample).
 SAMPLE_BATCH = 1 << 20
+#: Threads for the edge pixels' exact coverage.
+EDGE_THREADS = 2
 
 
 # ------------------------------------------------------------------------------ camera geometry
@@ -332,21 +335,48 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     n_mixed = 0
     if len(edge):
         es = EDGE_SAMPLES if EDGE_SAMPLES > spp else spp
-        estep = max(SAMPLE_BATCH // es, 1)
-        for s in range(0, len(edge), estep):
+        # Batches of edge pixels, at least one per thread (numpy and Embree release the GIL),
+        # each with its own random stream: the image does not depend on the thread timing.
+        estep = max(min(SAMPLE_BATCH // es, -(-len(edge) // EDGE_THREADS)), 1)
+        starts = list(range(0, len(edge), estep))
+
+        def batch(bi):
             check_cancel(cancel)
-            report(progress, "edges", s / len(edge))
-            res = _edge_groups(tr, edge[s:s + estep], es, rng, W, H, kmin, kmax)
+            brng = np.random.default_rng([int(settings.seed) + 7919, 1 + bi])
+            res = _edge_groups(tr, edge[starts[bi]:starts[bi] + estep], es, brng, W, H,
+                               kmin, kmax)
             results = [res]
+            mixed = 0
             if len(res["mixed"]) and MIXED_SAMPLES > es:
                 # Resample the pixels whose shares rest on samples alone, more densely.
-                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, rng, W, H, kmin, kmax)
+                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, brng, W, H, kmin, kmax)
                 drop = np.isin(res["pix"], res["mixed"])
                 for k_ in ("pix", "key", "w", "film", "sky", "rho"):
                     if res[k_] is not None:
                         res[k_] = res[k_][~drop]
                 results.append(res2)
-                n_mixed += len(res["mixed"])
+                mixed = len(res["mixed"])
+            return results, mixed
+
+        if EDGE_THREADS > 1 and len(starts) > 1:
+            with ThreadPoolExecutor(max_workers=EDGE_THREADS) as pool:
+                futures = [pool.submit(batch, bi) for bi in range(len(starts))]
+                done = []
+                try:
+                    for i, fu in enumerate(futures):
+                        done.append(fu.result())
+                        report(progress, "edges", (i + 1) / len(starts))
+                except BaseException:
+                    for fu in futures:
+                        fu.cancel()
+                    raise
+        else:
+            done = []
+            for bi in range(len(starts)):
+                done.append(batch(bi))
+                report(progress, "edges", (bi + 1) / len(starts))
+        for results, mixed in done:
+            n_mixed += mixed
             for r_ in results:
                 n_exact += r_["exact"]
                 n_edge_samples += r_["samples"]
