@@ -39,6 +39,7 @@ from . import sky as sky_mod
 from .geometry import polygon_point, shading_normals
 from .local_pass import inverse_parametric, shade_points, texture_reflectance
 from .settings import LocalPassSettings, check_cancel, report
+from .hierarchy import _ranges
 from .visibility import RayCaster
 
 #: Camera samples per edge pixel (a 4 x 4 jittered grid): they find the polygons and decide
@@ -288,6 +289,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
 
     # 1. coverage -------------------------------------------------------------------------
     kmin = np.empty(npx, np.int64); kmax = np.empty(npx, np.int64)
+    found_pix, found_key = [], []
     sky_sum = np.zeros((npx, 3)) if not sc.sky.is_black else None
     rho_sum = np.zeros((npx, 3)) if tr.textured else None
     step = max(SAMPLE_BATCH // spp, 1)
@@ -299,6 +301,15 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
         key, d, rho = tr.trace(u, v)
         k2 = key.reshape(-1, spp)
         kmin[block] = k2.min(axis=1); kmax[block] = k2.max(axis=1)
+        # Pixels whose samples hit three keys or more: all their keys (kmin / kmax keep two),
+        # so that an edge pixel's neighbours offer every polygon they saw as a candidate.
+        many = np.nonzero((k2 != k2[:, :1]).any(axis=1))[0]
+        if len(many):
+            ks = np.sort(k2[many], axis=1)
+            first = np.ones(ks.shape, bool)
+            first[:, 1:] = ks[:, 1:] != ks[:, :-1]
+            found_pix.append(np.repeat(block[many], spp)[first.ravel()])
+            found_key.append(ks.ravel()[first.ravel()])
         if sky_sum is not None:
             miss = key < 0
             if miss.any():
@@ -308,6 +319,8 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
         if rho_sum is not None:
             for c in range(3):
                 rho_sum[:, c] += np.bincount(pix, weights=rho[:, c], minlength=npx)
+    found = (np.concatenate(found_pix) if found_pix else np.zeros(0, np.int64),
+             np.concatenate(found_key) if found_key else np.zeros(0, np.int64))
     t_cov = time.perf_counter() - t0
 
     # 2. edges ----------------------------------------------------------------------------
@@ -344,12 +357,13 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
             check_cancel(cancel)
             brng = np.random.default_rng([int(settings.seed) + 7919, 1 + bi])
             res = _edge_groups(tr, edge[starts[bi]:starts[bi] + estep], es, brng, W, H,
-                               kmin, kmax)
+                               kmin, kmax, found)
             results = [res]
             mixed = 0
             if len(res["mixed"]) and MIXED_SAMPLES > es:
                 # Resample the pixels whose shares rest on samples alone, more densely.
-                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, brng, W, H, kmin, kmax)
+                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, brng, W, H, kmin, kmax,
+                                    found)
                 drop = np.isin(res["pix"], res["mixed"])
                 for k_ in ("pix", "key", "w", "film", "sky", "rho"):
                     if res[k_] is not None:
@@ -429,19 +443,27 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     return img.reshape(H, W, 3).astype(np.float32), stats
 
 
-def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
+def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax, found=None):
     """Groups (pixel, key) of edge pixels with their shares, film centroids, sky and texture.
 
     The candidate keys of a pixel are those its samples hit plus those the coverage pass found in
     it and its 8 neighbours: a sliver of a polygon too thin for any sample still gets its exact
     area when nothing occludes it, and the rest of a pixel no sample saw goes to the others (by
-    their projected area; the world counts as behind everything)."""
+    their projected area; the world counts as behind everything). ``found``: (pixels, keys)
+    sorted by pixel, every key of the coverage samples of pixels that saw more than one (kmin
+    and kmax alone lose the middle ones: a bright emitter's sliver between two other polygons
+    went missing from its neighbour's candidates, and that pixel came out dark)."""
     sc = tr.scene
     u, v, pix = pixel_samples(W, H, es, rng, pixels)
     key, d, rho = tr.trace(u, v)
     base = np.int64(2 * sc.n_polygons + 2)
     gk = pix * base + (key + 1)
-    # Neighbour keys (surfaces only) as extra candidates.
+    # Neighbour keys as extra candidates: what the coverage pass saw there, and what this
+    # batch's own samples saw in the neighbours that are edge pixels of the batch.
+    own = np.unique(gk)
+    lists = [(own // base, own % base - 1)]
+    if found is not None and len(found[0]):
+        lists.append(found)
     py, px = pixels // W, pixels % W
     extra = []
     for dy in (-1, 0, 1):
@@ -453,6 +475,13 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax):
                 k2 = np.where(inside, kk[q], -2)
                 keep = k2 >= -1                     # surfaces and the world
                 extra.append(pixels[keep] * base + (k2[keep] + 1))
+            for fp, fk in lists:
+                a = np.searchsorted(fp, q, side="left")
+                b = np.where(inside, np.searchsorted(fp, q, side="right"), a)
+                n_ = b - a
+                if n_.any():
+                    idx = _ranges(a, b)
+                    extra.append(np.repeat(pixels, n_) * base + (fk[idx] + 1))
     ug = np.unique(np.concatenate([gk] + extra))
     inv = np.searchsorted(ug, gk)
     G = len(ug)

@@ -70,6 +70,30 @@ def test_edge_pixels_get_the_exact_coverage_of_an_emitter_and_the_sky_the_rest()
     assert st["edge_pixels"] > 0 and st["exact_coverage_groups"] > 0
 
 
+@pytest.mark.parametrize("seed", range(12))
+def test_a_thin_emitter_strip_between_two_plates_keeps_its_exact_share(seed):
+    """A vertical emitting strip 1/6 of a pixel wide between two black plates, under no sky:
+    a pixel's own 16 edge samples all miss it 5 % of the time, so its pixels must also find it
+    among their neighbours' keys -- including keys that were neither the smallest nor the
+    largest a neighbour saw (with only those two, the strip, between the plates' keys, was lost
+    and its pixel came out black: 6 of these 12 seeds failed). Every pixel is its exact share
+    x E / pi (1e-6 relative). A strip so thin that no sample of the neighbourhood hits it is
+    still lost (candidates come from samples, not from the mesh's adjacency)."""
+    cam = ortho_down(W=10, H=10)
+    E = 10.0
+    px = 2.0 / 10                                    # pixel size in world units
+    xs = -0.5 * px + 0.37 * px                       # inside pixel column 4
+    w = px / 6
+    parts = [rect(-1.0, xs, -1.0, 1.0, 0.0), rect(xs, xs + w, -1.0, 1.0, 0.0),
+             rect(xs + w, 1.0, -1.0, 1.0, 0.0)]
+    sc = Scene.from_polygons(np.stack(parts), reflectance=0.0, emission=[0.0, E, 0.0])
+    sol = solver.solve(sc, FAST)
+    img, _ = render.render_image(sol, cam, LocalPassSettings(method="B", samples_per_pixel=4,
+                                                             seed=seed))
+    cov = pixel_overlap(cam, xs, xs + w, -1.0, 1.0)
+    np.testing.assert_allclose(img[..., 0], cov * E / np.pi, rtol=1e-6, atol=1e-12)
+
+
 def test_an_occluding_emitter_in_front_takes_its_exact_area_from_the_one_behind():
     """Two emitting rectangles overlapping on the film, the brighter one nearer the camera: the
     near one's share is exact, the far one gets the rest of its own projection."""
