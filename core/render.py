@@ -301,8 +301,8 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
         key, d, rho = tr.trace(u, v)
         k2 = key.reshape(-1, spp)
         kmin[block] = k2.min(axis=1); kmax[block] = k2.max(axis=1)
-        # Pixels whose samples hit three keys or more: all their keys (kmin / kmax keep two),
-        # so that an edge pixel's neighbours offer every polygon they saw as a candidate.
+        # Pixels whose samples hit more than one key: all their keys (kmin / kmax keep only
+        # the extremes), so that an edge pixel's neighbours offer every polygon they saw.
         many = np.nonzero((k2 != k2[:, :1]).any(axis=1))[0]
         if len(many):
             ks = np.sort(k2[many], axis=1)
