@@ -12,8 +12,11 @@ each round takes the whole array of candidate pairs (receiver, source) and
    quadtree children, never below ``min_element_area * total area``; lamps and sky cells never);
 4. for pairs that would be accepted, computes visibility (:func:`link_visibility`): shaft culling
    first (empty shaft -> *fully visible*, no rays, inherited by children), else stratified rays;
-   a link that is *partially* visible and could carry more than the threshold is split too
-   (that is what refines shadow boundaries); a fully occluded link is dropped;
+   a link whose visibility is uncertain and could carry more than the threshold in error is
+   split too (that is what refines shadow boundaries): rays that disagree (0 < V < 1) make the
+   whole transfer uncertain, rays that all agree (V = 0 or 1) but prove nothing leave one ray's
+   share of it (:meth:`Refiner.visibility_uncertainty`); a link whose rays were all blocked is
+   dropped, and kept aside for the next pass to revisit (:meth:`Refiner.revisit_dropped`);
 5. appends accepted links and loops with the children pairs of the split ones.
 
 Pairs that cannot exchange light (each behind the other's plane, one-sided) get F = 0 and are
@@ -75,6 +78,17 @@ class Refiner:
         # reads the per-node maximum channel through `bmax`.
         self.bmax = np.zeros(nd.n)
         self.rho_max = np.zeros(nd.n)
+        # View importance (None: refine for the whole scene). ``weight`` (n_nodes,) multiplies
+        # every error estimate of a link by its receiver's importance Y = W + gathered
+        # (:mod:`core.importance`); new elements take their own W and their parent's gathered.
+        self.view = None
+        self.dropped_r = np.zeros(0, np.int64)
+        self.dropped_s = np.zeros(0, np.int64)
+        self.dropped_F = np.zeros(0)
+        #: Visibility a pair whose rays were all blocked may still have (one ray's share).
+        self.hidden_share = 1.0 / max(int(round(np.sqrt(settings.visibility_rays))) ** 2, 1)
+        self.weight = None
+        self.gathered = None
 
     # ------------------------------------------------------------------ estimates
     def estimate(self, recv, src):
@@ -402,6 +416,8 @@ class Refiner:
             if not len(recv):
                 break
             rho = self.rho_max[recv]
+            if self.weight is not None:
+                rho = rho * self.weight[recv]
             A = nd.area[recv]
             B = self.bmax[src]
             err = rho * B * dF * A
@@ -420,8 +436,17 @@ class Refiner:
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
             V, fv = self.link_visibility(recv[ai], src[ai], inherited_fv[ai])
-            partial = (V < 1) & ~fv & (rho[ai] * B[ai] * F[ai] * A[ai] > threshold) \
+            unblocked = rho[ai] * B[ai] * F[ai] * A[ai]
+            partial = (unblocked * self.visibility_uncertainty(V, fv) > threshold) \
                 & (can_r[ai] | can_s[ai]) & may_split
+            # Pairs dropped that way are kept aside: a later pass, with solved radiosity or the
+            # camera's importance, may find them worth splitting (see :meth:`revisit_dropped`).
+            gone = ~partial & (V <= 0) & (can_r[ai] | can_s[ai])
+            if gone.any():
+                g = ai[gone]
+                self.dropped_r = np.concatenate([self.dropped_r, recv[g]])
+                self.dropped_s = np.concatenate([self.dropped_s, src[g]])
+                self.dropped_F = np.concatenate([self.dropped_F, F[g]])
             split[ai[partial]] = True
             ok = ~partial & (V > 0)
             acc = ai[ok]
@@ -456,6 +481,31 @@ class Refiner:
             recv, src, inherited_fv = rr, ss, ff_
         return rounds
 
+    def visibility_uncertainty(self, V, fv):
+        """How much of a link's unoccluded transfer its visibility estimate may be off by (M,).
+
+        0 where shaft culling proved the link fully visible; 1 where rays disagreed (0 < V < 1:
+        a shadow boundary crosses the link); :attr:`hidden_share` (one ray's share) where all
+        rays agreed but nothing proved it: a whole floor triangle 220 m wide has V = 1 towards
+        the sun by 16 rays, although the 10 m room standing on it is dark; and 16 rays between
+        two clusters in a cluttered room are often all blocked where a tenth of the transfer
+        gets through."""
+        return np.where(fv, 0.0, np.where((V > 0) & (V < 1), 1.0, self.hidden_share))
+
+    def revisit_dropped(self, threshold):
+        """Pairs an earlier pass dropped because none of their rays got through, whose hidden
+        visibility (:attr:`hidden_share` of the unblocked transfer, with the current radiosity
+        and importance) now exceeds ``threshold``: (recv, src), removed from the dropped list."""
+        r, s = self.dropped_r, self.dropped_s
+        if not len(r):
+            return r, s
+        err = self.rho_max[r] * self.bmax[s] * self.dropped_F * self.h.nodes.area[r]
+        if self.weight is not None:
+            err = err * self.weight[r]
+        back = err * self.hidden_share > threshold
+        self.dropped_r, self.dropped_s, self.dropped_F = r[~back], s[~back], self.dropped_F[~back]
+        return r[back], s[back]
+
     def _over_budget(self, pending):
         # What is held (node table with its spare capacity, links) plus this round's
         # candidates and their temporaries.
@@ -482,4 +532,8 @@ class Refiner:
         self.bmax = np.concatenate([self.bmax, self.bmax[par]])
         self.rho_max = np.concatenate([self.rho_max, self.rho_max[par]])
         self.is_primary = np.concatenate([self.is_primary, self.is_primary[par]])
+        if self.weight is not None:
+            self.gathered = np.concatenate([self.gathered, self.gathered[par]])
+            self.weight = np.concatenate(
+                [self.weight, self.view.direct_of_new_leaves(self.h, new) + self.gathered[new]])
         self.leaf_B = None

@@ -9,6 +9,11 @@
    up; stops when the area-weighted relative change of leaf radiosity is below
    ``iteration_tolerance``;
 4. repeat 2-3 ``refine_passes`` times (Hanrahan et al. 1991: refine against the current B).
+   Each later pass re-examines every link for both reasons to split (form-factor uncertainty,
+   uncertain visibility: :meth:`core.refinement.Refiner.visibility_uncertainty`) and the pairs
+   an earlier pass dropped because no ray got through. With ``importance="camera"`` the later
+   passes weigh every error by the receiver's view importance (:mod:`core.importance`,
+   :func:`_set_view_importance`).
 
 Convergence: the a-posteriori bound ``|B - B_k| <= rho/(1 - rho) |B_k - B_{k-1}|`` is reported
 as ``stats['error_bound']``. If a receiver's form-factor row sum exceeds 1 (quadrature error near
@@ -29,6 +34,7 @@ from .refinement import Refiner
 from .scene import Scene, SceneError
 from .settings import SolverSettings, check_cancel, report
 from .visibility import RayCaster
+from .importance import ViewImportance
 
 
 def _peak_mb():
@@ -82,6 +88,9 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     sky_power = float(np.pi * L_cells.max(axis=1).mean() * total_area / 4.0) if len(lit) else 0.0
     phi = emitted + float(total_power(lamps, total_area).max()) + sky_power
     threshold = settings.refine_tolerance * phi
+    if settings.importance == "camera" and scene.camera is not None:
+        # The first pass only has to find where the light goes; the camera's passes refine.
+        threshold *= CAMERA_FIRST_PASS_COARSENING
     # First pass: non-emitting sources have no radiosity yet, so links between them would all
     # be accepted at the coarsest level. Guess their radiosity as reflected ambient light
     # (Cohen et al. 1988): the scene's power spread over its area, reflected 1/(1 - rho) times.
@@ -89,27 +98,55 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     H_amb = phi / total_area / max(1.0 - rho_mean, 0.05)
     _ambient_bmax(ref, h, H_amb)
 
+    view = None
+    warnings = list(scene.warnings)
+    if settings.importance == "camera":
+        if scene.camera is None:
+            warnings.append("refinement for the camera's view was asked for but the scene has no "
+                            "camera: refined for the whole scene")
+        else:
+            view = ViewImportance(h, scene.camera, caster, rng)
+            if view.hit_share == 0:
+                warnings.append("the camera sees no surface: refined for the whole scene")
+                view = None
+
     root = h.root
     cand_r = np.concatenate([[root], np.full(len(lamp_nodes) + len(sky_nodes), root)])
     cand_s = np.concatenate([[root], lamp_nodes, sky_nodes])
     B = None
     iterations = 0
     residual = np.inf
-    warnings = list(scene.warnings)
     if sides.n_degenerate:
         warnings.append(f"{sides.n_degenerate} zero-area faces were ignored")
     seconds["refine"] = 0.0
     seconds["solve"] = 0.0
     coverage_rays = 0
-    for p in range(max(settings.refine_passes, 1)):
+    # Refining for the camera needs a solved pass to weigh by: at least two passes.
+    passes = max(settings.refine_passes, 2 if view is not None else 1)
+    ref.image_radiosity = 0.0
+    for p in range(passes):
         t = time.perf_counter()
         if p > 0:
             # Re-refine existing links against the current radiosity.
             ref.bmax = _node_bmax(h, B)
-            err = ref.rho_max[links.recv] * ref.bmax[links.src] * ref.link_dF * nd.area[links.recv]
-            redo = (err > threshold) & (ref.splittable(links.recv) | ref.splittable(links.src))
-            cand_r, cand_s = links.recv[redo], links.src[redo]
-            cand_fv = (links.flags[redo] & FULLY_VISIBLE) > 0
+            if view is not None:
+                threshold = _set_view_importance(ref, h, links, view, B, settings)
+            # The two reasons refinement splits a pair, re-evaluated with the solved radiosity
+            # (and importance): form-factor uncertainty, and partial visibility of a link that
+            # could carry more than the threshold (a sun link accepted on a large floor element
+            # in pass 1 must be split once the camera says the floor matters).
+            scale = ref.rho_max[links.recv] * ref.bmax[links.src] * nd.area[links.recv]
+            if ref.weight is not None:
+                scale = scale * ref.weight[links.recv]
+            partial = scale * links.F * ref.visibility_uncertainty(
+                links.V, (links.flags & FULLY_VISIBLE) > 0) > threshold
+            redo = ((scale * ref.link_dF > threshold) | partial) \
+                & (ref.splittable(links.recv) | ref.splittable(links.src))
+            back_r, back_s = ref.revisit_dropped(threshold)
+            cand_r = np.concatenate([links.recv[redo], back_r])
+            cand_s = np.concatenate([links.src[redo], back_s])
+            cand_fv = np.concatenate([(links.flags[redo] & FULLY_VISIBLE) > 0,
+                                      np.zeros(len(back_r), bool)])
             keep = ~redo
             links.keep(keep)
             ref.link_dF = ref.link_dF[keep]
@@ -124,7 +161,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         fixed = np.zeros((nd.n, 3)); fixed[:n0] = fixed_B
         # Hemisphere coverage is measured once, for the final hierarchy; earlier passes only cap
         # rows at 1 (escape = 1 means "unknown, never scale up").
-        last = p == max(settings.refine_passes, 1) - 1
+        last = p == passes - 1
         if last:
             escape = _escape_fraction(h, caster, rng, settings)
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
@@ -141,10 +178,89 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     stats = _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,
                         warnings, sides)
     stats["coverage_rays"] = coverage_rays
+    stats["importance"] = None if view is None else {
+        "film_samples": int(view.n_film), "hit_share": float(view.hit_share),
+        "effective_area": float(view.effective_area), "image_radiosity": float(ref.image_radiosity),
+        "min_element_area": float(ref.min_area)}
     sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),
                    _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners)
     report(progress, "solve", 1.0)
     return sol
+
+
+#: Refining for the camera, the first (view-independent) pass's threshold is this many times
+#: the scene's: it only has to place the light well enough to weigh the next passes by.
+CAMERA_FIRST_PASS_COARSENING = 3.0
+
+#: Jacobi steps of the importance (adjoint) solve at most, and the relative change at which it
+#: stops: the oracle only needs its magnitude.
+IMPORTANCE_ITERATIONS = 50
+IMPORTANCE_TOLERANCE = 1e-4
+
+
+def _set_view_importance(ref, h, links, view, B, settings):
+    """Weigh the refiner's oracle by the camera's importance; return the new threshold.
+
+    After a solve: the direct importance ``W`` of every node from the film samples, the
+    gathered importance from the links (:func:`_gathered_importance`), the image's mean
+    reflected radiosity ``M = sum W A (B - E)`` (largest channel, as the oracle's ``B``; with
+    ``B``, the lamp cube in roomfront's view set the scale for the light that bounced and cost
+    0.7 points of rrmse_4x4). The threshold becomes ``refine_tolerance * M``: a link is refined
+    when its uncertainty could change the image's mean radiosity by that share. Seen uniformly, ``Y`` is about ``W / (1 - rho)`` and this is
+    the power oracle with the power actually delivered in place of the emitted power estimate.
+    The smallest element becomes ``min_element_area`` of the area the image is spread over
+    (:attr:`ViewImportance.effective_area`) instead of the whole scene's.
+    """
+    nd = h.nodes
+    n = nd.n
+    W = view.direct(h)
+    g = _gathered_importance(h, links, W)
+    ref.view = view
+    ref.gathered = g
+    ref.weight = W + g
+    leaf = (nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0)
+    reflected = np.maximum(B[:n] - nd.emission[:n], 0.0).max(axis=1)
+    M = float(np.sum((W * nd.area[:n])[leaf] * reflected[leaf]))
+    ref.image_radiosity = M
+    if view.effective_area > 0:
+        ref.min_area = settings.min_element_area * min(view.effective_area, ref.total_area)
+    return settings.refine_tolerance * M if M > 0 else np.inf
+
+
+def _gathered_importance(h, links, W):
+    """Importance each node gathers through the links (n_nodes,), as a density (per unit area,
+    area-averaged over a node's leaves): ``Y - W`` where ``A Y`` solves the transpose of the
+    iteration the solver runs. That operator is ``K = push . G . pull`` times the receiving
+    leaf's reflectance (gather ``F V B`` over the links from pulled sources, push the irradiance
+    down); its transpose sums ``rho A Y`` of the leaves up to every receiver (``pull_sum``),
+    sends it back along each link to the source, and shares it out to the source's leaves by
+    area (``push_pulled``). The exact transpose, not reciprocity: the hierarchy's links in the
+    two directions are estimated separately. Jacobi iteration to :data:`IMPORTANCE_TOLERANCE`."""
+    nd = h.nodes
+    n = nd.n
+    kind = nd.kind[:n]
+    area = nd.area[:n]
+    leaf = (kind == ELEMENT) & (nd.child_start[:n] < 0)
+    inner = ~leaf & ((kind == ELEMENT) | (kind == CLUSTER))
+    plan = _PullPlan(h.ancestors_levels(), nd.parent[:n], area)
+    surf = (kind[links.src] == ELEMENT) | (kind[links.src] == CLUSTER)
+    rs, ss, ws = links.recv[surf], links.src[surf], (links.F * links.V)[surf]
+    rho = nd.rho[:n].mean(axis=1)
+    w = np.where(leaf, W[:n] * area, 0.0)
+    y = w.copy()
+    gy = np.zeros(n)
+    for _ in range(IMPORTANCE_ITERATIONS):
+        u = plan.pull_sum(np.where(leaf, rho * y, 0.0))
+        gy = np.where(leaf, plan.push_pulled(np.bincount(ss, weights=ws * u[rs], minlength=n)), 0.0)
+        y_new = w + gy
+        den = float(y_new.sum())
+        change = float(np.abs(y_new - y).sum()) / den if den > 0 else 0.0
+        y = y_new
+        if change < IMPORTANCE_TOLERANCE:
+            break
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(leaf & (area > 0), gy / np.where(area > 0, area, 1.0), 0.0)
+    return plan.pull(g[:, None], inner)[:, 0]
 
 
 def _pad(a, n):
@@ -167,6 +283,8 @@ def _check_settings(s: SolverSettings):
         problems.append("memory budget must be > 0")
     if s.max_iterations < 1:
         problems.append("maximum iterations must be at least 1")
+    if s.importance not in ("scene", "camera"):
+        problems.append(f"importance must be 'scene' or 'camera', not {s.importance!r}")
     if problems:
         raise SceneError("; ".join(problems))
 
