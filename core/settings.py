@@ -34,6 +34,12 @@ class SolverSettings:
     memory_budget_mb : refinement stops (with a warning) before links and elements exceed it.
     sky_resolution : cube-map cells per cube face edge for a textured sky (1 for constant).
     seed : random seed of visibility sampling (results are reproducible).
+    importance : "scene" refines for every surface alike (bakes, any view); "camera" refines for
+        the scene camera's image (Smits, Arvo & Salesin 1992, :mod:`core.importance`): the first
+        pass as "scene" (at a coarser threshold), every later one (at least one) weighs each
+        link's error by its receiver's view importance against ``refine_tolerance`` times the
+        image's mean reflected radiosity. A solution refined for one camera is valid for any
+        view but accurate for that one.
     """
 
     refine_tolerance: float = 2e-4
@@ -45,6 +51,7 @@ class SolverSettings:
     memory_budget_mb: float = 4096.0
     sky_resolution: int = 4
     seed: int = 1
+    importance: str = "scene"
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
