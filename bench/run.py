@@ -8,7 +8,8 @@
 
 For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront, classroom):
 
-* the **global pass** (``core.solver.solve`` with the default ``SolverSettings``): seconds per
+* the **global pass** (``core.solver.solve``, default ``SolverSettings`` refined for the camera, as
+  Solve and Render does): seconds per
   phase, elements, links by kind, fully visible share, rays, peak memory;
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
   point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link),
@@ -27,7 +28,7 @@ workers import bpy, the radiosity workers do not, so their peak memory (``ru_max
 solver's and not Blender's. Workers stream JSON lines, so a worker that is stopped keeps what it
 measured.
 
-Time budget (``--budget-minutes``, default 27): the budget is split into blocks (one per scene
+Time budget (``--budget-minutes``, default 28): the budget is split into blocks (one per scene
 and one for the scaling table; time a block does not use passes on to the next). Inside a block
 a setting whose predicted time (from the same method at fewer rays, or Cycles at fewer samples)
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
@@ -79,7 +80,8 @@ C_EXTRA_RAYS = (1,)
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
-WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 1.5,
+#: The classroom's global pass, refined for the camera, takes about 4.5 min of its block.
+WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 2.2,
            "scaling": 0.9}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
@@ -257,7 +259,8 @@ def worker_radiosity(a, out):
     spp_default = LocalPassSettings().samples_per_pixel
     t_start = time.time()
     solve_end = t_start + a.solve_share * (a.deadline - t_start)
-    settings = SolverSettings()
+    # Refined for the camera, as Solve and Render does (the operator's Automatic setting).
+    settings = SolverSettings(importance="camera")
     base = dict(polygons=int(scene.n_polygons), settings=json.loads(settings.to_json()))
     t = time.perf_counter()
     try:
@@ -1084,10 +1087,10 @@ def main(argv=None):
     ap.add_argument("--spp", type=_csv(int), default=list(CYCLES_SPP), help="Cycles samples")
     ap.add_argument("--scaling-sizes", type=_csv(int), default=list(SCALING_SIZES))
     ap.add_argument("--no-scaling", dest="scaling", action="store_false")
-    ap.add_argument("--budget-minutes", type=float, default=27.0)
+    ap.add_argument("--budget-minutes", type=float, default=28.0)
     ap.add_argument("--cycles-share", type=float, default=0.7,
                     help="most of a scene's block Cycles may use")
-    ap.add_argument("--solve-share", type=float, default=0.6,
+    ap.add_argument("--solve-share", type=float, default=0.7,
                     help="most of the rest of a scene's block the global pass may use")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--no-readme", action="store_true")
@@ -1117,7 +1120,7 @@ def main(argv=None):
         args.rays = [4, 16]
         args.spp = [16, 64]
         args.scaling_sizes = [1000]
-        if args.budget_minutes == 27.0:
+        if args.budget_minutes == 28.0:
             args.budget_minutes = 6.0
         if args.out == str(RESULTS):
             args.out = str(REPO / "out" / "bench-quick")

@@ -14,6 +14,8 @@ import os
 import tempfile
 from collections import OrderedDict
 
+import numpy as np
+
 #: Solutions kept in memory (most recent last).
 MEMORY_SLOTS = 3
 
@@ -28,7 +30,7 @@ def cache_dir() -> str:
 _CODE_DIGEST = None
 #: The core modules a solution depends on: a cached solution made by other code is not reused.
 _SOLUTION_MODULES = ("scene", "geometry", "sampling", "form_factors", "hierarchy", "refinement",
-                     "shafts", "visibility", "lamps", "sky", "solver", "settings")
+                     "shafts", "visibility", "lamps", "sky", "solver", "settings", "importance")
 
 
 def _code_digest() -> str:
@@ -47,9 +49,16 @@ def _code_digest() -> str:
 
 
 def solution_key(scene, solver_settings) -> str:
+    """The cache key of a solve: scene content, settings, core code, and the camera when the
+    solve is refined for it (a solution refined for the whole scene serves any view)."""
     h = hashlib.sha1()
     h.update(scene.content_hash().encode())
     h.update(solver_settings.to_json().encode())
+    cam = scene.camera
+    if getattr(solver_settings, "importance", "scene") == "camera" and cam is not None:
+        h.update(np.ascontiguousarray(cam.matrix_world, np.float64).tobytes())
+        h.update(repr((cam.kind, int(cam.width), int(cam.height), float(cam.half_width),
+                       float(cam.half_height), float(cam.shift_x), float(cam.shift_y))).encode())
     h.update(_code_digest().encode())
     return h.hexdigest()[:20]
 

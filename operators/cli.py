@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("global pass")
     g.add_argument("--refine-tolerance", type=float)
     g.add_argument("--min-element-area", type=float)
+    g.add_argument("--refine-for", dest="importance", choices=("camera", "scene"),
+                   help="refine for the camera's view or the whole scene (default: the "
+                   "scene's setting; Automatic is the camera for renders, the scene for bakes)")
     g.add_argument("--visibility-rays", type=int)
     g.add_argument("--iteration-tolerance", type=float)
     g.add_argument("--memory-budget-mb", type=float)
@@ -77,7 +80,7 @@ def _overrides(a) -> dict:
     ov = {}
     for k in ("method", "rays", "samples_per_pixel", "seed", "refine_tolerance",
               "min_element_area", "visibility_rays", "iteration_tolerance", "memory_budget_mb",
-              "lightmap_resolution"):
+              "lightmap_resolution", "importance"):
         v = getattr(a, k)
         if v is not None:
             ov[k] = v

@@ -171,6 +171,7 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     solver = props.to_solver_settings()
     local = props.to_local_settings()
     ov = dict(overrides or {})
+    auto_importance = props.refine_for == 'AUTO' and "importance" not in ov
     for k in list(ov):
         hit = [t for t in (solver, local) if hasattr(t, k)]
         for target in hit:              # 'seed' is in both
@@ -185,6 +186,11 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
                                         report=report)
     warnings = list(warnings or [])
     core_scene.validate()
+    if auto_importance:
+        # Renders (and a Solve, whose solution the next Render reuses) refine for the camera;
+        # bakes, and scenes without a camera, for the whole scene.
+        solver.importance = "camera" if (core_scene.camera is not None
+                                         and not operation.startswith("bake")) else "scene"
     key = cache.solution_key(core_scene, solver)
     use_file = bool(ov.pop("cache_to_file", props.cache_to_file))
     sol, where = cache.lookup(key, core_scene, use_file=use_file)

@@ -115,7 +115,7 @@ class _RenderSubPanel:
 class RADIOSITY_PT_render_solver(_RenderSubPanel, bpy.types.Panel):
     bl_idname = "RADIOSITY_PT_render_solver"
     bl_label = "Global Pass"
-    draw = _prop_list("refine_tolerance", "min_element_area", "visibility_rays",
+    draw = _prop_list("refine_for", "refine_tolerance", "min_element_area", "visibility_rays",
                       "iteration_tolerance", "max_iterations", "memory_budget_mb",
                       "cache_to_file")
 

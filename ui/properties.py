@@ -74,13 +74,26 @@ class RadiositySettings(bpy.types.PropertyGroup):
         name="Refinement Tolerance", default=_SOLVER_DEFAULTS.refine_tolerance, min=1e-7,
         max=0.5, precision=6, step=0.001,
         description="A link is subdivided while the power it may carry in error exceeds this "
-                    "share of the scene's emitted power. Smaller: more elements and links, "
-                    "slower solve, smaller error")
+                    "share of the scene's emitted power (refining for the camera: of the "
+                    "image's mean radiosity). Smaller: more elements and links, slower solve, "
+                    "smaller error")
     min_element_area: FloatProperty(
         name="Minimum Element Size", default=_SOLVER_DEFAULTS.min_element_area, min=1e-9,
         max=0.5, precision=7, step=0.0001,
         description="Smallest element, as a share of the scene's total surface area. Smaller: "
                     "finer shadows in the solution, more memory and time")
+    refine_for: EnumProperty(
+        name="Refine For",
+        items=(('AUTO', "Automatic", "The camera's view when rendering, the whole scene when "
+                "baking"),
+               ('CAMERA', "Camera View", "Subdivide where the camera's image would change "
+                "(view importance): far, unseen surfaces stay coarse"),
+               ('SCENE', "Whole Scene", "Subdivide every surface alike, for bakes and for "
+                "rendering from any view")),
+        default='AUTO',
+        description="What the global pass refines for. A small room on a huge ground plane "
+                    "needs the camera's view: relative to the whole scene, the room is too "
+                    "small to be refined")
     memory_budget_mb: FloatProperty(
         name="Memory Budget (MB)", default=_SOLVER_DEFAULTS.memory_budget_mb, min=16.0,
         description="Refinement stops (with a warning) before elements and links exceed this")
@@ -149,7 +162,8 @@ class RadiositySettings(bpy.types.PropertyGroup):
             max_iterations=int(self.max_iterations),
             visibility_rays=int(self.visibility_rays),
             memory_budget_mb=_f(self.memory_budget_mb),
-            seed=int(self.seed))
+            seed=int(self.seed),
+            importance="camera" if self.refine_for == 'CAMERA' else "scene")
 
     def to_local_settings(self) -> LocalPassSettings:
         return LocalPassSettings(method=str(self.method), rays=int(self.rays),

@@ -109,9 +109,28 @@ def test_solve_reports_statistics_and_caches(ext, room):
     assert stats(room)["solution"] == "solved"
 
 
+def test_solution_key_follows_the_camera_only_when_refined_for_it(ext, room):
+    needs_module(ext, "operators.gather", "core.solver")
+    pipeline = ext_module("operators.pipeline")
+    assert room.radiosity.refine_for == 'AUTO'
+    prep = pipeline.prepare(bpy.context, room, "solve")
+    assert prep.solver.importance == "camera"
+    assert pipeline.prepare(bpy.context, room, "bake_vertex").solver.importance == "scene"
+    key = prep.key
+    room.camera.location.x += 0.3
+    assert pipeline.prepare(bpy.context, room, "solve").key != key
+    room.radiosity.refine_for = 'SCENE'
+    key = pipeline.prepare(bpy.context, room, "solve").key
+    room.camera.location.x -= 0.3
+    assert pipeline.prepare(bpy.context, room, "solve").key == key
+    assert pipeline.prepare(bpy.context, room, "solve",
+                            overrides={"importance": "camera"}).solver.importance == "camera"
+
+
 def test_solution_key_ignores_camera_and_follows_materials_and_settings(ext, room):
     needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
+    room.radiosity.refine_for = 'SCENE'          # refined for the camera, the key follows it
     key = pipeline.prepare(bpy.context, room, "solve").key
     room.camera.location.x += 0.3
     room.camera.rotation_euler.x += 0.1
@@ -239,6 +258,7 @@ def test_render_exr_file_is_linear_with_metadata(ext, room, tmp_path):
 
 def test_render_after_camera_move_reuses_solution(ext, room):
     needs_module(ext, "operators.gather", "core.solver", "core.render")
+    room.radiosity.refine_for = 'SCENE'          # refined for the camera, it would re-solve
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
     first = stats(room)
     assert first["solution"] == "solved" and "solve" in first["seconds"]
