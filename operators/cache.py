@@ -48,14 +48,16 @@ def _code_digest() -> str:
     return _CODE_DIGEST
 
 
-def solution_key(scene, solver_settings) -> str:
-    """The cache key of a solve: scene content, settings, core code, and the camera when the
-    solve is refined for it (a solution refined for the whole scene serves any view)."""
+def solution_key(scene, solver_settings, camera_in_key=False) -> str:
+    """The cache key of a solve: scene content, settings, core code, and with ``camera_in_key``
+    (Refine For: Camera View) the camera it is refined for. Otherwise a solution refined for
+    the camera is reused when the camera moves (renders from other views, animations): valid
+    everywhere, most accurate for the view it was solved for."""
     h = hashlib.sha1()
     h.update(scene.content_hash().encode())
     h.update(solver_settings.to_json().encode())
     cam = scene.camera
-    if getattr(solver_settings, "importance", "scene") == "camera" and cam is not None:
+    if camera_in_key and solver_settings.importance == "camera" and cam is not None:
         h.update(np.ascontiguousarray(cam.matrix_world, np.float64).tobytes())
         h.update(repr((cam.kind, int(cam.width), int(cam.height), float(cam.half_width),
                        float(cam.half_height), float(cam.shift_x), float(cam.shift_y))).encode())

@@ -172,6 +172,7 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     local = props.to_local_settings()
     ov = dict(overrides or {})
     auto_importance = props.refine_for == 'AUTO' and "importance" not in ov
+    camera_in_key = props.refine_for == 'CAMERA' or ov.get("importance") == "camera"
     for k in list(ov):
         hit = [t for t in (solver, local) if hasattr(t, k)]
         for target in hit:              # 'seed' is in both
@@ -191,7 +192,7 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
         # bakes, and scenes without a camera, for the whole scene.
         solver.importance = "camera" if (core_scene.camera is not None
                                          and not operation.startswith("bake")) else "scene"
-    key = cache.solution_key(core_scene, solver)
+    key = cache.solution_key(core_scene, solver, camera_in_key=camera_in_key)
     use_file = bool(ov.pop("cache_to_file", props.cache_to_file))
     sol, where = cache.lookup(key, core_scene, use_file=use_file)
     prep = Prepared(operation=operation, scene_name=scene.name, core_scene=core_scene,

@@ -87,7 +87,8 @@ class RadiositySettings(bpy.types.PropertyGroup):
         items=(('AUTO', "Automatic", "The camera's view when rendering, the whole scene when "
                 "baking"),
                ('CAMERA', "Camera View", "Subdivide where the camera's image would change "
-                "(view importance): far, unseen surfaces stay coarse"),
+                "(view importance): far, unseen surfaces stay coarse. Moving the camera "
+                "solves again (Automatic reuses the solution)"),
                ('SCENE', "Whole Scene", "Subdivide every surface alike, for bakes and for "
                 "rendering from any view")),
         default='AUTO',

@@ -116,13 +116,19 @@ def test_solution_key_follows_the_camera_only_when_refined_for_it(ext, room):
     prep = pipeline.prepare(bpy.context, room, "solve")
     assert prep.solver.importance == "camera"
     assert pipeline.prepare(bpy.context, room, "bake_vertex").solver.importance == "scene"
+    # Automatic: refined for the camera of the solve, reused when the camera moves
     key = prep.key
     room.camera.location.x += 0.3
-    assert pipeline.prepare(bpy.context, room, "solve").key != key
-    room.radiosity.refine_for = 'SCENE'
+    assert pipeline.prepare(bpy.context, room, "solve").key == key
+    # Camera View: keyed by the camera, so a camera move re-solves for the new view
+    room.radiosity.refine_for = 'CAMERA'
     key = pipeline.prepare(bpy.context, room, "solve").key
     room.camera.location.x -= 0.3
-    assert pipeline.prepare(bpy.context, room, "solve").key == key
+    key2 = pipeline.prepare(bpy.context, room, "solve").key
+    assert key2 != key
+    room.radiosity.refine_for = 'SCENE'
+    prep = pipeline.prepare(bpy.context, room, "solve")
+    assert prep.solver.importance == "scene" and prep.key not in (key, key2)
     assert pipeline.prepare(bpy.context, room, "solve",
                             overrides={"importance": "camera"}).solver.importance == "camera"
 
@@ -130,7 +136,6 @@ def test_solution_key_follows_the_camera_only_when_refined_for_it(ext, room):
 def test_solution_key_ignores_camera_and_follows_materials_and_settings(ext, room):
     needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
-    room.radiosity.refine_for = 'SCENE'          # refined for the camera, the key follows it
     key = pipeline.prepare(bpy.context, room, "solve").key
     room.camera.location.x += 0.3
     room.camera.rotation_euler.x += 0.1
@@ -258,7 +263,6 @@ def test_render_exr_file_is_linear_with_metadata(ext, room, tmp_path):
 
 def test_render_after_camera_move_reuses_solution(ext, room):
     needs_module(ext, "operators.gather", "core.solver", "core.render")
-    room.radiosity.refine_for = 'SCENE'          # refined for the camera, it would re-solve
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
     first = stats(room)
     assert first["solution"] == "solved" and "solve" in first["seconds"]
