@@ -71,6 +71,12 @@ def test_solve(cli, ext, saved_room, capsys):
     out = capsys.readouterr().out
     assert "solution solved" in out and "elements" in out
     assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 1
+    # --refine-for reaches the solver: the whole scene is another solution than the camera's
+    assert cli(["solve", "--visibility-rays", "2", "--refine-for", "scene"]) == 0
+    assert "solution solved" in capsys.readouterr().out
+    assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 2
+    assert cli(["solve", "--refine-for", "view"]) == 2
+    assert "invalid choice: 'view'" in capsys.readouterr().err
 
 
 def test_render_writes_png(cli, ext, saved_room, tmp_path, capsys):
