@@ -510,7 +510,7 @@ class Refiner:
         # What is held (node table with its spare capacity, links) plus this round's
         # candidates and their temporaries.
         used = self.h.nodes.nbytes() + self.links.nbytes() + len(self.link_dF) * 8 \
-            + pending * BYTES_PER_LINK * 4
+            + len(self.dropped_r) * 24 + pending * BYTES_PER_LINK * 4
         if used > self.settings.memory_budget_mb * 2 ** 20:
             if not self.budget_hit:
                 self.budget_hit = True
