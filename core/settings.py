@@ -19,9 +19,12 @@ class SolverSettings:
     """Global pass (hierarchical radiosity with clustering).
 
     refine_tolerance : power oracle threshold, as a fraction of the scene's total emitted power:
-        a link is refined while its transported-power uncertainty exceeds this share. Smaller is
-        slower and more accurate.
-    min_element_area : smallest element, as a fraction of the scene's total surface area.
+        a link is refined while its transported-power uncertainty exceeds this share (refining
+        for the camera: while the change it could make to the image, importance-weighted,
+        exceeds this share of the image's mean reflected radiosity). Smaller is slower and more
+        accurate.
+    min_element_area : smallest element, as a fraction of the scene's total surface area (for
+        the camera: of the area the image is spread over, see ``importance``).
     iteration_tolerance : stop iterating when the relative change of radiosity (max over
         elements, area-weighted) falls below this.
     max_iterations : hard stop for the solve loop (reported as not converged).
