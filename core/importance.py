@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from .local_pass import inverse_parametric
+from .render import _camera_frame, camera_rays
 
 #: Film samples traced to measure the direct importance (a jittered grid with the film's aspect).
 IMPORTANCE_SAMPLES = 1 << 16
@@ -40,8 +41,6 @@ class ViewImportance:
     """
 
     def __init__(self, hierarchy, camera, caster, rng, samples=IMPORTANCE_SAMPLES):
-        from .render import camera_rays
-
         W, H = max(int(camera.width), 1), max(int(camera.height), 1)
         ny = max(1, int(round(np.sqrt(samples * H / W))))
         nx = max(1, int(round(samples / ny)))
@@ -58,7 +57,6 @@ class ViewImportance:
         s, tt = inverse_parametric(sides.verts[side], sides.nverts[side], p)
         self.side, self.s, self.t = side, s, tt
         self.n_film = nx * ny
-        self.cast = nx * ny
         # Footprint of each sample on its surface: film cell solid angle (perspective) or film
         # cell area (orthographic), divided by the cosine at the surface.
         cell = (2 * camera.half_width / nx) * (2 * camera.half_height / ny)
@@ -67,13 +65,11 @@ class ViewImportance:
         if camera.kind == "ORTHO":
             foot = cell / cos_s
         else:
-            from .render import _camera_frame
             R, _ = _camera_frame(camera)
             cos_a = np.abs(d[hit] @ R[:, 2])
             foot = t[hit] ** 2 * cell * cos_a ** 3 / cos_s
         foot = foot[np.isfinite(foot) & (foot > 0)]
         self.effective_area = float(len(foot) ** 2 / np.sum(1.0 / foot)) if len(foot) else 0.0
-        self._leaf = None
 
     @property
     def hit_share(self):
@@ -81,8 +77,7 @@ class ViewImportance:
 
     def locate(self, hierarchy):
         """Current leaf of every sample (the hierarchy grows during refinement)."""
-        self._leaf = hierarchy.locate(self.side, self.s, self.t)
-        return self._leaf
+        return hierarchy.locate(self.side, self.s, self.t)
 
     def direct(self, hierarchy):
         """Direct importance ``W`` (n_nodes,): film share per unit area of every element and

@@ -415,12 +415,8 @@ class Refiner:
             recv, src, inherited_fv, F, dF = recv[live], src[live], inherited_fv[live], F[live], dF[live]
             if not len(recv):
                 break
-            rho = self.rho_max[recv]
-            if self.weight is not None:
-                rho = rho * self.weight[recv]
-            A = nd.area[recv]
-            B = self.bmax[src]
-            err = rho * B * dF * A
+            scale = self.transfer_scale(recv, src)
+            err = scale * dF
             can_r = self.splittable(recv)
             can_s = self.splittable(src)
             over_budget = bool(self._over_budget(len(recv)))
@@ -436,7 +432,7 @@ class Refiner:
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
             V, fv = self.link_visibility(recv[ai], src[ai], inherited_fv[ai])
-            unblocked = rho[ai] * B[ai] * F[ai] * A[ai]
+            unblocked = scale[ai] * F[ai]
             partial = (unblocked * self.visibility_uncertainty(V, fv) > threshold) \
                 & (can_r[ai] | can_s[ai]) & may_split
             # Pairs dropped that way are kept aside: a later pass, with solved radiosity or the
@@ -481,6 +477,14 @@ class Refiner:
             recv, src, inherited_fv = rr, ss, ff_
         return rounds
 
+    def transfer_scale(self, recv, src):
+        """What a link's form-factor error is multiplied by in the oracle (M,): the power it
+        moves per unit of form factor, ``rho_r B_s A_r``, times the receiver's view importance
+        when refining for a camera. Every error the refiner and the solver's later passes weigh
+        goes through this."""
+        scale = self.rho_max[recv] * self.bmax[src] * self.h.nodes.area[recv]
+        return scale if self.weight is None else scale * self.weight[recv]
+
     def visibility_uncertainty(self, V, fv):
         """How much of a link's unoccluded transfer its visibility estimate may be off by (M,).
 
@@ -499,10 +503,7 @@ class Refiner:
         r, s = self.dropped_r, self.dropped_s
         if not len(r):
             return r, s
-        err = self.rho_max[r] * self.bmax[s] * self.dropped_F * self.h.nodes.area[r]
-        if self.weight is not None:
-            err = err * self.weight[r]
-        back = err * self.hidden_share > threshold
+        back = self.transfer_scale(r, s) * self.dropped_F * self.hidden_share > threshold
         self.dropped_r, self.dropped_s, self.dropped_F = r[~back], s[~back], self.dropped_F[~back]
         return r[back], s[back]
 

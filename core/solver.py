@@ -88,16 +88,6 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     sky_power = float(np.pi * L_cells.max(axis=1).mean() * total_area / 4.0) if len(lit) else 0.0
     phi = emitted + float(total_power(lamps, total_area).max()) + sky_power
     threshold = settings.refine_tolerance * phi
-    if settings.importance == "camera" and scene.camera is not None:
-        # The first pass only has to find where the light goes; the camera's passes refine.
-        threshold *= CAMERA_FIRST_PASS_COARSENING
-    # First pass: non-emitting sources have no radiosity yet, so links between them would all
-    # be accepted at the coarsest level. Guess their radiosity as reflected ambient light
-    # (Cohen et al. 1988): the scene's power spread over its area, reflected 1/(1 - rho) times.
-    rho_mean = float((sides.rho.mean(axis=1) * sides.area).sum() / total_area)
-    H_amb = phi / total_area / max(1.0 - rho_mean, 0.05)
-    _ambient_bmax(ref, h, H_amb)
-
     view = None
     warnings = list(scene.warnings)
     if settings.importance == "camera":
@@ -109,6 +99,15 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             if view.hit_share == 0:
                 warnings.append("the camera sees no surface: refined for the whole scene")
                 view = None
+    if view is not None:
+        # The first pass only has to find where the light goes; the camera's passes refine.
+        threshold *= CAMERA_FIRST_PASS_COARSENING
+    # First pass: non-emitting sources have no radiosity yet, so links between them would all
+    # be accepted at the coarsest level. Guess their radiosity as reflected ambient light
+    # (Cohen et al. 1988): the scene's power spread over its area, reflected 1/(1 - rho) times.
+    rho_mean = float((sides.rho.mean(axis=1) * sides.area).sum() / total_area)
+    H_amb = phi / total_area / max(1.0 - rho_mean, 0.05)
+    _ambient_bmax(ref, h, H_amb)
 
     root = h.root
     cand_r = np.concatenate([[root], np.full(len(lamp_nodes) + len(sky_nodes), root)])
@@ -135,9 +134,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             # (and importance): form-factor uncertainty, and partial visibility of a link that
             # could carry more than the threshold (a sun link accepted on a large floor element
             # in pass 1 must be split once the camera says the floor matters).
-            scale = ref.rho_max[links.recv] * ref.bmax[links.src] * nd.area[links.recv]
-            if ref.weight is not None:
-                scale = scale * ref.weight[links.recv]
+            scale = ref.transfer_scale(links.recv, links.src)
             partial = scale * links.F * ref.visibility_uncertainty(
                 links.V, (links.flags & FULLY_VISIBLE) > 0) > threshold
             redo = ((scale * ref.link_dF > threshold) | partial) \
@@ -206,8 +203,9 @@ def _set_view_importance(ref, h, links, view, B, settings):
     reflected radiosity ``M = sum W A (B - E)`` (largest channel, as the oracle's ``B``; with
     ``B``, the lamp cube in roomfront's view set the scale for the light that bounced and cost
     0.7 points of rrmse_4x4). The threshold becomes ``refine_tolerance * M``: a link is refined
-    when its uncertainty could change the image's mean radiosity by that share. Seen uniformly, ``Y`` is about ``W / (1 - rho)`` and this is
-    the power oracle with the power actually delivered in place of the emitted power estimate.
+    when its uncertainty could change the image's mean radiosity by that share. Seen uniformly,
+    ``Y`` is about ``W / (1 - rho)`` and this is the power oracle with the power actually
+    delivered in place of the emitted power estimate.
     The smallest element becomes ``min_element_area`` of the area the image is spread over
     (:attr:`ViewImportance.effective_area`) instead of the whole scene's.
     """
