@@ -259,10 +259,14 @@ def clip_polygons(Q, d):
     valid = np.empty((m, 2 * K), bool)
     valid[:, 0::2] = ins
     valid[:, 1::2] = cross
-    order = np.argsort(~valid, axis=1, kind="stable")
+    # Compact the valid candidates to the front in order (a scatter by running count, which is
+    # cheaper than a stable sort of each row), then pad by repeating the last one.
     cnt = valid.sum(axis=1)
+    r, col = np.nonzero(valid)
+    src = np.zeros((m, 2 * K), np.int64)
+    src[r, (np.cumsum(valid, axis=1) - 1)[r, col]] = col
     take = np.minimum(np.arange(K + 1)[None], np.maximum(cnt - 1, 0)[:, None])
-    idx = np.take_along_axis(order, take, axis=1)
+    idx = np.take_along_axis(src, take, axis=1)
     return np.take_along_axis(cand, idx[..., None], axis=1), cnt
 
 

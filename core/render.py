@@ -11,7 +11,11 @@ Coverage and shading are decoupled
    here, no float64 refinement.
 2. **Edges** -- a pixel is an edge pixel when its samples disagree *or any of its 8 neighbours
    saw something else* (an edge that runs close to a pixel border is missed by the pixel's own
-   samples but not by its neighbours'). Edge pixels are resampled with :data:`EDGE_SAMPLES` rays.
+   samples but not by its neighbours'). Keys that differ only across a *smooth seam* (two
+   facets of one smooth-shaded surface, :func:`smooth_seams`) do not make an edge: the shading is
+   continuous there (a smooth sphere's facets cost the edge pass 40 % of its pixels before), and a
+   pixel whose samples saw three keys or more always is one. Edge pixels are resampled with
+   :data:`EDGE_SAMPLES` rays.
    Each (pixel, key) pair is a *group*. Its share of the pixel is, where possible, **exact**: the
    polygon is projected onto the film and clipped against the pixel square (a convex polygon
    clipped by a square); the exact area is used when every sample that falls inside that
@@ -177,17 +181,92 @@ class _Tracer:
         return key, d, rho
 
 
-def _edge_pixels(kmin, kmax, W, H):
-    """Pixels whose samples disagree or whose 8 neighbours' (min, max) keys differ from theirs."""
+def smooth_seams(scene):
+    """Sorted codes ``lo * (2P + 2) + hi`` of the key pairs (lo < hi) that meet at a *smooth
+    seam*: two polygons sharing an edge (both vertices at bitwise equal positions) with equal
+    shading normals at both ends (smooth shading), the same orientation and the same material,
+    object, reflectance, emission and sidedness; the front keys pair and so do the back keys.
+
+    Shading is continuous across such a seam -- it is no more a discontinuity than an element
+    boundary inside a polygon -- so a pixel that straddles one needs no exact coverage: the
+    facets of a smooth-shaded sphere are not edges. Flat shading (no ``poly_vertex_normals``)
+    has no smooth seams."""
+    vn = getattr(scene, "poly_vertex_normals", None)
+    P = int(scene.n_polygons)
+    if vn is None or P < 2:
+        return np.zeros(0, np.int64)
+    V = np.ascontiguousarray(scene.poly_vertices, np.float64).reshape(-1, 3) + 0.0   # -0 -> +0
+    _, vid = np.unique(V, axis=0, return_inverse=True)
+    vid = vid.reshape(P, 4)
+    nv = np.asarray(scene.poly_nverts)
+    # the edges (corner i, corner i + 1 mod nverts) of every polygon
+    corner = np.arange(4)
+    nxt = (corner[None] + 1) % nv[:, None]
+    real = corner[None] < nv[:, None]
+    pe, ce = np.nonzero(real)
+    ne = nxt[pe, ce]
+    va, vb = vid[pe, ce], vid[pe, ne]
+    swap = va > vb
+    ca, cb = np.where(swap, ne, ce), np.where(swap, ce, ne)     # corners at the lower / higher id
+    code = np.minimum(va, vb) * np.int64(vid.max() + 1) + np.maximum(va, vb)
+    order = np.argsort(code, kind="stable")
+    code, pe, ca, cb = code[order], pe[order], ca[order], cb[order]
+    same = np.nonzero(code[1:] == code[:-1])[0]                   # consecutive records share it
+    p, q = pe[same], pe[same + 1]
+    ok = p != q
+    vn = np.asarray(vn, np.float64)
+    for c_p, c_q in ((ca[same], ca[same + 1]), (cb[same], cb[same + 1])):
+        ok &= np.abs(vn[p, c_p] - vn[q, c_q]).max(axis=1) <= 1e-5
+    normal, _ = scene.poly_normals_areas()
+    ok &= np.einsum("ij,ij->i", normal[p], normal[q]) > 0
+    for attr in ("poly_material", "poly_object", "poly_two_sided", "poly_emits_back",
+                 "poly_reflectance", "poly_emission"):
+        a = np.asarray(getattr(scene, attr))
+        eq = a[p] == a[q]
+        ok &= eq.reshape(len(p), -1).all(axis=1)
+    p, q = p[ok], q[ok]
+    lo, hi = np.minimum(p, q), np.maximum(p, q)
+    base = np.int64(2 * P + 2)
+    codes = np.concatenate([(2 * lo) * base + 2 * hi, (2 * lo + 1) * base + 2 * hi + 1])
+    return np.unique(codes)
+
+
+def _seam(a, b, seams, base):
+    """True where keys a, b (equal shapes, a != b expected) meet at a smooth seam."""
+    if not len(seams):
+        return np.zeros(a.shape, bool)
+    code = np.minimum(a, b) * base + np.maximum(a, b)
+    pos = np.minimum(np.searchsorted(seams, code), len(seams) - 1)
+    return (seams[pos] == code) & (a >= 0) & (b >= 0)
+
+
+def _edge_pixels(kmin, kmax, W, H, seams=None, base=None, many=None):
+    """Pixels whose samples disagree or whose 8 neighbours' (min, max) keys differ from theirs.
+
+    ``seams`` (sorted pair codes, :func:`smooth_seams`; ``base`` the code's base): keys that
+    differ only across a smooth seam do not make an edge. ``many`` (H * W,) bool: pixels whose
+    samples saw more than two keys (always edges: kmin and kmax alone do not say what is
+    between)."""
     a = kmin.reshape(H, W); b = kmax.reshape(H, W)
-    edge = (a != b)
+    use = seams is not None and len(seams) > 0
+
+    def differ(x, y):
+        d = x != y
+        if use and d.any():
+            i = np.nonzero(d)
+            d[i] = ~_seam(x[i], y[i], seams, base)
+        return d
+
+    edge = differ(a, b)
+    if many is not None:
+        edge |= many.reshape(H, W)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy == 0 and dx == 0:
                 continue
             ys = slice(max(dy, 0), H + min(dy, 0)); yd = slice(max(-dy, 0), H + min(-dy, 0))
             xs = slice(max(dx, 0), W + min(dx, 0)); xd = slice(max(-dx, 0), W + min(-dx, 0))
-            diff = (a[ys, xs] != a[yd, xd]) | (b[ys, xs] != b[yd, xd])
+            diff = differ(a[ys, xs], a[yd, xd]) | differ(b[ys, xs], b[yd, xd])
             edge[yd, xd] |= diff
     return np.nonzero(edge.ravel())[0]
 
@@ -289,6 +368,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
 
     # 1. coverage -------------------------------------------------------------------------
     kmin = np.empty(npx, np.int64); kmax = np.empty(npx, np.int64)
+    three = np.zeros(npx, bool)                   # pixels whose samples saw 3 or more keys
     found_pix, found_key = [], []
     sky_sum = np.zeros((npx, 3)) if not sc.sky.is_black else None
     rho_sum = np.zeros((npx, 3)) if tr.textured else None
@@ -308,6 +388,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
             ks = np.sort(k2[many], axis=1)
             first = np.ones(ks.shape, bool)
             first[:, 1:] = ks[:, 1:] != ks[:, :-1]
+            three[block[many]] = first.sum(axis=1) > 2
             found_pix.append(np.repeat(block[many], spp)[first.ravel()])
             found_key.append(ks.ravel()[first.ravel()])
         if sky_sum is not None:
@@ -325,7 +406,11 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
 
     # 2. edges ----------------------------------------------------------------------------
     t = time.perf_counter()
-    edge = _edge_pixels(kmin, kmax, W, H)
+    seams = getattr(solution, "_smooth_seams", None)
+    if seams is None:
+        seams = smooth_seams(sc)
+        solution._smooth_seams = seams
+    edge = _edge_pixels(kmin, kmax, W, H, seams, np.int64(2 * sc.n_polygons + 2), three)
     wanted = np.ones(npx, bool)
     if pixels is not None:
         pm = np.asarray(pixels)

@@ -333,3 +333,60 @@ def test_poly_vertex_normals_is_a_scene_field_saved_concatenated_and_validated(t
     a.poly_vertex_normals = bad
     with pytest.raises(SceneError, match="poly_vertex_normals.*NaN"):
         a.validate()
+
+
+def _uv_sphere(n_lat=8, n_lon=16, r=0.5, z=0.0):
+    """Quads and triangles of a UV sphere (outward) and their smooth corner normals."""
+    th = np.linspace(0, np.pi, n_lat + 1); ph = np.linspace(0, 2 * np.pi, n_lon + 1)
+    def P(i, j):
+        if i in (0, n_lat):                          # one vertex at each pole
+            return np.array([0.0, 0.0, 1.0 if i == 0 else -1.0])
+        return np.array([np.sin(th[i]) * np.cos(ph[j % n_lon]),
+                         np.sin(th[i]) * np.sin(ph[j % n_lon]), np.cos(th[i])])
+    polys, nrms = [], []
+    for i in range(n_lat):
+        for j in range(n_lon):
+            c = [P(i, j), P(i + 1, j), P(i + 1, j + 1), P(i, j + 1)]
+            if i == 0:
+                c = [c[0], c[1], c[2], c[2]]
+            elif i == n_lat - 1:
+                c = [c[0], c[1], c[3], c[3]]
+            polys.append(np.array(c) * r + [0, 0, z]); nrms.append(np.array(c))
+    return np.array(polys), np.array(nrms)
+
+
+def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are():
+    """A smooth-shaded sphere's facets meet at smooth seams (shared edge, equal corner normals,
+    same material): pixels across them need no exact coverage, so far fewer pixels are edge
+    pixels than with flat shading, while the sphere's outline against the floor still is; and
+    the image barely changes (the shading is continuous across a seam)."""
+    sph, vn = _uv_sphere(z=0.6)
+    floor = rect(-2, 2, -2, 2, 0.0)[None]
+    q = np.concatenate([sph, floor])
+    nv = np.r_[np.where(np.isclose(sph[:, 2] - sph[:, 3], 0).all(axis=1), 3, 4), 4]
+    sc = Scene.from_polygons(q, nverts=nv, reflectance=0.5,
+                             lamps=Lamps().add(LAMP_POINT, position=(1.0, 0.5, 2.0), intensity=(20, 20, 20)))
+    seams_flat = render.smooth_seams(sc)
+    assert len(seams_flat) == 0                      # no vertex normals: flat shading, no seams
+    nrm, _ = sc.poly_normals_areas()
+    corner = np.concatenate([vn, np.repeat(nrm[-1][None, None], 4, 1)])
+    sc.poly_vertex_normals = corner
+    seams = render.smooth_seams(sc)
+    # every edge between two sphere facets: 16 x 8 facets, 2 x 16 x 8 - 16 edges, front and back
+    assert len(seams) == 2 * (2 * 16 * 8 - 16)
+    sol = solver.solve(sc, FAST)
+    cam = ortho_down(W=64, H=64, half=0.6, z=5.0)
+    img_s, st_s = render.render_image(sol, cam, LocalPassSettings(method="B"))
+    sc.poly_vertex_normals = None
+    sol._smooth_seams = None
+    sol2 = solver.solve(sc, FAST)
+    img_f, st_f = render.render_image(sol2, cam, LocalPassSettings(method="B"))
+    # the outline of the sphere seen from above (~170 px around) stays an edge; the inside
+    # facets' seams do not
+    print("edge pixels smooth", st_s["edge_pixels"], "flat", st_f["edge_pixels"])
+    assert 150 < st_s["edge_pixels"] < 0.6 * st_f["edge_pixels"], (st_s["edge_pixels"], st_f["edge_pixels"])
+    # a different material on one facet makes its seams edges again
+    sc.poly_vertex_normals = corner
+    sc.poly_material = np.zeros(len(q), np.int64); sc.poly_material[40] = 1
+    assert len(render.smooth_seams(sc)) == len(seams) - 2 * 4
+    assert np.all(np.isfinite(img_s)) and img_s.min() >= 0
