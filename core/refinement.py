@@ -428,6 +428,13 @@ class Refiner:
             to_cluster = self.is_primary[src] & (nd.kind[recv] == CLUSTER) \
                 & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
             split |= to_cluster
+            # Nor is it sent by a cluster: a cluster's one radiosity and its visibility over all
+            # its contents smear a lamp's light over directions it does not shine in (its
+            # unlit inside, its back faces). roomfront's open lamp box, linked to the floor as
+            # clusters, gave the floor 25 % too little direct light.
+            from_cluster = self.is_primary[src] & (nd.kind[src] == CLUSTER) \
+                & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
+            split |= from_cluster
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
@@ -458,7 +465,7 @@ class Refiner:
             as_ = np.where(can_s[si], nd.area[s], -1.0)
             # A source cluster containing a light source is opened first (RenderPark's rule).
             # Equal areas split the receiver (a relative margin keeps round-off from choosing).
-            split_src = as_ > ar * (1 + 1e-9)
+            split_src = (as_ > ar * (1 + 1e-9)) | from_cluster[si]
             fvi = inherited_fv[si]
             # If the pair was tested and found fully visible, the children inherit it.
             tested_fv = np.zeros(len(si), bool)

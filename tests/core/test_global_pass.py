@@ -303,3 +303,36 @@ def test_soft_falloff_lamp_factor():
     p = np.zeros((2, 3)); n = np.tile([0.0, 0, 1], (2, 1))
     f = lamp_mod.irradiance_factor(L, np.array([0, 1]), p, n)
     np.testing.assert_allclose(f, [1 / (1 + 0.25), 1.0], rtol=1e-12)
+
+
+def test_a_lamp_box_sends_its_light_from_its_elements_not_as_a_cluster():
+    """An open-topped lamp box (4 sides and a bottom, 0.25 m, two-sided, emitting from the outer
+    faces only) 2.25 m above a 4 m floor, solved coarsely (refine_tolerance 2e-3). Linked to the
+    floor as clusters, the box's one radiosity and its visibility over all its faces (the unlit
+    insides included) gave the floor 11 % too little direct light and single elements 49 % too
+    little; light from a cluster that holds emitters is now opened down to its elements. The
+    floor's irradiance is compared with the exact point-to-polygon direct light from the outer
+    faces at each leaf's centroid (the indirect light the lamp reflects back is below 1 %)."""
+    from core import form_factors as ff
+    floor = np.array([[[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]]], float)
+    box = scenes.box_faces((-0.125, -0.125, 2.25), (0.125, 0.125, 2.5), inward=False)
+    box = box[~np.isclose(box[:, :, 2].mean(axis=1), 2.5)]            # open top
+    q = np.concatenate([floor, box])
+    em = np.r_[0.0, np.full(len(box), 1000.0)]
+    sc = Scene.from_polygons(q, reflectance=0.5, emission=em, two_sided=True)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3))
+    h = sol.hierarchy; nd = h.nodes; n = nd.n; sd = h.sides
+    leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
+    fl = leaf[(sd.polygon[nd.side[leaf]] == 0) & ~sd.is_back[nd.side[leaf]]]
+    H = (sol.B[fl] - nd.emission[fl])[:, 0] / 0.5
+    nrm, _ = sc.poly_normals_areas()
+    m = len(fl)
+    exact = np.zeros(m)
+    for p in range(1, len(q)):
+        exact += 1000.0 * ff.point_to_polygon(
+            nd.centroid[fl], np.tile([0.0, 0.0, 1.0], (m, 1)), np.repeat(q[p][None], m, 0),
+            np.full(m, 4), poly_normals=np.repeat(nrm[p][None], m, 0))
+    A = nd.area[fl]
+    ratio = (A * H).sum() / (A * exact).sum()
+    assert abs(ratio - 1) < 0.05, ratio
+    assert np.abs(H / exact - 1).max() < 0.15, np.abs(H / exact - 1).max()
