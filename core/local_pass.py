@@ -292,6 +292,37 @@ def sample_convex(Q, u1, u2):
     return y, tot
 
 
+def _fan_share(tri_area):
+    """(N,) share of fan triangle (0, 1, 2) in the area of padded polygons whose two fan
+    triangles have areas ``tri_area`` (N, 2); 1 for triangles and degenerate polygons."""
+    tot = tri_area.sum(axis=1)
+    return np.where(tot > 0, tri_area[:, 0] / np.where(tot > 0, tot, 1.0), 1.0)
+
+
+def _fan_points(VT, fan0, idx, u1, u2):
+    """Uniform points (M, 3) on padded convex polygons ``idx`` (M,) of a component-major vertex
+    table VT (3, 4, N) for uniform (u1, u2): u1 picks fan triangle (0, 1, 2) or (0, 2, 3) by its
+    share ``fan0`` of the area and, rescaled, the point inside it with u2 (as
+    :func:`sample_convex`, with the shares precomputed)."""
+    f = fan0[idx]
+    second = u1 >= f
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(second, (u1 - f) / (1.0 - f), u1 / f)
+    w = np.clip(np.where(np.isfinite(w), w, 0.5), 0.0, 1.0)
+    sq = np.sqrt(w)
+    c1 = sq * (1.0 - u2)
+    c2 = sq * u2
+    a1 = np.where(second, 0.0, c1)
+    a2 = np.where(second, c1, c2)
+    a3 = np.where(second, c2, 0.0)
+    a0 = 1.0 - sq
+    out = np.empty((len(idx), 3))
+    for k in range(3):
+        Vk = VT[k]
+        out[:, k] = a0 * Vk[0, idx] + a1 * Vk[1, idx] + a2 * Vk[2, idx] + a3 * Vk[3, idx]
+    return out
+
+
 def stratified_pairs(rng, count, R):
     """(u1, u2) for ``count`` sets of R samples: a jittered k x k grid when R = k^2, else u1
     stratified in 1D and u2 random; shape (count * R,)."""
@@ -336,6 +367,15 @@ class LocalPass:
         self.tri_area = np.stack([
             0.5 * np.linalg.norm(np.cross(vv[:, 1] - vv[:, 0], vv[:, 2] - vv[:, 0]), axis=1),
             0.5 * np.linalg.norm(np.cross(vv[:, 2] - vv[:, 0], vv[:, 3] - vv[:, 0]), axis=1)], 1)
+        # Share of fan triangle (0, 1, 2) in each polygon's area, for sampling points uniformly
+        # (:func:`_fan_points`): element nodes, and the sides that cluster rays aim at.
+        self._fan0 = _fan_share(self.tri_area)
+        sd = h.sides
+        sv = np.asarray(sd.verts, np.float64)
+        self._side_verts_cm = np.ascontiguousarray(sv.transpose(2, 1, 0))
+        self._side_fan0 = _fan_share(np.stack([
+            0.5 * np.linalg.norm(np.cross(sv[:, 1] - sv[:, 0], sv[:, 2] - sv[:, 0]), axis=1),
+            0.5 * np.linalg.norm(np.cross(sv[:, 2] - sv[:, 0], sv[:, 3] - sv[:, 0]), axis=1)], 1))
         self.variation = self._subtree_variation()
         self.open_scale = self._irradiance_scale()
         self.open_tolerance = OPEN_TOLERANCE
@@ -1185,49 +1225,44 @@ class LocalPass:
                     np.cross(Pc[:, 1:4] - Pc[:, :1], Pc[:, 2:5] - Pc[:, :1]), axis=2)
                 okg[unc] = cc >= 3
                 clipped[unc] = True
-            cum = np.cumsum(area, axis=1)
-            okg &= cum[:, 2] > 0
-            # per ray: a fan triangle by area with u1 (rescaled), then uniform inside it
+            okg &= area.sum(axis=1) > 0
             at = np.full(len(kind_g), -1, np.int64)
             at[eg] = np.arange(len(eg))
             gr = at[rows[m]]
-            cg = cum[gr]
-            xu = u1[m] * cg[:, 2]
-            i = np.minimum((cg[:, 0] <= xu).astype(np.int64) + (cg[:, 1] <= xu), 2)
-            ri = np.arange(len(m))
-            prev = np.where(i > 0, cg[ri, np.maximum(i - 1, 0)], 0.0)
-            ai = area[gr, i]
-            w = np.clip(np.where(ai > 0, (xu - prev) / np.where(ai > 0, ai, 1.0), 0.5), 0.0, 1.0)
-            sq = np.sqrt(w)
-            uu = u2[m]
-            a0, a1, a2 = (1 - sq), sq * (1 - uu), sq * uu
-            NT = np.take(self._normal_cm, s, axis=1)                            # (3, g)
             tgt = np.empty((len(m), 3))
             rc = clipped[gr]
-            for part, table in ((~rc, None), (rc, Pc)):
-                j = np.nonzero(part)[0]
-                if not len(j):
-                    continue
-                g_, i_ = gr[j], i[j]
-                if table is None:
-                    # vertex v of element s at v * nn + s of the component-major table
-                    VT = self._verts_cm.reshape(3, -1)
-                    nn = self._verts_cm.shape[2]
-                    sj = s[g_]
-                    i0, i1, i2 = sj, (i_ + 1) * nn + sj, np.minimum(i_ + 2, 3) * nn + sj
-                else:
-                    VT = np.ascontiguousarray(table.reshape(-1, 3).T)            # (3, u * 5)
-                    pos = np.full(len(eg), -1, np.int64)
-                    pos[unc] = np.arange(len(unc)) * 5
-                    b0 = pos[g_]
-                    i0, i1, i2 = b0, b0 + i_ + 1, b0 + i_ + 2
-                for k in range(3):
-                    tgt[j, k] = (a0[j] * VT[k, i0] + a1[j] * VT[k, i1] + a2[j] * VT[k, i2]
-                                 + eps * NT[k, g_])
+            # Unclipped (most): the element's own two fan triangles, shares precomputed.
+            j = np.nonzero(~rc)[0] if rc.any() else np.arange(len(m))
+            if len(j):
+                tgt[j] = _fan_points(self._verts_cm, self._fan0, s[gr[j]], u1[m[j]], u2[m[j]])
+            # Clipped: a fan triangle (0, i+1, i+2) of the clipped polygon by area with u1
+            # (rescaled), then uniform inside it.
+            j = np.nonzero(rc)[0]
+            if len(j):
+                pos = np.full(len(eg), -1, np.int64)
+                pos[unc] = np.arange(len(unc))
+                g_ = gr[j]
+                cl_ = pos[g_]
+                cg = np.cumsum(area[unc], axis=1)[cl_]
+                xu = u1[m[j]] * cg[:, 2]
+                i = np.minimum((cg[:, 0] <= xu).astype(np.int64) + (cg[:, 1] <= xu), 2)
+                ri = np.arange(len(j))
+                prev = np.where(i > 0, cg[ri, np.maximum(i - 1, 0)], 0.0)
+                ai = area[g_, i]
+                w = np.clip(np.where(ai > 0, (xu - prev) / np.where(ai > 0, ai, 1.0), 0.5),
+                            0.0, 1.0)
+                sq = np.sqrt(w)
+                uu = u2[m[j]]
+                a0, a1, a2 = (1 - sq), sq * (1 - uu), sq * uu
+                P0 = Pc[cl_, 0]
+                P1 = Pc[cl_, i + 1]
+                P2 = Pc[cl_, i + 2]
+                tgt[j] = a0[:, None] * P0 + a1[:, None] * P1 + a2[:, None] * P2
+            tgt += eps * self._normal_cm[:, s[gr]].T
             ok = okg[gr]
             b = np.zeros(len(m), bool)
             if ok.any():
-                b[ok] = c.segment_blocked(og[eg][gr[ok]], tgt[ok])
+                b[ok] = c.segment_blocked(og[eg[gr[ok]]], tgt[ok])
             blocked[m] = b
             valid[m] = ok
         if not (kind != ELEMENT).any():
@@ -1247,10 +1282,8 @@ class LocalPass:
             wid = cum[pos] - lo_
             uu = np.clip(np.where(wid > 0, (xpos - lo_) / np.where(wid > 0, wid, 1.0), 0.5), 0, 1)
             side = h.side_order[pos]
-            sd = h.sides
-            Q = sd.verts[side]
-            y, _ = sample_convex(Q, uu, u2[m])
-            tgt = y + sd.normal[side] * eps
+            tgt = _fan_points(self._side_verts_cm, self._side_fan0, side, uu, u2[m])
+            tgt += h.sides.normal[side] * eps
             blocked[m] = c.segment_blocked(og[pm], tgt)
         m = np.nonzero(kind == LAMP)[0]
         if len(m):
