@@ -428,12 +428,15 @@ class Refiner:
             to_cluster = self.is_primary[src] & (nd.kind[recv] == CLUSTER) \
                 & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
             split |= to_cluster
-            # Nor is it sent by a cluster: a cluster's one radiosity and its visibility over all
-            # its contents smear a lamp's light over directions it does not shine in (its
-            # unlit inside, its back faces). roomfront's open lamp box, linked to the floor as
-            # clusters, gave the floor 25 % too little direct light.
-            from_cluster = self.is_primary[src] & (nd.kind[src] == CLUSTER) \
-                & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
+            # Nor is it sent by a cluster that also holds unlit faces: the cluster's one
+            # radiosity and its visibility over all its contents smear a lamp's light over
+            # directions it does not shine in (its unlit inside, its back faces). roomfront's
+            # open lamp box, linked to the floor as clusters, gave the floor 25 % too little
+            # direct light. A cluster that emits everywhere (an emissive sphere: its projected
+            # area is what the isotropic cluster assumes) keeps sending as a cluster: opening
+            # it made a 2,048-polygon glowing sphere's solve 2.2x slower for nothing.
+            from_cluster = self.is_primary[src] & ~self.all_emit[src] \
+                & (nd.kind[src] == CLUSTER) & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
             split |= from_cluster
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
@@ -540,6 +543,7 @@ class Refiner:
         self.bmax = np.concatenate([self.bmax, self.bmax[par]])
         self.rho_max = np.concatenate([self.rho_max, self.rho_max[par]])
         self.is_primary = np.concatenate([self.is_primary, self.is_primary[par]])
+        self.all_emit = np.concatenate([self.all_emit, self.all_emit[par]])
         if self.weight is not None:
             self.gathered = np.concatenate([self.gathered, self.gathered[par]])
             self.weight = np.concatenate(

@@ -296,6 +296,10 @@ def _init_refine_state(ref, h, fixed_B):
     ref.bmax[: len(fixed_B)] = np.maximum(ref.bmax[: len(fixed_B)], fixed_B.max(axis=1))
     ref.rho_max = np.where(kind == ELEMENT, nd.rho[:n].max(axis=1), 0.0)
     ref.is_primary = (kind == LAMP) | (kind == SKY) | ((kind == ELEMENT) & (em > 0))
+    # Clusters all of whose contents emit (an emissive sphere); the others that hold emitters
+    # also hold unlit faces (a lamp box's insides) and send their light from their elements.
+    ref.all_emit = ref.is_primary.copy()
+    ref.all_emit[kind == CLUSTER] = True
     # Clusters: maxima over their contents, bottom-up.
     levels = h.ancestors_levels()
     for lv in reversed(levels[1:]):
@@ -304,6 +308,7 @@ def _init_refine_state(ref, h, fixed_B):
         np.maximum.at(ref.bmax, par, ref.bmax[lv])
         np.maximum.at(ref.rho_max, par, ref.rho_max[lv])
         np.logical_or.at(ref.is_primary, par, ref.is_primary[lv])
+        np.logical_and.at(ref.all_emit, par, ref.all_emit[lv])
     ref.link_dF = np.zeros(0)
 
 
