@@ -106,6 +106,7 @@ reproducible whatever the thread timing).
 """
 from __future__ import annotations
 
+import hashlib
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -1481,6 +1482,15 @@ def texture_reflectance(scene, polygons, uv):
     return out, has
 
 
+def shading_normals_key(scene):
+    """A digest of the scene's shading normals (``poly_vertex_normals``, or flat)."""
+    vn = getattr(scene, "poly_vertex_normals", None)
+    if vn is None:
+        return "flat"
+    return hashlib.blake2b(np.ascontiguousarray(vn, np.float64).tobytes(),
+                           digest_size=16).hexdigest()
+
+
 def shade_points(solution, points, normals, polygons, settings: LocalPassSettings | None = None, *,
                  uv=None, reflectance=None, progress=None, cancel=None) -> ShadeResult:
     """Radiosity and irradiance at surface points (see the module docstring).
@@ -1498,8 +1508,12 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     summed over the worker threads).
     """
     lp = getattr(solution, "_local_pass", None)
-    if lp is None or lp.sol is not solution:
+    nk = shading_normals_key(solution.scene)
+    # A reused solution may take newly gathered shading normals (smooth <-> flat edits): the
+    # fits depend on them, so the cached local pass is rebuilt when they changed.
+    if lp is None or lp.sol is not solution or getattr(lp, "normals_key", None) != nk:
         lp = LocalPass(solution)
+        lp.normals_key = nk
         solution._local_pass = lp
     return lp.shade(points, normals, polygons, settings or LocalPassSettings(), uv=uv,
                     reflectance=reflectance, progress=progress, cancel=cancel)

@@ -34,6 +34,7 @@ A pixel inside one polygon costs one local-pass evaluation however many samples 
 """
 from __future__ import annotations
 
+import hashlib
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -206,12 +207,18 @@ def smooth_seams(scene):
     pe, ce = np.nonzero(real)
     ne = nxt[pe, ce]
     va, vb = vid[pe, ce], vid[pe, ne]
+    proper = va != vb                                  # a repeated vertex is no edge
+    pe, ce, ne, va, vb = pe[proper], ce[proper], ne[proper], va[proper], vb[proper]
     swap = va > vb
     ca, cb = np.where(swap, ne, ce), np.where(swap, ce, ne)     # corners at the lower / higher id
     code = np.minimum(va, vb) * np.int64(vid.max() + 1) + np.maximum(va, vb)
     order = np.argsort(code, kind="stable")
     code, pe, ca, cb = code[order], pe[order], ca[order], cb[order]
-    same = np.nonzero(code[1:] == code[:-1])[0]                   # consecutive records share it
+    # Consecutive records share the edge (of three polygons on one edge, the first and the
+    # third are not paired: that only leaves an edge pixel where a seam could be).
+    same = np.nonzero(code[1:] == code[:-1])[0]
+    if not len(same):
+        return np.zeros(0, np.int64)
     p, q = pe[same], pe[same + 1]
     ok = p != q
     vn = np.asarray(vn, np.float64)
@@ -229,6 +236,17 @@ def smooth_seams(scene):
     base = np.int64(2 * P + 2)
     codes = np.concatenate([(2 * lo) * base + 2 * hi, (2 * lo + 1) * base + 2 * hi + 1])
     return np.unique(codes)
+
+
+def _seam_key(scene):
+    """A digest of the scene arrays :func:`smooth_seams` reads besides the geometry."""
+    hsh = hashlib.blake2b(digest_size=16)
+    vn = getattr(scene, "poly_vertex_normals", None)
+    hsh.update(b"flat" if vn is None else np.ascontiguousarray(vn, np.float64).tobytes())
+    for attr in ("poly_material", "poly_object", "poly_two_sided", "poly_emits_back",
+                 "poly_reflectance", "poly_emission"):
+        hsh.update(np.ascontiguousarray(getattr(scene, attr)).tobytes())
+    return hsh.hexdigest()
 
 
 def _seam(a, b, seams, base):
@@ -258,8 +276,10 @@ def _edge_pixels(kmin, kmax, W, H, seams=None, base=None, many=None):
         return d
 
     edge = differ(a, b)
+    mm = None
     if many is not None:
-        edge |= many.reshape(H, W)
+        mm = many.reshape(H, W)
+        edge |= mm
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy == 0 and dx == 0:
@@ -267,6 +287,10 @@ def _edge_pixels(kmin, kmax, W, H, seams=None, base=None, many=None):
             ys = slice(max(dy, 0), H + min(dy, 0)); yd = slice(max(-dy, 0), H + min(-dy, 0))
             xs = slice(max(dx, 0), W + min(dx, 0)); xd = slice(max(-dx, 0), W + min(-dx, 0))
             diff = differ(a[ys, xs], a[yd, xd]) | differ(b[ys, xs], b[yd, xd])
+            if mm is not None:
+                # a neighbour that saw three keys or more: the middle one (an occluder's
+                # sliver, say) may reach into this pixel although kmin and kmax agree
+                diff |= mm[ys, xs]
             edge[yd, xd] |= diff
     return np.nonzero(edge.ravel())[0]
 
@@ -406,10 +430,14 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
 
     # 2. edges ----------------------------------------------------------------------------
     t = time.perf_counter()
-    seams = getattr(solution, "_smooth_seams", None)
-    if seams is None:
-        seams = smooth_seams(sc)
-        solution._smooth_seams = seams
+    # Cached per solution, keyed by what the seams depend on beyond the solved geometry: a
+    # cached solution is reused with newly gathered shading normals and materials.
+    seam_key = _seam_key(sc)
+    cached = getattr(solution, "_smooth_seams", None)
+    if cached is None or cached[0] != seam_key:
+        cached = (seam_key, smooth_seams(sc))
+        solution._smooth_seams = cached
+    seams = cached[1]
     edge = _edge_pixels(kmin, kmax, W, H, seams, np.int64(2 * sc.n_polygons + 2), three)
     wanted = np.ones(npx, bool)
     if pixels is not None:

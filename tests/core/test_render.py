@@ -355,19 +355,20 @@ def _uv_sphere(n_lat=8, n_lon=16, r=0.5, z=0.0):
     return np.array(polys), np.array(nrms)
 
 
-def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are():
+def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are(monkeypatch):
     """A smooth-shaded sphere's facets meet at smooth seams (shared edge, equal corner normals,
     same material): pixels across them need no exact coverage, so far fewer pixels are edge
-    pixels than with flat shading, while the sphere's outline against the floor still is; and
-    the image barely changes (the shading is continuous across a seam)."""
+    pixels than with flat shading, while the sphere's outline against the floor still is; the
+    image changes by well under 1 % (the shading is continuous across a seam); a facet with
+    its own corner normals or its own material has no seams; and the seams cached with a
+    solution follow the scene's normals when they change (a reused solution)."""
     sph, vn = _uv_sphere(z=0.6)
     floor = rect(-2, 2, -2, 2, 0.0)[None]
     q = np.concatenate([sph, floor])
     nv = np.r_[np.where(np.isclose(sph[:, 2] - sph[:, 3], 0).all(axis=1), 3, 4), 4]
     sc = Scene.from_polygons(q, nverts=nv, reflectance=0.5,
                              lamps=Lamps().add(LAMP_POINT, position=(1.0, 0.5, 2.0), intensity=(20, 20, 20)))
-    seams_flat = render.smooth_seams(sc)
-    assert len(seams_flat) == 0                      # no vertex normals: flat shading, no seams
+    assert len(render.smooth_seams(sc)) == 0         # no vertex normals: flat shading, no seams
     nrm, _ = sc.poly_normals_areas()
     corner = np.concatenate([vn, np.repeat(nrm[-1][None, None], 4, 1)])
     sc.poly_vertex_normals = corner
@@ -377,16 +378,39 @@ def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are():
     sol = solver.solve(sc, FAST)
     cam = ortho_down(W=64, H=64, half=0.6, z=5.0)
     img_s, st_s = render.render_image(sol, cam, LocalPassSettings(method="B"))
-    sc.poly_vertex_normals = None
-    sol._smooth_seams = None
-    sol2 = solver.solve(sc, FAST)
-    img_f, st_f = render.render_image(sol2, cam, LocalPassSettings(method="B"))
+    # the same solution with the seams ignored
+    with monkeypatch.context() as mp:
+        mp.setattr(render, "smooth_seams", lambda scene: np.zeros(0, np.int64))
+        sol._smooth_seams = None
+        img_n, st_n = render.render_image(sol, cam, LocalPassSettings(method="B"))
     # the outline of the sphere seen from above (~170 px around) stays an edge; the inside
     # facets' seams do not
-    print("edge pixels smooth", st_s["edge_pixels"], "flat", st_f["edge_pixels"])
-    assert 150 < st_s["edge_pixels"] < 0.6 * st_f["edge_pixels"], (st_s["edge_pixels"], st_f["edge_pixels"])
-    # a different material on one facet makes its seams edges again
+    assert 150 < st_s["edge_pixels"] < 0.6 * st_n["edge_pixels"], (st_s["edge_pixels"], st_n["edge_pixels"])
+    rel = np.abs(img_s.astype(float) - img_n).mean() / img_n.mean()
+    assert rel < 0.01, rel
+    assert np.all(np.isfinite(img_s)) and img_s.min() >= 0
+    # flat normals on the same (cached) solution: the cache follows, every facet edge counts
+    sc.poly_vertex_normals = None
+    _, st_f = render.render_image(sol, cam, LocalPassSettings(method="B"))
+    assert st_f["edge_pixels"] == st_n["edge_pixels"]
+    # a facet with its own corner normals (a crease) or its own material has no seams
+    sc.poly_vertex_normals = corner.copy()
+    sc.poly_vertex_normals[40] = nrm[40]
+    assert len(render.smooth_seams(sc)) == len(seams) - 2 * 4
     sc.poly_vertex_normals = corner
     sc.poly_material = np.zeros(len(q), np.int64); sc.poly_material[40] = 1
     assert len(render.smooth_seams(sc)) == len(seams) - 2 * 4
-    assert np.all(np.isfinite(img_s)) and img_s.min() >= 0
+
+
+def test_smooth_seams_of_polygons_that_share_no_edge_or_only_a_repeated_vertex():
+    """Two separate quads with vertex normals share no edge (no seams, no error); two quads
+    whose padded vertex repeats at a shared point share no edge either."""
+    a = rect(0, 1, 0, 1, 0.0); b = rect(2, 3, 0, 1, 0.0)
+    sc = Scene.from_polygons(np.stack([a, b]), reflectance=0.5)
+    sc.poly_vertex_normals = np.tile([0.0, 0.0, 1.0], (2, 4, 1))
+    assert len(render.smooth_seams(sc)) == 0
+    t1 = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [1, 1, 0]], float)      # repeated vertex
+    t2 = np.array([[1, 1, 0], [2, 1, 0], [2, 2, 0], [1, 1, 0]], float)
+    sc = Scene.from_polygons(np.stack([t1, t2]), nverts=np.array([4, 4]), reflectance=0.5)
+    sc.poly_vertex_normals = np.tile([0.0, 0.0, 1.0], (2, 4, 1))
+    assert len(render.smooth_seams(sc)) == 0
