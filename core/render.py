@@ -42,7 +42,8 @@ import numpy as np
 
 from . import sky as sky_mod
 from .geometry import polygon_point, shading_normals
-from .local_pass import inverse_parametric, shade_points, texture_reflectance
+from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
+                         texture_reflectance)
 from .settings import LocalPassSettings, check_cancel, report
 from .hierarchy import _ranges
 from .visibility import RayCaster
@@ -182,6 +183,11 @@ class _Tracer:
         return key, d, rho
 
 
+#: What two facets must share, besides an edge and their corner normals, to meet at a seam.
+_SEAM_ATTRS = ("poly_material", "poly_object", "poly_two_sided", "poly_emits_back",
+               "poly_reflectance", "poly_emission")
+
+
 def smooth_seams(scene):
     """Sorted codes ``lo * (2P + 2) + hi`` of the key pairs (lo < hi) that meet at a *smooth
     seam*: two polygons sharing an edge (both vertices at bitwise equal positions) with equal
@@ -226,8 +232,7 @@ def smooth_seams(scene):
         ok &= np.abs(vn[p, c_p] - vn[q, c_q]).max(axis=1) <= 1e-5
     normal, _ = scene.poly_normals_areas()
     ok &= np.einsum("ij,ij->i", normal[p], normal[q]) > 0
-    for attr in ("poly_material", "poly_object", "poly_two_sided", "poly_emits_back",
-                 "poly_reflectance", "poly_emission"):
+    for attr in _SEAM_ATTRS:
         a = np.asarray(getattr(scene, attr))
         eq = a[p] == a[q]
         ok &= eq.reshape(len(p), -1).all(axis=1)
@@ -240,11 +245,8 @@ def smooth_seams(scene):
 
 def _seam_key(scene):
     """A digest of the scene arrays :func:`smooth_seams` reads besides the geometry."""
-    hsh = hashlib.blake2b(digest_size=16)
-    vn = getattr(scene, "poly_vertex_normals", None)
-    hsh.update(b"flat" if vn is None else np.ascontiguousarray(vn, np.float64).tobytes())
-    for attr in ("poly_material", "poly_object", "poly_two_sided", "poly_emits_back",
-                 "poly_reflectance", "poly_emission"):
+    hsh = hashlib.blake2b(shading_normals_key(scene).encode(), digest_size=16)
+    for attr in _SEAM_ATTRS:
         hsh.update(np.ascontiguousarray(getattr(scene, attr)).tobytes())
     return hsh.hexdigest()
 

@@ -32,6 +32,33 @@ def box_faces(lo, hi, inward=True, subdivide=1):
     return np.array(quads)
 
 
+def uv_sphere(n_lat=8, n_lon=16, radius=0.5, center=(0.0, 0.0, 0.0)):
+    """A UV sphere, outward: polygons (n_lat * n_lon, 4, 3) (quads; the pole rings are
+    triangles repeating their last vertex, one shared vertex at each pole), their vertex
+    counts (N,) and smooth corner normals (N, 4, 3)."""
+    th = np.linspace(0, np.pi, n_lat + 1)
+    ph = np.linspace(0, 2 * np.pi, n_lon + 1)
+
+    def P(i, j):
+        if i in (0, n_lat):
+            return np.array([0.0, 0.0, 1.0 if i == 0 else -1.0])
+        return np.array([np.sin(th[i]) * np.cos(ph[j % n_lon]),
+                         np.sin(th[i]) * np.sin(ph[j % n_lon]), np.cos(th[i])])
+
+    nrms = []
+    for i in range(n_lat):
+        for j in range(n_lon):
+            c = [P(i, j), P(i + 1, j), P(i + 1, j + 1), P(i, j + 1)]
+            if i == 0:
+                c = [c[0], c[1], c[2], c[2]]
+            elif i == n_lat - 1:
+                c = [c[0], c[1], c[3], c[3]]
+            nrms.append(np.array(c))
+    nrms = np.array(nrms)
+    nverts = np.where((nrms[:, 2] == nrms[:, 3]).all(axis=1), 3, 4)
+    return nrms * radius + np.asarray(center, float), nverts, nrms
+
+
 def furnace_box(rho=0.5, emission=1.0, subdivide=2, size=1.0, offset=(0, 0, 0)):
     """A closed box (inward faces) with uniform reflectance and uniform emission."""
     q = box_faces(np.zeros(3) + offset, np.full(3, size) + offset, inward=True, subdivide=subdivide)

@@ -344,26 +344,7 @@ def test_a_cluster_that_emits_everywhere_still_sends_as_a_cluster():
     what the isotropic model assumes, so far walls keep receiving its light through cluster
     links (opening them all made a 2,048-facet sphere's solve 2.2x slower for the same links)."""
     from core.hierarchy import CLUSTER
-    nl, nlon = 16, 32
-    th = np.linspace(0, np.pi, nl + 1); ph = np.linspace(0, 2 * np.pi, nlon + 1)
-
-    def P(i, j):
-        if i in (0, nl):
-            return np.array([0.0, 0.0, 1.0 if i == 0 else -1.0])
-        return np.array([np.sin(th[i]) * np.cos(ph[j % nlon]),
-                         np.sin(th[i]) * np.sin(ph[j % nlon]), np.cos(th[i])])
-
-    polys = []
-    for i in range(nl):
-        for j in range(nlon):
-            c = [P(i, j), P(i + 1, j), P(i + 1, j + 1), P(i, j + 1)]
-            if i == 0:
-                c = [c[0], c[1], c[2], c[2]]
-            elif i == nl - 1:
-                c = [c[0], c[1], c[3], c[3]]
-            polys.append(np.array(c) * 0.3 + [2, 2, 1.5])
-    sph = np.array(polys)
-    nv = np.where(np.isclose(sph[:, 2], sph[:, 3]).all(axis=1), 3, 4)
+    sph, nv, _ = scenes.uv_sphere(16, 32, radius=0.3, center=(2, 2, 1.5))
     room = scenes.box_faces((0, 0, 0), (4, 4, 3), inward=True, subdivide=2)
     q = np.concatenate([sph, room])
     sc = Scene.from_polygons(q, nverts=np.r_[nv, np.full(len(room), 4)], reflectance=0.6,

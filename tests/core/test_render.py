@@ -335,26 +335,6 @@ def test_poly_vertex_normals_is_a_scene_field_saved_concatenated_and_validated(t
         a.validate()
 
 
-def _uv_sphere(n_lat=8, n_lon=16, r=0.5, z=0.0):
-    """Quads and triangles of a UV sphere (outward) and their smooth corner normals."""
-    th = np.linspace(0, np.pi, n_lat + 1); ph = np.linspace(0, 2 * np.pi, n_lon + 1)
-    def P(i, j):
-        if i in (0, n_lat):                          # one vertex at each pole
-            return np.array([0.0, 0.0, 1.0 if i == 0 else -1.0])
-        return np.array([np.sin(th[i]) * np.cos(ph[j % n_lon]),
-                         np.sin(th[i]) * np.sin(ph[j % n_lon]), np.cos(th[i])])
-    polys, nrms = [], []
-    for i in range(n_lat):
-        for j in range(n_lon):
-            c = [P(i, j), P(i + 1, j), P(i + 1, j + 1), P(i, j + 1)]
-            if i == 0:
-                c = [c[0], c[1], c[2], c[2]]
-            elif i == n_lat - 1:
-                c = [c[0], c[1], c[3], c[3]]
-            polys.append(np.array(c) * r + [0, 0, z]); nrms.append(np.array(c))
-    return np.array(polys), np.array(nrms)
-
-
 def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are(monkeypatch):
     """A smooth-shaded sphere's facets meet at smooth seams (shared edge, equal corner normals,
     same material): pixels across them need no exact coverage, so far fewer pixels are edge
@@ -362,10 +342,10 @@ def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are(monkeyp
     image changes by well under 1 % (the shading is continuous across a seam); a facet with
     its own corner normals or its own material has no seams; and the seams cached with a
     solution follow the scene's normals when they change (a reused solution)."""
-    sph, vn = _uv_sphere(z=0.6)
+    sph, snv, vn = scenes.uv_sphere(center=(0, 0, 0.6))
     floor = rect(-2, 2, -2, 2, 0.0)[None]
     q = np.concatenate([sph, floor])
-    nv = np.r_[np.where(np.isclose(sph[:, 2] - sph[:, 3], 0).all(axis=1), 3, 4), 4]
+    nv = np.r_[snv, 4]
     sc = Scene.from_polygons(q, nverts=nv, reflectance=0.5,
                              lamps=Lamps().add(LAMP_POINT, position=(1.0, 0.5, 2.0), intensity=(20, 20, 20)))
     assert len(render.smooth_seams(sc)) == 0         # no vertex normals: flat shading, no seams
