@@ -36,7 +36,7 @@ from .geometry import polygon_centroids, polygon_normals_areas
 __all__ = [
     "EDGE_TOL_REL", "CHEAP_ERR_C", "ISOTROPIC_COS", "point_to_polygon", "directions_to_polygon_at_infinity",
     "element_to_element", "element_to_element_cheap", "cheap_error_estimate",
-    "element_to_element_auto", "cluster_form_factor", "auto_order", "receiver_quadrature",
+    "element_to_element_auto", "cluster_form_factor", "clamped_cosine_series", "auto_order", "receiver_quadrature",
 ]
 
 #: A point closer than this fraction of the source polygon's size to the source's plane is
@@ -734,10 +734,34 @@ def element_to_element_auto(recv_verts, recv_nverts, src_verts, src_nverts, *, r
 ISOTROPIC_COS = 0.25
 
 
-def _cluster_cosine(mean_normal, w):
-    """A cluster's projected area per unit area towards unit directions ``w`` (N, 3), to first
-    order in spherical harmonics: ``clip(1/4 + (m . w) / 2, 0, 1)``; ``1/4`` (isotropic) when
-    ``mean_normal`` is None."""
+def clamped_cosine_series(w):
+    """(N, 10) coefficients ``c(w)`` of a quadratic stand-in for the clamped cosine,
+    ``max(n . w, 0) ~ q(n . w) = 1/8 + (n . w)/2 + (3/8)(n . w)^2 = c(w) . [1, n, n n^T]`` for unit
+    directions w (N, 3), the symmetric ``n n^T`` as (xx, yy, zz, xy, xz, yz) (see
+    :mod:`core.clusters`). Dotted with a cluster's area-weighted normal moments it gives the
+    cluster's projected area towards w; with its radiosity-weighted moments, the power it sends
+    there.
+
+    ``q`` is the quadratic that is exact face-on (``q(1) = 1``) and behind (``q(-1) = 0``) and
+    keeps the clamped cosine's mean over the sphere (1/4, so isotropic contents still show a
+    quarter of their area). The truncated Legendre series, ``1/4 + x/2 + (5/32)(3x^2 - 1)``, is
+    closer on average but shows 1/16 of a face from behind: a cluster holding only a one-sided
+    lamp panel then lit what stood behind the panel with 6 % of its radiosity."""
+    w = np.asarray(w, np.float64)
+    q = 3.0 / 8.0
+    return np.concatenate([np.full((len(w), 1), 1.0 / 8.0), 0.5 * w, q * w * w,
+                           2 * q * w[:, [0]] * w[:, [1]], 2 * q * w[:, [0]] * w[:, [2]],
+                           2 * q * w[:, [1]] * w[:, [2]]], axis=1)
+
+
+def _cluster_cosine(mean_normal, w, moments=None):
+    """A cluster's projected area per unit area towards unit directions ``w`` (N, 3), clipped to
+    [0, 1]: to second order when its normal ``moments`` (N, 10) are given
+    (:func:`clamped_cosine_series`), else to first order in spherical harmonics,
+    ``1/4 + (m . w) / 2``; ``1/4`` (isotropic) when neither is."""
+    if moments is not None:
+        k = np.einsum("ij,ij->i", clamped_cosine_series(w), np.asarray(moments, np.float64))
+        return np.clip(k, 0.0, 1.0)
     if mean_normal is None:
         return ISOTROPIC_COS
     m = np.asarray(mean_normal, np.float64)
@@ -747,7 +771,7 @@ def _cluster_cosine(mean_normal, w):
 def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
                         src_center, src_normal, src_area, src_is_cluster, *, src_radius=None,
                         recv_radius=None, one_sided=True, src_mean_normal=None,
-                        recv_mean_normal=None):
+                        recv_mean_normal=None, src_moments=None, recv_moments=None):
     """Bounded estimate and conservative upper bound of F receiver <- source, either end a cluster.
 
     Rule (isotropic clustering: F. Sillion, "A unified hierarchical algorithm for global
@@ -800,6 +824,14 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
         push (with 1/4, a wall of coplanar elements facing the source received a quarter of
         its light; in closed random rooms at coarse settings this alone took the mean energy
         lost from 22 % to 13 %).
+    src_moments, recv_moments : (N, 10) float64 or None, a cluster end's area-normalised normal
+        moments ``[1, m, mean of n n^T]`` (:meth:`core.clusters.ClusterProjection.moments`).
+        When given they replace the mean normal: the cosine is the projected area to second
+        order, ``c(w) . moments`` (:func:`clamped_cosine_series`), which sees a flat one-sided
+        patch face-on at its whole area and from behind at none (first order: 0.75 and 0), and
+        a two-sided one face-on at half its (two-sided) area (first order: a quarter, whatever
+        its orientation). On roomfront the first order
+        put cluster sources' form factors 18 % below a ray count of what they cover.
 
     Returns
     -------
@@ -827,8 +859,8 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
     c_s = -np.einsum("ij,ij->i", ns, u)
     c_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), c_s.shape), c_s, np.abs(c_s))
     # Each end faces the other along +u (receiver) or -u (source).
-    k_r = np.where(rc, _cluster_cosine(recv_mean_normal, u), np.maximum(c_r, 0.0))
-    k_s = np.where(sc, _cluster_cosine(src_mean_normal, -u), np.maximum(c_s, 0.0))
+    k_r = np.where(rc, _cluster_cosine(recv_mean_normal, u, recv_moments), np.maximum(c_r, 0.0))
+    k_s = np.where(sc, _cluster_cosine(src_mean_normal, -u, src_moments), np.maximum(c_s, 0.0))
     F = _disc(As, k_r, k_s, d * d)
 
     sep = d > rr + rs

@@ -270,25 +270,25 @@ class Hierarchy:
             nd.emission[par] *= w[:, None]
         nd.centroid[cl] = 0.5 * (nd.lo[cl] + nd.hi[cl])
 
+    @property
+    def projection(self):
+        """The nodes' normal moments and the clusters' projected radiosity
+        (:class:`core.clusters.ClusterProjection`), built on first use."""
+        p = getattr(self, "_projection", None)
+        if p is None:
+            from .clusters import ClusterProjection
+            p = self._projection = ClusterProjection(self)
+        return p
+
     def mean_normals(self, nodes: np.ndarray) -> np.ndarray:
         """Area-weighted mean normal (k, 3) of each node's sides (length <= 1; a unit normal
         for an element, shorter for a cluster whose sides face several ways)."""
-        nd = self.nodes
-        nodes = np.asarray(nodes, np.int64)
-        cum = getattr(self, "_cum_vector_area", None)
-        if cum is None:
-            sd = self.sides
-            va = sd.normal[self.side_order] * sd.area[self.side_order, None]
-            cum = np.concatenate([np.zeros((1, 3)), np.cumsum(va, axis=0)])
-            self._cum_vector_area = cum
-        out = nd.normal[nodes].copy()
-        cl = nd.kind[nodes] == CLUSTER
-        if cl.any():
-            c = nodes[cl]
-            a = nd.area[c]
-            v = cum[nd.side_end[c]] - cum[nd.side_start[c]]
-            out[cl] = np.where(a[:, None] > 0, v / np.where(a > 0, a, 1.0)[:, None], 0.0)
-        return out
+        return self.projection.moments(nodes)[:, 1:4]
+
+    def normal_moments(self, nodes: np.ndarray) -> np.ndarray:
+        """Area-normalised normal moments (k, 10) ``[1, mean n, mean n n^T]`` of each node's
+        sides (see :mod:`core.clusters`)."""
+        return self.projection.moments(nodes)
 
     # ------------------------------------------------------------------ elements
     def split_elements(self, elems: np.ndarray) -> None:

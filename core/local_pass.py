@@ -41,7 +41,9 @@ Form factors FF(x, src)
   (:func:`lambert_horizon_clipped`, no degeneracy possible there); only points on a source's
   plane or edge go through :func:`core.form_factors.point_to_polygon` with clipping and the
   on-edge limit, nudged into x's own leaf.
-* clusters: the bounded isotropic estimate of :func:`core.form_factors.cluster_form_factor`;
+* clusters: the bounded estimate of :func:`core.form_factors.cluster_form_factor` with the
+  cluster's projected area to second order, times its projected radiosity towards the point's
+  leaf (:mod:`core.clusters`) in place of its mean;
 * lamps: ``cos / d^2`` (times the spot cone); sky cells: Lambert's formula at infinity.
 
 Per point they are not evaluated one by one. :meth:`LocalPass.prepare` fits, per virtual link,
@@ -116,6 +118,7 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .geometry import shading_normals
+from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
 from .settings import LocalPassSettings, check_cancel, report, validate_local
 
@@ -358,6 +361,9 @@ class LocalPass:
         n = nd.n
         self.kind = nd.kind[:n].copy()
         self.lum = solution.B.mean(axis=1)
+        # Cluster sources show each leaf their projected radiosity towards it (core.clusters).
+        self._box_centre = 0.5 * (nd.lo[:n] + nd.hi[:n])
+        self._radiosity_moments = h.projection.radiosity_moments(solution.B[:n])
         self.size = np.linalg.norm(nd.hi[:n] - nd.lo[:n], axis=1)
         # Component-major copies for the form-factor kernels' gathers: (3, 4, n), (3, n).
         self._verts_cm = np.ascontiguousarray(nd.verts[:n].transpose(2, 1, 0))
@@ -826,7 +832,8 @@ class LocalPass:
         times["form_factors"] += time.perf_counter() - t
         # ---- base sum with the stored (F: fully visible = 1) visibility
         t = time.perf_counter()
-        wB = Vbar[:, None] * B[esrc]                              # (Ne, 3)
+        Be = self._source_radiosity(esrc, ul[lo])                # (Ne, 3)
+        wB = Vbar[:, None] * Be
         mono = None
         if fitted.any():
             mono = _monomials(x, leaves, *frames)                 # in each point's leaf frame
@@ -855,7 +862,7 @@ class LocalPass:
         if len(pe):
             w = FFx * Vbar[pe]
             for ch in range(3):
-                H[:, ch] += np.bincount(pp, weights=w * B[esrc[pe], ch], minlength=n)
+                H[:, ch] += np.bincount(pp, weights=w * Be[pe, ch], minlength=n)
         times["sum"] += time.perf_counter() - t
 
         def ff_at(pt, e):
@@ -907,12 +914,12 @@ class LocalPass:
                 V = np.where(nv > 0, vis / np.where(nv > 0, nv, 1.0), Vbar[re])
                 d = f * (V - Vbar[re])
                 for ch in range(3):
-                    H[:, ch] += np.bincount(rp, weights=d * B[esrc[re], ch], minlength=n)
+                    H[:, ch] += np.bincount(rp, weights=d * Be[re, ch], minlength=n)
         elif method in ("E", "F"):
             Nr = int(settings.rays)
             # Leaf-level distribution over the sampled entries (the paper's: per node).
             S = (fmax > 0) if method == "E" else (fmax > 0) & ~fully
-            c = np.where(S, self.lum[esrc] * fmean * eV, 0.0)
+            c = np.where(S, Be.mean(axis=1) * fmean * eV, 0.0)
             nS = np.bincount(lo, weights=S, minlength=len(ul))
             Dl = np.bincount(lo, weights=c, minlength=len(ul))
             u = float(settings.uniform_share)
@@ -972,11 +979,23 @@ class LocalPass:
                 vb = Vbar[ge]
                 d = np.where(cert, gf * (vs / ni - vb), gf * (vs - ni * vb) / (Nr * pk))
                 for ch in range(3):
-                    H[:, ch] += np.bincount(gp, weights=d * B[esrc[ge], ch], minlength=n)
+                    H[:, ch] += np.bincount(gp, weights=d * Be[ge, ch], minlength=n)
         times["rays"] += time.perf_counter() - t
         # The correction of a rarely drawn link can dip below 0; irradiance cannot.
         np.maximum(H, 0.0, out=H)
         return H, nrays, M, counts, times
+
+    def _source_radiosity(self, src, leaves):
+        """Radiosity (M, 3) that sources ``src`` (M,) send to ``leaves`` (M,): the stored
+        one, or for a cluster its projected radiosity towards the leaf (:mod:`core.clusters`)."""
+        B = self.sol.B[src]
+        cm = np.nonzero(self.kind[src] == CLUSTER)[0]
+        if len(cm):
+            s = src[cm]
+            w = cluster_directions(self._box_centre[s], self.h.nodes.centroid[leaves[cm]])
+            B[cm] = ProjectedRadiosity(self.h.projection, s, w)(self.sol.B,
+                                                                self._radiosity_moments)
+        return B
 
     # ------------------------------------------------------------------ form factors
     def _leaf_nodes(self, ul):
@@ -1074,7 +1093,7 @@ class LocalPass:
                                           nd.centroid[s], nd.normal[s], nd.area[s],
                                           np.ones(k, bool), src_radius=0.5 * self.size[s],
                                           recv_radius=np.zeros(k),
-                                          src_mean_normal=self.h.mean_normals(s))
+                                          src_moments=self.h.normal_moments(s))
             F[m] = f
         m = kind == LAMP
         if m.any():

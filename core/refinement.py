@@ -121,7 +121,7 @@ class Refiner:
                 0.5 * (nd.lo[s] + nd.hi[s]), nd.normal[s], nd.area[s], sc,
                 src_radius=0.5 * np.linalg.norm(nd.hi[s] - nd.lo[s], axis=1),
                 recv_radius=0.5 * np.linalg.norm(nd.hi[r] - nd.lo[r], axis=1),
-                src_mean_normal=h.mean_normals(s), recv_mean_normal=h.mean_normals(r))
+                src_moments=h.normal_moments(s), recv_moments=h.normal_moments(r))
             F[m] = f
             # A cluster estimate is an approximation even when bounds agree: keep it refinable.
             dF[m] = np.maximum(np.maximum(fu - f, 0.0), f)

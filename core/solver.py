@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from . import sky as sky_mod
+from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hierarchy, Links,
                         Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
@@ -232,8 +233,12 @@ def _gathered_importance(h, links, W):
     leaf's reflectance (gather ``F V B`` over the links from pulled sources, push the irradiance
     down); its transpose sums ``rho A Y`` of the leaves up to every receiver (``pull_sum``),
     sends it back along each link to the source, and shares it out to the source's leaves by
-    area (``push_pulled``). The exact transpose, not reciprocity: the hierarchy's links in the
-    two directions are estimated separately. Jacobi iteration to :data:`IMPORTANCE_TOLERANCE`."""
+    area (``push_pulled``). The transpose, not reciprocity: the hierarchy's links in the two
+    directions are estimated separately. It is exact but for cluster sources, whose share goes
+    to their contents by area although they send each receiver their projected radiosity
+    (:mod:`core.clusters`): the exact share, :func:`_sent_back`, is kept for the column
+    balance, where energy depends on it, and spared here, where the weight only orders
+    refinement. Jacobi iteration to :data:`IMPORTANCE_TOLERANCE`."""
     nd = h.nodes
     n = nd.n
     kind = nd.kind[:n]
@@ -411,6 +416,10 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     surf = (kind[src] == ELEMENT) | (kind[src] == CLUSTER)
     rs, ss, ws = recv[surf], src[surf], w[surf]
     rp, sp, wp = recv[~surf], src[~surf], w[~surf]
+    # Cluster sources send their projected radiosity towards each receiver (core.clusters):
+    # the clamped-cosine series of the link's direction, fixed, and the cluster's radiosity
+    # moments, gathered from the sides every iteration.
+    from_cl, projected = _cluster_sources(h, rs, ss)
 
     push_down = plan.push
 
@@ -424,7 +433,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    rows = _RowScales(plan, leaf, inner, closed, rho, rs, ss, ws, target)
+    rows = _RowScales(plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl, projected)
     row, scale = rows(None)
     col = np.ones(n)
     if closed.any():
@@ -461,6 +470,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
     balanced = bool(np.any(col[leaf] != 1.0))
+    rates, last_change = [], None
     for it in range(1, settings.max_iterations + 1):
         if it % 8 == 0:
             check_cancel(cancel)
@@ -472,8 +482,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
             Bs = plan.pull(Bs, inner)
         else:
             Bs = B
+        Bl = Bs[ss]
+        if len(from_cl):
+            Bl[from_cl] = projected(Bs)
         for c in range(3):
-            H[:, c] = np.bincount(rs, weights=ws * Bs[ss, c], minlength=n)
+            H[:, c] = np.bincount(rs, weights=ws * Bl[:, c], minlength=n)
         H_down = push_down(H)
         H_down[leaf] *= scale[leaf, None]
         H_down += H_prim_down
@@ -483,8 +496,20 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         num = (np.abs(cur - prev).sum(axis=1) * aw).sum()
         den = (np.abs(cur).sum(axis=1) * aw).sum()
         change = num / den if den > 0 else 0.0
-        # A-posteriori bound on the remaining error: q/(1 - q) * |B_k - B_{k-1}|.
-        q = min(contraction, 0.999999)
+        # A-posteriori bound on the remaining error: q/(1 - q) * |B_k - B_{k-1}|, q the
+        # operator's contraction. Where the largest row bound reaches 1 it proves nothing (and
+        # q = 1 - 1e-6 asked for changes below 1e-10: the classroom iterated 55 to 270 times);
+        # there q is the observed rate of decay of the changes instead, the largest of the
+        # last OBSERVED_RATES ratios (the estimate the bound tends to as the slowest mode
+        # takes over); while that rate is not below 1 the bound stays as large as before.
+        if contraction < 1:
+            q = contraction
+        else:
+            if last_change is not None and last_change > 0:
+                rates.append(change / last_change)
+            q = max(rates[-OBSERVED_RATES:]) if len(rates) >= OBSERVED_RATES else 1.0
+        last_change = change
+        q = min(q, 0.999999)
         residual = change * q / (1 - q) if q > 0 else change
         prev = cur.copy()
         if residual < settings.iteration_tolerance:
@@ -493,6 +518,38 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         warnings.append("the iteration may not converge: a reflectance times a form-factor row "
                         "sum reaches 1")
     return B, H + H_prim, H_down, it, float(residual), warnings
+
+
+#: Ratios of successive changes whose largest stands for the contraction where the row bound
+#: does not (see ``_iterate``).
+OBSERVED_RATES = 3
+
+
+def _cluster_sources(h, rs, ss):
+    """Surface links whose source is a cluster (positions (k,)) and the projected radiosity
+    (:class:`core.clusters.ProjectedRadiosity`) each sends towards its receiver, from box
+    centre to box centre as the form factor was estimated; (empty, None) when there are none."""
+    nd = h.nodes
+    from_cl = np.nonzero(nd.kind[ss] == CLUSTER)[0]
+    if not len(from_cl):
+        return from_cl, None
+    s, r = ss[from_cl], rs[from_cl]
+    c_s = 0.5 * (nd.lo[s] + nd.hi[s])
+    c_r = 0.5 * (nd.lo[r] + nd.hi[r])
+    return from_cl, ProjectedRadiosity(h.projection, s, cluster_directions(c_s, c_r))
+
+
+def _sent_back(from_cl, projected, rs, ss, y, n):
+    """Per node (n,): what the links carry back to their sources (``y`` (M,) per link) for a
+    transpose-pull to spread down, the transpose of gathering: at the source node, except
+    that a cluster source's share goes to its sides by their weight in its projected radiosity
+    (:meth:`core.clusters.ProjectedRadiosity.adjoint`)."""
+    if not len(from_cl):
+        return np.bincount(ss, weights=y, minlength=n)
+    keep = np.ones(len(ss), bool)
+    keep[from_cl] = False
+    out = np.bincount(ss[keep], weights=y[keep], minlength=n)
+    return out + projected.adjoint(y[from_cl], n)
 
 
 #: Row and column scaling rounds of :func:`_balance_rows_and_columns` at most, and the change of
@@ -512,18 +569,25 @@ class _RowScales:
     capping rows at 1 would remove energy systematically: the hierarchy's row errors are
     two-sided). Every scale is at least 0.5."""
 
-    def __init__(self, plan, leaf, inner, closed, rho, rs, ss, ws, target):
+    def __init__(self, plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl=None,
+                 projected=None):
         self.plan, self.leaf, self.inner, self.closed = plan, leaf, inner, closed
         self.rho_max = rho.max(axis=1)
         self.rs, self.ss, self.ws, self.target = rs, ss, ws, target
+        self.from_cl = np.zeros(0, np.int64) if from_cl is None else from_cl
+        self.projected = projected
 
     def __call__(self, col):
         n = len(self.leaf)
         w = self.ws
         if col is not None:
-            # what a source sends carries its column scale, pulled up like B
+            # what a source sends carries its column scale, pulled up like B (a cluster
+            # source's: projected towards the receiver, as its radiosity is)
             D = self.plan.pull(np.where(self.leaf, col, 0.0)[:, None], self.inner)
-            w = w * D[self.ss, 0]
+            Ds = D[self.ss, 0]
+            if len(self.from_cl):
+                Ds[self.from_cl] = self.projected(D)[:, 0]
+            w = w * Ds
         row = self.plan.push(np.bincount(self.rs, weights=w, minlength=n)[:, None])[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             pos = row > 0
@@ -557,7 +621,7 @@ def _balance_rows_and_columns(rows, area):
         row, x_new = rows(col)
         # columns: the share of each closed leaf's power that arrives, with the row scales
         R = plan.pull_sum(np.where(leaf, area * x_new, 0.0))
-        U = plan.push_pulled(np.bincount(ss, weights=ws * R[rs], minlength=n))
+        U = plan.push_pulled(_sent_back(rows.from_cl, rows.projected, rs, ss, ws * R[rs], n))
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where(area > 0, col * U / np.where(area > 0, area, 1.0), 1.0)
             col_new = np.where(closed & (c > 0), np.clip(col / np.where(c > 0, c, 1.0), 0.5, 2.0),
