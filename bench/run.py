@@ -80,9 +80,9 @@ C_EXTRA_RAYS = (1,)
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
-#: The classroom's global pass, refined for the camera, takes about 4.5 min of its block.
-WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 2.2,
-           "scaling": 0.9}
+#: The classroom's global pass, refined for the camera, takes about 5 min of its block.
+WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 2.5,
+           "scaling": 0.8}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
                "p99", "status")
