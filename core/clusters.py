@@ -82,7 +82,7 @@ class ClusterProjection:
         if cl.any():
             c = nodes[cl]
             a = nd.area[c]
-            v = self._cum[nd.side_end[c]] - self._cum[nd.side_start[c]]
+            v = self.range_moments(c)
             out[cl] = np.where(a[:, None] > 0, v / np.where(a > 0, a, 1.0)[:, None], 0.0)
         return out
 
