@@ -173,14 +173,22 @@ def lambert_unclipped(R, nx):
 
 def _edge_term(a, b, n):
     """``gamma n.c / |c|`` of Lambert's formula for edges a -> b (each a tuple of 3 (m,) arrays
-    relative to the points), n the unit normals (tuple of 3); 0 for zero-length edges."""
-    c0 = a[1] * b[2] - a[2] * b[1]
-    c1 = a[2] * b[0] - a[0] * b[2]
-    c2 = a[0] * b[1] - a[1] * b[0]
-    nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-    g = np.arctan2(nc, a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
-    pos = nc > 0
-    return np.where(pos, g * (n[0] * c0 + n[1] * c1 + n[2] * c2) / np.where(pos, nc, 1.0), 0.0)
+    relative to the points), n the unit normals (tuple of 3); 0 for zero-length edges (and
+    wherever |c| = 0, where n.c = 0 too: the denominator is floored). In place where it can be:
+    this is the innermost kernel of the fits and of exact form factors."""
+    c0 = a[1] * b[2]; c0 -= a[2] * b[1]
+    c1 = a[2] * b[0]; c1 -= a[0] * b[2]
+    c2 = a[0] * b[1]; c2 -= a[1] * b[0]
+    nc = c0 * c0; nc += c1 * c1; nc += c2 * c2
+    np.sqrt(nc, out=nc)
+    g = a[0] * b[0]; g += a[1] * b[1]; g += a[2] * b[2]
+    np.arctan2(nc, g, out=g)
+    c0 *= n[0]; c1 *= n[1]; c2 *= n[2]
+    c0 += c1; c0 += c2
+    g *= c0
+    np.maximum(nc, 1e-300, out=nc)
+    g /= nc
+    return g
 
 
 def lambert_horizon_clipped(R, nx, d):
@@ -397,6 +405,12 @@ class LocalPass:
         self._fit_coef = np.zeros((0, 6))
         self._fit_ok = np.zeros(0, bool)
         self.field_side = self._smooth_sides()
+        # Normal moments of the clusters (core.clusters), gathered once: every cluster-source
+        # form factor reads them, at fit nodes and at points alike.
+        cl = np.nonzero(self.kind == CLUSTER)[0]
+        self._cluster_row = np.full(n, -1, np.int64)
+        self._cluster_row[cl] = np.arange(len(cl))
+        self._cluster_moments = h.normal_moments(cl)
 
     def _smooth_sides(self):
         """Per side: whether the scene gives its polygon corner (shading) normals that are not
@@ -595,11 +609,12 @@ class LocalPass:
                 res = [fit(parts[0])]
             for ix, c, g in res:
                 coef[ix] = c; okk[ix] = g
-            allk = np.concatenate([keys, uk])
-            order = np.argsort(allk)
-            self._fit_keys = allk[order]
-            self._fit_coef = np.concatenate([self._fit_coef, coef])[order]
-            self._fit_ok = np.concatenate([self._fit_ok, okk])[order]
+            # Merge the new (sorted, absent) keys into the sorted table: O(n), no sort.
+            new = np.zeros(len(keys) + len(uk), bool)
+            new[np.searchsorted(keys, uk) + np.arange(len(uk))] = True
+            self._fit_keys = _merged(keys, uk, new)
+            self._fit_coef = _merged(self._fit_coef, coef, new)
+            self._fit_ok = _merged(self._fit_ok, okk, new)
             keys = self._fit_keys
             pos = np.searchsorted(keys, key)
         return self._fit_ok[pos]
@@ -821,12 +836,21 @@ class LocalPass:
             mx = np.zeros(Ne)
             np.maximum.at(mx, pe, FFx)
             fmax[xe] = mx[xe]
-        # Receiver-fitted entries: their polynomial at the leaf's nodes (importance of E/F).
+        # Receiver-fitted entries: each quadratic re-expressed in its leaf's own frame (exactly:
+        # receiver and leaf lie in one plane, so through the leaf's 9 nodes), once per entry;
+        # per point it is then a 6-term dot product with the point's monomials. At the leaf's
+        # centre (its frame's origin) it is the constant term: the importance of E and F.
         re_ = np.nonzero(rfit)[0]
+        coefL = None
         if len(re_):
-            cen = nd.centroid[ul[lo[re_]]]
-            mc = _monomials(cen, erecv[re_], *frames)
-            fc = np.einsum("mk,mk->m", mc, ecoef[re_])
+            key = lo[re_] * np.int64(nd.n) + erecv[re_]
+            uk, gi = np.unique(key, return_inverse=True)
+            gl, ga = uk // nd.n, uk % nd.n
+            Pn, pinv = self._leaf_nodes(ul)
+            ma = _monomials(Pn[gl].reshape(-1, 3), np.repeat(ga, 9), *frames).reshape(-1, 9, 6)
+            T = np.einsum("gkn,gnm->gkm", pinv[gl], ma)             # (g, 6, 6)
+            coefL = np.einsum("ekm,em->ek", T[gi], ecoef[re_])
+            fc = coefL[:, 0]
             fmean[re_] = np.maximum(fc, 0.0)
             fmax[re_] = np.maximum(fc, 0.0) + 1e-300           # treated as possibly > 0
         times["form_factors"] += time.perf_counter() - t
@@ -839,25 +863,11 @@ class LocalPass:
             mono = _monomials(x, leaves, *frames)                 # in each point's leaf frame
             G = np.zeros((len(ul), 6, 3))
             if len(re_):
-                # Sum per (leaf, receiver) in the receiver's frame, then re-express each
-                # quadratic in the leaf's frame (exactly: through the leaf's 9 nodes).
-                key = lo[re_] * np.int64(nd.n) + erecv[re_]
-                uk, gi = np.unique(key, return_inverse=True)
-                gl, ga = uk // nd.n, uk % nd.n
-                Ga = np.zeros((len(uk), 6, 3))
-                rc = ecoef[re_]
+                lr = lo[re_]
                 for k in range(6):
                     for ch in range(3):
-                        Ga[:, k, ch] = np.bincount(gi, weights=rc[:, k] * wB[re_, ch],
-                                                   minlength=len(uk))
-                Pn, pinv = self._leaf_nodes(ul)
-                Pl = Pn[gl]                                        # (g, 9, 3)
-                ma = _monomials(Pl.reshape(-1, 3), np.repeat(ga, 9), *frames).reshape(-1, 9, 6)
-                vals = np.einsum("gnk,gkc->gnc", ma, Ga)
-                Gl = np.einsum("gkn,gnc->gkc", pinv[gl], vals)
-                for k in range(6):
-                    for ch in range(3):
-                        G[:, k, ch] += np.bincount(gl, weights=Gl[:, k, ch], minlength=len(ul))
+                        G[:, k, ch] = np.bincount(lr, weights=coefL[:, k] * wB[re_, ch],
+                                                  minlength=len(ul))
             H += np.einsum("nk,nkc->nc", mono, G[inv])
         if len(pe):
             w = FFx * Vbar[pe]
@@ -865,13 +875,16 @@ class LocalPass:
                 H[:, ch] += np.bincount(pp, weights=w * Be[pe, ch], minlength=n)
         times["sum"] += time.perf_counter() - t
 
+        fit_row = np.full(Ne, -1, np.int64)
+        fit_row[re_] = np.arange(len(re_))
+
         def ff_at(pt, e):
             """FF of entries e at points pt (arrays of equal length)."""
             out = np.zeros(len(e))
             f = rfit[e]
             if f.any():
-                mr = _monomials(x[pt[f]], erecv[e[f]], *frames)
-                out[f] = np.clip(np.einsum("mk,mk->m", mr, ecoef[e[f]]), 0.0, 1.0)
+                out[f] = np.clip(np.einsum("mk,mk->m", mono[pt[f]], coefL[fit_row[e[f]]]),
+                                 0.0, 1.0)
             g = ~fitted[e]
             if g.any():
                 out[g] = FFx[pstart[pt[g]] + rank[e[g]]]
@@ -1009,7 +1022,7 @@ class LocalPass:
         T = np.where(quad[:, None], _NODES_QUAD[None, :9, 1], _NODES_TRI[None, :9, 1])
         P = _polygon_point(np.repeat(V, 9, axis=0), np.repeat(nv, 9), S.ravel(), T.ravel())
         A = _monomials(P, np.repeat(ul, 9), *self.frames).reshape(len(ul), 9, 6)
-        return P.reshape(len(ul), 9, 3), np.linalg.pinv(A)
+        return P.reshape(len(ul), 9, 3), _least_squares_operator(A)
 
     def _fit_entries(self, ul, lo, src):
         """Quadratic fits of FF(x, src) over receiving elements ``ul[lo]`` (entries (E,)).
@@ -1044,7 +1057,7 @@ class LocalPass:
         P = _polygon_point(np.repeat(V, K, axis=0), np.repeat(nv, K),
                            np.tile(nodes[:, 0], len(lv)), np.tile(nodes[:, 1], len(lv)))
         A = _monomials(P, np.repeat(lv, K), *self.frames).reshape(len(lv), K, 6)
-        pinv = np.linalg.pinv(A[:, :nfit])                     # (L, 6, nfit)
+        pinv = _least_squares_operator(A[:, :nfit])            # (L, 6, nfit)
         E = len(lo)
         # the normal at each node: the element's, or the smooth-shading field's
         Nn = self.field_normals(np.repeat(nd.side[lv], K), P)
@@ -1093,7 +1106,7 @@ class LocalPass:
                                           nd.centroid[s], nd.normal[s], nd.area[s],
                                           np.ones(k, bool), src_radius=0.5 * self.size[s],
                                           recv_radius=np.zeros(k),
-                                          src_moments=self.h.normal_moments(s))
+                                          src_moments=self._cluster_moments[self._cluster_row[s]])
             F[m] = f
         m = kind == LAMP
         if m.any():
@@ -1123,17 +1136,10 @@ class LocalPass:
         tol = ON_PLANE_REL * self.size[s][:, None]
         above = (d[0] >= 0) & (d[1] >= 0) & (d[2] >= 0) & (d[3] >= 0)
         fast = above & (h > tol)
-        S = np.zeros((e, K))
-        for i in range(4):
-            a, b = R[i], R[(i + 1) % 4]
-            c0 = a[1] * b[2] - a[2] * b[1]
-            c1 = a[2] * b[0] - a[0] * b[2]
-            c2 = a[0] * b[1] - a[1] * b[0]
-            nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-            g = np.arctan2(nc, a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
-            proj = n0 * c0 + n1 * c1 + n2 * c2
-            pos = nc > 0
-            S += np.where(pos, g * proj / np.where(pos, nc, 1.0), 0.0)
+        nn = (n0, n1, n2)
+        S = _edge_term(R[0], R[1], nn)
+        for i in (1, 2, 3):
+            S += _edge_term(R[i], R[(i + 1) % 4], nn)
         out = np.clip(-S / _TWO_PI, 0.0, 1.0)
         some = (d[0] > 0) | (d[1] > 0) | (d[2] > 0) | (d[3] > 0)
         slow = ~fast & (h > -tol) & some
@@ -1237,7 +1243,12 @@ class LocalPass:
                 Qu = nd.verts[s[unc]]
                 d = np.einsum("gki,gi->gk", Qu, ng[unc]) \
                     - (np.einsum("gi,gi->g", xg[unc], ng[unc]) + 2 * eps)[:, None]
-                cl = (d < 0).any(axis=1)
+                # Clipped only where a vertex lies clearly below x's horizon. An element that
+                # merely touches it (a wall's element on the floor it stands on: vertices at
+                # d = -2 eps) is sampled whole; the rays towards its band of width 4 eps
+                # along the horizon, a share ~eps / size of its area, may graze the floor. On
+                # cornell_sphere 90 % of the clipped pairs were such touching ones.
+                cl = (d < -2 * eps).any(axis=1)
                 unc, d, Qu = unc[cl], d[cl], Qu[cl]
             if len(unc):
                 Pc, cc = clip_polygons(Qu, d)                                   # (u, 5, 3)
@@ -1420,6 +1431,45 @@ def _monomials(p, leaf_pos, cen, e1, e2, sc):
     a = np.einsum("ij,ij->i", r, e1[leaf_pos]) / sc[leaf_pos]
     b = np.einsum("ij,ij->i", r, e2[leaf_pos]) / sc[leaf_pos]
     return np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)
+
+
+def _merged(old, new, at):
+    """Rows of ``old`` and ``new`` interleaved: ``new`` where the bool mask ``at`` is set."""
+    out = np.empty((len(at),) + old.shape[1:], old.dtype)
+    out[at] = new
+    out[~at] = old
+    return out
+
+
+def _least_squares_operator(A):
+    """The least-squares operator (L, 6, K) of design matrices A (L, K, 6) of full column rank,
+    ``(A^T A)^-1 A^T``: batched normal equations, eliminated in numpy across all L at once.
+
+    The monomials are in each element's own frame and size, so ``A^T A`` is symmetric positive
+    definite and well conditioned, and Gauss-Jordan needs no pivoting. numpy's own batched
+    solvers call LAPACK once per matrix: ``pinv`` (an SVD each) is several times slower, and
+    ``linalg.solve`` serialises across threads (measured: 4x slower on two threads than on
+    one). Where a pivot vanishes (a degenerate element) the pseudo-inverse is used instead."""
+    # component-major (6, 6, L) and (6, K, L): every step works on contiguous rows
+    G = np.einsum("lki,lkj->ijl", A, A)
+    X = np.ascontiguousarray(A.transpose(2, 1, 0))
+    n = G.shape[0]
+    scale = np.maximum(np.einsum("iil->l", G), 1e-300)
+    bad = np.zeros(G.shape[2], bool)
+    for i in range(n):
+        piv = G[i, i].copy()
+        bad |= ~(piv > 1e-12 * scale)
+        piv[bad] = 1.0
+        G[i] /= piv
+        X[i] /= piv
+        f = G[:, i].copy()
+        f[i] = 0.0
+        G -= f[:, None] * G[i][None]
+        X -= f[:, None] * X[i][None]
+    X = X.transpose(2, 0, 1)
+    if bad.any():
+        X[bad] = np.linalg.pinv(A[bad])
+    return X
 
 
 def _nearest_positive(p, k, lo, hi):

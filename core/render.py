@@ -387,7 +387,6 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     W, H = int(camera.width), int(camera.height)
     npx = W * H
     spp = max(int(settings.samples_per_pixel), 1)
-    rng = np.random.default_rng(settings.seed + 7919)
     tr = _Tracer(solution, camera)
     sc = solution.scene
     report(progress, "camera rays", 0.0)
@@ -398,34 +397,64 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     found_pix, found_key = [], []
     sky_sum = np.zeros((npx, 3)) if not sc.sky.is_black else None
     rho_sum = np.zeros((npx, 3)) if tr.textured else None
-    step = max(SAMPLE_BATCH // spp, 1)
-    for s in range(0, npx, step):
+    # Blocks of pixels, at least one per thread (numpy and Embree release the GIL), each with
+    # its own random stream; blocks write disjoint slices of the per-pixel arrays.
+    step = max(min(SAMPLE_BATCH // spp, -(-npx // EDGE_THREADS)), 1)
+    cstarts = list(range(0, npx, step))
+
+    def cover(bi):
         check_cancel(cancel)
-        report(progress, "camera rays", s / npx)
+        s = cstarts[bi]
         block = np.arange(s, min(s + step, npx))
-        u, v, pix = pixel_samples(W, H, spp, rng, block)
+        brng = np.random.default_rng([int(settings.seed) + 7919, 0, bi])
+        u, v, pix = pixel_samples(W, H, spp, brng, block)
         key, d, rho = tr.trace(u, v)
         k2 = key.reshape(-1, spp)
         kmin[block] = k2.min(axis=1); kmax[block] = k2.max(axis=1)
         # Pixels whose samples hit more than one key: all their keys (kmin / kmax keep only
         # the extremes), so that an edge pixel's neighbours offer every polygon they saw.
         many = np.nonzero((k2 != k2[:, :1]).any(axis=1))[0]
+        fp = fk = None
         if len(many):
             ks = np.sort(k2[many], axis=1)
             first = np.ones(ks.shape, bool)
             first[:, 1:] = ks[:, 1:] != ks[:, :-1]
             three[block[many]] = first.sum(axis=1) > 2
-            found_pix.append(np.repeat(block[many], spp)[first.ravel()])
-            found_key.append(ks.ravel()[first.ravel()])
+            fp = np.repeat(block[many], spp)[first.ravel()]
+            fk = ks.ravel()[first.ravel()]
+        local = pix - s
         if sky_sum is not None:
             miss = key < 0
             if miss.any():
                 L = sky_mod.radiance(sc.sky, d[miss])
                 for c in range(3):
-                    sky_sum[:, c] += np.bincount(pix[miss], weights=L[:, c], minlength=npx)
+                    sky_sum[block, c] += np.bincount(local[miss], weights=L[:, c],
+                                                     minlength=len(block))
         if rho_sum is not None:
             for c in range(3):
-                rho_sum[:, c] += np.bincount(pix, weights=rho[:, c], minlength=npx)
+                rho_sum[block, c] += np.bincount(local, weights=rho[:, c], minlength=len(block))
+        return fp, fk
+
+    if EDGE_THREADS > 1 and len(cstarts) > 1:
+        with ThreadPoolExecutor(max_workers=EDGE_THREADS) as pool:
+            futures = [pool.submit(cover, bi) for bi in range(len(cstarts))]
+            res_cov = []
+            try:
+                for i, fu in enumerate(futures):
+                    res_cov.append(fu.result())
+                    report(progress, "camera rays", (i + 1) / len(cstarts))
+            except BaseException:
+                for fu in futures:
+                    fu.cancel()
+                raise
+    else:
+        res_cov = []
+        for bi in range(len(cstarts)):
+            res_cov.append(cover(bi))
+            report(progress, "camera rays", (bi + 1) / len(cstarts))
+    for fp, fk in res_cov:
+        if fp is not None:
+            found_pix.append(fp); found_key.append(fk)
     found = (np.concatenate(found_pix) if found_pix else np.zeros(0, np.int64),
              np.concatenate(found_key) if found_key else np.zeros(0, np.int64))
     t_cov = time.perf_counter() - t0

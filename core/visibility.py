@@ -62,12 +62,14 @@ class RayCaster:
 
         The segment is shortened by ``epsilon`` at both ends.
         """
-        d = np.asarray(targets, np.float64) - np.asarray(origins, np.float64)
-        length = np.linalg.norm(d, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            u = d / np.where(length > 0, length, 1.0)[:, None]
-        o = origins + u * self.epsilon
-        return self.ray_blocked(o, u, length - 2 * self.epsilon)
+        origins = np.asarray(origins, np.float64)
+        u = np.subtract(np.asarray(targets, np.float64), origins)
+        length = np.sqrt(np.einsum("ij,ij->i", u, u))
+        u *= np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)[:, None]
+        o = u * self.epsilon
+        o += origins
+        length -= 2 * self.epsilon
+        return self.ray_blocked(o, u, length)
 
     def ray_blocked(self, origins: np.ndarray, directions: np.ndarray, tfar=None) -> np.ndarray:
         """True where the ray ``origins + t * directions``, 0 < t < tfar, hits a polygon.

@@ -112,6 +112,74 @@ def test_form_factor_kernels_agree_with_the_general_routine():
     assert np.all(err <= 1e-12 + 1e-9 * ref), (err.max(), np.argmax(err))
 
 
+def test_least_squares_operator_is_the_pseudo_inverse():
+    """The fits' batched normal-equation solve against np.linalg.pinv: random full-rank 9 x 6
+    and 13 x 6 designs within 1e-9 (relative to the operator's size); a rank-deficient design
+    (two equal columns) and an all-zero one fall back to the pseudo-inverse itself."""
+    rng = np.random.default_rng(3)
+    for K in (9, 13):
+        A = rng.normal(size=(500, K, 6))
+        A[7, :, 5] = A[7, :, 4]
+        A[11] = 0.0
+        X = lpm._least_squares_operator(A)
+        P = np.linalg.pinv(A)
+        assert X.shape == (500, 6, K)
+        scale = np.abs(P).max(axis=(1, 2))
+        assert np.all(np.abs(X - P).max(axis=(1, 2)) <= 1e-9 * np.maximum(scale, 1.0))
+
+
+def test_rays_to_an_element_touching_the_horizon_are_not_clipped(monkeypatch):
+    """A wall element standing on the floor touches a floor point's horizon (its bottom
+    vertices lie on it): it is sampled whole, without clipping, and in an empty room every ray
+    from the floor gets through. An element that really crosses the horizon (a tilted one
+    reaching below the floor plane) is clipped, and every ray lands above the horizon; elements
+    wholly below it get no ray (``valid`` False)."""
+    sc = room(rho=0.5, block=False)
+    sol = solver.solve(sc, FAST)
+    lp = LocalPass(sol)
+    nd = lp.h.nodes
+    el = np.nonzero((lp.kind == ELEMENT) & (nd.child_start[:nd.n] < 0))[0]
+    # leaves of the wall x = 0 that touch the floor (min z = 0)
+    wall = el[(np.abs(nd.verts[el, :, 0]).max(axis=1) < 1e-12)
+              & (np.abs(nd.verts[el, :, 2].min(axis=1)) < 1e-12)]
+    assert len(wall) >= 1
+    calls = []
+    real = lpm.clip_polygons
+    monkeypatch.setattr(lpm, "clip_polygons", lambda Q, d: calls.append(len(Q)) or real(Q, d))
+    G = 64
+    x = np.column_stack([np.full(G, 0.02), np.linspace(0.1, 0.9, G), np.zeros(G)])
+    n = np.tile([0.0, 0.0, 1.0], (G, 1))
+    src = np.resize(wall, G)
+    R = 16
+    u1, u2 = lpm.stratified_pairs(np.random.default_rng(0), G, R)
+    blocked, valid, w = lp.shadow_rays(x, n, src, u1, u2, rows=np.repeat(np.arange(G), R))
+    assert valid.all() and not blocked.any() and np.all(w == 1.0)
+    assert sum(calls) == 0
+    # the same points lifted 0.3 m, their horizon tilted by 60 degrees
+    # about the y axis: the wall's elements now cross it and are clipped
+    n2 = np.tile([np.sin(np.pi / 3), 0.0, np.cos(np.pi / 3)], (G, 1))
+    x2 = x + [0.0, 0.0, 0.3]
+    tall = el[np.abs(nd.verts[el, :, 0]).max(axis=1) < 1e-12]
+    src2 = np.resize(tall, G)
+    d = np.einsum("gki,gi->gk", nd.verts[src2] - x2[:, None], n2)
+    crossing = (d.min(axis=1) < -0.01) & (d.max(axis=1) > 0.01)
+    assert crossing.sum() >= 4
+    calls.clear()
+    seen = []
+    cast = lp.caster.segment_blocked
+    monkeypatch.setattr(lp.caster, "segment_blocked",
+                        lambda o, t: seen.append((o.copy(), t.copy())) or cast(o, t))
+    blocked, valid, w = lp.shadow_rays(x2, n2, src2, u1, u2, rows=np.repeat(np.arange(G), R))
+    assert sum(calls) >= crossing.sum()
+    assert valid.reshape(G, R)[crossing].all()
+    o, t = seen[0]
+    assert len(t) == valid.sum()
+    # rays are cast for valid samples only, in order
+    rows = np.repeat(np.arange(G), R)[valid]
+    height = np.einsum("mi,mi->m", t - x2[rows], n2[rows])
+    assert height.min() >= 0.0
+
+
 def smooth_cylinder_room(segments=12):
     """The lit room with a smooth-shaded 12-sided cylinder (r 0.15, h 0.5) on the floor: its
     quads carry radial corner normals (``poly_vertex_normals``), the room's are flat."""
