@@ -25,8 +25,9 @@ class SolverSettings:
         accurate.
     min_element_area : smallest element, as a fraction of the scene's total surface area (for
         the camera: of the area the image is spread over, see ``importance``).
-    iteration_tolerance : stop iterating when the relative change of radiosity (max over
-        elements, area-weighted) falls below this.
+    iteration_tolerance : stop iterating when the bound on the remaining error of the leaf
+        radiosities, relative to the scene's mean radiosity, falls below this area-weighted,
+        and below 100 times this (``core.solver.MAX_NORM_FACTOR``) at every leaf.
     max_iterations : hard stop for the solve loop (reported as not converged).
     refine_passes : solve-refine-solve cycles of Hanrahan et al. 1991. Pass 1 refines against
         the emitters' power and an ambient guess for every other surface's radiosity; each

@@ -6,8 +6,8 @@
 2. **refine** — :class:`core.refinement.Refiner` from the root self-link and the primary sources;
 3. **solve** — Jacobi iteration of ``H = sum F V B_src`` (``np.bincount`` per channel over all
    links), push H down (level by level), ``B = E + rho H`` at the leaves, pull area-weighted B
-   up; stops when the area-weighted relative change of leaf radiosity is below
-   ``iteration_tolerance``;
+   up; stops when the bound on the remaining error, relative to the mean radiosity, is below
+   ``iteration_tolerance`` area-weighted and below ``MAX_NORM_FACTOR`` times it at every leaf;
 4. repeat 2-3 ``refine_passes`` times (Hanrahan et al. 1991: refine against the current B).
    Each later pass re-examines every link for both reasons to split (form-factor uncertainty,
    uncertain visibility: :meth:`core.refinement.Refiner.visibility_uncertainty`) and the pairs
@@ -493,24 +493,36 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
         B = plan.pull(B, inner)
         cur = B[leaf]
-        num = (np.abs(cur - prev).sum(axis=1) * aw).sum()
-        den = (np.abs(cur).sum(axis=1) * aw).sum()
-        change = num / den if den > 0 else 0.0
+        step = np.abs(cur - prev).sum(axis=1)
+        mean = (np.abs(cur).sum(axis=1) * aw).sum()
+        change = (step * aw).sum() / mean if mean > 0 else 0.0
+        # the largest element's change, relative to the area-weighted mean radiosity
+        change_max = float(step.max(initial=0.0)) * aw.sum() / mean if mean > 0 else 0.0
         # A-posteriori bound on the remaining error: q/(1 - q) * |B_k - B_{k-1}|, q the
-        # operator's contraction. Where the largest row bound reaches 1 it proves nothing (and
-        # q = 1 - 1e-6 asked for changes below 1e-10: the classroom iterated 55 to 270 times);
-        # there q is the observed rate of decay of the changes instead, the largest of the
-        # last OBSERVED_RATES ratios (the estimate the bound tends to as the slowest mode
-        # takes over); while that rate is not below 1 the bound stays as large as before.
+        # operator's contraction, in two norms: the area-weighted mean (iteration_tolerance),
+        # and the largest element's (MAX_NORM_FACTOR times it; relative to the mean
+        # radiosity). The mean alone is blind to small elements: on the classroom, refined for
+        # the camera, it stopped 4 iterations into a pass with 1 % of the leaves more than
+        # 10x off (measured against 400 iterations) while its bound read 7.6e-5.
+        # Where the largest row bound reaches 1 it proves nothing (and q = 1 - 1e-6 asked
+        # for changes below 1e-10: the classroom iterated 55 to 270 times); there q is the
+        # observed rate of decay of each norm's changes, the largest of the last
+        # OBSERVED_RATES ratios (the estimate the bound tends to as the slowest mode takes
+        # over); while that rate is not below 1 the bound stays as large as before.
         if contraction < 1:
-            q = contraction
+            q = q_max = contraction
         else:
-            if last_change is not None and last_change > 0:
-                rates.append(change / last_change)
-            q = max(rates[-OBSERVED_RATES:]) if len(rates) >= OBSERVED_RATES else 1.0
-        last_change = change
+            if last_change is not None and last_change[0] > 0 and last_change[1] > 0:
+                rates.append((change / last_change[0], change_max / last_change[1]))
+            recent = rates[-OBSERVED_RATES:]
+            q = max(r[0] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
+            q_max = max(r[1] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
+        last_change = (change, change_max)
         q = min(q, 0.999999)
-        residual = change * q / (1 - q) if q > 0 else change
+        q_max = min(q_max, 0.999999)
+        residual = max(change * q / (1 - q) if q > 0 else change,
+                       (change_max * q_max / (1 - q_max) if q_max > 0 else change_max)
+                       / MAX_NORM_FACTOR)
         prev = cur.copy()
         if residual < settings.iteration_tolerance:
             break
@@ -523,6 +535,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
 #: Ratios of successive changes whose largest stands for the contraction where the row bound
 #: does not (see ``_iterate``).
 OBSERVED_RATES = 3
+
+#: The largest element's remaining error, relative to the mean radiosity, may be this many
+#: times ``iteration_tolerance`` (see ``_iterate``): 1 % at the default 1e-4. On the classroom
+#: that needs about 60 iterations of the last pass where the mean alone stopped after 4.
+MAX_NORM_FACTOR = 100.0
 
 
 def _cluster_sources(h, rs, ss):
