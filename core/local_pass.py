@@ -136,6 +136,9 @@ OPEN_FLOOR = 1e-2
 #: Form-factor fits (see :meth:`LocalPass._fit_entries`): accepted when within this fraction of
 #: the link's largest node value at the nodes and check points; None disables the fits (every
 #: pair exact, slow).
+#: Fewest points below a node (with no children to share it) worth a fit: a fit costs 13
+#: evaluations, the points below take exact values otherwise.
+FIT_MIN_POINTS = 13
 INTERP_TOLERANCE = 1e-3
 #: ... or within this fraction of the receiver's irradiance scale (over the source's radiosity).
 INTERP_ABS = 1e-4
@@ -554,7 +557,7 @@ class LocalPass:
             check_cancel(cancel)
             # A fit costs 13 evaluations: not worth it for fewer points than that below a node
             # that has no children to share it with (the points take exact values instead).
-            few = below[fa] < 13
+            few = below[fa] < FIT_MIN_POINTS
             el = (self.kind[fa] == ELEMENT) & ~few
             ok = np.zeros(len(fv), bool)
             if el.any() and INTERP_TOLERANCE is not None:
