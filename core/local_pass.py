@@ -110,7 +110,6 @@ from __future__ import annotations
 
 import hashlib
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,7 +119,7 @@ from . import lamps as lamp_mod
 from .geometry import shading_normals
 from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .settings import LocalPassSettings, check_cancel, report, validate_local
+from .settings import LocalPassSettings, check_cancel, in_order, report, validate_local
 
 #: Worker threads for the shading chunks.
 THREADS = 2
@@ -601,16 +600,12 @@ class LocalPass:
             # Two halves on two threads (numpy releases the GIL in the heavy parts).
             parts = np.array_split(np.arange(len(uk)), max(1, min(THREADS, len(uk) // 4096)))
 
-            def fit(ix):
+            def fit(i):
+                ix = parts[i]
                 c, g, _, _ = self._fit_entries(ua, lo[ix], vl["src"][mv[ix]])
                 return ix, c, g
 
-            if len(parts) > 1:
-                with ThreadPoolExecutor(max_workers=len(parts)) as pool:
-                    res = list(pool.map(fit, parts))
-            else:
-                res = [fit(parts[0])]
-            for ix, c, g in res:
+            for ix, c, g in in_order(fit, len(parts), len(parts)):
                 coef[ix] = c; okk[ix] = g
             # Merge the new (sorted, absent) keys into the sorted table: O(n), no sort.
             new = np.zeros(len(keys) + len(uk), bool)
@@ -708,26 +703,10 @@ class LocalPass:
                 return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
                                               method, settings, rng)
 
-            done = 0
-            if THREADS > 1 and len(chunks) > 1:
-                with ThreadPoolExecutor(max_workers=THREADS) as pool:
-                    futures = [pool.submit(work, ci) for ci in range(len(chunks))]
-                    try:
-                        for fu in futures:
-                            sel, res = fu.result()
-                            done += 1
-                            self._collect(H, stats, phase, sel, res)
-                            report(progress, "shade", done / len(chunks))
-                            check_cancel(cancel)
-                    except BaseException:
-                        for fu in futures:
-                            fu.cancel()
-                        raise
-            else:
-                for ci in range(len(chunks)):
-                    sel, res = work(ci)
-                    self._collect(H, stats, phase, sel, res)
-                    report(progress, "shade", (ci + 1) / len(chunks))
+            for ci, (sel, res) in enumerate(in_order(work, len(chunks), THREADS)):
+                self._collect(H, stats, phase, sel, res)
+                report(progress, "shade", (ci + 1) / len(chunks))
+                check_cancel(cancel)
         # Untextured points of method A return the stored leaf radiosity exactly.
         B = E + rho * H
         if method == "A":

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import hashlib
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -44,7 +43,7 @@ from . import sky as sky_mod
 from .geometry import polygon_point, shading_normals
 from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
                          texture_reflectance)
-from .settings import LocalPassSettings, check_cancel, report
+from .settings import LocalPassSettings, check_cancel, in_order, report
 from .hierarchy import _ranges
 from .visibility import RayCaster
 
@@ -435,23 +434,10 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
                 rho_sum[block, c] += np.bincount(local, weights=rho[:, c], minlength=len(block))
         return fp, fk
 
-    if EDGE_THREADS > 1 and len(cstarts) > 1:
-        with ThreadPoolExecutor(max_workers=EDGE_THREADS) as pool:
-            futures = [pool.submit(cover, bi) for bi in range(len(cstarts))]
-            res_cov = []
-            try:
-                for i, fu in enumerate(futures):
-                    res_cov.append(fu.result())
-                    report(progress, "camera rays", (i + 1) / len(cstarts))
-            except BaseException:
-                for fu in futures:
-                    fu.cancel()
-                raise
-    else:
-        res_cov = []
-        for bi in range(len(cstarts)):
-            res_cov.append(cover(bi))
-            report(progress, "camera rays", (bi + 1) / len(cstarts))
+    res_cov = []
+    for i, res in enumerate(in_order(cover, len(cstarts), EDGE_THREADS)):
+        res_cov.append(res)
+        report(progress, "camera rays", (i + 1) / len(cstarts))
     for fp, fk in res_cov:
         if fp is not None:
             found_pix.append(fp); found_key.append(fk)
@@ -516,23 +502,10 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
                 mixed = len(res["mixed"])
             return results, mixed
 
-        if EDGE_THREADS > 1 and len(starts) > 1:
-            with ThreadPoolExecutor(max_workers=EDGE_THREADS) as pool:
-                futures = [pool.submit(batch, bi) for bi in range(len(starts))]
-                done = []
-                try:
-                    for i, fu in enumerate(futures):
-                        done.append(fu.result())
-                        report(progress, "edges", (i + 1) / len(starts))
-                except BaseException:
-                    for fu in futures:
-                        fu.cancel()
-                    raise
-        else:
-            done = []
-            for bi in range(len(starts)):
-                done.append(batch(bi))
-                report(progress, "edges", (bi + 1) / len(starts))
+        done = []
+        for i, res in enumerate(in_order(batch, len(starts), EDGE_THREADS)):
+            done.append(res)
+            report(progress, "edges", (i + 1) / len(starts))
         for results, mixed in done:
             n_mixed += mixed
             for r_ in results:

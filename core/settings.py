@@ -114,3 +114,22 @@ def check_cancel(cancel) -> None:
     """Raise :class:`Cancelled` if ``cancel`` (anything with ``is_set()``) is set."""
     if cancel is not None and cancel.is_set():
         raise Cancelled()
+
+
+def in_order(work, count: int, threads: int):
+    """Yield ``work(i)`` for i in range(count), in order, computed on up to ``threads`` threads
+    (numpy and Embree release the GIL in the heavy parts). If a call raises (e.g.
+    :class:`Cancelled`), the calls not started yet are dropped and the error propagates."""
+    if threads <= 1 or count <= 1:
+        for i in range(count):
+            yield work(i)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        futures = [pool.submit(work, i) for i in range(count)]
+        try:
+            for fu in futures:
+                yield fu.result()
+        finally:
+            for fu in futures:
+                fu.cancel()

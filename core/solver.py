@@ -494,10 +494,10 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
         B = plan.pull(B, inner)
         cur = B[leaf]
         step = np.abs(cur - prev).sum(axis=1)
-        mean = (np.abs(cur).sum(axis=1) * aw).sum()
-        change = (step * aw).sum() / mean if mean > 0 else 0.0
+        total = (np.abs(cur).sum(axis=1) * aw).sum()         # area x mean radiosity
+        change = (step * aw).sum() / total if total > 0 else 0.0
         # the largest element's change, relative to the area-weighted mean radiosity
-        change_max = float(step.max(initial=0.0)) * aw.sum() / mean if mean > 0 else 0.0
+        change_max = float(step.max(initial=0.0)) * aw.sum() / total if total > 0 else 0.0
         # A-posteriori bound on the remaining error: q/(1 - q) * |B_k - B_{k-1}|, q the
         # operator's contraction, in two norms: the area-weighted mean (iteration_tolerance),
         # and the largest element's (MAX_NORM_FACTOR times it; relative to the mean

@@ -26,6 +26,34 @@ def test_furnace_every_leaf_is_E_over_one_minus_rho(rho):
     assert sol.stats["iterations"] > 1
 
 
+def _last_pass(monkeypatch, sc, tol):
+    """Solve ``sc`` at iteration tolerance ``tol``; return the solution and ``run(start,
+    tolerance)``, which iterates its last pass again (``_iterate`` with the same arguments) from
+    ``start`` (default: that pass's own start) to ``tolerance`` (default 1e-13: converged) and
+    returns B."""
+    import dataclasses
+    calls = []
+    real = solver._iterate
+    monkeypatch.setattr(solver, "_iterate", lambda *a: calls.append(a) or real(*a))
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3, iteration_tolerance=tol))
+    h, links, fixed, settings, _, _, B0, escape = calls[-1]
+
+    def run(start=B0, tolerance=1e-13):
+        s = dataclasses.replace(settings, iteration_tolerance=tolerance, max_iterations=5000)
+        return real(h, links, fixed, s, None, None, start, escape)[0]
+    return sol, run
+
+
+def _errors(sol, B, ref):
+    """Mean and worst leaf error of B against ref, relative to ref's mean radiosity."""
+    lf = leaves(sol)
+    a = sol.nodes.area[lf]
+    got, want = B[lf].sum(axis=1), ref[lf].sum(axis=1)
+    mean = (want * a).sum() / a.sum()
+    err = np.abs(got - want)
+    return (err * a).sum() / a.sum() / mean, err.max() / mean
+
+
 @pytest.mark.parametrize("mirror", [False, True])
 def test_stopping_rule_bounds_the_error_at_every_leaf(monkeypatch, mirror):
     """The iteration stops with its remaining error (against the same pass iterated to 1e-13)
@@ -40,22 +68,11 @@ def test_stopping_rule_bounds_the_error_at_every_leaf(monkeypatch, mirror):
         objs = [o for o in np.unique(sc.poly_object) if (sc.poly_object == o).sum() == 5]
         tall = max(objs, key=lambda o: sc.poly_vertices[sc.poly_object == o, :, 2].max())
         sc.poly_reflectance[sc.poly_object == tall] = 1.0
-    calls = []
-    real = solver._iterate
-    monkeypatch.setattr(solver, "_iterate", lambda *a: calls.append(a) or real(*a))
     tol = 1e-4
-    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3, iteration_tolerance=tol))
-    h, links, fixed, settings, progress, cancel, B0, escape = calls[-1]
-    import dataclasses
-    tight = dataclasses.replace(settings, iteration_tolerance=1e-13, max_iterations=5000)
-    B_ref = real(h, links, fixed, tight, None, None, B0, escape)[0]
-    lf = leaves(sol)
-    a = sol.nodes.area[lf]
-    got, ref = sol.B[lf].sum(axis=1), B_ref[lf].sum(axis=1)
-    mean = (ref * a).sum() / a.sum()
-    err = np.abs(got - ref)
-    assert (err * a).sum() / a.sum() / mean < 2 * tol
-    assert err.max() / mean < 2 * solver.MAX_NORM_FACTOR * tol, err.max() / mean
+    sol, run = _last_pass(monkeypatch, sc, tol)
+    mean_err, worst = _errors(sol, sol.B, run())
+    assert mean_err < 2 * tol
+    assert worst < 2 * solver.MAX_NORM_FACTOR * tol, worst
     assert sol.stats["converged"]
     warned = any("may not converge" in w for w in sol.stats["warnings"])
     assert warned == mirror, sol.stats["warnings"]
@@ -67,7 +84,6 @@ def test_stopping_rule_sees_an_error_confined_to_a_small_area(monkeypatch):
     converges slowly there: the area-weighted bound alone stops with the worst leaf 4.3 % of
     the mean radiosity off (measured); the leaf-wise bound keeps iterating until it is below
     MAX_NORM_FACTOR * tolerance = 1 % (times 2: the bound is an estimate)."""
-    import dataclasses
     sc = scenes.cornell_box()
     lo, hi = sc.poly_vertices.reshape(-1, 3).min(0), sc.poly_vertices.reshape(-1, 3).max(0)
     size = hi - lo
@@ -77,28 +93,20 @@ def test_stopping_rule_sees_an_error_confined_to_a_small_area(monkeypatch):
     q = q[q[:, :, 2].min(axis=1) < c[2] + 0.2 * size[2] - 1e-9 * size[2]]   # open at the top
     n_box = sc.n_polygons
     sc = Scene.concat([sc, Scene.from_polygons(q, reflectance=0.99)])
-    calls = []
-    real = solver._iterate
-    monkeypatch.setattr(solver, "_iterate", lambda *a: calls.append(a) or real(*a))
     tol = 1e-4
-    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3, iteration_tolerance=tol))
-    h, links, fixed, settings, _, _, _, escape = calls[-1]
+    sol, run = _last_pass(monkeypatch, sc, tol)
     nd = sol.nodes
     tube = sol.hierarchy.sides.polygon[nd.side[:nd.n]] >= n_box
     start = sol.B.copy() * 1.02
     start[tube] *= 10.0
-    tight = dataclasses.replace(settings, iteration_tolerance=1e-13, max_iterations=5000)
-    ref = real(h, links, fixed, tight, None, None, start, escape)[0]
+    ref = run(start)
     lf = leaves(sol)
     a = nd.area[lf]
     assert 1e-3 < a[tube[lf]].sum() / a.sum() < 5e-3
 
     def worst(factor):
         monkeypatch.setattr(solver, "MAX_NORM_FACTOR", factor)
-        B = real(h, links, fixed, settings, None, None, start, escape)[0]
-        got, want = B[lf].sum(axis=1), ref[lf].sum(axis=1)
-        mean = (want * a).sum() / a.sum()
-        return np.abs(got - want).max() / mean
+        return _errors(sol, run(start, tol), ref)[1]
 
     assert worst(100.0) < 2 * 100.0 * tol
     assert worst(1e12) > 3 * 100.0 * tol          # the mean alone: measured 4.3 %
