@@ -71,19 +71,29 @@ class ClusterProjection:
         self._side_root = hierarchy.side_root[order]
         self._face = normal_moments(sd.normal[order]) * sd.area[order, None]      # (S, 10)
         self._cum = np.concatenate([np.zeros((1, 10)), np.cumsum(self._face, axis=0)])
+        # Every cluster's area-normalised moments, once: the clusters are all built with the
+        # hierarchy (refinement only adds elements), and refinement and the local pass read
+        # them per candidate pair, per fit node and per point.
+        nd = hierarchy.nodes
+        c = np.nonzero(nd.kind[:nd.n] == CLUSTER)[0]
+        self._cluster_row = np.full(nd.n, -1, np.int64)
+        self._cluster_row[c] = np.arange(len(c))
+        a = nd.area[c]
+        v = self.range_moments(c)
+        self._cluster_moments = np.where(a[:, None] > 0,
+                                         v / np.where(a > 0, a, 1.0)[:, None], 0.0)
 
     def moments(self, nodes: np.ndarray) -> np.ndarray:
         """Area-normalised moments (k, 10) of nodes: an element's own normal's, a cluster's
         area-weighted means over its sides (the mean normal is columns 1-3)."""
         nd = self.h.nodes
         nodes = np.asarray(nodes, np.int64)
-        out = normal_moments(nd.normal[nodes])
         cl = nd.kind[nodes] == CLUSTER
+        if cl.all():
+            return self._cluster_moments[self._cluster_row[nodes]]
+        out = normal_moments(nd.normal[nodes])
         if cl.any():
-            c = nodes[cl]
-            a = nd.area[c]
-            v = self.range_moments(c)
-            out[cl] = np.where(a[:, None] > 0, v / np.where(a > 0, a, 1.0)[:, None], 0.0)
+            out[cl] = self._cluster_moments[self._cluster_row[nodes[cl]]]
         return out
 
     def radiosity_moments(self, B: np.ndarray) -> np.ndarray:

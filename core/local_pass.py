@@ -407,12 +407,6 @@ class LocalPass:
         self._fit_coef = np.zeros((0, 6))
         self._fit_ok = np.zeros(0, bool)
         self.field_side = self._smooth_sides()
-        # Normal moments of the clusters (core.clusters), gathered once: every cluster-source
-        # form factor reads them, at fit nodes and at points alike.
-        cl = np.nonzero(self.kind == CLUSTER)[0]
-        self._cluster_row = np.full(n, -1, np.int64)
-        self._cluster_row[cl] = np.arange(len(cl))
-        self._cluster_moments = h.normal_moments(cl)
 
     def _smooth_sides(self):
         """Per side: whether the scene gives its polygon corner (shading) normals that are not
@@ -1088,7 +1082,7 @@ class LocalPass:
                                           nd.centroid[s], nd.normal[s], nd.area[s],
                                           np.ones(k, bool), src_radius=0.5 * self.size[s],
                                           recv_radius=np.zeros(k),
-                                          src_moments=self._cluster_moments[self._cluster_row[s]])
+                                          src_moments=self.h.normal_moments(s))
             F[m] = f
         m = kind == LAMP
         if m.any():
