@@ -158,19 +158,32 @@ class ShadeResult:
 
 
 # ------------------------------------------------------------------------------ geometry kernels
-def lambert_unclipped(R, nx):
+def lambert_unclipped(R, nx, triangles=False):
     """Point-to-polygon form factors from vertices relative to the points, no clipping.
 
     R (3, 4, m) component-major vertices relative to x (triangles repeat vertex 2), nx (3, m)
     unit normals. Valid when x lies strictly in front of the (one-sided) polygon and every vertex
     is on or above x's horizon; then ``F = -(1/2 pi) sum_i gamma_i n.c_i/|c_i|`` (see
-    :mod:`core.form_factors`), clamped to [0, 1].
+    :mod:`core.form_factors`), clamped to [0, 1]. ``triangles``: every polygon is a padded
+    triangle, so its three edges are summed (see :func:`_lambert_sum`).
     """
-    nn = (nx[0], nx[1], nx[2])
-    S = _edge_term(R[:, 0], R[:, 1], nn)
-    for i in (1, 2, 3):
-        S += _edge_term(R[:, i], R[:, (i + 1) % 4], nn)
+    S = _lambert_sum([R[:, i] for i in range(4)], (nx[0], nx[1], nx[2]), triangles)
     return np.clip(-S / _TWO_PI, 0.0, 1.0)
+
+
+def _lambert_sum(R, nn, triangles):
+    """Lambert's edge sum over padded polygons R (4 vertices, R[i] a 3-sequence of arrays).
+    A padded triangle's edge 2 -> 3 has zero length (its term is exactly 0) and its edge
+    3 -> 0 is edge 2 -> 0: with ``triangles`` (all of them are) the sum takes the three real
+    edges, the same value in a quarter less work."""
+    S = _edge_term(R[0], R[1], nn)
+    S += _edge_term(R[1], R[2], nn)
+    if triangles:
+        S += _edge_term(R[2], R[0], nn)
+    else:
+        S += _edge_term(R[2], R[3], nn)
+        S += _edge_term(R[3], R[0], nn)
+    return S
 
 
 def _edge_term(a, b, n):
@@ -313,11 +326,22 @@ def _fan_share(tri_area):
     return np.where(tot > 0, tri_area[:, 0] / np.where(tot > 0, tot, 1.0), 1.0)
 
 
-def _fan_points(VT, fan0, idx, u1, u2):
+def _fan_points(VT, fan0, idx, u1, u2, triangles=False):
     """Uniform points (M, 3) on padded convex polygons ``idx`` (M,) of a component-major vertex
     table VT (3, 4, N) for uniform (u1, u2): u1 picks fan triangle (0, 1, 2) or (0, 2, 3) by its
     share ``fan0`` of the area and, rescaled, the point inside it with u2 (as
-    :func:`sample_convex`, with the shares precomputed)."""
+    :func:`sample_convex`, with the shares precomputed). ``triangles``: every polygon is a
+    padded triangle (share 1), so u1 stays in fan triangle (0, 1, 2) and vertex 3 is not read."""
+    out = np.empty((len(idx), 3))
+    if triangles:
+        sq = np.sqrt(u1)
+        c1 = sq * (1.0 - u2)
+        c2 = sq * u2
+        a0 = 1.0 - sq
+        for k in range(3):
+            Vk = VT[k]
+            out[:, k] = a0 * Vk[0, idx] + c1 * Vk[1, idx] + c2 * Vk[2, idx]
+        return out
     f = fan0[idx]
     second = u1 >= f
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -330,7 +354,6 @@ def _fan_points(VT, fan0, idx, u1, u2):
     a2 = np.where(second, c1, c2)
     a3 = np.where(second, c2, 0.0)
     a0 = 1.0 - sq
-    out = np.empty((len(idx), 3))
     for k in range(3):
         Vk = VT[k]
         out[:, k] = a0 * Vk[0, idx] + a1 * Vk[1, idx] + a2 * Vk[2, idx] + a3 * Vk[3, idx]
@@ -378,6 +401,11 @@ class LocalPass:
         # Component-major copies for the form-factor kernels' gathers: (3, 4, n), (3, n).
         self._verts_cm = np.ascontiguousarray(nd.verts[:n].transpose(2, 1, 0))
         self._normal_cm = np.ascontiguousarray(nd.normal[:n].T)
+        # Shadow-ray targets: the vertices lifted by the ray epsilon along the element's
+        # normal, so that points sampled on them lie just above its surface.
+        self._verts_lifted_cm = self._verts_cm + self.caster.epsilon * self._normal_cm[:, None, :]
+        # Padded triangles (vertex 3 repeats vertex 2): Lambert's sum takes three edges.
+        self._triangle = (nd.nverts[:n] == 3) & (nd.verts[:n, 3] == nd.verts[:n, 2]).all(axis=1)
         self.cum_side_area = np.cumsum(h.sides.area[h.side_order])
         # Areas of the two fan triangles (0, 1, 2) and (0, 2, 3) of every node polygon.
         vv = nd.verts[:n]
@@ -387,6 +415,7 @@ class LocalPass:
         # Share of fan triangle (0, 1, 2) in each polygon's area, for sampling points uniformly
         # (:func:`_fan_points`): element nodes, and the sides that cluster rays aim at.
         self._fan0 = _fan_share(self.tri_area)
+        self._has_area = self.tri_area.sum(axis=1) > 0
         sd = h.sides
         sv = np.asarray(sd.verts, np.float64)
         self._side_verts_cm = np.ascontiguousarray(sv.transpose(2, 1, 0))
@@ -1112,10 +1141,7 @@ class LocalPass:
         tol = ON_PLANE_REL * self.size[s][:, None]
         above = (d[0] >= 0) & (d[1] >= 0) & (d[2] >= 0) & (d[3] >= 0)
         fast = above & (h > tol)
-        nn = (n0, n1, n2)
-        S = _edge_term(R[0], R[1], nn)
-        for i in (1, 2, 3):
-            S += _edge_term(R[i], R[(i + 1) % 4], nn)
+        S = _lambert_sum(R, (n0, n1, n2), bool(self._triangle[s].all()))
         out = np.clip(-S / _TWO_PI, 0.0, 1.0)
         some = (d[0] > 0) | (d[1] > 0) | (d[2] > 0) | (d[3] > 0)
         slow = ~fast & (h > -tol) & some
@@ -1153,10 +1179,11 @@ class LocalPass:
         tol = ON_PLANE_REL * self.size[s]
         fast = (d >= 0).all(axis=0) & (h > tol)
         out = np.zeros(len(s))
+        tri = bool(self._triangle[s].all())
         if fast.all():
-            return lambert_unclipped(R, nx), len(s)
+            return lambert_unclipped(R, nx, tri), len(s)
         if fast.any():
-            out[fast] = lambert_unclipped(R[:, :, fast], nx[:, fast])
+            out[fast] = lambert_unclipped(R[:, :, fast], nx[:, fast], tri)
         some = ~fast & (d > 0).any(axis=0)
         # In front of the source's plane: the horizon crosses it (clipped here, cheaply).
         front = np.nonzero(some & (h > tol))[0]
@@ -1198,21 +1225,21 @@ class LocalPass:
         valid = np.ones(M, bool)
         weight = np.ones(M)
         kind_g = self.kind[src]
-        kind = kind_g[rows]
-        eg = np.nonzero(kind_g == ELEMENT)[0]
-        m = np.nonzero(kind == ELEMENT)[0]
+        is_el = kind_g == ELEMENT
+        only_elements = bool(is_el.all())            # the common case: no gathers per kind
+        kind = None if only_elements else kind_g[rows]
+        eg = np.arange(len(src)) if only_elements else np.nonzero(is_el)[0]
+        m = np.arange(M) if only_elements else np.nonzero(kind == ELEMENT)[0]
         if len(m):
             s = src[eg]
-            ng = n[eg]
+            ng = n if only_elements else n[eg]
+            xg = x if only_elements else x[eg]
             # The element above x's horizon: the element itself (its two fan triangles, areas
             # precomputed) or, where it crosses the horizon, the clipped polygon (<= 5 vertices,
             # fan triangles (0, j+1, j+2), zero-area ones where fewer). Bounding sphere first.
-            xg = x[eg]
             hc = np.einsum("gi,gi->g", nd.centroid[s] - xg, ng) - 2 * eps
             unc = np.nonzero(hc <= self.size[s])[0]
-            area = np.zeros((len(eg), 3))
-            area[:, :2] = self.tri_area[s]
-            okg = np.ones(len(eg), bool)
+            okg = self._has_area[s]
             clipped = np.zeros(len(eg), bool)
             Pc = None
             if len(unc):
@@ -1228,34 +1255,45 @@ class LocalPass:
                 unc, d, Qu = unc[cl], d[cl], Qu[cl]
             if len(unc):
                 Pc, cc = clip_polygons(Qu, d)                                   # (u, 5, 3)
-                area[unc] = 0.5 * np.linalg.norm(
+                area = 0.5 * np.linalg.norm(
                     np.cross(Pc[:, 1:4] - Pc[:, :1], Pc[:, 2:5] - Pc[:, :1]), axis=2)
-                okg[unc] = cc >= 3
+                okg[unc] = (cc >= 3) & (area.sum(axis=1) > 0)
                 clipped[unc] = True
-            okg &= area.sum(axis=1) > 0
-            at = np.full(len(kind_g), -1, np.int64)
-            at[eg] = np.arange(len(eg))
-            gr = at[rows[m]]
+            if only_elements:
+                gr = rows
+            else:
+                at = np.full(len(kind_g), -1, np.int64)
+                at[eg] = np.arange(len(eg))
+                gr = at[rows[m]]
             tgt = np.empty((len(m), 3))
             rc = clipped[gr]
-            # Unclipped (most): the element's own two fan triangles, shares precomputed.
-            j = np.nonzero(~rc)[0] if rc.any() else np.arange(len(m))
-            if len(j):
-                tgt[j] = _fan_points(self._verts_cm, self._fan0, s[gr[j]], u1[m[j]], u2[m[j]])
+            # Unclipped (most): the element's own two fan triangles, shares precomputed, on
+            # the vertex table lifted by eps along each element's normal (above its surface).
+            j = np.nonzero(~rc)[0] if rc.any() else None
+            sj = s[gr] if j is None else s[gr[j]]
+            if len(sj):
+                pts = _fan_points(self._verts_lifted_cm, self._fan0, sj,
+                                  u1[m] if j is None else u1[m[j]],
+                                  u2[m] if j is None else u2[m[j]],
+                                  bool(self._triangle[s].all()))
+                if j is None:
+                    tgt = pts
+                else:
+                    tgt[j] = pts
             # Clipped: a fan triangle (0, i+1, i+2) of the clipped polygon by area with u1
-            # (rescaled), then uniform inside it.
+            # (rescaled), then uniform inside it; lifted by eps along the element's normal.
             j = np.nonzero(rc)[0]
             if len(j):
                 pos = np.full(len(eg), -1, np.int64)
                 pos[unc] = np.arange(len(unc))
                 g_ = gr[j]
                 cl_ = pos[g_]
-                cg = np.cumsum(area[unc], axis=1)[cl_]
+                cg = np.cumsum(area, axis=1)[cl_]
                 xu = u1[m[j]] * cg[:, 2]
                 i = np.minimum((cg[:, 0] <= xu).astype(np.int64) + (cg[:, 1] <= xu), 2)
                 ri = np.arange(len(j))
                 prev = np.where(i > 0, cg[ri, np.maximum(i - 1, 0)], 0.0)
-                ai = area[g_, i]
+                ai = area[cl_, i]
                 w = np.clip(np.where(ai > 0, (xu - prev) / np.where(ai > 0, ai, 1.0), 0.5),
                             0.0, 1.0)
                 sq = np.sqrt(w)
@@ -1264,15 +1302,22 @@ class LocalPass:
                 P0 = Pc[cl_, 0]
                 P1 = Pc[cl_, i + 1]
                 P2 = Pc[cl_, i + 2]
-                tgt[j] = a0[:, None] * P0 + a1[:, None] * P1 + a2[:, None] * P2
-            tgt += eps * self._normal_cm[:, s[gr]].T
+                tgt[j] = a0[:, None] * P0 + a1[:, None] * P1 + a2[:, None] * P2 \
+                    + eps * self._normal_cm[:, s[g_]].T
             ok = okg[gr]
+            if only_elements:
+                if ok.all():
+                    blocked = c.segment_blocked(og[rows], tgt)
+                else:
+                    blocked[ok] = c.segment_blocked(og[rows[ok]], tgt[ok])
+                valid = ok
+                return blocked, valid, weight
             b = np.zeros(len(m), bool)
             if ok.any():
                 b[ok] = c.segment_blocked(og[eg[gr[ok]]], tgt[ok])
             blocked[m] = b
             valid[m] = ok
-        if not (kind != ELEMENT).any():
+        if only_elements or not (kind != ELEMENT).any():
             return blocked, valid, weight
         # other sources, per ray: gather the pair of each ray (never for the element rays)
         m = np.nonzero(kind == CLUSTER)[0]

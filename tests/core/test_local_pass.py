@@ -110,6 +110,25 @@ def test_form_factor_kernels_agree_with_the_general_routine():
     got[cut] = lpm.lambert_horizon_clipped(R[:, :, cut], n.T[:, cut], d[:, cut])
     err = np.abs(got - ref)
     assert np.all(err <= 1e-12 + 1e-9 * ref), (err.max(), np.argmax(err))
+    # Padded triangles through the three-edge sum: the same values, bit for bit (the skipped
+    # edge 2 -> 3 has length 0, and edge 3 -> 0 is edge 2 -> 0).
+    t = above & tri
+    assert t.sum() > 1500
+    three = lpm.lambert_unclipped(R[:, :, t], n.T[:, t], triangles=True)
+    assert np.array_equal(three, got[t])
+    # ... and the target points of shadow rays: the same points, inside the triangle.
+    VT = np.ascontiguousarray(V.transpose(2, 1, 0))
+    fan0 = lpm._fan_share(np.stack([
+        0.5 * np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1),
+        0.5 * np.linalg.norm(np.cross(V[:, 2] - V[:, 0], V[:, 3] - V[:, 0]), axis=1)], 1))
+    idx = np.nonzero(tri)[0]
+    u1, u2 = rng.random(len(idx)), rng.random(len(idx))
+    general = lpm._fan_points(VT, fan0, idx, u1, u2)
+    fast = lpm._fan_points(VT, fan0, idx, u1, u2, triangles=True)
+    assert np.allclose(fast, general, rtol=0, atol=1e-12)
+    bary = np.linalg.lstsq(np.stack([V[idx[0], 1] - V[idx[0], 0], V[idx[0], 2] - V[idx[0], 0]], 1),
+                           fast[0] - V[idx[0], 0], rcond=None)[0]
+    assert bary.min() >= -1e-12 and bary.sum() <= 1 + 1e-12
 
 
 def test_least_squares_operator_is_the_pseudo_inverse():
