@@ -12,7 +12,8 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
   Solve and Render does): seconds per
   phase, elements, links by kind, fully visible share, rays, peak memory;
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
-  point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link),
+  point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link, and
+  then F at 32 and 48 rays, the budgets where F's error crosses C's),
   default 4 camera samples per pixel: seconds, shadow rays per pixel and the errors of
   ``../shared/tools/score.py`` (imported by path: rrmse, rrmse_4x4, p99) against
   ``REF_<scene>.exr``; and F (or E) against C at equal error;
@@ -77,6 +78,9 @@ CYCLES_SPP = (16, 64, 256)
 #: C also at these rays per link, run before D: the cheapest C settings, for the comparison of
 #: F (and E) against C at equal error (issue 5: F at least 3x faster than C).
 C_EXTRA_RAYS = (1,)
+#: F also at these budgets, when C runs, right after C's cheapest: between 16 and 64 rays F's
+#: error crosses C's, and the comparison at equal error takes the fastest F at or below it.
+F_EXTRA_RAYS = (32, 48)
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
@@ -342,12 +346,15 @@ def worker_radiosity(a, out):
 
 def local_plan(methods, rays):
     """The local-pass settings [(method, rays or None)] of a scene in priority order: A, B; the
-    paper's best, F and E, at every budget; the cheapest C (C_EXTRA_RAYS); D; C (rays to every
-    link, the most expensive) last."""
+    paper's best, F and E, at every budget; the cheapest C (C_EXTRA_RAYS) and F at the budgets
+    between (F_EXTRA_RAYS) for the comparison at equal error; D; C (rays to every link, the most
+    expensive) last."""
     plan = [(m, None) for m in "AB" if m in methods]
     plan += [(m, r) for r in rays for m in "FE" if m in methods]
     if "C" in methods:
         plan += [("C", r) for r in C_EXTRA_RAYS if r not in rays]
+        if "F" in methods:
+            plan += [("F", r) for r in F_EXTRA_RAYS if r not in rays]
     plan += [("D", r) for r in rays if "D" in methods]
     plan += [("C", r) for r in rays if "C" in methods]
     return plan

@@ -43,7 +43,10 @@ def test_f_against_c_takes_the_fastest_E_or_F_at_no_higher_error(run):
 def test_the_local_plan_runs_the_cheapest_C_before_D_and_the_rest_of_C_last(run):
     plan = run.local_plan("ABCDEF", (4, 16, 64))
     assert plan == [("A", None), ("B", None), ("F", 4), ("E", 4), ("F", 16), ("E", 16),
-                    ("F", 64), ("E", 64), ("C", 1), ("D", 4), ("D", 16), ("D", 64),
-                    ("C", 4), ("C", 16), ("C", 64)]
+                    ("F", 64), ("E", 64), ("C", 1), ("F", 32), ("F", 48), ("D", 4), ("D", 16),
+                    ("D", 64), ("C", 4), ("C", 16), ("C", 64)]
+    # F's in-between budgets only where C runs to compare with, and not twice
+    assert run.local_plan("ABCF", (4, 32)) == [("A", None), ("B", None), ("F", 4), ("F", 32),
+                                               ("C", 1), ("F", 48), ("C", 4), ("C", 32)]
     assert run.local_plan("AEF", (4, 16)) == [("A", None), ("F", 4), ("E", 4), ("F", 16),
                                               ("E", 16)]
