@@ -868,11 +868,16 @@ class LocalPass:
             mono = _monomials(x, leaves, *frames)                 # in each point's leaf frame
             G = np.zeros((len(ul), 6, 3))
             if len(re_):
+                # per leaf: sum over its fitted entries of coefficients x weighted radiosity;
+                # entries come grouped by leaf (the walk's CSR order), so one reduceat
                 lr = lo[re_]
-                for k in range(6):
-                    for ch in range(3):
-                        G[:, k, ch] = np.bincount(lr, weights=coefL[:, k] * wB[re_, ch],
-                                                  minlength=len(ul))
+                first = np.flatnonzero(np.concatenate([[True], lr[1:] != lr[:-1]]))
+                prod = coefL[:, :, None] * wB[re_, None, :]                  # (r, 6, 3)
+                if np.all(lr[1:] >= lr[:-1]):
+                    G[lr[first]] = np.add.reduceat(prod.reshape(len(re_), 18), first,
+                                                   axis=0).reshape(-1, 6, 3)
+                else:
+                    np.add.at(G, lr, prod)
             H += np.einsum("nk,nkc->nc", mono, G[inv])
         if len(pe):
             w = FFx * Vbar[pe]
