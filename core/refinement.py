@@ -42,9 +42,12 @@ BYTES_PER_LINK = 64
 PRIMARY_CLUSTER_SHARE = 1e-3
 
 #: Shaft-culling search budgets (nodes overlapping a shaft at one step) for links from primary
-#: sources and for the others.
+#: sources and for the others. The others had 4: on cornell_sphere that proved none of the
+#: 16k links between surfaces empty (16: 65 %), and every link left unproven takes rays of E
+#: and F's budget away from the partly visible ones (F32's noise in 4 x 4 blocks 0.46 % -> 0.40 %
+#: of the mean, for about 7 % more global-pass time).
 MAX_FRONTIER_PRIMARY = 16
-MAX_FRONTIER_OTHER = 4
+MAX_FRONTIER_OTHER = 16
 
 #: Visibility rays per chunk (each ray holds ~0.3 kB of temporaries).
 VISIBILITY_CHUNK = 1 << 20
@@ -220,8 +223,8 @@ class Refiner:
             rr, ss = recv[t], src[t]
             b_lo, b_hi = self._source_boxes(rr, ss)
             ex_b = np.where(nd.kind[ss] == ELEMENT, nd.side[ss], -1)
-            # Proving a shaft empty pays off where the local pass would spend rays: links from
-            # primary sources. Others get a small search budget (empty shafts are found fast).
+            # Proving a shaft empty pays off where the local pass would spend rays; the search
+            # budget per link is MAX_FRONTIER_PRIMARY or MAX_FRONTIER_OTHER nodes.
             limit = np.where(self.is_primary[ss], MAX_FRONTIER_PRIMARY, MAX_FRONTIER_OTHER)
             # The ends' planes bound the shaft too (see shafts.cull): the receiver's always,
             # the source's when it is a surface element (lamps and sky have none).
@@ -229,7 +232,8 @@ class Refiner:
             b_plane = (np.where(se, nd.normal[ss], 0.0), np.where(se, nd.verts[ss, 0], 0.0))
             empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b,
                          max_frontier=limit, a_plane=(nd.normal[rr], nd.verts[rr, 0]),
-                         b_plane=b_plane)
+                         b_plane=b_plane, a_poly=(nd.verts[rr], np.ones(len(rr), bool)),
+                         b_poly=(nd.verts[ss], se[:, 0]))
             self.shaft_tests += len(t)
             fv[t[empty]] = True
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)

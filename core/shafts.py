@@ -11,7 +11,11 @@ Children of a fully visible link are fully visible without a new test.
 
 Culling runs on a frontier of (shaft, node) pairs starting at (every shaft, root cluster): all
 node boxes are tested against their shaft's planes at once, pairs outside are dropped, clusters
-are opened into their children, and polygons of leaf clusters are tested by their vertices.
+are opened into their children, and polygons of leaf clusters are tested by their vertices --
+against the box shaft, the ends' own planes, and, where both ends are polygons, the side faces
+of the two polygons' convex hull (:func:`hull_outside`), which is where every segment between
+them lies. The box shaft of a tilted element is loose: on a tessellated sphere it holds the
+element's neighbours, which rise a little in front of its plane; the hull does not.
 """
 from __future__ import annotations
 
@@ -97,8 +101,46 @@ def _poly_outside(normals, offsets, verts, tol):
     return np.any(np.all(s > -tol[:, None, None], axis=2) & (np.abs(normals).sum(2) > 0), axis=1)
 
 
+def hull_outside(A, B, V, tol):
+    """True where polygon V lies beyond a side face of the convex hull of polygons A and B.
+
+    A, B, V : (m, 4, 3) padded convex polygons (a padding vertex repeats a real one); tol (m,).
+    Every segment from a point of A to a point of B lies in hull(A u B), whose side faces are
+    planes through an edge of one polygon and a vertex of the other that have all eight vertices
+    on one side. A polygon with all its vertices beyond such a plane (or on it, within ``tol``:
+    touching counts as outside, as for the box shaft's faces) cannot block any of those
+    segments. The test is one-way: False only means no separating side face was found. It is
+    far tighter than the boxes' shaft next to a curved mesh, whose neighbouring triangles rise a
+    little in front of an element's plane (cornell_sphere: 1e-6 to 2e-5 of the scene size) and
+    sit inside the box shaft, though only rays grazing the element's plane could touch them.
+    """
+    m = len(V)
+    out = np.zeros(m, bool)
+    if m == 0:
+        return out
+    X = np.concatenate([A, B], axis=1)                                   # (m, 8, 3)
+    scale = np.maximum(np.abs(X - X[:, :1]).max(axis=(1, 2)), 1e-300)
+    for P, Q in ((A, B), (B, A)):
+        for i in range(4):
+            e = P[:, (i + 1) % 4] - P[:, i]
+            for j in range(4):
+                n = np.cross(e, Q[:, j] - P[:, i])
+                ln = np.linalg.norm(n, axis=1)
+                ok = ln > 1e-9 * scale * scale                       # degenerate: no plane
+                n = n / np.where(ok, ln, 1.0)[:, None]
+                off = np.einsum("mi,mi->m", n, P[:, i])
+                sx = np.einsum("mki,mi->mk", X, n) - off[:, None]
+                below = (sx <= tol[:, None]).all(axis=1)
+                above = (sx >= -tol[:, None]).all(axis=1)
+                ok &= below | above                                   # a supporting plane
+                sign = np.where(below, 1.0, -1.0)                    # hull on the negative side
+                sv = sign[:, None] * (np.einsum("mki,mi->mk", V, n) - off[:, None])
+                out |= ok & (sv > -tol[:, None]).all(axis=1)
+    return out
+
+
 def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontier=None,
-         a_plane=None, b_plane=None, cancel=None):
+         a_plane=None, b_plane=None, a_poly=None, b_poly=None, cancel=None):
     """Which shafts contain no candidate occluder.
 
     Parameters
@@ -116,6 +158,9 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         shaft of an element of a curved mesh contains its neighbours (which share its vertices
         and lie behind it on a convex surface), and no such link was ever proven fully visible
         (cornell_sphere: 0.8 % of surface links flagged, 97.5 % seen unblocked by every ray).
+    a_poly, b_poly : None or (N, 4, 3) padded polygons of the ends and (N,) bool, which ends are
+        polygons: where both are, a polygon left inside the box shaft is tested against the
+        side faces of the two polygons' convex hull too (:func:`hull_outside`).
 
     Returns
     -------
@@ -150,6 +195,13 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         en = np.concatenate([en] + extra_n, axis=1)
         eo = np.concatenate([eo] + extra_o, axis=1)
     aen = np.abs(en)
+    hull = None
+    if a_poly is not None and b_poly is not None:
+        hull_ok = np.asarray(a_poly[1], bool) & np.asarray(b_poly[1], bool)
+        if hull_ok.any():
+            hull = True
+            hull_a = np.asarray(a_poly[0], np.float64) - center
+            hull_b = np.asarray(b_poly[0], np.float64) - center
     u_lo = np.minimum(a_lo, b_lo) - center - tol_abs
     u_hi = np.maximum(a_hi, b_hi) - center + tol_abs
     tol = np.full(N, tol_abs)
@@ -203,6 +255,11 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
                 pout = lo_out | hi_out
                 if en.shape[1]:
                     pout |= _poly_outside(en[el_s], eo[el_s], v, tol[el_s])
+                if hull is not None:
+                    q = np.nonzero(~pout & hull_ok[el_s])[0]
+                    if len(q):
+                        sq = el_s[q]
+                        pout[q] = hull_outside(hull_a[sq], hull_b[sq], v[q], tol[sq])
                 hit = el_s[~pout]
                 empty[hit] = False
         shaft = ks[~kid_is_elem]

@@ -277,6 +277,93 @@ def test_neighbours_behind_an_end_do_not_occlude_its_shaft():
     assert sol.stats["rays"] == 0
 
 
+def test_neighbours_a_little_in_front_of_an_end_do_not_occlude_its_shaft():
+    """A tessellated surface is not exactly convex: on cornell_sphere a triangle's neighbours
+    rise 1e-6 to 2e-5 of the scene size in front of its plane, inside the boxes' shaft of every
+    link to it. Here a slightly concave fold (each face's far edge 1e-5 of the size above the
+    other's plane) under an emitter, turned off the axes so that the elements' boxes are loose
+    as on the sphere: only rays grazing a face could touch the other, and the convex hull of
+    the link's two polygons (shafts.hull_outside) proves every link empty -- all surface links
+    fully visible, no ray cast. Without the hull test none of the 92 links from the emitter
+    was (1 % of the surface links; 2,560 rays)."""
+    a, b = 0.5, 0.35
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    k = 1e-5 * 2.0
+    left = np.array([[0, 0, k], [0.5, 0, 0], [0.5, 1, 0], [0, 1, k]], float)
+    right = np.array([[0.5, 0, 0], [1, 0, k], [1, 1, k], [0.5, 1, 0]], float)
+    light = np.array([[-1, -1, 2], [-1, 2, 2], [2, 2, 2], [2, -1, 2]], float)
+    sc = Scene.from_polygons(np.stack([left, right, light]) @ (ry @ rx).T, reflectance=0.5,
+                             emission=[0.0, 0.0, 5.0])
+    sol = solver.solve(sc, SolverSettings())
+    nd, L = sol.nodes, sol.links
+    surf = (nd.kind[L.src] == ELEMENT) & (nd.kind[L.recv] == ELEMENT)
+    poly = sol.hierarchy.sides.polygon[nd.side]
+    from_light = surf & (poly[L.src] == 2) & (poly[L.recv] <= 1)
+    assert from_light.sum() > 0
+    assert np.all(L.flags[surf] & FULLY_VISIBLE)
+    assert sol.stats["rays"] == 0
+
+
+def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
+    """shafts.hull_outside on 3,000 random (A, B, V) triples of triangles and quads: wherever
+    it says V lies outside hull(A u B), none of 400 segments between random points of A and B
+    crosses V (ray-triangle test on V's fan triangles); it does clear V in a good share of the
+    cases, and never where V straddles the segment between the two centroids."""
+    from core.shafts import hull_outside
+    rng = np.random.default_rng(11)
+    m = 3000
+
+    def polygons(centre, radius, quad):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, (m, 4)), axis=1)
+        ang[~quad, 3] = ang[~quad, 2]
+        e1 = rng.normal(size=(m, 3)); e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(e1, rng.normal(size=(m, 3))); e2 /= np.linalg.norm(e2, axis=1, keepdims=True)
+        return (centre[:, None] + radius[:, None, None] * (np.cos(ang)[..., None] * e1[:, None]
+                                                            + np.sin(ang)[..., None] * e2[:, None]))
+
+    A = polygons(np.zeros((m, 3)), rng.uniform(0.2, 1, m), rng.random(m) < 0.5)
+    B = polygons(rng.normal(size=(m, 3)) * 2, rng.uniform(0.2, 1, m), rng.random(m) < 0.5)
+    V = polygons(rng.normal(size=(m, 3)) * 1.5, rng.uniform(0.05, 0.6, m), rng.random(m) < 0.5)
+    # some V straddling the centroids' segment: certainly inside the hull
+    mid = rng.random(m) < 0.2
+    cA, cB = A.mean(axis=1), B.mean(axis=1)
+    V[mid] += (0.5 * (cA + cB) - V.mean(axis=1))[mid][:, None]
+    out = hull_outside(A, B, V, np.full(m, 1e-9))
+    assert 0.2 < out.mean() < 0.9
+    assert not out[mid].any()
+
+    def sample(P, n):
+        # uniform enough: barycentric points of the fan triangles (0, 1, 2), (0, 2, 3)
+        i = rng.integers(0, 2, (len(P), n))
+        u, v = rng.random((len(P), n)), rng.random((len(P), n))
+        f = u + v > 1
+        u, v = np.where(f, 1 - u, u), np.where(f, 1 - v, v)
+        p1 = np.take_along_axis(P, (1 + i)[..., None].repeat(3, 2), 1)
+        p2 = np.take_along_axis(P, (2 + i)[..., None].repeat(3, 2), 1)
+        return P[:, :1] + u[..., None] * (p1 - P[:, :1]) + v[..., None] * (p2 - P[:, :1])
+
+    idx = np.nonzero(out)[0]
+    n = 400
+    o, t = sample(A[idx], n), sample(B[idx], n)
+    d = t - o
+    crossed = np.zeros((len(idx), n), bool)
+    for a, b in ((1, 2), (2, 3)):                       # V's fan triangles (0, a, b)
+        v0, v1, v2 = (V[idx][:, q][:, None] for q in (0, a, b))
+        e1, e2 = v1 - v0, v2 - v0
+        pv = np.cross(d, e2)
+        det = np.einsum("mnk,mnk->mn", e1 + 0 * pv, pv)
+        ok = np.abs(det) > 1e-14
+        det = np.where(ok, det, 1.0)
+        s = o - v0
+        u = np.einsum("mnk,mnk->mn", s, pv) / det
+        q = np.cross(s, e1)
+        w = np.einsum("mnk,mnk->mn", d, q) / det
+        tt = np.einsum("mnk,mnk->mn", e2 + 0 * q, q) / det
+        crossed |= ok & (u > 1e-9) & (w > 1e-9) & (u + w < 1 - 1e-9) & (tt > 1e-9) & (tt < 1 - 1e-9)
+    assert not crossed.any(), int(crossed.any(axis=1).sum())
+
+
 def test_blocker_makes_links_not_fully_visible():
     a = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
     b = a[[0, 3, 2, 1]] + [0, 0, 1]
