@@ -1310,16 +1310,12 @@ class LocalPass:
                 tgt[j] = a0[:, None] * P0 + a1[:, None] * P1 + a2[:, None] * P2 \
                     + eps * self._normal_cm[:, s[g_]].T
             ok = okg[gr]
-            if only_elements:
-                if ok.all():
-                    blocked = c.segment_blocked(og[rows], tgt)
-                else:
-                    blocked[ok] = c.segment_blocked(og[rows[ok]], tgt[ok])
-                valid = ok
-                return blocked, valid, weight
+            pair = rows if only_elements else eg[gr]                 # each ray's (point, source)
             b = np.zeros(len(m), bool)
-            if ok.any():
-                b[ok] = c.segment_blocked(og[eg[gr[ok]]], tgt[ok])
+            if ok.all():
+                b = c.segment_blocked(og[pair], tgt)
+            elif ok.any():
+                b[ok] = c.segment_blocked(og[pair[ok]], tgt[ok])
             blocked[m] = b
             valid[m] = ok
         if only_elements or not (kind != ELEMENT).any():
