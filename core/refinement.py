@@ -11,7 +11,8 @@ each round takes the whole array of candidate pairs (receiver, source) and
 3. splits the larger splittable end (clusters open into their children; elements split into 4
    quadtree children, never below ``min_element_area * total area``; lamps and sky cells never);
 4. for pairs that would be accepted, computes visibility (:func:`link_visibility`): shaft culling
-   first (empty shaft -> *fully visible*, no rays, inherited by children), else stratified rays;
+   first (empty shaft -> *fully visible*, no rays, inherited by children), else stratified rays,
+   and where every ray got through, a second, deeper shaft search;
    a link whose visibility is uncertain and could carry more than the threshold in error is
    split too (that is what refines shadow boundaries): rays that disagree (0 < V < 1) make the
    whole transfer uncertain, rays that all agree (V = 0 or 1) but prove nothing leave one ray's
@@ -49,6 +50,15 @@ PRIMARY_CLUSTER_SHARE = 1e-3
 #: the benchmark's 1k-polygon procedural room solved in 26 s with 4, 34 s with 8, 56 s with 16.
 MAX_FRONTIER_PRIMARY = 16
 MAX_FRONTIER_OTHER = 8
+#: Budget of the second search, for links whose visibility rays all got through (with every
+#: separating axis of :func:`core.shafts.hull_outside`). These are the only links left that can
+#: be proven, and each one left unproven takes E and F's rays: on roomfront it raised the
+#: fully visible share from 24 % to 44 % (16: 35 %, 64: 45 %) and cut F32's noise in 4 x 4
+#: blocks from 0.51 % to 0.43 % of the mean, for 20 % more global-pass time (the 1k procedural
+#: room: +15 %); on cornell_sphere 73 % -> 80 %, on the Cornell box (every axis) 70 % -> 72 %.
+MAX_FRONTIER_UNBLOCKED = 32
+#: Whether that search tries every separating axis (exact) or the hull's side faces only.
+UNBLOCKED_ALL_AXES = True
 
 #: Visibility rays per chunk (each ray holds ~0.3 kB of temporaries).
 VISIBILITY_CHUNK = 1 << 20
@@ -221,26 +231,44 @@ class Refiner:
         shaftable = (kr == ELEMENT) & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))
         if shaftable.any():
             t = todo[shaftable]
-            rr, ss = recv[t], src[t]
-            b_lo, b_hi = self._source_boxes(rr, ss)
-            ex_b = np.where(nd.kind[ss] == ELEMENT, nd.side[ss], -1)
             # Proving a shaft empty pays off where the local pass would spend rays; the search
             # budget per link is MAX_FRONTIER_PRIMARY or MAX_FRONTIER_OTHER nodes.
-            limit = np.where(self.is_primary[ss], MAX_FRONTIER_PRIMARY, MAX_FRONTIER_OTHER)
-            # The ends' planes bound the shaft too (see shafts.cull): the receiver's always,
-            # the source's when it is a surface element (lamps and sky have none).
-            se = (nd.kind[ss] == ELEMENT)[:, None]
-            b_plane = (np.where(se, nd.normal[ss], 0.0), np.where(se, nd.verts[ss, 0], 0.0))
-            empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b,
-                         max_frontier=limit, a_plane=(nd.normal[rr], nd.verts[rr, 0]),
-                         b_plane=b_plane, a_poly=(nd.verts[rr], np.ones(len(rr), bool)),
-                         b_poly=(nd.verts[ss], se[:, 0]))
-            self.shaft_tests += len(t)
+            limit = np.where(self.is_primary[src[t]], MAX_FRONTIER_PRIMARY, MAX_FRONTIER_OTHER)
+            empty = self._shaft_empty(recv[t], src[t], limit)
             fv[t[empty]] = True
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)
         if len(todo):
             V[todo] = self._ray_visibility(recv[todo], src[todo])
+            # A second, deeper search where every ray got through: the only links that can
+            # still be proven, and the ones whose rays in E and F would be spent for nothing.
+            # A link with a blocked ray is partly hidden, and is not searched again.
+            kr, ks = nd.kind[recv[todo]], nd.kind[src[todo]]
+            again = todo[(V[todo] >= 1.0) & (kr == ELEMENT)
+                         & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))]
+            if len(again):
+                empty = self._shaft_empty(recv[again], src[again],
+                                          np.full(len(again), MAX_FRONTIER_UNBLOCKED),
+                                          all_axes=UNBLOCKED_ALL_AXES)
+                fv[again[empty]] = True
         return V, fv
+
+    def _shaft_empty(self, rr, ss, limit, all_axes=False):
+        """Shaft culling (:func:`core.shafts.cull`) of links from receiver elements ``rr`` to
+        sources ``ss`` (elements, lamps or sky cells), with a search budget ``limit`` (M,)."""
+        h = self.h
+        nd = h.nodes
+        b_lo, b_hi = self._source_boxes(rr, ss)
+        ex_b = np.where(nd.kind[ss] == ELEMENT, nd.side[ss], -1)
+        # The ends' planes bound the shaft too (see shafts.cull): the receiver's always,
+        # the source's when it is a surface element (lamps and sky have none).
+        se = (nd.kind[ss] == ELEMENT)[:, None]
+        b_plane = (np.where(se, nd.normal[ss], 0.0), np.where(se, nd.verts[ss, 0], 0.0))
+        empty = cull(h, nd.lo[rr], nd.hi[rr], b_lo, b_hi, nd.side[rr], ex_b,
+                     max_frontier=limit, a_plane=(nd.normal[rr], nd.verts[rr, 0]),
+                     b_plane=b_plane, a_poly=(nd.verts[rr], np.ones(len(rr), bool)),
+                     b_poly=(nd.verts[ss], se[:, 0]), all_axes=all_axes)
+        self.shaft_tests += len(rr)
+        return empty
 
     def _source_boxes(self, recv, src):
         """Boxes of the far end of each link: elements' bounds, a lamp's point (+ radius), or the

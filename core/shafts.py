@@ -15,7 +15,9 @@ are opened into their children, and polygons of leaf clusters are tested by thei
 against the box shaft, the ends' own planes, and, where both ends are polygons, the side faces
 of the two polygons' convex hull (:func:`hull_outside`), which is where every segment between
 them lies. The box shaft of a tilted element is loose: on a tessellated sphere it holds the
-element's neighbours, which rise a little in front of its plane; the hull does not.
+element's neighbours, which rise a little in front of its plane; the hull does not. With
+``all_axes`` (the refiner's second search, for links that no ray found blocked) the hull test
+is exact: every separating axis of the hull and the polygon is tried.
 """
 from __future__ import annotations
 
@@ -101,18 +103,29 @@ def _poly_outside(normals, offsets, verts, tol):
     return np.any(np.all(s > -tol[:, None, None], axis=2) & (np.abs(normals).sum(2) > 0), axis=1)
 
 
-def hull_outside(A, B, V, tol):
-    """True where polygon V lies beyond a side face of the convex hull of polygons A and B.
+def hull_outside(A, B, V, tol, all_axes=True):
+    """True where polygon V lies outside the convex hull of polygons A and B.
 
     A, B, V : (m, 4, 3) padded convex polygons (a padding vertex repeats a real one); tol (m,).
-    Every segment from a point of A to a point of B lies in hull(A u B), whose side faces are
-    planes through an edge of one polygon and a vertex of the other that have all eight vertices
-    on one side. A polygon with all its vertices beyond such a plane (or on it, within ``tol``:
-    touching counts as outside, as for the box shaft's faces) cannot block any of those
-    segments. The test is one-way: False only means no separating side face was found. It is
-    far tighter than the boxes' shaft next to a curved mesh, whose neighbouring triangles rise a
-    little in front of an element's plane (cornell_sphere: 1e-6 to 2e-5 of the scene size) and
-    sit inside the box shaft, though only rays grazing the element's plane could touch them.
+    Every segment from a point of A to a point of B lies in hull(A u B), so a polygon outside it
+    cannot block any of them. The test looks for a separating axis between the hull and V
+    (touching, within ``tol``, counts as outside, as for the box shaft's faces):
+
+    1. the hull's side faces: planes through an edge of one polygon and a vertex of the other
+       that have all eight vertices on one side;
+    2. V's own plane, with all of A and B on one side of it (a block's top face above both ends
+       of a link between two of its neighbours);
+    3. the cross products of the hull's edges (edges of A, of B, and segments from a vertex of A
+       to a vertex of B) with V's edges, where the hull and V project onto disjoint intervals.
+
+    With A's and B's planes (which :func:`cull` tests as the ends' planes), these are all the
+    axes the separating axis theorem needs for two convex polytopes, so False means that V
+    meets the hull. ``all_axes=False`` tries step 1 only (32 planes instead of 129 axes), a
+    cheaper but one-way test: False then only means no separating side face was found. It is far tighter than the boxes' shaft next to a curved mesh, whose
+    neighbouring triangles rise a little in front of an element's plane (cornell_sphere: 1e-6
+    to 2e-5 of the scene size) and sit inside the box shaft, though only rays grazing the
+    element's plane could touch them; and than the side faces alone next to a box standing in
+    a room (cornell_box: half of the links that no ray found blocked, yet not proven).
     """
     m = len(V)
     out = np.zeros(m, bool)
@@ -136,11 +149,51 @@ def hull_outside(A, B, V, tol):
                 sign = np.where(below, 1.0, -1.0)                    # hull on the negative side
                 sv = sign[:, None] * (np.einsum("mki,mi->mk", V, n) - off[:, None])
                 out |= ok & (sv > -tol[:, None]).all(axis=1)
+    rest = np.nonzero(~out)[0] if all_axes else []
+    if len(rest):
+        out[rest] = _separated(X[rest], V[rest], tol[rest], scale[rest])
+    return out
+
+
+def _separated(X, V, tol, scale):
+    """Steps 2 and 3 of :func:`hull_outside`: X (m, 8, 3) the vertices of A and B, V (m, 4, 3)."""
+    m = len(V)
+    out = np.zeros(m, bool)
+    ev = np.stack([V[:, (i + 1) % 4] - V[:, i] for i in range(4)], axis=1)      # (m, 4, 3)
+    lv = np.linalg.norm(ev, axis=2)
+    ok_v = lv > 1e-9 * scale[:, None]                                 # padding: no edge
+
+    def gap(n, ok):
+        """Separation of the hull's and V's projections on unit axes n (m, k, 3)."""
+        px = np.einsum("mji,mki->mjk", X, n)
+        pv = np.einsum("mji,mki->mjk", V, n)
+        g = np.maximum(pv.min(axis=1) - px.max(axis=1), px.min(axis=1) - pv.max(axis=1))
+        return (ok & (g > -tol[:, None])).any(axis=1)
+
+    # V's plane: the largest cross product of two of its edges (robust for padded triangles)
+    cands = [np.cross(ev[:, 0], ev[:, 1]), np.cross(ev[:, 1], ev[:, 2]), np.cross(ev[:, 0], ev[:, 2])]
+    cn = np.stack(cands, axis=1)
+    best = np.linalg.norm(cn, axis=2).argmax(axis=1)
+    nv = cn[np.arange(m), best]
+    ln = np.linalg.norm(nv, axis=1)
+    ok = ln > 1e-9 * scale * scale
+    out |= gap((nv / np.where(ok, ln, 1.0)[:, None])[:, None], ok[:, None])
+    A, B = X[:, :4], X[:, 4:]
+    edges = [A[:, (i + 1) % 4] - A[:, i] for i in range(4)] \
+        + [B[:, (i + 1) % 4] - B[:, i] for i in range(4)] \
+        + [B[:, j] - A[:, i] for i in range(4) for j in range(4)]
+    for e in edges:
+        if out.all():
+            break
+        n = np.cross(e[:, None, :], ev)                                # (m, 4, 3)
+        ln = np.linalg.norm(n, axis=2)
+        ok = ok_v & (ln > 1e-9 * scale[:, None] * scale[:, None])
+        out |= gap(n / np.where(ok, ln, 1.0)[:, :, None], ok)
     return out
 
 
 def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontier=None,
-         a_plane=None, b_plane=None, a_poly=None, b_poly=None, cancel=None):
+         a_plane=None, b_plane=None, a_poly=None, b_poly=None, all_axes=False, cancel=None):
     """Which shafts contain no candidate occluder.
 
     Parameters
@@ -160,7 +213,9 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         (cornell_sphere: 0.8 % of surface links flagged, 97.5 % seen unblocked by every ray).
     a_poly, b_poly : None or (N, 4, 3) padded polygons of the ends and (N,) bool, which ends are
         polygons: where both are, a polygon left inside the box shaft is tested against the
-        side faces of the two polygons' convex hull too (:func:`hull_outside`).
+        side faces of the two polygons' convex hull too (:func:`hull_outside`), and with
+        ``all_axes`` against every separating axis of the hull and the polygon (exact, about
+        three times the work for a polygon that does meet the hull).
 
     Returns
     -------
@@ -259,7 +314,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
                     q = np.nonzero(~pout & hull_ok[el_s])[0]
                     if len(q):
                         sq = el_s[q]
-                        pout[q] = hull_outside(hull_a[sq], hull_b[sq], v[q], tol[sq])
+                        pout[q] = hull_outside(hull_a[sq], hull_b[sq], v[q], tol[sq], all_axes)
                 hit = el_s[~pout]
                 empty[hit] = False
         shaft = ks[~kid_is_elem]

@@ -305,14 +305,10 @@ def test_neighbours_a_little_in_front_of_an_end_do_not_occlude_its_shaft():
     assert sol.stats["rays"] == 0
 
 
-def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
-    """shafts.hull_outside on 3,000 random (A, B, V) triples of triangles and quads: wherever
-    it says V lies outside hull(A u B), none of 400 segments between random points of A and B
-    crosses V (ray-triangle test on V's fan triangles); it does clear V in a good share of the
-    cases, and never where V straddles the segment between the two centroids."""
-    from core.shafts import hull_outside
-    rng = np.random.default_rng(11)
-    m = 3000
+def _random_hull_cases(m=3000, seed=11):
+    """(A, B, V, mid): random triangles and quads (padded), 20 % of the V moved onto the
+    segment between A's and B's centroids (certainly inside the hull)."""
+    rng = np.random.default_rng(seed)
 
     def polygons(centre, radius, quad):
         ang = np.sort(rng.uniform(0, 2 * np.pi, (m, 4)), axis=1)
@@ -325,15 +321,18 @@ def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
     A = polygons(np.zeros((m, 3)), rng.uniform(0.2, 1, m), rng.random(m) < 0.5)
     B = polygons(rng.normal(size=(m, 3)) * 2, rng.uniform(0.2, 1, m), rng.random(m) < 0.5)
     V = polygons(rng.normal(size=(m, 3)) * 1.5, rng.uniform(0.05, 0.6, m), rng.random(m) < 0.5)
-    # some V straddling the centroids' segment: certainly inside the hull
     mid = rng.random(m) < 0.2
     cA, cB = A.mean(axis=1), B.mean(axis=1)
     V[mid] += (0.5 * (cA + cB) - V.mean(axis=1))[mid][:, None]
-    out = hull_outside(A, B, V, np.full(m, 1e-9))
-    assert 0.2 < out.mean() < 0.9
-    assert not out[mid].any()
+    return A, B, V, mid
 
-    def sample(P, n):
+
+def _segments_crossing(A, B, V, n, seed=5):
+    """(m, n) bool: which of n segments between random points of A and of B cross polygon V
+    (ray-triangle test on V's fan triangles)."""
+    rng = np.random.default_rng(seed)
+
+    def sample(P):
         # uniform enough: barycentric points of the fan triangles (0, 1, 2), (0, 2, 3)
         i = rng.integers(0, 2, (len(P), n))
         u, v = rng.random((len(P), n)), rng.random((len(P), n))
@@ -343,13 +342,11 @@ def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
         p2 = np.take_along_axis(P, (2 + i)[..., None].repeat(3, 2), 1)
         return P[:, :1] + u[..., None] * (p1 - P[:, :1]) + v[..., None] * (p2 - P[:, :1])
 
-    idx = np.nonzero(out)[0]
-    n = 400
-    o, t = sample(A[idx], n), sample(B[idx], n)
+    o, t = sample(A), sample(B)
     d = t - o
-    crossed = np.zeros((len(idx), n), bool)
+    crossed = np.zeros((len(A), n), bool)
     for a, b in ((1, 2), (2, 3)):                       # V's fan triangles (0, a, b)
-        v0, v1, v2 = (V[idx][:, q][:, None] for q in (0, a, b))
+        v0, v1, v2 = (V[:, q][:, None] for q in (0, a, b))
         e1, e2 = v1 - v0, v2 - v0
         pv = np.cross(d, e2)
         det = np.einsum("mnk,mnk->mn", e1 + 0 * pv, pv)
@@ -361,7 +358,77 @@ def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
         w = np.einsum("mnk,mnk->mn", d, q) / det
         tt = np.einsum("mnk,mnk->mn", e2 + 0 * q, q) / det
         crossed |= ok & (u > 1e-9) & (w > 1e-9) & (u + w < 1 - 1e-9) & (tt > 1e-9) & (tt < 1 - 1e-9)
-    assert not crossed.any(), int(crossed.any(axis=1).sum())
+    return crossed
+
+
+def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
+    """shafts.hull_outside on 3,000 random (A, B, V) triples of triangles and quads, with the
+    hull's side faces only and with every separating axis: wherever it says V lies outside
+    hull(A u B), none of 400 segments between random points of A and B crosses V. Both clear V
+    in a good share of the cases, never where V straddles the segment between the centroids;
+    every axis clears a superset of what the side faces do, and more (measured: 77.8 % against
+    76.4 %, 41 cases more). Every axis is exact: where it does not clear V, V meets the hull,
+    and one of 400 segments is seen crossing V in 93.1 % of those cases (86.7 % where the side
+    faces alone do not clear V); the rest meet the hull in slivers that 400 segments miss."""
+    from core.shafts import hull_outside
+    A, B, V, mid = _random_hull_cases()
+    m = len(A)
+    side = hull_outside(A, B, V, np.full(m, 1e-9), all_axes=False)
+    every = hull_outside(A, B, V, np.full(m, 1e-9))
+    for out in (side, every):
+        assert 0.2 < out.mean() < 0.9
+        assert not out[mid].any()
+        idx = np.nonzero(out)[0]
+        crossed = _segments_crossing(A[idx], B[idx], V[idx], 400)
+        assert not crossed.any(), int(crossed.any(axis=1).sum())
+    assert np.all(every[side])
+    assert (every & ~side).sum() >= 20, (every.mean(), side.mean())
+    rest = np.nonzero(~every)[0]
+    seen = _segments_crossing(A[rest], B[rest], V[rest], 400).any(axis=1)
+    assert seen.mean() > 0.9, seen.mean()
+    rest = np.nonzero(~side)[0]
+    assert _segments_crossing(A[rest], B[rest], V[rest], 400).any(axis=1).mean() < 0.9
+
+
+def test_links_that_no_ray_found_blocked_get_a_deeper_shaft_search(monkeypatch):
+    """Shaft culling gives up when a shaft overlaps more than a few nodes at one step; links
+    whose visibility rays then all get through are searched again with a larger budget
+    (refinement.MAX_FRONTIER_UNBLOCKED) and every axis of the hull test. With a first budget of
+    0 (nothing proven, every link ray-cast), two facing squares still end with every surface
+    link fully visible; without the second search none is. Under a blocker, links with a
+    blocked ray are not searched again, and stay not fully visible."""
+    from core import refinement
+    monkeypatch.setattr(refinement, "MAX_FRONTIER_PRIMARY", 0)
+    monkeypatch.setattr(refinement, "MAX_FRONTIER_OTHER", 0)
+    a = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    b = a[[0, 3, 2, 1]] + [0, 0, 1]
+    sc = Scene.from_polygons(np.stack([a, b]), reflectance=0.5, emission=[0.0, 5.0])
+
+    def surface_flags(sol):
+        nd, L = sol.nodes, sol.links
+        surf = (nd.kind[L.src] == ELEMENT) & (nd.kind[L.recv] == ELEMENT)
+        assert surf.sum() > 0
+        return (L.flags[surf] & FULLY_VISIBLE) > 0, L.V[surf]
+
+    sol = solver.solve(sc, SolverSettings())
+    fv, V = surface_flags(sol)
+    assert sol.stats["rays"] > 0
+    assert fv.all() and np.all(V == 1)
+    monkeypatch.setattr(refinement, "MAX_FRONTIER_UNBLOCKED", 0)
+    sol0 = solver.solve(sc, SolverSettings())
+    fv0, V0 = surface_flags(sol0)
+    assert not fv0.any() and np.all(V0 == 1)
+    monkeypatch.setattr(refinement, "MAX_FRONTIER_UNBLOCKED", 32)
+    blocker = np.array([[0.3, 0.3, 0.5], [0.7, 0.3, 0.5], [0.7, 0.7, 0.5], [0.3, 0.7, 0.5]])
+    sc = Scene.from_polygons(np.stack([a, b, blocker]), reflectance=0.5, emission=[0, 5.0, 0],
+                             two_sided=[False, False, True])
+    sol = solver.solve(sc, SolverSettings())
+    nd, L = sol.nodes, sol.links
+    surf = (nd.kind[L.src] == ELEMENT) & (nd.kind[L.recv] == ELEMENT)
+    fv = (L.flags & FULLY_VISIBLE) > 0
+    assert np.all(L.V[surf & fv] == 1)
+    assert (surf & (L.V < 1)).any() and not (fv & (L.V < 1)).any()
+    assert (surf & fv).any()          # the floor's edges see the light past the blocker
 
 
 def test_blocker_makes_links_not_fully_visible():
