@@ -350,13 +350,15 @@ def _fan_points(VT, fan0, idx, u1, u2, triangles=False):
     sq = np.sqrt(w)
     c1 = sq * (1.0 - u2)
     c2 = sq * u2
-    a1 = np.where(second, 0.0, c1)
-    a2 = np.where(second, c1, c2)
-    a3 = np.where(second, c2, 0.0)
     a0 = 1.0 - sq
+    # Fan triangle (0, 1, 2) or (0, 2, 3): three vertex gathers, from the flattened table.
+    n = VT.shape[2]
+    flat = VT.reshape(3, -1)
+    j1 = idx + n * (1 + second)
+    j2 = j1 + n
     for k in range(3):
-        Vk = VT[k]
-        out[:, k] = a0 * Vk[0, idx] + a1 * Vk[1, idx] + a2 * Vk[2, idx] + a3 * Vk[3, idx]
+        Fk = flat[k]
+        out[:, k] = a0 * Fk[idx] + c1 * Fk[j1] + c2 * Fk[j2]
     return out
 
 

@@ -129,6 +129,11 @@ def test_form_factor_kernels_agree_with_the_general_routine():
     bary = np.linalg.lstsq(np.stack([V[idx[0], 1] - V[idx[0], 0], V[idx[0], 2] - V[idx[0], 0]], 1),
                            fast[0] - V[idx[0], 0], rcond=None)[0]
     assert bary.min() >= -1e-12 and bary.sum() <= 1 + 1e-12
+    # Quads: the same points as sample_convex (which finds the fan shares itself).
+    q = np.nonzero(~tri)[0]
+    u1, u2 = rng.random(len(q)), rng.random(len(q))
+    assert np.allclose(lpm._fan_points(VT, fan0, q, u1, u2), lpm.sample_convex(V[q], u1, u2)[0],
+                       rtol=0, atol=1e-12)
 
 
 def test_least_squares_operator_is_the_pseudo_inverse():
