@@ -165,8 +165,9 @@ def _separated(X, V, tol, scale):
 
     def gap(n, ok):
         """Separation of the hull's and V's projections on unit axes n (m, k, 3)."""
-        px = np.einsum("mji,mki->mjk", X, n)
-        pv = np.einsum("mji,mki->mjk", V, n)
+        nt = n.transpose(0, 2, 1)
+        px = np.matmul(X, nt)                     # (m, 8, k); matmul: 3x einsum's speed here
+        pv = np.matmul(V, nt)
         g = np.maximum(pv.min(axis=1) - px.max(axis=1), px.min(axis=1) - pv.max(axis=1))
         return (ok & (g > -tol[:, None])).any(axis=1)
 
