@@ -57,8 +57,6 @@ MAX_FRONTIER_OTHER = 8
 #: blocks from 0.51 % to 0.43 % of the mean, for 20 % more global-pass time (the 1k procedural
 #: room: +15 %); on cornell_sphere 73 % -> 80 %, on the Cornell box (every axis) 70 % -> 72 %.
 MAX_FRONTIER_UNBLOCKED = 32
-#: Whether that search tries every separating axis (exact) or the hull's side faces only.
-UNBLOCKED_ALL_AXES = True
 
 #: Visibility rays per chunk (each ray holds ~0.3 kB of temporaries).
 VISIBILITY_CHUNK = 1 << 20
@@ -225,12 +223,11 @@ class Refiner:
         todo = np.nonzero(~fv)[0]
         if not len(todo):
             return V, fv
-        r, s = recv[todo], src[todo]
-        kr, ks = nd.kind[r], nd.kind[s]
         # Shaft culling for links whose ends are surfaces or primary sources.
+        kr, ks = nd.kind[recv], nd.kind[src]
         shaftable = (kr == ELEMENT) & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))
-        if shaftable.any():
-            t = todo[shaftable]
+        t = todo[shaftable[todo]]
+        if len(t):
             # Proving a shaft empty pays off where the local pass would spend rays; the search
             # budget per link is MAX_FRONTIER_PRIMARY or MAX_FRONTIER_OTHER nodes.
             limit = np.where(self.is_primary[src[t]], MAX_FRONTIER_PRIMARY, MAX_FRONTIER_OTHER)
@@ -239,16 +236,15 @@ class Refiner:
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)
         if len(todo):
             V[todo] = self._ray_visibility(recv[todo], src[todo])
-            # A second, deeper search where every ray got through: the only links that can
-            # still be proven, and the ones whose rays in E and F would be spent for nothing.
-            # A link with a blocked ray is partly hidden, and is not searched again.
-            kr, ks = nd.kind[recv[todo]], nd.kind[src[todo]]
-            again = todo[(V[todo] >= 1.0) & (kr == ELEMENT)
-                         & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))]
+            # A second, deeper search where every ray got through, with the exact hull test:
+            # the only links that can still be proven, and the ones whose rays in E and F
+            # would be spent for nothing. A link with a blocked ray is partly hidden, and is
+            # not searched again.
+            again = todo[(V[todo] >= 1.0) & shaftable[todo]]
             if len(again):
                 empty = self._shaft_empty(recv[again], src[again],
                                           np.full(len(again), MAX_FRONTIER_UNBLOCKED),
-                                          all_axes=UNBLOCKED_ALL_AXES)
+                                          all_axes=True)
                 fv[again[empty]] = True
         return V, fv
 

@@ -121,11 +121,13 @@ def hull_outside(A, B, V, tol, all_axes=True):
     With A's and B's planes (which :func:`cull` tests as the ends' planes), these are all the
     axes the separating axis theorem needs for two convex polytopes, so False means that V
     meets the hull. ``all_axes=False`` tries step 1 only (32 planes instead of 129 axes), a
-    cheaper but one-way test: False then only means no separating side face was found. It is far tighter than the boxes' shaft next to a curved mesh, whose
-    neighbouring triangles rise a little in front of an element's plane (cornell_sphere: 1e-6
-    to 2e-5 of the scene size) and sit inside the box shaft, though only rays grazing the
-    element's plane could touch them; and than the side faces alone next to a box standing in
-    a room (cornell_box: half of the links that no ray found blocked, yet not proven).
+    cheaper but one-way test: False then only means no separating side face was found.
+
+    Step 1 is far tighter than the boxes' shaft next to a curved mesh, whose neighbouring
+    triangles rise a little in front of an element's plane (cornell_sphere: 1e-6 to 2e-5 of
+    the scene size) and sit inside the box shaft, though only rays grazing the element's plane
+    could touch them. Steps 2 and 3 prove what step 1 cannot next to a box standing in a room
+    (cornell_box: half of the links that no ray found blocked).
     """
     m = len(V)
     out = np.zeros(m, bool)
@@ -251,11 +253,11 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         en = np.concatenate([en] + extra_n, axis=1)
         eo = np.concatenate([eo] + extra_o, axis=1)
     aen = np.abs(en)
-    hull = None
+    use_hull = False
     if a_poly is not None and b_poly is not None:
         hull_ok = np.asarray(a_poly[1], bool) & np.asarray(b_poly[1], bool)
         if hull_ok.any():
-            hull = True
+            use_hull = True
             hull_a = np.asarray(a_poly[0], np.float64) - center
             hull_b = np.asarray(b_poly[0], np.float64) - center
     u_lo = np.minimum(a_lo, b_lo) - center - tol_abs
@@ -311,7 +313,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
                 pout = lo_out | hi_out
                 if en.shape[1]:
                     pout |= _poly_outside(en[el_s], eo[el_s], v, tol[el_s])
-                if hull is not None:
+                if use_hull:
                     q = np.nonzero(~pout & hull_ok[el_s])[0]
                     if len(q):
                         sq = el_s[q]
