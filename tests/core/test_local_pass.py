@@ -152,6 +152,35 @@ def test_least_squares_operator_is_the_pseudo_inverse():
         assert np.all(np.abs(X - P).max(axis=(1, 2)) <= 1e-9 * np.maximum(scale, 1.0))
 
 
+def test_inverse_parametric_inverts_the_polygon_map():
+    """(s, t) of points made by the forward map (bilinear on quads, barycentric on triangles)
+    come back to 1e-9 of the parameter range: parallelograms (no Newton step), quads twisted by
+    1 % and by 30 % of their size (Newton), triangles; sizes from 1e-3 to 1e3 at offsets of 1e3
+    (the round-off of the coordinates, relative to the size, is 1e-13 at worst)."""
+    from core.geometry import polygon_point
+    rng = np.random.default_rng(8)
+    N = 3000
+    unit = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    for twist in (0.0, 0.01, 0.3):
+        size = 10.0 ** rng.uniform(-3, 3, N)
+        R, _ = np.linalg.qr(rng.normal(size=(N, 3, 3)))
+        local = unit[None].repeat(N, 0)
+        aspect = rng.uniform(0.3, 1.0, N)
+        local[:, 1, 0] = aspect                                  # rectangles of any aspect ...
+        local[:, 3, 0] = rng.uniform(-0.3, 0.3, N)               # ... sheared ...
+        local[:, 2] = local[:, 1] + local[:, 3]
+        local[:, 2, :2] += (twist * aspect)[:, None] * rng.uniform(-1, 1, (N, 2))  # ... twisted
+        verts = np.einsum("nij,nkj->nki", R, local) * size[:, None, None] \
+            + rng.uniform(-1e3, 1e3, (N, 1, 3))
+        nv = np.where(rng.random(N) < 0.2, 3, 4)
+        s, t = rng.random(N), rng.random(N)
+        tri = nv == 3
+        s[tri], t[tri] = 0.5 * s[tri], 0.5 * t[tri]              # inside the triangle
+        p = polygon_point(verts, nv, s, t)
+        s2, t2 = lpm.inverse_parametric(verts, nv, p)
+        assert np.abs(s2 - s).max() < 1e-9 and np.abs(t2 - t).max() < 1e-9, twist
+
+
 def test_rays_to_an_element_touching_the_horizon_are_not_clipped(monkeypatch):
     """A wall element standing on the floor touches a floor point's horizon (its bottom
     vertices lie on it): it is sampled whole, without clipping, and in an empty room every ray
