@@ -101,10 +101,11 @@ rays too). The correction can make a point's sum negative in rare cases; H is cl
 
 Performance
 -----------
-Points are sorted by leaf; a chunk takes consecutive points until ``settings.chunk_pairs``
-(point, link) pairs (C and D: pairs x rays); chunks run on :data:`THREADS` threads (numpy and
-Embree release the GIL), each with its own random stream (``default_rng([seed, chunk])``:
-reproducible whatever the thread timing).
+Points are sorted by leaf and cut into chunks of consecutive points of about equal (point, link)
+pairs, at most ``settings.chunk_pairs`` each (C and D: pairs x rays), their number a multiple of
+:data:`THREADS` (7 chunks on 2 threads left one thread idle for the last); chunks run on the
+threads (numpy and Embree release the GIL), each with its own random stream
+(``default_rng([seed, chunk])``: reproducible whatever the thread timing).
 """
 from __future__ import annotations
 
@@ -762,23 +763,27 @@ class LocalPass:
             phase[k] += v
 
     def _chunks(self, leaves_sorted, budget):
-        """[start, end) ranges of the leaf-sorted points, each with at most ``budget`` pairs."""
-        cnt = np.zeros(len(leaves_sorted), np.int64)
-        if len(leaves_sorted):
-            ul, inv = np.unique(leaves_sorted, return_inverse=True)
-            lo, _ = self.chain_walk(ul)
-            cnt = np.bincount(lo, minlength=len(ul))[inv]
-        cum = np.cumsum(cnt)
-        out = []
-        a = 0
+        """[start, end) ranges of the leaf-sorted points, about equal in (point, link) pairs, as
+        many as ``budget`` pairs per chunk needs rounded up to a multiple of :data:`THREADS` (the
+        last round keeps every thread busy); a chunk exceeds ``budget`` by less than one point's
+        pairs."""
         n = len(leaves_sorted)
-        while a < n:
-            base = cum[a - 1] if a > 0 else 0
-            b = int(np.searchsorted(cum, base + budget, side="right"))
-            b = max(b, a + 1)
-            out.append((a, b))
-            a = b
-        return out
+        if n == 0:
+            return []
+        ul, inv = np.unique(leaves_sorted, return_inverse=True)
+        lo, _ = self.chain_walk(ul)
+        cum = np.cumsum(np.bincount(lo, minlength=len(ul))[inv])
+        total = int(cum[-1])
+        k = max(-(-total // max(int(budget), 1)), 1)
+        if k == 1:
+            return [(0, n)]
+        k = -(-k // THREADS) * THREADS
+        # chunk i ends at the first point where the running count reaches (i + 1) / k of it
+        reach = -(-total * np.arange(1, k + 1, dtype=np.int64) // k)
+        ends = np.unique(np.minimum(np.searchsorted(cum, reach, side="left") + 1, n))
+        ends[-1] = n
+        starts = np.concatenate([[0], ends[:-1]])
+        return [(int(s), int(e)) for s, e in zip(starts, ends)]
 
     def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, rng):
         """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.

@@ -181,6 +181,33 @@ def test_inverse_parametric_inverts_the_polygon_map():
         assert np.abs(s2 - s).max() < 1e-9 and np.abs(t2 - t).max() < 1e-9, twist
 
 
+def test_chunks_are_balanced_over_the_threads(lit_room):
+    """The points split into a multiple of THREADS chunks of about equal (point, link) pairs,
+    covering every point once in order, none over the budget by more than one point's pairs."""
+    sc, sol = lit_room
+    x, n, p = points_on(sc, floor_polys(sc), np.random.default_rng(15), 40)
+    lp = LocalPass(sol)
+    _, leaf = lp.locate(x, n, p)
+    leaf = np.sort(leaf[leaf >= 0])
+    ul, inv = np.unique(leaf, return_inverse=True)
+    lp.prepare(ul)
+    lo, _ = lp.chain_walk(ul)
+    per_point = np.bincount(lo, minlength=len(ul))[inv]
+    total = int(per_point.sum())
+    for budget in (total // 7, total // 3, 500, total, 10 * total):
+        ch = lp._chunks(leaf, budget)
+        assert ch[0][0] == 0 and ch[-1][1] == len(leaf)
+        assert all(a < b for a, b in ch) and all(ch[i][1] == ch[i + 1][0]
+                                                 for i in range(len(ch) - 1))
+        pairs = np.array([per_point[a:b].sum() for a, b in ch])
+        if budget >= total:
+            assert len(ch) == 1
+            continue
+        assert len(ch) % lpm.THREADS == 0 and len(ch) >= total / budget
+        assert pairs.max() <= total / len(ch) + per_point.max()
+        assert pairs.max() <= budget + per_point.max()
+
+
 def test_rays_to_an_element_touching_the_horizon_are_not_clipped(monkeypatch):
     """A wall element standing on the floor touches a floor point's horizon (its bottom
     vertices lie on it): it is sampled whole, without clipping, and in an empty room every ray
