@@ -990,8 +990,11 @@ class LocalPass:
                 # source (each target uniform: unbiased; together well spread).
                 rank = np.arange(len(k)) - np.flatnonzero(brk)[gi]
                 sh = rng.random((len(uk), 2))
-                u1a = np.mod((rank + 0.5) / ni[gi] + sh[gi, 0], 1.0)
-                u2a = np.mod(rank * 0.6180339887498949 + sh[gi, 1], 1.0)
+                # (mod 1, exactly as np.mod for these non-negative values, without its cost)
+                u1a = (rank + 0.5) / ni[gi] + sh[gi, 0]                 # in (0, 2)
+                u1a -= u1a >= 1.0
+                u2a = rank * 0.6180339887498949 + sh[gi, 1]
+                u2a -= np.floor(u2a)
                 v = Vbar[k].copy()
                 if cast.any():
                     ci = np.nonzero(cast)[0]
@@ -1277,21 +1280,14 @@ class LocalPass:
                 at = np.full(len(kind_g), -1, np.int64)
                 at[eg] = np.arange(len(eg))
                 gr = at[rows[m]]
-            tgt = np.empty((len(m), 3))
             rc = clipped[gr]
             # Unclipped (most): the element's own two fan triangles, shares precomputed, on
             # the vertex table lifted by eps along each element's normal (above its surface).
-            j = np.nonzero(~rc)[0] if rc.any() else None
-            sj = s[gr] if j is None else s[gr[j]]
-            if len(sj):
-                pts = _fan_points(self._verts_lifted_cm, self._fan0, sj,
-                                  u1[m] if j is None else u1[m[j]],
-                                  u2[m] if j is None else u2[m[j]],
-                                  bool(self._triangle[s].all()))
-                if j is None:
-                    tgt = pts
-                else:
-                    tgt[j] = pts
+            # Computed for every ray (the few clipped ones are overwritten below): cheaper
+            # than gathering the unclipped ones' numbers and scattering their targets.
+            tgt = _fan_points(self._verts_lifted_cm, self._fan0, s[gr],
+                              u1 if only_elements else u1[m], u2 if only_elements else u2[m],
+                              bool(self._triangle[s].all()))
             # Clipped: a fan triangle (0, i+1, i+2) of the clipped polygon by area with u1
             # (rescaled), then uniform inside it; lifted by eps along the element's normal.
             j = np.nonzero(rc)[0]
