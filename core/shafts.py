@@ -14,7 +14,9 @@ node boxes are tested against their shaft's planes at once, pairs outside are dr
 are opened into their children, and polygons of leaf clusters are tested by their vertices --
 against the box shaft, the ends' own planes, and, where both ends are polygons, the side faces
 of the two polygons' convex hull (:func:`hull_outside`), which is where every segment between
-them lies. The box shaft of a tilted element is loose: on a tessellated sphere it holds the
+them lies. The work is gathering each pair's planes: a shaft's used planes come first and the
+tests run in stages (:func:`_plane_stages`), the hull's faces are made once per shaft, and
+every test runs only on what the cheaper ones before it left. The box shaft of a tilted element is loose: on a tessellated sphere it holds the
 element's neighbours, which rise a little in front of its plane; the hull does not. With
 ``all_axes`` (the refiner's second search, for links that no ray found blocked) the hull test
 is exact: every separating axis of the hull and the polygon is tried.
@@ -88,7 +90,8 @@ def shaft_planes(a_lo, a_hi, b_lo, b_hi):
 
 
 def _box_outside(normals, offsets, lo, hi, tol, abs_normals=None):
-    """True where box (lo, hi) lies entirely on the positive side of some plane. (M, ...)."""
+    """True where box (lo, hi) lies entirely on the positive side of some plane. (M, ...).
+    A plane with offset +inf (an unused slot) never has a box outside it."""
     # Nearest point of the box to each plane: n.c - |n|.h with centre c and half extent h.
     c = 0.5 * (lo + hi)
     e = 0.5 * (hi - lo)
@@ -98,9 +101,36 @@ def _box_outside(normals, offsets, lo, hi, tol, abs_normals=None):
 
 
 def _poly_outside(normals, offsets, verts, tol):
-    """True where all 4 (padded) vertices of a polygon are beyond one plane."""
-    s = np.matmul(normals, verts.transpose(0, 2, 1)) - offsets[:, :, None]   # (m, P, 4)
-    return np.any(np.all(s > -tol[:, None, None], axis=2) & (np.abs(normals).sum(2) > 0), axis=1)
+    """True where all 4 (padded) vertices of a polygon are beyond one plane (offset +inf: an
+    unused slot, never)."""
+    s = np.matmul(normals, verts.transpose(0, 2, 1)).min(axis=2) - offsets   # (m, P)
+    return np.any(s > -tol[:, None], axis=1)
+
+
+def _plane_stages(normals, offsets):
+    """Each shaft's planes (N, Q, 3), (N, Q) with the used ones (nonzero normal) first, as
+    stages ``(normals, offsets, |normals|, has)``: the first as many slots as the median shaft
+    uses, then the rest (``has`` (N,): the shafts with a plane there; the others skip it).
+    Unused slots get offset +inf (never "outside"). Fewer slots, less to gather per pair: the
+    edge planes of box shafts use 6 of their 12 slots on average, a few up to 10."""
+    need = np.abs(normals).sum(axis=2) > 0
+    count = need.sum(axis=1)
+    K = int(count.max(initial=0))
+    if K == 0:
+        return []
+    order = np.argsort(~need, axis=1, kind="stable")[:, :K]
+    n = np.take_along_axis(normals, order[:, :, None], axis=1)
+    o = np.take_along_axis(offsets, order, axis=1)
+    used = np.take_along_axis(need, order, axis=1)
+    n = np.where(used[:, :, None], n, 0.0)
+    o = np.where(used, o, np.inf)
+    cut = max(int(np.median(count)), 1)
+    out = []
+    for a, b in ((0, cut), (cut, K)):
+        if b > a:
+            sn = np.ascontiguousarray(n[:, a:b])
+            out.append((sn, np.ascontiguousarray(o[:, a:b]), np.abs(sn), count > a))
+    return out
 
 
 def hull_outside(A, B, V, tol, all_axes=True):
@@ -133,14 +163,42 @@ def hull_outside(A, B, V, tol, all_axes=True):
     out = np.zeros(m, bool)
     if m == 0:
         return out
+    hn, ho = _hull_faces(A, B, tol)
+    out = _poly_outside(hn, ho, V, tol)
+    rest = np.nonzero(~out)[0] if all_axes else []
+    if len(rest):
+        X = np.concatenate([A[rest], B[rest]], axis=1)
+        out[rest] = _separated(X, V[rest], tol[rest], _hull_scale(X))
+    return out
+
+
+def _hull_scale(X):
+    """Size of each point set X (m, k, 3): the largest coordinate offset from its first point."""
+    return np.maximum(np.abs(X - X[:, :1]).max(axis=(1, 2)), 1e-300)
+
+
+def _hull_faces(A, B, tol):
+    """Step 1 of :func:`hull_outside` for polygon pairs A, B (m, 4, 3): the 32 candidate side
+    faces (an edge of one polygon and a vertex of the other) as planes ``n . y - o`` (m, 32, 3),
+    (m, 32) oriented with the hull on their negative side; a candidate that is degenerate or
+    not a supporting plane (vertices of A and B on both sides) gets n = 0 and o = +inf, so that
+    nothing is ever outside it. They depend on the link only: :func:`cull` makes them once per
+    shaft and tests every candidate occluder against them with :func:`_poly_outside`."""
+    m = len(A)
     X = np.concatenate([A, B], axis=1)                                   # (m, 8, 3)
-    scale = np.maximum(np.abs(X - X[:, :1]).max(axis=(1, 2)), 1e-300)
+    scale = _hull_scale(X)
+    hn = np.zeros((m, 32, 3))
+    ho = np.full((m, 32), np.inf)
+    k = 0
     for P, Q in ((A, B), (B, A)):
         for i in range(4):
             e = P[:, (i + 1) % 4] - P[:, i]
             for j in range(4):
-                n = np.cross(e, Q[:, j] - P[:, i])
-                ln = np.linalg.norm(n, axis=1)
+                f = Q[:, j] - P[:, i]
+                n = np.stack([e[:, 1] * f[:, 2] - e[:, 2] * f[:, 1],      # e x f (np.cross is
+                              e[:, 2] * f[:, 0] - e[:, 0] * f[:, 2],      # slow on (m, 3))
+                              e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]], axis=1)
+                ln = np.sqrt(np.einsum("mi,mi->m", n, n))
                 ok = ln > 1e-9 * scale * scale                       # degenerate: no plane
                 n = n / np.where(ok, ln, 1.0)[:, None]
                 off = np.einsum("mi,mi->m", n, P[:, i])
@@ -149,12 +207,10 @@ def hull_outside(A, B, V, tol, all_axes=True):
                 above = (sx >= -tol[:, None]).all(axis=1)
                 ok &= below | above                                   # a supporting plane
                 sign = np.where(below, 1.0, -1.0)                    # hull on the negative side
-                sv = sign[:, None] * (np.einsum("mki,mi->mk", V, n) - off[:, None])
-                out |= ok & (sv > -tol[:, None]).all(axis=1)
-    rest = np.nonzero(~out)[0] if all_axes else []
-    if len(rest):
-        out[rest] = _separated(X[rest], V[rest], tol[rest], scale[rest])
-    return out
+                hn[:, k] = np.where(ok[:, None], sign[:, None] * n, 0.0)
+                ho[:, k] = np.where(ok, sign * off, np.inf)
+                k += 1
+    return hn, ho
 
 
 def _separated(X, V, tol, scale):
@@ -237,11 +293,9 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
     ex_a = np.where(exclude_a >= 0, polygon_of_side[np.maximum(exclude_a, 0)], -1)
     ex_b = np.where(exclude_b >= 0, polygon_of_side[np.maximum(exclude_b, 0)], -1)
     normals, offsets = shaft_planes(a_lo - center, a_hi - center, b_lo - center, b_hi - center)
-    # Edge planes only (faces 0-5 are the union box, tested by comparisons); drop columns no
-    # shaft uses.
-    used = np.abs(normals[:, 6:]).sum(axis=2).max(axis=0) > 0
-    en = normals[:, 6:][:, used]
-    eo = offsets[:, 6:][:, used]
+    # Edge planes only (faces 0-5 are the union box, tested by comparisons), each shaft's used
+    # ones first (see _plane_stages); the ends' planes join the first stage.
+    edge_stages = _plane_stages(normals[:, 6:], offsets[:, 6:])
     extra_n, extra_o = [], []
     for plane in (a_plane, b_plane):
         if plane is not None:
@@ -249,11 +303,19 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
             pp = np.asarray(plane[1], np.float64) - center
             # outside = strictly behind: (-n) . y - (-n . p) > 0
             extra_n.append(-pn[:, None]); extra_o.append(-np.einsum("ij,ij->i", pn, pp)[:, None])
+    stages = list(edge_stages)
     if extra_n:
-        en = np.concatenate([en] + extra_n, axis=1)
-        eo = np.concatenate([eo] + extra_o, axis=1)
-    aen = np.abs(en)
+        # (a stage of their own would gather more than it saves: they drop 15 % of the pairs)
+        pn_, po_ = np.concatenate(extra_n, axis=1), np.concatenate(extra_o, axis=1)
+        po_ = np.where(np.abs(pn_).sum(axis=2) > 0, po_, np.inf)
+        if stages:
+            sn, so, _, _ = stages[0]
+            sn = np.concatenate([pn_, sn], axis=1)
+            stages[0] = (sn, np.concatenate([po_, so], axis=1), np.abs(sn), np.ones(N, bool))
+        else:
+            stages = [(pn_, po_, np.abs(pn_), np.ones(N, bool))]
     use_hull = False
+    hull_n = hull_o = hull_done = None
     if a_poly is not None and b_poly is not None:
         hull_ok = np.asarray(a_poly[1], bool) & np.asarray(b_poly[1], bool)
         if hull_ok.any():
@@ -262,6 +324,8 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
             hull_b = np.asarray(b_poly[0], np.float64) - center
     u_lo = np.minimum(a_lo, b_lo) - center - tol_abs
     u_hi = np.maximum(a_hi, b_hi) - center + tol_abs
+    # every node's box relative to the centre, once (not per frontier pair)
+    lo_c, hi_c = nd.lo - center, nd.hi - center
     tol = np.full(N, tol_abs)
     limit = np.full(N, MAX_FRONTIER) if max_frontier is None else np.asarray(max_frontier)
     # Occluders are front sides only (a twin is the same geometry) that cast shadows.
@@ -278,13 +342,19 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         live = empty[shaft]
         shaft, node = shaft[live], node[live]
         # Union box first (cheap comparisons), then the edge planes for the survivors.
-        nlo = nd.lo[node] - center
-        nhi = nd.hi[node] - center
+        nlo = lo_c[node]
+        nhi = hi_c[node]
         inbox = np.all((nlo <= u_hi[shaft]) & (nhi >= u_lo[shaft]), axis=1)
         shaft, node, nlo, nhi = shaft[inbox], node[inbox], nlo[inbox], nhi[inbox]
-        if en.shape[1] and len(shaft):
-            out = _box_outside(en[shaft], eo[shaft], nlo, nhi, tol[shaft], aen[shaft])
-            shaft, node = shaft[~out], node[~out]
+        # the stages in turn on what the previous ones left, one filtering at the end
+        gone = np.zeros(len(shaft), bool)
+        for sn, so, sa, has in stages:
+            q = np.nonzero(has[shaft] & ~gone)[0]
+            if len(q):
+                s_ = shaft[q]
+                gone[q] = _box_outside(sn[s_], so[s_], nlo[q], nhi[q], tol[s_], sa[s_])
+        if gone.any():
+            shaft, node = shaft[~gone], node[~gone]
         # A shaft whose frontier grows past MAX_FRONTIER nodes is given up: not proven empty
         # (conservative: its link is sampled by rays instead).
         per = np.bincount(shaft, minlength=N)
@@ -305,21 +375,47 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
             poly = polygon_of_side[side]
             cand = (~sides.is_back[side]) & casts[poly] & (poly != ex_a[el_s]) & (poly != ex_b[el_s])
             el_s, el_n = el_s[cand], el_n[cand]
+            # Box faces: all vertices beyond one face of the union box -> outside. The
+            # element's bounds are its vertices' (so this is the vertex test, on 2 x 3
+            # numbers instead of 4 x 3).
+            keep = ~(np.any(hi_c[el_n] <= u_lo[el_s] + 2 * tol_abs, axis=1)
+                     | np.any(lo_c[el_n] >= u_hi[el_s] - 2 * tol_abs, axis=1))
+            el_s, el_n = el_s[keep], el_n[keep]
             if len(el_n):
                 v = nd.verts[el_n] - center
-                # Box faces: all vertices beyond one face of the union box -> outside.
-                lo_out = np.all(v <= u_lo[el_s][:, None, :] + 2 * tol_abs, axis=1).any(axis=1)
-                hi_out = np.all(v >= u_hi[el_s][:, None, :] - 2 * tol_abs, axis=1).any(axis=1)
-                pout = lo_out | hi_out
-                if en.shape[1]:
-                    pout |= _poly_outside(en[el_s], eo[el_s], v, tol[el_s])
-                if use_hull:
-                    q = np.nonzero(~pout & hull_ok[el_s])[0]
+                gone = np.zeros(len(el_s), bool)
+                for sn, so, _, has in stages:
+                    q = np.nonzero(has[el_s] & ~gone)[0]
+                    if len(q):
+                        s_ = el_s[q]
+                        gone[q] = _poly_outside(sn[s_], so[s_], v[q], tol[s_])
+                if gone.any():
+                    el_s, v = el_s[~gone], v[~gone]
+                if use_hull and len(el_s):
+                    q = np.nonzero(hull_ok[el_s])[0]
                     if len(q):
                         sq = el_s[q]
-                        pout[q] = hull_outside(hull_a[sq], hull_b[sq], v[q], tol[sq], all_axes)
-                hit = el_s[~pout]
-                empty[hit] = False
+                        # the hull's side faces, made once per shaft (np.zeros commits memory
+                        # only where written)
+                        if hull_n is None:
+                            hull_n, hull_o = np.zeros((N, 32, 3)), np.zeros((N, 32))
+                            hull_done = np.zeros(N, bool)
+                        new = np.unique(sq[~hull_done[sq]])
+                        if len(new):
+                            hull_n[new], hull_o[new] = _hull_faces(hull_a[new], hull_b[new],
+                                                                   tol[new])
+                            hull_done[new] = True
+                        out = _poly_outside(hull_n[sq], hull_o[sq], v[q], tol[sq])
+                        if all_axes:
+                            r = np.nonzero(~out)[0]
+                            if len(r):
+                                sr = sq[r]
+                                X = np.concatenate([hull_a[sr], hull_b[sr]], axis=1)
+                                out[r] = _separated(X, v[q[r]], tol[sr], _hull_scale(X))
+                        keep = np.ones(len(el_s), bool)
+                        keep[q[out]] = False
+                        el_s = el_s[keep]
+                empty[el_s] = False
         shaft = ks[~kid_is_elem]
         node = kids[~kid_is_elem]
         if rest_s is not None:
