@@ -361,6 +361,84 @@ def _segments_crossing(A, B, V, n, seed=5):
     return crossed
 
 
+@pytest.mark.parametrize("hull", ["boxes", "none", "side faces", "exact"])
+def test_cull_over_the_hierarchy_equals_testing_every_polygon(hull):
+    """shafts.cull walks the cluster hierarchy, drops whole clusters by their boxes and tests
+    the planes in stages; with no search budget its answer must be the one of testing every
+    polygon against every plane of every shaft directly. On the Cornell box (600 random pairs
+    of its solution's elements: near, far, across the blocks), with the box shaft alone (as for
+    lamps and sky cells, where it decides) and with both variants of the hull test; the shafts
+    found empty and not empty must both occur. The box is turned off the axes, so that its
+    elements' boxes are solid and their shafts need from 2 to 10 edge planes. ``boxes``: shafts
+    added between 600 random small boxes inside the room, and no end planes (as for a lamp):
+    the box shaft alone decides, in both of cull's plane stages."""
+    from core import shafts
+    cb = scenes.cornell_box()
+    R, _ = np.linalg.qr(np.random.default_rng(4).normal(size=(3, 3)))
+    sc = Scene.from_polygons(cb.poly_vertices @ R.T, cb.poly_nverts, cb.poly_reflectance,
+                             cb.poly_emission)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=3e-3))
+    h, nd = sol.hierarchy, sol.nodes
+    rng = np.random.default_rng(21)
+    el = np.nonzero(nd.kind[: nd.n] == ELEMENT)[0]
+    rr, ss = rng.choice(el, 600), rng.choice(el, 600)
+    keep = nd.side[rr] != nd.side[ss]
+    rr, ss = rr[keep], ss[keep]
+    N = len(rr)
+    args = (nd.lo[rr], nd.hi[rr], nd.lo[ss], nd.hi[ss], nd.side[rr], nd.side[ss])
+    kw = dict(a_plane=(nd.normal[rr], nd.verts[rr, 0]), b_plane=(nd.normal[ss], nd.verts[ss, 0]))
+    if hull == "boxes":
+        # the element pairs' shafts (2 to 10 edge planes) and as many between random solid
+        # boxes (6 each), without end planes: the median count is 6, the shafts with more
+        # go through cull's second stage
+        lo, hi = nd.lo[h.root], nd.hi[h.root]
+        corner = lo + rng.random((2 * N, 3)) * (hi - lo)
+        ext = rng.random((2 * N, 3)) * 0.05 * (hi - lo)
+        args = (np.concatenate([args[0], corner[:N]]), np.concatenate([args[1], corner[:N] + ext[:N]]),
+                np.concatenate([args[2], corner[N:]]), np.concatenate([args[3], corner[N:] + ext[N:]]),
+                np.concatenate([args[4], np.full(N, -1)]), np.concatenate([args[5], np.full(N, -1)]))
+        rr, ss = np.concatenate([rr, rr]), np.concatenate([ss, ss])      # (only their sides)
+        N = 2 * N
+        kw = {}
+    if hull not in ("none", "boxes"):
+        kw.update(a_poly=(nd.verts[rr], np.ones(N, bool)), b_poly=(nd.verts[ss], np.ones(N, bool)),
+                  all_axes=hull == "exact")
+    empty = shafts.cull(h, *args, max_frontier=np.full(N, 10 ** 9), **kw)
+    # every shaft against every front side that casts shadows, except its ends' polygons
+    c = h.center
+    tol = shafts.PLANE_TOLERANCE_REL * h.size
+    sd = h.sides
+    occ = np.nonzero(~sd.is_back & h.scene.poly_casts_shadow[sd.polygon])[0]
+    S, O = np.repeat(np.arange(N), len(occ)), np.tile(occ, N)
+    ex_a = np.where(args[4] >= 0, sd.polygon[np.maximum(args[4], 0)], -1)
+    ex_b = np.where(args[5] >= 0, sd.polygon[np.maximum(args[5], 0)], -1)
+    own = (sd.polygon[O] == ex_a[S]) | (sd.polygon[O] == ex_b[S])
+    S, O = S[~own], O[~own]
+    V = sd.verts[O] - c
+    u_lo = np.minimum(args[0], args[2])[S] - c - tol
+    u_hi = np.maximum(args[1], args[3])[S] - c + tol
+    out = (V <= u_lo[:, None] + 2 * tol).all(axis=1).any(axis=1) \
+        | (V >= u_hi[:, None] - 2 * tol).all(axis=1).any(axis=1)
+    pn, po = shafts.shaft_planes(*(a[S] - c for a in args[:4]))
+    n_edge = (np.abs(pn[:, 6:]).sum(axis=2) > 0).sum(axis=1)
+    assert n_edge.min() <= 4 and n_edge.max() >= 8
+    planes = [(pn[:, k], po[:, k]) for k in range(6, 18)]
+    for nrm, p in ((nd.normal[rr[S]], nd.verts[rr[S], 0]), (nd.normal[ss[S]], nd.verts[ss[S], 0])):
+        if hull != "boxes":
+            planes.append((-nrm, -np.einsum("ij,ij->i", nrm, p - c)))
+    for n, o in planes:
+        used = np.abs(n).sum(axis=1) > 0
+        out |= used & (np.einsum("mki,mi->mk", V, n) - o[:, None] > -tol).all(axis=1)
+    if hull not in ("none", "boxes"):
+        rest = np.nonzero(~out)[0]
+        out[rest] = shafts.hull_outside(nd.verts[rr[S[rest]]] - c, nd.verts[ss[S[rest]]] - c,
+                                        V[rest], np.full(len(rest), tol), hull == "exact")
+    expected = np.ones(N, bool)
+    expected[S[~out]] = False
+    assert 10 <= expected.sum() <= N - 10, expected.sum()
+    np.testing.assert_array_equal(empty, expected)
+
+
 def test_hull_outside_never_clears_a_polygon_that_a_segment_crosses():
     """shafts.hull_outside on 3,000 random (A, B, V) triples of triangles and quads, with the
     hull's side faces only and with every separating axis: wherever it says V lies outside
