@@ -89,15 +89,22 @@ def shaft_planes(a_lo, a_hi, b_lo, b_hi):
     return normals, offsets
 
 
-def _box_outside(normals, offsets, lo, hi, tol, abs_normals=None):
-    """True where box (lo, hi) lies entirely on the positive side of some plane. (M, ...).
-    A plane with offset +inf (an unused slot) never has a box outside it."""
-    # Nearest point of the box to each plane: n.c - |n|.h with centre c and half extent h.
-    c = 0.5 * (lo + hi)
-    e = 0.5 * (hi - lo)
-    an = np.abs(normals) if abs_normals is None else abs_normals
-    m = np.matmul(normals, c[:, :, None])[:, :, 0] - np.matmul(an, e[:, :, None])[:, :, 0]
-    return np.any(m - offsets > tol[:, None], axis=1)
+def _box_outside(planes, lo, hi, tol):
+    """True where box (lo, hi) (M, 3) lies entirely on the positive side of some plane, planes
+    (M, P, 7) as rows ``(n, |n|, offset)`` (:func:`_box_planes`). A plane with offset +inf (an
+    unused slot) never has a box outside it."""
+    # Nearest point of the box to each plane: n.c - |n|.h - offset, with centre c and half
+    # extent h: one product with (c, -h, -1).
+    x = np.empty((len(lo), 7, 1))
+    x[:, :3, 0] = 0.5 * (lo + hi)
+    x[:, 3:6, 0] = -0.5 * (hi - lo)
+    x[:, 6] = -1.0
+    return np.any(np.matmul(planes, x)[:, :, 0] > tol[:, None], axis=1)
+
+
+def _box_planes(normals, offsets):
+    """Planes (N, P, 3), (N, P) as the rows (N, P, 7) :func:`_box_outside` takes."""
+    return np.concatenate([normals, np.abs(normals), offsets[:, :, None]], axis=2)
 
 
 def _poly_outside(normals, offsets, verts, tol):
@@ -129,7 +136,8 @@ def _plane_stages(normals, offsets):
     for a, b in ((0, cut), (cut, K)):
         if b > a:
             sn = np.ascontiguousarray(n[:, a:b])
-            out.append((sn, np.ascontiguousarray(o[:, a:b]), np.abs(sn), count > a))
+            so = np.ascontiguousarray(o[:, a:b])
+            out.append((sn, so, _box_planes(sn, so), count > a))
     return out
 
 
@@ -311,9 +319,10 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         if stages:
             sn, so, _, _ = stages[0]
             sn = np.concatenate([pn_, sn], axis=1)
-            stages[0] = (sn, np.concatenate([po_, so], axis=1), np.abs(sn), np.ones(N, bool))
+            so = np.concatenate([po_, so], axis=1)
+            stages[0] = (sn, so, _box_planes(sn, so), np.ones(N, bool))
         else:
-            stages = [(pn_, po_, np.abs(pn_), np.ones(N, bool))]
+            stages = [(pn_, po_, _box_planes(pn_, po_), np.ones(N, bool))]
     use_hull = False
     hull_n = hull_o = hull_done = None
     if a_poly is not None and b_poly is not None:
@@ -352,7 +361,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
             q = np.nonzero(has[shaft] & ~gone)[0]
             if len(q):
                 s_ = shaft[q]
-                gone[q] = _box_outside(sn[s_], so[s_], nlo[q], nhi[q], tol[s_], sa[s_])
+                gone[q] = _box_outside(sa[s_], nlo[q], nhi[q], tol[s_])
         if gone.any():
             shaft, node = shaft[~gone], node[~gone]
         # A shaft whose frontier grows past MAX_FRONTIER nodes is given up: not proven empty
