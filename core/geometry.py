@@ -81,6 +81,19 @@ def polygon_point(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.nd
     return v0 + s * e1 + t * (e2 + s * e3)
 
 
+def polygon_point_grid(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray,
+                       t: np.ndarray) -> np.ndarray:
+    """:func:`polygon_point` for R parameters per polygon: verts (M, 4, 3), s and t (M, R) ->
+    (M, R, 3). The polygon's terms are formed once, not once per point (the same numbers)."""
+    tri = (nverts == 3)[:, None]
+    v0 = verts[:, 0]
+    e1 = verts[:, 1] - v0
+    e2 = np.where(tri, verts[:, 2], verts[:, 3]) - v0
+    e3 = np.where(tri, 0.0, v0 - verts[:, 1] + verts[:, 2] - verts[:, 3])
+    s = s[:, :, None]; t = t[:, :, None]
+    return v0[:, None] + s * e1[:, None] + t * (e2[:, None] + s * e3[:, None])
+
+
 def shading_normals(corner_normals: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.ndarray,
                     geometric: np.ndarray) -> np.ndarray:
     """Smooth-shading normals (N, 3) at parametric (s, t) of polygons (N,): the corner normals

@@ -31,7 +31,8 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .sampling import pick_by_area, points_on_polygons, shuffled, stratified_2d
+from .sampling import (pick_by_area, points_on_polygons, points_on_polygons_grid, shuffled,
+                       stratified_2d)
 from .settings import check_cancel, report
 from .shafts import cull
 
@@ -160,10 +161,10 @@ class Refiner:
         nd = self.h.nodes
         g = (np.arange(k) + 0.5) / k
         s, t = np.meshgrid(g, g, indexing="ij")
-        s = np.tile(s.ravel(), len(nodes)); t = np.tile(t.ravel(), len(nodes))
-        rep = np.repeat(nodes, k * k)
-        p = points_on_polygons(nd.verts[rep], nd.nverts[rep], s, t)
-        return p.reshape(len(nodes), k * k, 3), rep
+        M = len(nodes)
+        s = np.broadcast_to(s.ravel(), (M, k * k)); t = np.broadcast_to(t.ravel(), (M, k * k))
+        p = points_on_polygons_grid(nd.verts[nodes], nd.nverts[nodes], s, t)
+        return p, np.repeat(nodes, k * k)
 
     def _lamp_estimate(self, recv, src):
         h = self.h
@@ -308,9 +309,8 @@ class Refiner:
         pts = np.zeros((M, R, 3)); nrm = np.zeros((M, R, 3))
         el = nd.kind[nodes] == ELEMENT
         if el.any():
-            e = np.repeat(nodes[el], R)
-            p = points_on_polygons(nd.verts[e], nd.nverts[e], u[el].ravel(), v[el].ravel())
-            pts[el] = p.reshape(-1, R, 3)
+            e = nodes[el]
+            pts[el] = points_on_polygons_grid(nd.verts[e], nd.nverts[e], u[el], v[el])
             nrm[el] = np.repeat(nd.normal[nodes[el]][:, None], R, axis=1)
         cl = nd.kind[nodes] == CLUSTER
         if cl.any():

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import polygon_point
+from .geometry import polygon_point, polygon_point_grid
 
 
 def stratified_2d(rng, n_sets: int, k: int):
@@ -35,6 +35,14 @@ def points_on_polygons(verts, nverts, s, t):
     """Points (N, 3) on polygons (N, 4, 3) at uniform square samples (s, t)."""
     ps, pt = square_to_polygon_params(nverts, s, t)
     return polygon_point(verts, nverts, ps, pt)
+
+
+def points_on_polygons_grid(verts, nverts, s, t):
+    """R points per polygon: polygons (M, 4, 3), square samples s, t (M, R) -> (M, R, 3); the
+    points of :func:`points_on_polygons` on each polygon repeated R times, without repeating
+    the polygons."""
+    ps, pt = square_to_polygon_params(np.asarray(nverts)[:, None], s, t)
+    return polygon_point_grid(verts, nverts, ps, pt)
 
 
 def pick_by_area(rng, cum_area, starts, ends, count):

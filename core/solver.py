@@ -349,7 +349,7 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     element. A ray that leaves the scene, or meets the back of a one-sided polygon (the inside of
     a closed mesh), sees no radiating surface. In a closed scene this is exactly 0.
     """
-    from .sampling import points_on_polygons, stratified_2d, shuffled
+    from .sampling import points_on_polygons_grid, stratified_2d, shuffled
     nd = h.nodes
     n = nd.n
     leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
@@ -361,7 +361,7 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     u, v = stratified_2d(rng, len(leaf), k)
     a, b = shuffled(rng, *stratified_2d(rng, len(leaf), k))
     rep = np.repeat(leaf, R)
-    p = points_on_polygons(nd.verts[rep], nd.nverts[rep], u.ravel(), v.ravel())
+    p = points_on_polygons_grid(nd.verts[leaf], nd.nverts[leaf], u, v).reshape(-1, 3)
     nrm = nd.normal[rep]
     # Cosine-weighted directions around the normal (Malley's method).
     r = np.sqrt(a.ravel()); phi = 2 * np.pi * b.ravel()
