@@ -735,3 +735,21 @@ def test_receiving_cluster_mean_normal_gives_it_its_projected_area():
                                   src_radius=[1.0])
     # The bounded disc form's "+ A_s" term breaks exact reciprocity by (pi d^2 + A) ratios.
     assert f_rs[0] * 2.0 == pytest.approx(f_sr[0] * 3.0, rel=2 * (3.0 - 2.0) / (np.pi * 100))
+
+
+def test_points_on_polygons_grid_equals_the_repeated_polygons():
+    """points_on_polygons_grid (R samples per polygon, the polygon's terms formed once) gives the
+    very numbers of points_on_polygons on the polygons repeated R times: triangles and twisted
+    quads, 200 polygons x 16 samples."""
+    from core.sampling import points_on_polygons, points_on_polygons_grid
+    rng = np.random.default_rng(5)
+    M, R = 200, 16
+    verts = rng.normal(size=(M, 4, 3))
+    nv = np.where(rng.random(M) < 0.4, 3, 4)
+    verts[nv == 3, 3] = verts[nv == 3, 2]
+    s, t = rng.random((M, R)), rng.random((M, R))
+    grid = points_on_polygons_grid(verts, nv, s, t)
+    rep = np.repeat(np.arange(M), R)
+    flat = points_on_polygons(verts[rep], nv[rep], s.ravel(), t.ravel())
+    assert grid.shape == (M, R, 3)
+    np.testing.assert_array_equal(grid.reshape(-1, 3), flat)
