@@ -964,23 +964,26 @@ class LocalPass:
                 before = np.where(estart[:-1] > 0, cdf[np.maximum(estart[:-1] - 1, 0)], 0.0)
                 total = np.where(ecount > 0, cdf[np.maximum(estart[1:] - 1, 0)] - before, 0.0)
                 pr = np.repeat(pts, Nr)
-                lu = inv[pr]
+                lp = inv[pts]                              # each drawing point's leaf
                 j = np.tile(np.arange(Nr), len(pts))
-                r = before[lu] + (j + rng.random(len(pr))) / Nr * total[lu]
+                r = np.repeat(before[lp], Nr) + (j + rng.random(len(pr))) / Nr \
+                    * np.repeat(total[lp], Nr)
                 k = np.searchsorted(cdf, r, side="right")
-                k = np.clip(k, estart[lu], estart[lu + 1] - 1)
+                k_lo, k_hi = np.repeat(estart[lp], Nr), np.repeat(estart[lp + 1], Nr)
+                np.clip(k, k_lo, k_hi - 1, out=k)
                 bad = prob[k] <= 0
                 if bad.any():
-                    k[bad] = _nearest_positive(prob, k[bad], estart[lu[bad]], estart[lu[bad] + 1])
-                # Draws are sorted by point and, within a point, by CDF position: equal keys
-                # are adjacent, so runs give the (point, entry) groups without a sort.
-                key = pr * np.int64(Ne) + k
-                brk = np.concatenate([[True], key[1:] != key[:-1]])
+                    k[bad] = _nearest_positive(prob, k[bad], k_lo[bad], k_hi[bad])
+                # Draws are sorted by point and, within a point, by CDF position: equal
+                # (point, entry) pairs are adjacent, so runs give the groups without a sort.
+                brk = np.empty(len(k), bool)
+                brk[0] = True
+                np.not_equal(k[1:], k[:-1], out=brk[1:])
+                brk[1:] |= pr[1:] != pr[:-1]
                 gi = np.cumsum(brk) - 1
-                uk = key[brk]
                 ni = np.bincount(gi)
-                gp = uk // Ne
-                ge = uk % Ne
+                gp = pr[brk]
+                ge = k[brk]
                 gf = ff_at(gp, ge)                       # the form factor, once per group
                 castg = gf > 0
                 cast = castg[gi]
@@ -989,7 +992,7 @@ class LocalPass:
                 # The draws of one group aim at a randomly shifted Fibonacci lattice on the
                 # source (each target uniform: unbiased; together well spread).
                 rank = np.arange(len(k)) - np.flatnonzero(brk)[gi]
-                sh = rng.random((len(uk), 2))
+                sh = rng.random((len(gp), 2))
                 # (mod 1, exactly as np.mod for these non-negative values, without its cost)
                 u1a = (rank + 0.5) / ni[gi] + sh[gi, 0]                 # in (0, 2)
                 u1a -= u1a >= 1.0
@@ -1006,7 +1009,7 @@ class LocalPass:
                     nrays = int(valid.sum())
                     # 1 - weight x blocked: unbiased, and exactly 1 when nothing blocks
                     v[ci] = np.where(valid, 1.0 - np.where(blocked, wr, 0.0), Vbar[k[ci]])
-                vs = np.bincount(gi, weights=v, minlength=len(uk))
+                vs = np.bincount(gi, weights=v, minlength=len(gp))
                 pk = prob[ge]
                 cert = Nr * pk >= 2.0
                 vb = Vbar[ge]
