@@ -56,6 +56,12 @@ EDGE_SAMPLES = 16
 #: their samples alone (an occluded polygon beside the world, say): a 16 x 16 grid.
 MIXED_SAMPLES = 256
 
+#: Running counts along 16 slots as one product (cumsum along short rows is slow).
+_UPPER = np.triu(np.ones((16, 16), np.float32))
+
+#: Candidate groups clipped against their pixel at once (bounds the temporaries).
+CLIP_BLOCK = 1 << 13
+
 #: Samples closer than this (in pixels) to a projected polygon's outline are not used to decide
 #: whether the polygon is occluded within a pixel (Embree's float32 hits near an edge may land on
 #: either side).
@@ -300,53 +306,86 @@ def _clip_square(px, py, U, V, nv):
     """Exact area and centroid of pixel squares clipped by convex projected polygons.
 
     px, py (G,) pixel corners; U, V (G, 4) projected vertices (triangles repeat vertex 2); returns
-    area (G,) in pixels and centroid (G, 2). Sutherland-Hodgman of the square against each
-    polygon edge, in a fixed-size array (at most 8 vertices: a square cut by 4 lines).
+    area (G,) in pixels and centroid (G, 2). A polygon covering the whole square or lying
+    inside it needs no clipping; the others: Sutherland-Hodgman of the square against each
+    polygon edge, in fixed-size arrays (at most 8 vertices: a square cut by 4 lines).
     """
     G = len(px)
+    if G > CLIP_BLOCK:
+        # in blocks: bounds the (G, 16) temporaries below
+        out = [_clip_square(px[s:s + CLIP_BLOCK], py[s:s + CLIP_BLOCK], U[s:s + CLIP_BLOCK],
+                            V[s:s + CLIP_BLOCK], nv[s:s + CLIP_BLOCK])
+               for s in range(0, G, CLIP_BLOCK)]
+        return np.concatenate([a for a, _ in out]), np.concatenate([c for _, c in out])
+    # A polygon that covers the whole square (all four corners inside): area 1, centre (the
+    # edge pixels of a small occluder in front of a large wall); only the others are clipped.
+    cx4 = np.stack([px, px + 1, px + 1, px], axis=1)
+    cy4 = np.stack([py, py, py + 1, py + 1], axis=1)
+    full = (_inside_distance(U, V, nv, cx4, cy4) >= 0).all(axis=1)
+    # A polygon inside the square (a far small one): its own area and centroid.
+    within = ~full & ((U >= px[:, None]) & (U <= px[:, None] + 1)
+                      & (V >= py[:, None]) & (V <= py[:, None] + 1)).all(axis=1)
+    if full.any() or within.any():
+        area = np.ones(G)
+        cen = np.stack([px + 0.5, py + 0.5], axis=1)
+        w = np.nonzero(within)[0]
+        if len(w):
+            area[w], cen[w] = _polygon_area_centroid(U[w], V[w], px[w], py[w])
+        rest = np.nonzero(~full & ~within)[0]
+        if len(rest):
+            area[rest], cen[rest] = _clip_square(px[rest], py[rest], U[rest], V[rest], nv[rest])
+        return area, cen
     # Orientation of the projected polygon.
     sa = 0.5 * (U * np.roll(V, -1, axis=1) - np.roll(U, -1, axis=1) * V).sum(axis=1)
     sgn = np.where(sa >= 0, 1.0, -1.0)
     K = 8
-    Q = np.zeros((G, K, 2))
-    sq = np.stack([np.stack([px, py], 1), np.stack([px + 1, py], 1),
-                   np.stack([px + 1, py + 1], 1), np.stack([px, py + 1], 1)], 1)
-    Q[:, :4] = sq
-    Q[:, 4:] = sq[:, 3:4]                       # padding repeats the last vertex
+    # x and y in separate (G, K) arrays: numpy's inner loops then run along K, not along 2
+    X = np.empty((G, K)); Y = np.empty((G, K))
+    X[:, 0], X[:, 1], X[:, 2], X[:, 3] = px, px + 1, px + 1, px
+    Y[:, 0], Y[:, 1], Y[:, 2], Y[:, 3] = py, py, py + 1, py + 1
+    X[:, 4:] = X[:, 3:4]; Y[:, 4:] = Y[:, 3:4]  # padding repeats the last vertex
     nq = np.full(G, 4)                          # real vertices; slots >= nq are padding
     slot = np.arange(K)[None]
+    rows = np.arange(G)
     for i in range(4):
         j = (i + 1) % 4
         ax, ay = U[:, i], V[:, i]
         ex, ey = U[:, j] - ax, V[:, j] - ay
         # Triangles repeat vertex 2 in slot 3: edge 2 -> 3 has zero length and is skipped.
         degenerate = (ex == 0) & (ey == 0)
-        d = sgn[:, None] * (ex[:, None] * (Q[:, :, 1] - ay[:, None])
-                            - ey[:, None] * (Q[:, :, 0] - ax[:, None]))
+        d = sgn[:, None] * (ex[:, None] * (Y - ay[:, None]) - ey[:, None] * (X - ax[:, None]))
         d = np.where(degenerate[:, None], 1.0, d)
         ins = d >= 0
-        Qn = np.roll(Q, -1, axis=1)
+        Xn, Yn = np.roll(X, -1, axis=1), np.roll(Y, -1, axis=1)
         dn = np.roll(d, -1, axis=1)
         cross = ins != np.roll(ins, -1, axis=1)
         t = np.where(cross, d / np.where(cross, d - dn, 1.0), 0.0)
-        cand = np.empty((G, 2 * K, 2))
-        cand[:, 0::2] = Q
-        cand[:, 1::2] = Q + t[..., None] * (Qn - Q)
+        CX = np.empty((G, 2 * K)); CY = np.empty((G, 2 * K))
+        CX[:, 0::2] = X; CX[:, 1::2] = X + t * (Xn - X)
+        CY[:, 0::2] = Y; CY[:, 1::2] = Y + t * (Yn - Y)
         valid = np.empty((G, 2 * K), bool)
         # A padding slot repeats the last real vertex: it emits no vertex of its own; only the
         # closing edge (last slot -> slot 0) can cross, and it emits that crossing.
         valid[:, 0::2] = ins & (slot < nq[:, None])
         valid[:, 1::2] = cross
-        # Compact the valid vertices to the front (stable), pad with the last valid one.
-        order = np.argsort(~valid, axis=1, kind="stable")
-        cnt = valid.sum(axis=1)
-        take = np.minimum(np.arange(K)[None], np.maximum(cnt - 1, 0)[:, None])
-        idx = np.take_along_axis(order, take, axis=1)
-        Q = np.take_along_axis(cand, idx[..., None], axis=1)
-        Q[cnt == 0] = 0.0
-        nq = np.minimum(cnt, K)
+        # Compact the valid vertices to the front (in order), pad with the last valid one:
+        # each valid slot goes to its rank among the valid ones (a scatter, not a sort).
+        rank = (valid.astype(np.float32) @ _UPPER).astype(np.int64) - 1   # running count
+        nq = np.minimum(rank[:, -1] + 1, K)
+        r, c = np.nonzero(valid & (rank < K))
+        X = np.zeros((G, K)); Y = np.zeros((G, K))
+        X[r, rank[r, c]] = CX[r, c]; Y[r, rank[r, c]] = CY[r, c]
+        pad = slot >= nq[:, None]
+        last = np.maximum(nq - 1, 0)
+        X = np.where(pad, X[rows, last][:, None], X)
+        Y = np.where(pad, Y[rows, last][:, None], Y)
         # Consecutive duplicates (zero-length edges) are harmless for the shoelace sums below.
-    x, y = Q[..., 0], Q[..., 1]
+    return _polygon_area_centroid(X, Y, px, py)
+
+
+def _polygon_area_centroid(x, y, px, py):
+    """|Area| and centroid (G, 2) of polygons with vertices x, y (G, k) (repeated vertices
+    allowed); the pixel centre (px + 0.5, py + 0.5) where the area is 0."""
     xn, yn = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
     cr = x * yn - xn * y
     A = 0.5 * cr.sum(axis=1)
@@ -358,17 +397,34 @@ def _clip_square(px, py, U, V, nv):
     return np.abs(A), cen
 
 
-def _inside_distance(U, V, nv, qx, qy):
-    """Signed distance (pixels, > 0 inside) of points (M,) from projected convex polygons (M, 4)."""
-    sa = 0.5 * (U * np.roll(V, -1, axis=1) - np.roll(U, -1, axis=1) * V).sum(axis=1)
-    sgn = np.where(sa >= 0, 1.0, -1.0)
-    dist = np.full(len(qx), np.inf)
+_NEXT = [1, 2, 3, 0]
+
+
+def _edge_lines(U, V):
+    """The edges of projected convex polygons (M, 4) as lines: (a, b, c) (M, 4) each, with
+    ``a x + b y + c`` the signed distance (pixels, > 0 inside) from edge i; a zero-length edge
+    (a triangle's repeated vertex) gets (0, 0, +inf), never the nearest."""
+    Un, Vn = U[:, _NEXT], V[:, _NEXT]
+    sa = 0.5 * (U * Vn - Un * V).sum(axis=1)
+    sgn = np.where(sa >= 0, 1.0, -1.0)[:, None]
+    ex, ey = Un - U, Vn - V
+    L = np.hypot(ex, ey)
+    ok = L > 0
+    s = np.where(ok, sgn / np.where(ok, L, 1.0), 0.0)
+    return -s * ey, s * ex, np.where(ok, s * (ey * U - ex * V), np.inf)
+
+
+def _inside_distance(U, V, nv, qx, qy, lines=None):
+    """Signed distance (pixels, > 0 inside) of points from projected convex polygons (M, 4):
+    qx, qy (M,) one point per polygon, or (M, k) k points per polygon (each polygon's edge
+    lines, :func:`_edge_lines`, are formed once for its k points)."""
+    a, b, c = _edge_lines(U, V) if lines is None else lines
+    if np.ndim(qx) == 2:
+        a, b, c = a[:, :, None], b[:, :, None], c[:, :, None]
+    dist = None
     for i in range(4):
-        j = (i + 1) % 4
-        ex, ey = U[:, j] - U[:, i], V[:, j] - V[:, i]
-        L = np.hypot(ex, ey)
-        d = sgn * (ex * (qy - V[:, i]) - ey * (qx - U[:, i])) / np.where(L > 0, L, 1.0)
-        dist = np.minimum(dist, np.where(L > 0, d, np.inf))
+        d = a[:, i] * qx + b[:, i] * qy + c[:, i]
+        dist = d if dist is None else np.minimum(dist, d)
     return dist
 
 
@@ -624,11 +680,10 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax, found=None):
         # Occlusion test: every sample of the pixel deep inside the projection hits the polygon.
         # Pairs (sample, candidate group of the same pixel): samples are grouped by pixel.
         pstart = np.searchsorted(pix, gpix[cand])          # first sample of each candidate's pixel
-        rep = np.repeat(np.arange(len(cand)), es)
-        si = (pstart[:, None] + np.arange(es)[None]).ravel()
-        dist = _inside_distance(Up[rep], Vp[rep], sc.poly_nverts[p][rep], U[si], V[si])
-        bad = (dist > EXACT_MARGIN) & (key[si] != gkey[cand][rep])
-        occluded = np.bincount(rep, weights=bad, minlength=len(cand)) > 0
+        si = pstart[:, None] + np.arange(es)[None]          # (candidates, es) its pixel's samples
+        dist = _inside_distance(Up, Vp, sc.poly_nverts[p], U[si], V[si])
+        bad = (dist > EXACT_MARGIN) & (key[si] != gkey[cand][:, None])
+        occluded = bad.any(axis=1)
         good = ok & ~occluded & np.isfinite(area)
         exact[cand[good]] = True
         ex_area = np.zeros(G); ex_area[cand[good]] = area[good]

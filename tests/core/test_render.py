@@ -36,6 +36,55 @@ def pixel_overlap(cam, x0, x1, y0, y1):
 
 
 # ------------------------------------------------------------------------------ geometry
+def test_clip_square_area_and_centroid_against_dense_sampling():
+    """render._clip_square (exact share and centroid of a pixel covered by a projected convex
+    polygon) on 400 random triangles and quads of both windings: covering the pixel, inside it,
+    crossing it, missing it; against 400 x 400 point samples of the pixel (area within 3e-3 of
+    a pixel, centroid within 1.5e-2 px where the area is above 0.05), in blocks smaller and
+    larger than CLIP_BLOCK."""
+    rng = np.random.default_rng(9)
+    G = 400
+    px = rng.integers(0, 50, G).astype(float)
+    py = rng.integers(0, 50, G).astype(float)
+    scale = 10.0 ** rng.uniform(-1.3, 1.0, G)            # 0.05 to 10 px
+    c = np.stack([px, py], 1) + 0.5 + rng.uniform(-0.8, 0.8, (G, 2)) * np.maximum(scale, 1)[:, None]
+    ang = np.sort(rng.uniform(0, 2 * np.pi, (G, 4)), axis=1)
+    nv = np.where(rng.random(G) < 0.3, 3, 4)
+    ang[nv == 3, 3] = ang[nv == 3, 2]                     # triangles repeat vertex 2
+    U = c[:, :1] + scale[:, None] * np.cos(ang)
+    V = c[:, 1:] + scale[:, None] * np.sin(ang)
+    flip = rng.random(G) < 0.5                            # both windings
+    U[flip], V[flip] = U[flip][:, ::-1], V[flip][:, ::-1]
+    old = render.CLIP_BLOCK
+    try:
+        for block in (old, 64):
+            render.CLIP_BLOCK = block
+            area, cen = render._clip_square(px, py, U, V, nv)
+            g = (np.arange(400) + 0.5) / 400
+            gx, gy = np.meshgrid(g, g)
+            for i in range(G):
+                x, y = px[i] + gx.ravel(), py[i] + gy.ravel()
+                inside = np.ones(len(x), bool)
+                u, v = U[i], V[i]
+                orient = np.sign(0.5 * np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+                for k in range(4):
+                    ex, ey = u[(k + 1) % 4] - u[k], v[(k + 1) % 4] - v[k]
+                    if ex == 0 and ey == 0:
+                        continue
+                    inside &= orient * (ex * (y - v[k]) - ey * (x - u[k])) >= 0
+                a = inside.mean()
+                assert abs(area[i] - a) < 3e-3, (i, block, area[i], a)
+                if a > 0.05:
+                    assert abs(cen[i, 0] - x[inside].mean()) < 1.5e-2, (i, block)
+                    assert abs(cen[i, 1] - y[inside].mean()) < 1.5e-2, (i, block)
+    finally:
+        render.CLIP_BLOCK = old
+    assert ((area > 0.999) & (area < 1.001)).sum() >= 15    # covering
+    assert ((area > 0) & (area < 0.05)).sum() >= 50         # small ones, inside or crossing
+    assert ((area > 0.05) & (area < 0.999)).sum() >= 50     # crossing
+    assert (area == 0).sum() >= 50                          # missing
+
+
 @pytest.mark.parametrize("kind", ["PERSP", "ORTHO"])
 def test_project_inverts_camera_rays(kind):
     cam = Camera(kind=kind, matrix_world=scenes.look_at([1.0, -2.0, 0.7], [0.1, 0.3, 0.2]),
