@@ -1134,7 +1134,7 @@ class LocalPass:
         m = kind == LAMP
         if m.any():
             F[m] = lamp_mod.irradiance_factor(sol.scene.lamps, sol.lamp_index[src[m]], x[pp[m]],
-                                              n[pp[m]], sol.scene.size)
+                                              n[pp[m]], self.h.size)
         m = kind == SKY
         if m.any():
             F[m] = ff.directions_to_polygon_at_infinity(n[pp[m]],
