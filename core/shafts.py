@@ -180,6 +180,18 @@ def hull_outside(A, B, V, tol, all_axes=True):
     return out
 
 
+def _staged_outside(stages, shaft, test):
+    """Pairs (their shafts ``shaft``) that some plane stage of :func:`_plane_stages` puts
+    outside: each stage runs on the pairs of shafts that have planes there and that the stages
+    before it left; ``test(stage, rows, their shafts)`` -> bool (len(rows),)."""
+    gone = np.zeros(len(shaft), bool)
+    for st in stages:
+        q = np.nonzero(st[3][shaft] & ~gone)[0]
+        if len(q):
+            gone[q] = test(st, q, shaft[q])
+    return gone
+
+
 def _hull_scale(X):
     """Size of each point set X (m, k, 3): the largest coordinate offset from its first point."""
     return np.maximum(np.abs(X - X[:, :1]).max(axis=(1, 2)), 1e-300)
@@ -355,13 +367,8 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         nhi = hi_c[node]
         inbox = np.all((nlo <= u_hi[shaft]) & (nhi >= u_lo[shaft]), axis=1)
         shaft, node, nlo, nhi = shaft[inbox], node[inbox], nlo[inbox], nhi[inbox]
-        # the stages in turn on what the previous ones left, one filtering at the end
-        gone = np.zeros(len(shaft), bool)
-        for sn, so, sa, has in stages:
-            q = np.nonzero(has[shaft] & ~gone)[0]
-            if len(q):
-                s_ = shaft[q]
-                gone[q] = _box_outside(sa[s_], nlo[q], nhi[q], tol[s_])
+        gone = _staged_outside(stages, shaft, lambda st, q, s_: _box_outside(
+            st[2][s_], nlo[q], nhi[q], tol[s_]))
         if gone.any():
             shaft, node = shaft[~gone], node[~gone]
         # A shaft whose frontier grows past MAX_FRONTIER nodes is given up: not proven empty
@@ -392,12 +399,8 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
             el_s, el_n = el_s[keep], el_n[keep]
             if len(el_n):
                 v = nd.verts[el_n] - center
-                gone = np.zeros(len(el_s), bool)
-                for sn, so, _, has in stages:
-                    q = np.nonzero(has[el_s] & ~gone)[0]
-                    if len(q):
-                        s_ = el_s[q]
-                        gone[q] = _poly_outside(sn[s_], so[s_], v[q], tol[s_])
+                gone = _staged_outside(stages, el_s, lambda st, q, s_: _poly_outside(
+                    st[0][s_], st[1][s_], v[q], tol[s_]))
                 if gone.any():
                     el_s, v = el_s[~gone], v[~gone]
                 if use_hull and len(el_s):
