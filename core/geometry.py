@@ -70,21 +70,15 @@ def polygon_point(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray, t: np.nd
     Quads: bilinear ``(1-s)(1-t) v0 + s(1-t) v1 + s t v2 + (1-s) t v3``. Triangles: barycentric
     ``v0 + s (v1 - v0) + t (v2 - v0)`` (callers keep s + t <= 1).
     """
-    # One expression for both: p = v0 + s e1 + t e2 + s t e3, with e2 = v2 - v0 and e3 = 0 for
-    # triangles, e2 = v3 - v0 and e3 = v0 - v1 + v2 - v3 for quads (the bilinear map expanded).
-    tri = (nverts == 3)[:, None]
-    v0 = verts[:, 0]
-    e1 = verts[:, 1] - v0
-    e2 = np.where(tri, verts[:, 2], verts[:, 3]) - v0
-    e3 = np.where(tri, 0.0, v0 - verts[:, 1] + verts[:, 2] - verts[:, 3])
-    s = s[:, None]; t = t[:, None]
-    return v0 + s * e1 + t * (e2 + s * e3)
+    return polygon_point_grid(verts, nverts, np.asarray(s)[:, None], np.asarray(t)[:, None])[:, 0]
 
 
 def polygon_point_grid(verts: np.ndarray, nverts: np.ndarray, s: np.ndarray,
                        t: np.ndarray) -> np.ndarray:
     """:func:`polygon_point` for R parameters per polygon: verts (M, 4, 3), s and t (M, R) ->
-    (M, R, 3). The polygon's terms are formed once, not once per point (the same numbers)."""
+    (M, R, 3). The polygon's terms are formed once, not once per point."""
+    # One expression for both: p = v0 + s e1 + t e2 + s t e3, with e2 = v2 - v0 and e3 = 0 for
+    # triangles, e2 = v3 - v0 and e3 = v0 - v1 + v2 - v3 for quads (the bilinear map expanded).
     tri = (nverts == 3)[:, None]
     v0 = verts[:, 0]
     e1 = verts[:, 1] - v0

@@ -56,9 +56,6 @@ EDGE_SAMPLES = 16
 #: their samples alone (an occluded polygon beside the world, say): a 16 x 16 grid.
 MIXED_SAMPLES = 256
 
-#: Running counts along 16 slots as one product (cumsum along short rows is slow).
-_UPPER = np.triu(np.ones((16, 16), np.float32))
-
 #: Candidate groups clipped against their pixel at once (bounds the temporaries).
 CLIP_BLOCK = 1 << 13
 
@@ -370,7 +367,7 @@ def _clip_square(px, py, U, V, nv):
         valid[:, 1::2] = cross
         # Compact the valid vertices to the front (in order), pad with the last valid one:
         # each valid slot goes to its rank among the valid ones (a scatter, not a sort).
-        rank = (valid.astype(np.float32) @ _UPPER).astype(np.int64) - 1   # running count
+        rank = np.cumsum(valid, axis=1) - 1
         nq = np.minimum(rank[:, -1] + 1, K)
         r, c = np.nonzero(valid & (rank < K))
         X = np.zeros((G, K)); Y = np.zeros((G, K))
@@ -414,11 +411,11 @@ def _edge_lines(U, V):
     return -s * ey, s * ex, np.where(ok, s * (ey * U - ex * V), np.inf)
 
 
-def _inside_distance(U, V, nv, qx, qy, lines=None):
+def _inside_distance(U, V, nv, qx, qy):
     """Signed distance (pixels, > 0 inside) of points from projected convex polygons (M, 4):
     qx, qy (M,) one point per polygon, or (M, k) k points per polygon (each polygon's edge
     lines, :func:`_edge_lines`, are formed once for its k points)."""
-    a, b, c = _edge_lines(U, V) if lines is None else lines
+    a, b, c = _edge_lines(U, V)
     if np.ndim(qx) == 2:
         a, b, c = a[:, :, None], b[:, :, None], c[:, :, None]
     dist = None

@@ -16,14 +16,17 @@ against the box shaft, the ends' own planes, and, where both ends are polygons, 
 of the two polygons' convex hull (:func:`hull_outside`), which is where every segment between
 them lies. The work is gathering each pair's planes: a shaft's used planes come first and the
 tests run in stages (:func:`_plane_stages`), the hull's faces are made once per shaft, and
-every test runs only on what the cheaper ones before it left. The box shaft of a tilted element is loose: on a tessellated sphere it holds the
-element's neighbours, which rise a little in front of its plane; the hull does not. With
+every test runs only on what the cheaper ones before it left. The box shaft of a tilted
+element is loose: on a tessellated sphere it holds the element's neighbours, which rise a
+little in front of its plane; the hull does not. With
 ``all_axes`` (the refiner's second search, for links that no ray found blocked) the hull test
 is exact: every separating axis of the hull and the polygon is tried.
 """
 from __future__ import annotations
 
 import numpy as np
+
+from typing import NamedTuple
 
 from .hierarchy import CLUSTER, ELEMENT, _ranges
 
@@ -114,9 +117,22 @@ def _poly_outside(normals, offsets, verts, tol):
     return np.any(s > -tol[:, None], axis=1)
 
 
+class _Stage(NamedTuple):
+    """Planes of one stage per shaft: normals (N, P, 3), offsets (N, P), the rows (N, P, 7)
+    :func:`_box_outside` takes, and which shafts have a plane in it (N,)."""
+    normals: np.ndarray
+    offsets: np.ndarray
+    rows: np.ndarray
+    has: np.ndarray
+
+
+def _stage(normals, offsets, has):
+    return _Stage(normals, offsets, _box_planes(normals, offsets), has)
+
+
 def _plane_stages(normals, offsets):
     """Each shaft's planes (N, Q, 3), (N, Q) with the used ones (nonzero normal) first, as
-    stages ``(normals, offsets, |normals|, has)``: the first as many slots as the median shaft
+    :class:`_Stage`: the first as many slots as the median shaft
     uses, then the rest (``has`` (N,): the shafts with a plane there; the others skip it).
     Unused slots get offset +inf (never "outside"). Fewer slots, less to gather per pair: the
     edge planes of box shafts use 6 of their 12 slots on average, a few up to 10."""
@@ -135,9 +151,8 @@ def _plane_stages(normals, offsets):
     out = []
     for a, b in ((0, cut), (cut, K)):
         if b > a:
-            sn = np.ascontiguousarray(n[:, a:b])
-            so = np.ascontiguousarray(o[:, a:b])
-            out.append((sn, so, _box_planes(sn, so), count > a))
+            out.append(_stage(np.ascontiguousarray(n[:, a:b]), np.ascontiguousarray(o[:, a:b]),
+                              count > a))
     return out
 
 
@@ -171,7 +186,11 @@ def hull_outside(A, B, V, tol, all_axes=True):
     out = np.zeros(m, bool)
     if m == 0:
         return out
-    hn, ho = _hull_faces(A, B, tol)
+    return _outside_hull(*_hull_faces(A, B, tol), A, B, V, tol, all_axes)
+
+
+def _outside_hull(hn, ho, A, B, V, tol, all_axes):
+    """:func:`hull_outside` with the hull's side faces (hn, ho) of :func:`_hull_faces` given."""
     out = _poly_outside(hn, ho, V, tol)
     rest = np.nonzero(~out)[0] if all_axes else []
     if len(rest):
@@ -186,7 +205,7 @@ def _staged_outside(stages, shaft, test):
     before it left; ``test(stage, rows, their shafts)`` -> bool (len(rows),)."""
     gone = np.zeros(len(shaft), bool)
     for st in stages:
-        q = np.nonzero(st[3][shaft] & ~gone)[0]
+        q = np.nonzero(st.has[shaft] & ~gone)[0]
         if len(q):
             gone[q] = test(st, q, shaft[q])
     return gone
@@ -329,12 +348,11 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         pn_, po_ = np.concatenate(extra_n, axis=1), np.concatenate(extra_o, axis=1)
         po_ = np.where(np.abs(pn_).sum(axis=2) > 0, po_, np.inf)
         if stages:
-            sn, so, _, _ = stages[0]
-            sn = np.concatenate([pn_, sn], axis=1)
-            so = np.concatenate([po_, so], axis=1)
-            stages[0] = (sn, so, _box_planes(sn, so), np.ones(N, bool))
+            first = stages[0]
+            stages[0] = _stage(np.concatenate([pn_, first.normals], axis=1),
+                               np.concatenate([po_, first.offsets], axis=1), np.ones(N, bool))
         else:
-            stages = [(pn_, po_, _box_planes(pn_, po_), np.ones(N, bool))]
+            stages = [_stage(pn_, po_, np.ones(N, bool))]
     use_hull = False
     hull_n = hull_o = hull_done = None
     if a_poly is not None and b_poly is not None:
@@ -368,7 +386,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
         inbox = np.all((nlo <= u_hi[shaft]) & (nhi >= u_lo[shaft]), axis=1)
         shaft, node, nlo, nhi = shaft[inbox], node[inbox], nlo[inbox], nhi[inbox]
         gone = _staged_outside(stages, shaft, lambda st, q, s_: _box_outside(
-            st[2][s_], nlo[q], nhi[q], tol[s_]))
+            st.rows[s_], nlo[q], nhi[q], tol[s_]))
         if gone.any():
             shaft, node = shaft[~gone], node[~gone]
         # A shaft whose frontier grows past MAX_FRONTIER nodes is given up: not proven empty
@@ -400,7 +418,7 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
             if len(el_n):
                 v = nd.verts[el_n] - center
                 gone = _staged_outside(stages, el_s, lambda st, q, s_: _poly_outside(
-                    st[0][s_], st[1][s_], v[q], tol[s_]))
+                    st.normals[s_], st.offsets[s_], v[q], tol[s_]))
                 if gone.any():
                     el_s, v = el_s[~gone], v[~gone]
                 if use_hull and len(el_s):
@@ -417,13 +435,8 @@ def cull(hierarchy, a_lo, a_hi, b_lo, b_hi, exclude_a, exclude_b, *, max_frontie
                             hull_n[new], hull_o[new] = _hull_faces(hull_a[new], hull_b[new],
                                                                    tol[new])
                             hull_done[new] = True
-                        out = _poly_outside(hull_n[sq], hull_o[sq], v[q], tol[sq])
-                        if all_axes:
-                            r = np.nonzero(~out)[0]
-                            if len(r):
-                                sr = sq[r]
-                                X = np.concatenate([hull_a[sr], hull_b[sr]], axis=1)
-                                out[r] = _separated(X, v[q[r]], tol[sr], _hull_scale(X))
+                        out = _outside_hull(hull_n[sq], hull_o[sq], hull_a[sq], hull_b[sq],
+                                            v[q], tol[sq], all_axes)
                         keep = np.ones(len(el_s), bool)
                         keep[q[out]] = False
                         el_s = el_s[keep]
