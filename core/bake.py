@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .local_pass import inverse_parametric, shade_points
+from .sampling import z_order_ranks
 from .scene import SceneError
 from .settings import LocalPassSettings, check_cancel, report
 
@@ -438,8 +439,10 @@ def bake_lightmap(solution, tri_uv, tri_positions, tri_normals, tri_polygons, re
             def sub(ph, f):
                 top[0] = max(top[0], f)
                 _progress(progress, "shade", top[0])
+        # texels numbered in Z order: neighbouring texels take complementary samples
         res = shade_points(solution, pts, nrm, tpoly, settings, uv=texture_uv(sc, tpoly, pts),
-                           progress=sub, cancel=cancel)
+                           sequence=z_order_ranks(tex.cols, tex.rows), progress=sub,
+                           cancel=cancel)
         B = np.asarray(res.radiosity, np.float64)
         negative = B < 0
         img[tex.index] = np.maximum(B, 0.0) / np.pi

@@ -83,15 +83,16 @@ The paper's CDF divides by the radiosity stored at the node; here the denominato
 the c_i, which is what makes the CDF end at exactly 1 (the stored value is an average and differs
 from the sum). For F the sum runs over the non-fully-visible links only, as the paper says. The
 uniform share guarantees every contributing link a
-probability > 0. ``rays`` = N draws per point, stratified on the CDF (draw j uses (j + U_j) / N,
-found by a binary search of the prefix sums); each draw casts one ray -- except a draw on a link
-whose source faces away from that particular point (FF(x) = 0 although not over the whole leaf,
-which happens only where the source's plane crosses the leaf): it contributes nothing and needs no
-ray (``stats['draws_without_ray']``). With n_i the draws of link i and v-bar_i the fraction of them that passed, each link's
+probability > 0. ``rays`` = N draws per point, systematic on the CDF: draw j of a point lands at
+(j + phi) / N, one offset phi per point (found by a binary search of the prefix sums). Each
+draw casts one ray -- except a draw on a link whose source faces away from that particular
+point (FF(x) = 0 although not over the whole leaf, which happens only where the source's plane
+crosses the leaf): it contributes nothing and needs no ray (``stats['draws_without_ray']``).
+With n_i the draws of link i and v-bar_i the fraction of them that passed, each link's
 visibility is
 
-* ``v-bar_i`` when ``N p_i >= 2``: such a link spans two strata of the CDF, so it draws at least
-  one ray whatever the random numbers -- the paper's "fraction of unblocked rays", unbiased;
+* ``v-bar_i`` when ``N p_i >= 1``: the draws are 1/N apart on the CDF, so such a link draws at
+  least one ray whatever phi -- the paper's "fraction of unblocked rays", unbiased;
 * ``V_i + (n_i / (N p_i)) (v-bar_i - V_i)`` otherwise (V_i stored): a link that draws no ray
   keeps its stored visibility -- the paper's figure 2 -- and the weighted correction makes the
   expectation V_true whatever V_i, since E[n_i] = N p_i and v-bar_i is unbiased given n_i.
@@ -99,13 +100,26 @@ visibility is
 So E and F are unbiased estimates of C's expectation (C's visibility is the mean of unbiased
 rays too). The correction can make a point's sum negative in rare cases; H is clamped at 0.
 
+Sampling sequence
+-----------------
+The random offsets -- phi, and the shift of each (point, link)'s targets on the source (C, D,
+E, F alike) -- are not independent from point to point. Each point has an index in a sampling
+sequence (``shade(sequence=...)``; the renderer and the lightmap baker number pixels and
+texels in Z order) and takes ``frac(origin + index * step)`` (:func:`core.sampling.
+sequence_offsets`; one random origin per render): each offset is uniform, so every point's
+estimate is unbiased as above, but neighbouring points take evenly spread offsets, so their
+errors partly cancel in any block of them. Noise of 4 x 4-pixel means, as a share of the mean
+(two seeds): Cornell box C1 0.27 -> 0.22 %, F16 0.44 -> 0.38 %; roomfront C1 0.19 -> 0.15 %,
+F32 0.41 -> 0.37 %; cornell_sphere C1 0.33 -> 0.32 %, F32 0.39 -> 0.36 %.
+
 Performance
 -----------
 Points are sorted by leaf and cut into chunks of consecutive points of about equal (point, link)
 pairs, at most ``settings.chunk_pairs`` each (C and D: pairs x rays), their number a multiple of
 :data:`THREADS` (7 chunks on 2 threads left one thread idle for the last); chunks run on the
 threads (numpy and Embree release the GIL), each with its own random stream
-(``default_rng([seed, chunk])``: reproducible whatever the thread timing).
+(``default_rng([seed, chunk])``) and the render's one sequence origin: reproducible whatever
+the thread timing.
 """
 from __future__ import annotations
 
@@ -118,6 +132,7 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .geometry import shading_normals
+from .sampling import R2_SEQUENCE, sequence_offsets
 from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
 from .settings import LocalPassSettings, check_cancel, in_order, report, validate_local
@@ -145,6 +160,10 @@ INTERP_ABS = 1e-4
 #: A point closer than this fraction of a source's size to the source's plane takes the exact
 #: (clipped, on-edge) path rather than the fast unclipped one.
 ON_PLANE_REL = 1e-6
+
+#: E and F: a link with ``rays * p_i`` at least this spans one draw spacing of the
+#: systematic draws (with a margin for the prefix sums' rounding): it always draws a ray.
+CERTAIN_DRAWS = 1.0 + 1e-6
 
 _TWO_PI = 2.0 * np.pi
 
@@ -363,18 +382,26 @@ def _fan_points(VT, fan0, idx, u1, u2, triangles=False):
     return out
 
 
-def stratified_pairs(rng, count, R):
+def stratified_pairs(rng, count, R, shift=None):
     """(u1, u2) for ``count`` sets of R samples: a jittered k x k grid when R = k^2, else u1
-    stratified in 1D and u2 random; shape (count * R,)."""
+    stratified in 1D and u2 in (0, 1); shape (count * R,).
+
+    ``shift`` (count, 2) in [0, 1): the sets' offsets, by default random. Given, sample j of a
+    set takes its jitter in its cell from ``frac(shift + j * R2_SEQUENCE)``: each sample is still
+    uniform in its cell when the shift is, and sets with well-spread shifts (see
+    :func:`sequence_offsets`) are stratified against one another too."""
     k = int(round(np.sqrt(R)))
     j = np.tile(np.arange(R), count)
-    if k * k == R:
-        u1 = (j % k + rng.random(count * R)) / k
-        u2 = (j // k + rng.random(count * R)) / k
+    if shift is None:
+        a, b = rng.random(count * R), rng.random(count * R)
     else:
-        u1 = (j + rng.random(count * R)) / R
-        u2 = rng.random(count * R)
-    return u1, u2
+        a = np.repeat(shift[:, 0], R) + j * R2_SEQUENCE[0]
+        b = np.repeat(shift[:, 1], R) + j * R2_SEQUENCE[1]
+        a -= np.floor(a)
+        b -= np.floor(b)
+    if k * k == R:
+        return (j % k + a) / k, (j // k + b) / k
+    return (j + a) / R, b
 
 
 # ------------------------------------------------------------------------------ the local pass
@@ -670,7 +697,7 @@ class LocalPass:
 
     # ------------------------------------------------------------------ shading
     def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
-              reflectance=None, progress=None, cancel=None) -> ShadeResult:
+              reflectance=None, sequence=None, progress=None, cancel=None) -> ShadeResult:
         t0 = time.perf_counter()
         validate_local(settings)
         method = str(settings.method).upper()
@@ -720,6 +747,9 @@ class LocalPass:
                 budget = max(budget // max(int(settings.rays), 1), 1)
             chunks = self._chunks(leaf[idx], budget)
             stats["chunks"] = len(chunks)
+            seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
+            # one origin per render for the sampling sequence (see sequence_offsets)
+            origin = np.random.default_rng([int(settings.seed), 0, 1]).random(3)
 
             def work(ci):
                 check_cancel(cancel)
@@ -727,7 +757,7 @@ class LocalPass:
                 sel = idx[a:b]
                 rng = np.random.default_rng([int(settings.seed), ci])
                 return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
-                                              method, settings, rng)
+                                              method, settings, rng, seq[sel], origin)
 
             for ci, (sel, res) in enumerate(in_order(work, len(chunks), THREADS)):
                 self._collect(H, stats, phase, sel, res)
@@ -785,7 +815,7 @@ class LocalPass:
         starts = np.concatenate([[0], ends[:-1]])
         return [(int(s), int(e)) for s, e in zip(starts, ends)]
 
-    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, rng):
+    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, rng, seq, origin):
         """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.
         ``on_fit`` (n,): the points whose normal is the one the fits were made with.
 
@@ -927,7 +957,8 @@ class LocalPass:
             f = ff_at(rp, re)
             live = f > 0
             rp, re, f = rp[live], re[live], f[live]
-            u1, u2 = stratified_pairs(rng, len(re), R)
+            shift = sequence_offsets(origin[1:], seq[rp], esrc[re])
+            u1, u2 = stratified_pairs(rng, len(re), R, shift)
             if method == "D":
                 keep = (efl[re] & PRIMARY) > 0
                 rp, re, f = rp[keep], re[keep], f[keep]
@@ -966,7 +997,9 @@ class LocalPass:
                 pr = np.repeat(pts, Nr)
                 lp = inv[pts]                              # each drawing point's leaf
                 j = np.tile(np.arange(Nr), len(pts))
-                r = np.repeat(before[lp], Nr) + (j + rng.random(len(pr))) / Nr \
+                # systematic: one offset per point, from the leaf's lattice
+                phi = sequence_offsets(origin[:1], seq[pts])[:, 0]
+                r = np.repeat(before[lp], Nr) + (j + np.repeat(phi, Nr)) / Nr \
                     * np.repeat(total[lp], Nr)
                 k = np.searchsorted(cdf, r, side="right")
                 k_lo, k_hi = np.repeat(estart[lp], Nr), np.repeat(estart[lp + 1], Nr)
@@ -992,7 +1025,7 @@ class LocalPass:
                 # The draws of one group aim at a randomly shifted Fibonacci lattice on the
                 # source (each target uniform: unbiased; together well spread).
                 rank = np.arange(len(k)) - np.flatnonzero(brk)[gi]
-                sh = rng.random((len(gp), 2))
+                sh = sequence_offsets(origin[1:], seq[gp], esrc[ge])
                 # (mod 1, exactly as np.mod for these non-negative values, without its cost)
                 u1a = (rank + 0.5) / ni[gi] + sh[gi, 0]                 # in (0, 2)
                 u1a -= u1a >= 1.0
@@ -1011,7 +1044,7 @@ class LocalPass:
                     v[ci] = np.where(valid, 1.0 - np.where(blocked, wr, 0.0), Vbar[k[ci]])
                 vs = np.bincount(gi, weights=v, minlength=len(gp))
                 pk = prob[ge]
-                cert = Nr * pk >= 2.0
+                cert = Nr * pk >= CERTAIN_DRAWS
                 vb = Vbar[ge]
                 d = np.where(cert, gf * (vs / ni - vb), gf * (vs - ni * vb) / (Nr * pk))
                 for ch in range(3):
@@ -1598,13 +1631,17 @@ def shading_normals_key(scene):
 
 
 def shade_points(solution, points, normals, polygons, settings: LocalPassSettings | None = None, *,
-                 uv=None, reflectance=None, progress=None, cancel=None) -> ShadeResult:
+                 uv=None, reflectance=None, sequence=None, progress=None,
+                 cancel=None) -> ShadeResult:
     """Radiosity and irradiance at surface points (see the module docstring).
 
     points (N, 3) on the surfaces, normals (N, 3) of the side being shaded (the back side of a
     two-sided polygon when it points against the polygon's normal), polygons (N,) index into
     ``solution.scene``; uv (N, 2) texture coordinates for textured materials, or reflectance
-    (N, 3) to use instead of the material's (e.g. a texture averaged over a pixel).
+    (N, 3) to use instead of the material's (e.g. a texture averaged over a pixel);
+    sequence (N,) int: each point's index in the sampling sequence of :func:`sequence_offsets`
+    (default: its index in the arrays). Number points close on the film or in the lightmap
+    consecutively (Z order, :func:`core.sampling.z_order_ranks`) and their errors cancel locally.
 
     Returns a :class:`ShadeResult`; ``stats`` holds the method, points, pairs (point, link)
     and how their form factors were found (``pairs_interpolated`` through the fits,
@@ -1622,4 +1659,4 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
         lp.normals_key = nk
         solution._local_pass = lp
     return lp.shade(points, normals, polygons, settings or LocalPassSettings(), uv=uv,
-                    reflectance=reflectance, progress=progress, cancel=cancel)
+                    reflectance=reflectance, sequence=sequence, progress=progress, cancel=cancel)

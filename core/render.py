@@ -43,6 +43,7 @@ from . import sky as sky_mod
 from .geometry import polygon_point, shading_normals
 from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
                          texture_reflectance)
+from .sampling import z_order_ranks
 from .settings import LocalPassSettings, check_cancel, in_order, report
 from .hierarchy import _ranges
 from .visibility import RayCaster
@@ -588,11 +589,15 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     has_back = solution.hierarchy.sides.back_side[np.maximum(poly, 0)] >= 0
     dark = surf & back & ~has_back
     shade = np.nonzero(surf & ~dark)[0]
+    # Numbered in Z order on the film: the local pass spreads the random offsets of
+    # consecutive points evenly (core.sampling.sequence_offsets), so neighbouring pixels
+    # take complementary samples and their errors cancel in any block of them.
+    zseq = z_order_ranks(g_pix[shade] % W, g_pix[shade] // W)
     pts, nrm = _film_points(tr, camera, g_film[shade], poly[shade], back[shade])
     rho_override = np.concatenate(g_rho)[shade] if g_rho is not None else None
     t = time.perf_counter()
     res = shade_points(solution, pts, nrm, poly[shade], settings, reflectance=rho_override,
-                       progress=progress, cancel=cancel)
+                       sequence=zseq, progress=progress, cancel=cancel)
     t_shade = time.perf_counter() - t
     rad = res.radiosity / np.pi * g_w[shade, None]
     for c in range(3):

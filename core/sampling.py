@@ -1,4 +1,5 @@
-"""Sample points: stratified numbers, uniform points on polygons and on clusters of polygons."""
+"""Sample points: stratified numbers, uniform points on polygons and on clusters of polygons, and
+sampling sequences that stratify neighbouring points against one another."""
 from __future__ import annotations
 
 import numpy as np
@@ -53,3 +54,52 @@ def pick_by_area(rng, cum_area, starts, ends, count):
     x = base[:, None] + rng.random((len(starts), count)) * (top - base)[:, None]
     idx = np.searchsorted(cum_area, x, side="right")
     return np.clip(idx, starts[:, None], (ends - 1)[:, None])
+
+
+#: Additive recurrences that spread consecutive indices over [0, 1) and [0, 1)^2 (the golden
+#: ratio's and the plastic number's; Roberts' R2 sequence), and offsets that decorrelate the
+#: entries of one leaf.
+GOLDEN = 0.6180339887498949
+R2_SEQUENCE = (0.7548776662466927, 0.5698402909980532)
+ENTRY_OFFSET = (0.41421356237309503, 0.7320508075688772)
+
+
+def sequence_offsets(origin, sequence, entries=None):
+    """Offsets (m, d) in [0, 1) for points at indices ``sequence`` (m,) of a sampling sequence:
+    ``frac(origin + sequence * step + entries * ENTRY_OFFSET)``, step :data:`GOLDEN` (d = 1)
+    or :data:`R2_SEQUENCE` (d = 2), ``origin`` (d,) uniform random (one per render).
+
+    Each offset is uniform because the origin is, so every estimate stays unbiased point by
+    point; but points with consecutive indices -- neighbours on the film, when the caller
+    numbers them in Z order -- get offsets spread evenly rather than independently (a
+    Cranley-Patterson rotated lattice), so their errors cancel in any block of neighbouring
+    points instead of adding up. ``entries`` (m,): the source nodes, so that different links'
+    patterns differ."""
+    origin = np.asarray(origin, np.float64)
+    step = np.array([GOLDEN]) if len(origin) == 1 else np.array(R2_SEQUENCE)
+    out = origin + np.asarray(sequence, np.float64)[:, None] * step
+    if entries is not None:
+        out += np.asarray(entries, np.float64)[:, None] * np.array(ENTRY_OFFSET[:len(origin)])
+    out -= np.floor(out)
+    return out
+
+
+def z_order(x, y):
+    """Morton code (n,) int64 of pixel coordinates x, y (n,) < 2^31: their bits interleaved,
+    so that pixels close on the film are mostly close in the code's order."""
+    def spread(v):
+        v = np.asarray(v, np.int64) & 0x7FFFFFFF
+        v = (v | (v << 16)) & 0x0000FFFF0000FFFF
+        v = (v | (v << 8)) & 0x00FF00FF00FF00FF
+        v = (v | (v << 4)) & 0x0F0F0F0F0F0F0F0F
+        v = (v | (v << 2)) & 0x3333333333333333
+        return (v | (v << 1)) & 0x5555555555555555
+    return spread(x) | (spread(y) << 1)
+
+
+def z_order_ranks(x, y):
+    """Each pixel's (or texel's) rank (n,) in Z order of its coordinates x, y (n,); equal
+    coordinates keep their order. The sequence index to give :func:`sequence_offsets`."""
+    rank = np.empty(len(x), np.int64)
+    rank[np.argsort(z_order(x, y), kind="stable")] = np.arange(len(x))
+    return rank
