@@ -13,7 +13,9 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
   phase, elements, links by kind, fully visible share, rays, peak memory;
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
   point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link, and
-  then F at 32 and 48 rays, the budgets where F's error crosses C's),
+  then F at 32 and 48 rays, the budgets where F's error crosses C's, and F with
+  ``ray_allocation='uncertainty'`` at 16 and 32; C1 and those F settings also render a second
+  time with another seed, for their noise),
   default 4 camera samples per pixel: seconds, shadow rays per pixel and the errors of
   ``../shared/tools/score.py`` (imported by path: rrmse, rrmse_4x4, p99) against
   ``REF_<scene>.exr``; and F (or E) against C at equal error;
@@ -35,16 +37,19 @@ a setting whose predicted time (from the same method at fewer rays, or Cycles at
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
 through the core's ``cancel`` protocol: both are recorded with a ``status`` other than "ok",
 never hidden. Order inside a scene: Cycles; solve; A, B, then F and E at 4, 16, 64 rays; C at
-1 ray per link (the cheapest C); D at 4, 16, 64; C at 4, 16, 64.
+1 ray per link (the cheapest C); F at 32, 48, and F (uncertainty) at 16, 32; D at 4, 16, 64;
+C at 4, 16, 64.
 
 Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
-has exactly the issue's fields plus ``status``), ``latest.md`` (tables), ``error_vs_time.png``
+has exactly the issue's fields plus ``status``, ``allocation`` (E and F: "contribution" or
+"uncertainty") and ``noise_4x4`` (where measured)), ``latest.md`` (tables), ``error_vs_time.png``
 (log-log) and the README section between ``<!-- bench:start -->`` and ``<!-- bench:end -->``.
 ``--quick`` writes to ``out/bench-quick/`` and leaves the README alone.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import importlib
 import importlib.util
@@ -81,6 +86,18 @@ C_EXTRA_RAYS = (1,)
 #: F also at these budgets, when C runs, right after C's cheapest: between 16 and 64 rays F's
 #: error crosses C's, and the comparison at equal error takes the fastest F at or below it.
 F_EXTRA_RAYS = (32, 48)
+#: F also with ``ray_allocation='uncertainty'`` (rays in proportion to a link's contribution
+#: times a ray's standard deviation, not the paper's contribution alone) at these budgets,
+#: after the extra F settings. Shown as e.g. "F16u".
+F_UNCERTAINTY_RAYS = (16, 32)
+#: Settings rendered a second time with another seed, for their noise (``noise_4x4``: the rms of
+#: the 4x4-block means of the two images' difference over sqrt(2), over the reference's mean),
+#: when the first render took at most NOISE_MAX_SECONDS: C and F estimate the same value, so
+#: equal noise is equal expected error, and the comparison at equal noise does not hang on
+#: ties near the global pass's error floor.
+NOISE_SETTINGS = {("C", 1, None), ("F", 32, None), ("F", 48, None), ("F", 16, "uncertainty"),
+                  ("F", 32, "uncertainty")}
+NOISE_MAX_SECONDS = 15.0
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
@@ -89,7 +106,7 @@ WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classro
            "scaling": 0.8}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
-               "p99", "status")
+               "p99", "status", "allocation", "noise_4x4")
 
 
 # ================================================================================ helpers
@@ -294,9 +311,12 @@ def worker_radiosity(a, out):
     measured = {}                                  # method -> [(rays, seconds), ...]
     ray_cost = {}                                  # method -> [(shadow rays, seconds), ...]
     base_pairs = {}                                # B's time and (point, link) pairs
-    for m, r in plan:
+    for item in plan:
+        m, r = item[:2]
+        alloc = item[2] if len(item) > 2 else None
         rec = dict(method=m, rays=r, spp=spp_default, width=W, height=H,
-                   seconds_global=seconds_global)
+                   seconds_global=seconds_global,
+                   allocation=(alloc or "contribution") if m in "EF" else None)
         left = a.deadline - time.time()
         pred = None
         if r is not None and any(x > 0 for x, _ in measured.get(m, [])):
@@ -308,7 +328,8 @@ def worker_radiosity(a, out):
                 f", {max(left, 0):.0f} s left in this scene's budget (cap {cap:.0f} s per render)"
             out("record", **record(a.scene, "radiosity", **rec, status="skipped: " + why))
             continue
-        ls = LocalPassSettings(method=m, rays=r if r is not None else LocalPassSettings().rays)
+        ls = LocalPassSettings(method=m, rays=r if r is not None else LocalPassSettings().rays,
+                               ray_allocation=alloc or "contribution")
         t = time.perf_counter()
         try:
             img, rs = render_image(sol, cam, ls, cancel=Deadline(time.time() + min(left, cap)))
@@ -336,6 +357,15 @@ def worker_radiosity(a, out):
             np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}.npy"),
                     img.astype(np.float32))
         s = score.score(img, ref)
+        if (m, r, alloc) in NOISE_SETTINGS and secs <= NOISE_MAX_SECONDS \
+                and a.deadline - time.time() > 3 * secs:
+            ls2 = dataclasses.replace(ls, seed=ls.seed + 1)
+            try:
+                img2 = np.asarray(render_image(sol, cam, ls2, cancel=Deadline(
+                    time.time() + min(a.deadline - time.time(), cap)))[0], np.float64)
+                rec["noise_4x4"] = noise_4x4(img, img2, ref)
+            except Cancelled:
+                pass
         out("record", **record(a.scene, "radiosity", **rec, seconds_local=secs,
                                seconds_total=seconds_global + secs,
                                shadow_rays_per_pixel=float(rs.get("shadow_rays_per_pixel", 0.0)),
@@ -344,17 +374,29 @@ def worker_radiosity(a, out):
         del img
 
 
+def noise_4x4(img1, img2, ref):
+    """Noise of one image in 4x4-block means, as a share of the reference's mean: the rms of
+    the blocks of (img1 - img2) / sqrt(2), for two renders that differ only in their seed."""
+    import numpy as np
+    d = (np.asarray(img1, np.float64) - np.asarray(img2, np.float64)) / np.sqrt(2.0)
+    H, W = d.shape[0] // 4 * 4, d.shape[1] // 4 * 4
+    b = d[:H, :W].reshape(H // 4, 4, W // 4, 4, -1).mean(axis=(1, 3))
+    return float(np.sqrt(np.mean(b ** 2)) / np.mean(ref))
+
+
 def local_plan(methods, rays):
     """The local-pass settings [(method, rays or None)] of a scene in priority order: A, B; the
-    paper's best, F and E, at every budget; the cheapest C (C_EXTRA_RAYS) and F at the budgets
-    between (F_EXTRA_RAYS) for the comparison at equal error; D; C (rays to every link, the most
-    expensive) last."""
+    paper's best, F and E, at every budget; the cheapest C (C_EXTRA_RAYS), F at the budgets
+    between (F_EXTRA_RAYS) and F with the uncertainty allocation (F_UNCERTAINTY_RAYS, as
+    (method, rays, "uncertainty")) for the comparison at equal error; D; C (rays to every link,
+    the most expensive) last."""
     plan = [(m, None) for m in "AB" if m in methods]
     plan += [(m, r) for r in rays for m in "FE" if m in methods]
     if "C" in methods:
         plan += [("C", r) for r in C_EXTRA_RAYS if r not in rays]
         if "F" in methods:
             plan += [("F", r) for r in F_EXTRA_RAYS if r not in rays]
+            plan += [("F", r, "uncertainty") for r in F_UNCERTAINTY_RAYS]
     plan += [("D", r) for r in rays if "D" in methods]
     plan += [("C", r) for r in rays if "C" in methods]
     return plan
@@ -519,7 +561,8 @@ def summary_line(d):
         if d["renderer"] == "cycles":
             what = f"{d['scene']:>14} cycles {d['spp']:>4} spp"
         else:
-            what = f"{d['scene']:>14} {d['method']} {'' if d['rays'] is None else d['rays']:>4} rays"
+            what = (f"{d['scene']:>14} {d['method']} {'' if d['rays'] is None else d['rays']:>4} rays"
+                    + (" (uncertainty)" if d.get("allocation") == "uncertainty" else ""))
         if d["status"] != "ok":
             return f"{what}: {d['status']}"
         return (f"{what}: {d['seconds_total']:7.2f} s  rrmse {100 * d['rrmse']:6.2f} %  4x4 "
@@ -784,7 +827,8 @@ def speedups(result):
 
             def su(r):
                 t_c = c["seconds_total"] * (c["rrmse_4x4"] / r["rrmse_4x4"]) ** 2
-                return {"method": r["method"], "rays": r["rays"], "rrmse_4x4": r["rrmse_4x4"],
+                return {"method": r["method"], "rays": r["rays"],
+                        "allocation": r.get("allocation"), "rrmse_4x4": r["rrmse_4x4"],
                         "seconds_total": r["seconds_total"], "cycles_seconds_at_e": t_c,
                         "speedup": t_c / r["seconds_total"]}
             row["best"] = max((su(r) for r in rad), key=lambda s: s["speedup"])
@@ -796,28 +840,41 @@ def speedups(result):
 
 def f_against_c(result):
     """Per scene and C setting that ran: the fastest E or F setting (local pass seconds) whose
-    rrmse_4x4 is no higher than C's, and the ratios of C's seconds to its (local pass, and
-    global + local). Issue 5's goal: F at least 3x faster than C at equal or lower error."""
+    rrmse_4x4 is no higher than C's (``match``), and the fastest whose measured noise_4x4 is no
+    higher than C's (``match_noise``, when C's noise was measured), with the ratios of C's
+    seconds to theirs (local pass, and global + local). Issue 5's goal: F at least 3x faster
+    than C at equal or lower error."""
     out = []
     ok = [r for r in result["records"] if r["renderer"] == "radiosity" and r["status"] == "ok"
           and r["rrmse_4x4"] is not None]
+
+    def match(c, f, key):
+        return {"method": f["method"], "rays": f["rays"], "allocation": f.get("allocation"),
+                key: f[key], "seconds_local": f["seconds_local"],
+                "seconds_total": f["seconds_total"],
+                "ratio_local": c["seconds_local"] / f["seconds_local"],
+                "ratio_total": c["seconds_total"] / f["seconds_total"]}
     for c in ok:
         if c["method"] != "C":
             continue
         same = [r for r in ok if r["scene"] == c["scene"] and r["method"] in ("E", "F")]
         good = [r for r in same if r["rrmse_4x4"] <= c["rrmse_4x4"]]
         row = {"scene": c["scene"], "c_rays": c["rays"], "c_rrmse_4x4": c["rrmse_4x4"],
+               "c_noise_4x4": c.get("noise_4x4"),
                "c_seconds_local": c["seconds_local"], "c_seconds_total": c["seconds_total"],
-               "match": None}
+               "match": None, "match_noise": None}
         if good:
-            f = min(good, key=lambda r: r["seconds_local"])
-            row["match"] = {"method": f["method"], "rays": f["rays"],
-                            "rrmse_4x4": f["rrmse_4x4"], "seconds_local": f["seconds_local"],
-                            "seconds_total": f["seconds_total"],
-                            "ratio_local": c["seconds_local"] / f["seconds_local"],
-                            "ratio_total": c["seconds_total"] / f["seconds_total"]}
+            row["match"] = match(c, min(good, key=lambda r: r["seconds_local"]), "rrmse_4x4")
         elif same:
             row["closest"] = min(same, key=lambda r: r["rrmse_4x4"])["rrmse_4x4"]
+        if c.get("noise_4x4") is not None:
+            noisy = [r for r in same if r.get("noise_4x4") is not None]
+            quiet = [r for r in noisy if r["noise_4x4"] <= c["noise_4x4"]]
+            if quiet:
+                row["match_noise"] = match(c, min(quiet, key=lambda r: r["seconds_local"]),
+                                           "noise_4x4")
+            elif noisy:
+                row["closest_noise"] = min(r["noise_4x4"] for r in noisy)
         out.append(row)
     return out
 
@@ -886,24 +943,42 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
     md.append("")
     md.append("For each C setting that ran: the fastest E or F setting of the same scene whose "
               "rrmse_4x4 is no higher, and how many times faster it is (local pass; global + "
-              "local). Goal of issue 5: at least 3×.")
+              "local); and the fastest whose noise is no higher (noise: the 4×4-block rms of "
+              "two renders' difference over √2, from a second render with another seed, for "
+              "the settings marked in `NOISE_SETTINGS` that take at most "
+              f"{NOISE_MAX_SECONDS:g} s). E, F and C estimate the same value (tested), so "
+              "equal noise is equal expected error; the rrmse_4x4 column compares single "
+              "images whose errors are mostly the global pass's and tie near it. A `u` marks "
+              "F with `ray_allocation='uncertainty'` (rays by contribution times a ray's "
+              "standard deviation) instead of the paper's allocation by contribution. Goal of "
+              "issue 5: at least 3×.")
     md.append("")
     if not fc:
         md.append("No C setting ran in this run (skipped by the budget: see the records).")
     else:
-        md.append("| scene | C (rays per link, rrmse_4x4, local s) | fastest E/F at ≤ that error "
-                  "(setting, rrmse_4x4, local s) | faster: local | faster: total |")
-        md.append("|---|---|---|---|---|")
+        md.append("| scene | C (rays per link, rrmse_4x4, noise, local s) | fastest E/F at ≤ "
+                  "that error (setting, rrmse_4x4, local s) | faster: local / total | fastest "
+                  "E/F at ≤ that noise (setting, noise, local s) | faster: local / total |")
+        md.append("|---|---|---|---|---|---|")
         for r in fc:
-            cdesc = f"C{r['c_rays']}, {_pct(r['c_rrmse_4x4'])}, {r['c_seconds_local']:.1f} s"
+            noise = "–" if r.get("c_noise_4x4") is None else _pct(r["c_noise_4x4"])
+            cdesc = (f"C{r['c_rays']}, {_pct(r['c_rrmse_4x4'])}, {noise}, "
+                     f"{r['c_seconds_local']:.1f} s")
             m = r["match"]
             if m:
-                md.append(f"| {r['scene']} | {cdesc} | {m['method']}{m['rays']}, "
-                          f"{_pct(m['rrmse_4x4'])}, {m['seconds_local']:.1f} s | "
-                          f"**{m['ratio_local']:.1f}×** | {m['ratio_total']:.1f}× |")
+                e_cells = (f"{_setting(m)}, {_pct(m['rrmse_4x4'])}, {m['seconds_local']:.1f} s"
+                           f" | **{m['ratio_local']:.1f}×** / {m['ratio_total']:.1f}×")
             else:
-                md.append(f"| {r['scene']} | {cdesc} | none as accurate (closest "
-                          f"{_pct(r.get('closest'))}) | – | – |")
+                e_cells = f"none as accurate (closest {_pct(r.get('closest'))}) | –"
+            n = r.get("match_noise")
+            if n:
+                n_cells = (f"{_setting(n)}, {_pct(n['noise_4x4'])}, {n['seconds_local']:.1f} s"
+                           f" | **{n['ratio_local']:.1f}×** / {n['ratio_total']:.1f}×")
+            elif r.get("c_noise_4x4") is None:
+                n_cells = "– (C's noise not measured) | –"
+            else:
+                n_cells = (f"none as quiet (quietest {_pct(r.get('closest_noise'))}) | –")
+            md.append(f"| {r['scene']} | {cdesc} | {e_cells} | {n_cells} |")
     md.append("")
     # ---- records
     md.append("### Local pass and Cycles: seconds and errors")
@@ -913,17 +988,21 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               f"adaptive sampling, seed {result.get('cycles_seed')}, box filter 1 px, "
               "diffuse-only light paths as stored in the .blend. Errors as "
               "`../shared/tools/score.py`: rrmse, rrmse over 4×4 blocks, p99 of the relative "
-              "error.")
+              "error; noise as above, where measured. Method `F (u)`: F with "
+              "`ray_allocation='uncertainty'`.")
     md.append("")
     md.append("| scene | renderer | method | rays | spp | global s | local s | total s | "
-              "shadow rays/px | rrmse | rrmse_4x4 | p99 | status |")
-    md.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "shadow rays/px | rrmse | rrmse_4x4 | noise | p99 | status |")
+    md.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in result["records"]:
         md.append("| " + " | ".join([
-            r["scene"], r["renderer"], r["method"] or "–", _f(r["rays"], "{}"),
+            r["scene"], r["renderer"],
+            (r["method"] or "–") + (" (u)" if r.get("allocation") == "uncertainty" else ""),
+            _f(r["rays"], "{}"),
             _f(r["spp"], "{}"), _f(r["seconds_global"], "{:.1f}"), _f(r["seconds_local"]),
             _f(r["seconds_total"]), _f(r["shadow_rays_per_pixel"], "{:.1f}"), _pct(r["rrmse"]),
-            _pct(r["rrmse_4x4"]), _f(r["p99"], "{:.3f}"), r["status"]]) + " |")
+            _pct(r["rrmse_4x4"]), _pct(r.get("noise_4x4")), _f(r["p99"], "{:.3f}"),
+            r["status"]]) + " |")
     md.append("")
     # ---- global pass
     md.append("### Global pass")
@@ -984,7 +1063,9 @@ def _x(v):
 
 
 def _setting(s):
-    return s["method"] + ("" if s["rays"] is None else f"{s['rays']}")
+    """F16, C1, B; F16u for ray_allocation 'uncertainty'."""
+    return s["method"] + ("" if s["rays"] is None else f"{s['rays']}") + \
+        ("u" if s.get("allocation") == "uncertainty" else "")
 
 
 def _load(x):
@@ -999,21 +1080,24 @@ def plot(result, path):
     if not scenes:
         return
     fig, axes = plt.subplots(2, len(scenes), figsize=(4.2 * len(scenes), 7.2), squeeze=False)
-    colours = dict(zip(METHODS, ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
-                                 "#8c564b")))
+    colours = dict(zip(METHODS + ("Fu",), ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728",
+                                           "#9467bd", "#8c564b", "#e377c2")))
     sp = {s["scene"]: s for s in result.get("speedup", [])}
     for j, scene in enumerate(scenes):
         rs = [r for r in result["records"] if r["scene"] == scene and r["status"] == "ok"]
         for i, key in enumerate(("rrmse", "rrmse_4x4")):
             ax = axes[i, j]
-            for m in METHODS:
+            for m in METHODS + ("Fu",):
+                unc = m == "Fu"
                 pts = sorted((r["rays"] or 0, r["seconds_total"], r[key]) for r in rs
-                             if r["renderer"] == "radiosity" and r["method"] == m)
+                             if r["renderer"] == "radiosity" and r["method"] == m[0]
+                             and (r.get("allocation") == "uncertainty") == unc)
                 if not pts:
                     continue
-                label = m if m in "AB" else f"{m} ({'/'.join(str(p[0]) for p in pts)} rays)"
-                ax.plot([p[1] for p in pts], [p[2] for p in pts], "o-", color=colours[m],
-                        label=label, ms=4, lw=1.2)
+                name = "F (u)" if unc else m
+                label = m if m in "AB" else f"{name} ({'/'.join(str(p[0]) for p in pts)} rays)"
+                ax.plot([p[1] for p in pts], [p[2] for p in pts], "o--" if unc else "o-",
+                        color=colours[m], label=label, ms=4, lw=1.2)
                 if j == 0 or i == 1:
                     for p in pts:
                         if p[0]:

@@ -79,6 +79,15 @@ define
 
     p_i = (1 - u) c_i / sum_S c  +  u / |S|        (u = ``uniform_share``)
 
+That is the paper's eq. 5 (``ray_allocation='contribution'``, the default). With
+``ray_allocation='uncertainty'`` the stored visibility in c_i is replaced by a ray's standard
+deviation, ``c_i = lum(B_src,i) FFbar_i sqrt(V'_i (1 - V'_i))`` with ``V'_i = (R V_i + 1) /
+(R + 2)`` (Laplace's rule over the R rays that measured V_i in the global pass): the allocation
+that minimises the variance (Neyman's) if a ray's answer has that spread. In F, 46-75 % of
+the rays of the paper's allocation went to links every global ray had passed (V = 1 but not
+proven), and only 1.5-3.8 % of those rays were blocked. The estimator below is the same, so
+both allocations are unbiased.
+
 The paper's CDF divides by the radiosity stored at the node; here the denominator is the sum of
 the c_i, which is what makes the CDF end at exactly 1 (the stored value is an average and differs
 from the sum). For F the sum runs over the non-fully-visible links only, as the paper says. The
@@ -124,6 +133,7 @@ the thread timing.
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from dataclasses import dataclass, field
 
@@ -420,6 +430,13 @@ class LocalPass:
                                     scene_size=sc.size)
             solution._caster = self.caster
         self.order, self.start = solution.links_by_receiver()
+        # rays per link of the global pass's visibility (a k x k grid): the sample size behind
+        # the stored V, for ray_allocation='uncertainty'
+        try:
+            vr = int(json.loads(solution.settings_json).get("visibility_rays", 16))
+        except (TypeError, ValueError, AttributeError):
+            vr = 16
+        self.visibility_rays = max(int(round(np.sqrt(vr))), 1) ** 2
         nd = h.nodes
         n = nd.n
         self.kind = nd.kind[:n].copy()
@@ -980,7 +997,13 @@ class LocalPass:
             Nr = int(settings.rays)
             # Leaf-level distribution over the sampled entries (the paper's: per node).
             S = (fmax > 0) if method == "E" else (fmax > 0) & ~fully
-            c = np.where(S, Be.mean(axis=1) * fmean * eV, 0.0)
+            if str(settings.ray_allocation) == "uncertainty":
+                # a ray's standard deviation, V by Laplace's rule over the global pass's rays
+                Vl = (Vbar * self.visibility_rays + 1.0) / (self.visibility_rays + 2.0)
+                weight = np.sqrt(Vl * (1.0 - Vl))
+            else:
+                weight = eV                                   # the paper's eq. 5: B F V
+            c = np.where(S, Be.mean(axis=1) * fmean * weight, 0.0)
             nS = np.bincount(lo, weights=S, minlength=len(ul))
             Dl = np.bincount(lo, weights=c, minlength=len(ul))
             u = float(settings.uniform_share)

@@ -62,6 +62,8 @@ class SolverSettings:
 
 
 METHODS = ("A", "B", "C", "D", "E", "F")
+#: How E and F share their ray budget among the links (LocalPassSettings.ray_allocation).
+RAY_ALLOCATIONS = ("contribution", "uncertainty")
 
 
 @dataclass
@@ -76,6 +78,11 @@ class LocalPassSettings:
     samples_per_pixel : camera samples per pixel (stratified, box filter).
     uniform_share : share of E/F's ray budget spread uniformly over the sampled links so that no
         contributing link has probability 0.
+    ray_allocation : how E and F share their budget among the links: 'contribution' (the
+        paper's equation 5: in proportion to each link's stored contribution B F V) or
+        'uncertainty' (in proportion to B F sqrt(V' (1 - V')), the standard deviation of a ray's
+        answer, with V' the stored visibility by Laplace's rule over the global pass's rays:
+        rays go where the visibility is in doubt, not to links every ray already passed).
     seed : random seed (results are reproducible).
     chunk_pairs : bound on (point, link) pairs held in memory at once.
     """
@@ -84,6 +91,7 @@ class LocalPassSettings:
     rays: int = 16
     samples_per_pixel: int = 4
     uniform_share: float = 0.1
+    ray_allocation: str = "contribution"
     seed: int = 1
     chunk_pairs: int = 4_000_000
 
@@ -98,6 +106,9 @@ def validate_local(settings: "LocalPassSettings") -> None:
         problems.append("samples per pixel must be at least 1")
     if str(settings.method).upper() in "CDEF" and int(settings.rays) < 1:
         problems.append("the local pass needs at least 1 ray per point for methods C-F")
+    if str(getattr(settings, "ray_allocation", "contribution")) not in RAY_ALLOCATIONS:
+        problems.append(f"unknown ray allocation {settings.ray_allocation!r}; use one of "
+                        + ", ".join(RAY_ALLOCATIONS))
     if not (0.0 <= float(settings.uniform_share) <= 1.0):
         problems.append("the uniform share must be between 0 and 1")
     if problems:

@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("local pass")
     g.add_argument("--method", choices=["A", "A_SMOOTH", "B", "C", "D", "E", "F"])
     g.add_argument("--rays", type=int, help="rays per point (E, F) or per link (C, D)")
+    g.add_argument("--ray-allocation", choices=("contribution", "uncertainty"),
+                   help="how E and F share their rays among the links: by contribution (the "
+                   "paper) or by contribution times the visibility's uncertainty")
     g.add_argument("--spp", type=int, dest="samples_per_pixel", help="samples per pixel")
     g.add_argument("--seed", type=int)
     g = p.add_argument_group("global pass")
@@ -78,9 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(a) -> dict:
     ov = {}
-    for k in ("method", "rays", "samples_per_pixel", "seed", "refine_tolerance",
-              "min_element_area", "visibility_rays", "iteration_tolerance", "memory_budget_mb",
-              "lightmap_resolution", "importance"):
+    for k in ("method", "rays", "ray_allocation", "samples_per_pixel", "seed",
+              "refine_tolerance", "min_element_area", "visibility_rays", "iteration_tolerance",
+              "memory_budget_mb", "lightmap_resolution", "importance"):
         v = getattr(a, k)
         if v is not None:
             ov[k] = v

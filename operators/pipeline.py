@@ -371,6 +371,7 @@ def summarize(prep: Prepared, res: Result) -> dict:
     out = {"operation": prep.operation, "scene": prep.scene_name,
            "solution": res.solution_source, "solution_key": prep.key,
            "method": prep.local.method, "rays_per_point": prep.local.rays,
+           "ray_allocation": prep.local.ray_allocation,
            "samples_per_pixel": prep.local.samples_per_pixel,
            "polygons": prep.core_scene.n_polygons,
            "elements": st.get("elements"), "links": links, "rays": st.get("rays"),
@@ -429,6 +430,7 @@ def image_metadata(stats: dict) -> dict:
     """EXR header attributes of a render (strings and numbers only)."""
     md = {"radiosity:method": stats.get("method"),
           "radiosity:rays_per_point": stats.get("rays_per_point"),
+          "radiosity:ray_allocation": stats.get("ray_allocation"),
           "radiosity:samples_per_pixel": stats.get("samples_per_pixel"),
           "radiosity:elements": stats.get("elements"), "radiosity:links": stats.get("links"),
           "radiosity:rays_per_pixel": stats.get("rays_per_pixel"),

@@ -15,11 +15,11 @@ def run():
     return mod
 
 
-def rec(method, rays, e, local, scene="s", status="ok"):
+def rec(method, rays, e, local, scene="s", status="ok", noise=None, allocation=None):
     return {"scene": scene, "renderer": "radiosity", "method": method, "rays": rays,
             "rrmse_4x4": e, "seconds_local": local,
             "seconds_total": None if local is None else local + 10.0,
-            "status": status}
+            "status": status, "noise_4x4": noise, "allocation": allocation}
 
 
 def test_f_against_c_takes_the_fastest_E_or_F_at_no_higher_error(run):
@@ -43,10 +43,40 @@ def test_f_against_c_takes_the_fastest_E_or_F_at_no_higher_error(run):
 def test_the_local_plan_runs_the_cheapest_C_before_D_and_the_rest_of_C_last(run):
     plan = run.local_plan("ABCDEF", (4, 16, 64))
     assert plan == [("A", None), ("B", None), ("F", 4), ("E", 4), ("F", 16), ("E", 16),
-                    ("F", 64), ("E", 64), ("C", 1), ("F", 32), ("F", 48), ("D", 4), ("D", 16),
+                    ("F", 64), ("E", 64), ("C", 1), ("F", 32), ("F", 48),
+                    ("F", 16, "uncertainty"), ("F", 32, "uncertainty"), ("D", 4), ("D", 16),
                     ("D", 64), ("C", 4), ("C", 16), ("C", 64)]
     # F's in-between budgets only where C runs to compare with, and not twice
     assert run.local_plan("ABCF", (4, 32)) == [("A", None), ("B", None), ("F", 4), ("F", 32),
-                                               ("C", 1), ("F", 48), ("C", 4), ("C", 32)]
+                                               ("C", 1), ("F", 48), ("F", 16, "uncertainty"),
+                                               ("F", 32, "uncertainty"), ("C", 4), ("C", 32)]
     assert run.local_plan("AEF", (4, 16)) == [("A", None), ("F", 4), ("E", 4), ("F", 16),
                                               ("E", 16)]
+
+
+def test_f_against_c_at_equal_noise_uses_only_measured_noise(run):
+    records = [rec("C", 1, 0.020, 30.0, noise=0.0030), rec("C", 4, 0.019, 90.0),
+               rec("F", 16, 0.021, 3.0, noise=0.0040),                 # noisier than C1
+               rec("F", 32, 0.0201, 5.0, noise=0.0029),                # quiet enough, slower
+               rec("F", 16, 0.0202, 4.0, noise=0.0028, allocation="uncertainty"),  # the match
+               rec("F", 8, 0.0205, 2.0)]                               # noise not measured
+    rows = run.f_against_c({"records": records})
+    n = rows[0]["match_noise"]
+    assert (n["method"], n["rays"], n["allocation"]) == ("F", 16, "uncertainty")
+    assert n["ratio_local"] == pytest.approx(30.0 / 4.0)
+    assert run._setting(n) == "F16u"
+    # at equal error no F reaches C1's 2.0 %
+    assert rows[0]["match"] is None and rows[0]["closest"] == pytest.approx(0.0201)
+    # C4's noise was not measured: no comparison at equal noise
+    assert rows[1]["match_noise"] is None and rows[1]["c_noise_4x4"] is None
+
+
+def test_noise_4x4_is_the_block_rms_of_the_difference(run):
+    import numpy as np
+    rng = np.random.default_rng(0)
+    ref = np.full((64, 64, 3), 2.0)
+    a = ref + rng.normal(0, 0.1, ref.shape)
+    b = ref + rng.normal(0, 0.1, ref.shape)
+    # independent pixel noise of sd 0.1: 4x4 means have sd 0.1 / 4, over the mean 2
+    assert run.noise_4x4(a, b, ref) == pytest.approx(0.1 / 4 / 2.0, rel=0.1)
+    assert run.noise_4x4(a, a, ref) == 0.0

@@ -41,6 +41,8 @@ def draw_settings(layout, settings):
     col.prop(settings, "method")
     sub = col.column(align=True)
     sub.prop(settings, "rays")
+    if settings.method in {'E', 'F'}:
+        sub.prop(settings, "ray_allocation")
     sub.prop(settings, "samples_per_pixel")
     col.prop(settings, "seed")
 

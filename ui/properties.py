@@ -60,6 +60,17 @@ class RadiositySettings(bpy.types.PropertyGroup):
         name="Rays per Point", default=_LOCAL_DEFAULTS.rays, min=1, soft_max=256,
         description="Shadow-ray budget per point (E, F) or per link (C, D). More rays: less "
                     "noise in shadows, proportionally more time")
+    ray_allocation: EnumProperty(
+        name="Ray Allocation",
+        items=(('CONTRIBUTION', "Contribution",
+                "The paper's rule: each link gets rays in proportion to the light it brought "
+                "in the global pass"),
+               ('UNCERTAINTY', "Uncertainty",
+                "Rays in proportion to the light a link brings times how uncertain its "
+                "visibility is: fewer rays to links every global-pass ray passed. Less noise "
+                "for the same rays (about half the variance on the shared test scenes)")),
+        default=_LOCAL_DEFAULTS.ray_allocation.upper(),
+        description="How methods E and F share their ray budget among the links")
     samples_per_pixel: IntProperty(
         name="Samples per Pixel", default=_LOCAL_DEFAULTS.samples_per_pixel, min=1,
         soft_max=64,
@@ -169,6 +180,7 @@ class RadiositySettings(bpy.types.PropertyGroup):
     def to_local_settings(self) -> LocalPassSettings:
         return LocalPassSettings(method=str(self.method), rays=int(self.rays),
                                  samples_per_pixel=int(self.samples_per_pixel),
+                                 ray_allocation=str(self.ray_allocation).lower(),
                                  seed=int(self.seed))
 
 

@@ -36,9 +36,13 @@ def test_help_lists_commands_and_options(cli, capsys):
     assert cli(["--help"]) == 0
     out = capsys.readouterr().out
     for word in ("solve", "render", "bake-vertex", "bake-lightmaps", "--method", "--rays",
-                 "--output", "--png", "--create-uv", "--save"):
+                 "--ray-allocation", "--output", "--png", "--create-uv", "--save"):
         assert word in out
     assert cli(["render", "--help"]) == 0
+    mod = ext_module("operators.cli")
+    a = mod.build_parser().parse_args(["render", "--ray-allocation", "uncertainty"])
+    assert mod._overrides(a)["ray_allocation"] == "uncertainty"
+    assert "ray_allocation" not in mod._overrides(mod.build_parser().parse_args(["render"]))
 
 
 def test_bad_usage_exits_2_with_message(cli, capsys):

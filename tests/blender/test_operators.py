@@ -156,8 +156,16 @@ def test_settings_overrides_reach_the_core(ext, room):
     pipeline = ext_module("operators.pipeline")
     prep = pipeline.prepare(bpy.context, room, "solve",
                             overrides={"method": "C", "rays": 7, "seed": 5,
-                                       "visibility_rays": 3})
+                                       "visibility_rays": 3, "ray_allocation": "uncertainty"})
     assert (prep.local.method, prep.local.rays, prep.local.seed) == ("C", 7, 5)
+    assert prep.local.ray_allocation == "uncertainty"
+    # the panel's setting reaches the core too (the paper's allocation by default)
+    assert pipeline.prepare(bpy.context, room, "solve").local.ray_allocation == "contribution"
+    room.radiosity.ray_allocation = 'UNCERTAINTY'
+    try:
+        assert pipeline.prepare(bpy.context, room, "solve").local.ray_allocation == "uncertainty"
+    finally:
+        room.radiosity.ray_allocation = 'CONTRIBUTION'
     assert (prep.solver.visibility_rays, prep.solver.seed) == (3, 5)
     with pytest.raises(ValueError, match="unknown settings: bogus"):
         pipeline.prepare(bpy.context, room, "solve", overrides={"bogus": 1})

@@ -53,6 +53,18 @@ def floor_polys(sc):
     return np.nonzero((n[:, 2] > 0.99) & (np.abs(z).max(axis=1) < 1e-12))[0]
 
 
+def floor_polygon_at(sc, x):
+    """The floor polygon (its bounds) under each point x (N, 3)."""
+    v = sc.poly_vertices
+    p = np.full(len(x), -1)
+    for f in floor_polys(sc):
+        inside = ((x[:, 0] >= v[f, :, 0].min()) & (x[:, 0] <= v[f, :, 0].max())
+                  & (x[:, 1] >= v[f, :, 1].min()) & (x[:, 1] <= v[f, :, 1].max()))
+        p[inside & (p < 0)] = f
+    assert (p >= 0).all()
+    return p
+
+
 @pytest.fixture(scope="module")
 def lit_room():
     sc = room(rho=0.5, block=True, lamp=True)
@@ -439,7 +451,8 @@ def test_D_equals_C_when_all_light_is_direct(direct_room):
 
 # ------------------------------------------------------------------------------ E, F
 def test_E_and_F_are_unbiased_estimates_of_C(lit_room):
-    """Mean of 160 seeds of E and F (8 rays per point) against C with 1024 rays per link, at
+    """Mean of 160 seeds of E and F (8 rays per point, both ray allocations) against C with 1024
+    rays per link, at
     points near the block where visibility is partial. Tolerance: 4.5 standard errors of the
     difference (E/F's sample variance over the seeds and C's binomial variance)."""
     sc, sol = lit_room
@@ -462,13 +475,15 @@ def test_E_and_F_are_unbiased_estimates_of_C(lit_room):
     np.add.at(se_c, lo, (Bsrc * Fp) ** 2 * 0.25 / R)
     se_c = np.sqrt(se_c)
     Bm = shade(sol, x, n, p, "B").irradiance.mean(axis=1)
-    for method in "EF":
-        runs = np.array([shade(sol, x, n, p, method, rays=8, seed=s).irradiance.mean(axis=1)
+    for method, alloc in (("E", "contribution"), ("F", "contribution"), ("E", "uncertainty"),
+                          ("F", "uncertainty")):
+        runs = np.array([shade(sol, x, n, p, method, rays=8, seed=s,
+                               ray_allocation=alloc).irradiance.mean(axis=1)
                          for s in range(160)])
         mean = runs.mean(axis=0)
         se = runs.std(axis=0, ddof=1) / np.sqrt(len(runs))
         z = np.abs(mean - C) / np.sqrt(se ** 2 + se_c ** 2 + 1e-30)
-        assert np.all(z < 4.5), (method, z.max(), mean, C)
+        assert np.all(z < 4.5), (method, alloc, z.max(), mean, C)
         assert (runs.std(axis=0) > 0).any()
     # The test has power: the stored-visibility answer (B) is many standard errors off C.
     assert (np.abs(Bm - C) / np.maximum(se_c, 1e-12)).max() > 20
@@ -517,13 +532,7 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
     X, Y = np.meshgrid(0.62 + g, 0.3 + g)
     x = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
     n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
-    v = sc.poly_vertices
-    p = np.full(len(x), -1)
-    for f in floor_polys(sc):
-        inside = ((x[:, 0] >= v[f, :, 0].min()) & (x[:, 0] <= v[f, :, 0].max())
-                  & (x[:, 1] >= v[f, :, 1].min()) & (x[:, 1] <= v[f, :, 1].max()))
-        p[inside & (p < 0)] = f
-    assert (p >= 0).all()
+    p = floor_polygon_at(sc, x)
     ix, iy = np.tile(np.arange(16), 16), np.repeat(np.arange(16), 16)
     blk = (iy // 4) * 4 + ix // 4
     z = z_order_ranks(ix, iy)
@@ -539,6 +548,27 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
         assert spread["z"][0] > 0
         assert 0.9 < spread["z"][0] / spread["scrambled"][0] < 1.1, (method, spread)
         assert spread["z"][1] < 0.9 * spread["scrambled"][1], (method, spread)
+
+
+def test_uncertainty_allocation_lowers_F_s_noise_at_equal_rays(lit_room):
+    """F with 8 rays at a 16 x 16 grid of floor points beside the block, 48 seeds: rays by
+    contribution x a ray's standard deviation spread the points' values at least 25 % less than
+    the paper's rays by contribution (measured 46 % less), around the same mean (within 1 %)."""
+    sc, sol = lit_room
+    g = np.linspace(0.0, 0.12, 16)
+    X, Y = np.meshgrid(0.62 + g, 0.3 + g)
+    x = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    p = floor_polygon_at(sc, x)
+    spread, mean = {}, {}
+    for alloc in ("contribution", "uncertainty"):
+        runs = np.array([shade(sol, x, n, p, "F", rays=8, seed=s, ray_allocation=alloc)
+                         .irradiance.mean(axis=1) for s in range(48)])
+        spread[alloc], mean[alloc] = runs.std(axis=0).mean(), runs.mean()
+    assert spread["uncertainty"] < 0.75 * spread["contribution"], spread
+    assert mean["uncertainty"] == pytest.approx(mean["contribution"], rel=0.01)
+    with pytest.raises(SceneError, match="ray allocation"):
+        shade(sol, x[:4], n[:4], p[:4], "F", ray_allocation="visibility")
 
 
 def test_E_casts_exactly_N_rays_per_point(lit_room):
