@@ -126,9 +126,9 @@ Performance
 Points are sorted by leaf and cut into chunks of consecutive points of about equal (point, link)
 pairs, at most ``settings.chunk_pairs`` each (C and D: pairs x rays), their number a multiple of
 :data:`THREADS` (7 chunks on 2 threads left one thread idle for the last); chunks run on the
-threads (numpy and Embree release the GIL), each with its own random stream
-(``default_rng([seed, chunk])``) and the render's one sequence origin: reproducible whatever
-the thread timing.
+threads (numpy and Embree release the GIL). Every random number comes from the render's one
+sequence origin (``default_rng([seed, 0, 1])``) and the points' sequence indices, so results
+are reproducible whatever the thread timing.
 """
 from __future__ import annotations
 
@@ -396,7 +396,8 @@ def stratified_pairs(rng, count, R, shift=None):
     """(u1, u2) for ``count`` sets of R samples: a jittered k x k grid when R = k^2, else u1
     stratified in 1D and u2 in (0, 1); shape (count * R,).
 
-    ``shift`` (count, 2) in [0, 1): the sets' offsets, by default random. Given, sample j of a
+    ``shift`` (count, 2) in [0, 1): the sets' offsets, by default random (from ``rng``, which
+    is not used when they are given). Given, sample j of a
     set takes its jitter in its cell from ``frac(shift + j * R2_SEQUENCE)``: each sample is still
     uniform in its cell when the shift is, and sets with well-spread shifts (see
     :func:`sequence_offsets`) are stratified against one another too."""
@@ -765,6 +766,8 @@ class LocalPass:
             chunks = self._chunks(leaf[idx], budget)
             stats["chunks"] = len(chunks)
             seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
+            if len(seq) != N:
+                raise ValueError(f"sequence has {len(seq)} indices for {N} points")
             # one origin per render for the sampling sequence (see sequence_offsets)
             origin = np.random.default_rng([int(settings.seed), 0, 1]).random(3)
 
@@ -772,9 +775,8 @@ class LocalPass:
                 check_cancel(cancel)
                 a, b = chunks[ci]
                 sel = idx[a:b]
-                rng = np.random.default_rng([int(settings.seed), ci])
                 return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
-                                              method, settings, rng, seq[sel], origin)
+                                              method, settings, seq[sel], origin)
 
             for ci, (sel, res) in enumerate(in_order(work, len(chunks), THREADS)):
                 self._collect(H, stats, phase, sel, res)
@@ -832,7 +834,7 @@ class LocalPass:
         starts = np.concatenate([[0], ends[:-1]])
         return [(int(s), int(e)) for s, e in zip(starts, ends)]
 
-    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, rng, seq, origin):
+    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, seq, origin):
         """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.
         ``on_fit`` (n,): the points whose normal is the one the fits were made with.
 
@@ -975,7 +977,7 @@ class LocalPass:
             live = f > 0
             rp, re, f = rp[live], re[live], f[live]
             shift = sequence_offsets(origin[1:], seq[rp], esrc[re])
-            u1, u2 = stratified_pairs(rng, len(re), R, shift)
+            u1, u2 = stratified_pairs(None, len(re), R, shift)
             if method == "D":
                 keep = (efl[re] & PRIMARY) > 0
                 rp, re, f = rp[keep], re[keep], f[keep]

@@ -65,6 +65,16 @@ def floor_polygon_at(sc, x):
     return p
 
 
+def penumbra_grid(sc):
+    """A 16 x 16 grid (row by row) of floor points 12 cm square beside the block of
+    :func:`room`, where the emitter is partly hidden: points, normals, floor polygons."""
+    g = np.linspace(0.0, 0.12, 16)
+    X, Y = np.meshgrid(0.62 + g, 0.3 + g)
+    x = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
+    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    return x, n, floor_polygon_at(sc, x)
+
+
 @pytest.fixture(scope="module")
 def lit_room():
     sc = room(rho=0.5, block=True, lamp=True)
@@ -528,11 +538,7 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
     the same (within 10 %), but the means of 4 x 4 blocks spread at least 10 % less in Z order
     (measured 20 % less for C1 and F4)."""
     sc, sol = lit_room
-    g = np.linspace(0.0, 0.12, 16)
-    X, Y = np.meshgrid(0.62 + g, 0.3 + g)
-    x = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
-    p = floor_polygon_at(sc, x)
+    x, n, p = penumbra_grid(sc)
     ix, iy = np.tile(np.arange(16), 16), np.repeat(np.arange(16), 16)
     blk = (iy // 4) * 4 + ix // 4
     z = z_order_ranks(ix, iy)
@@ -555,11 +561,7 @@ def test_uncertainty_allocation_lowers_F_s_noise_at_equal_rays(lit_room):
     contribution x a ray's standard deviation spread the points' values at least 25 % less than
     the paper's rays by contribution (measured 46 % less), around the same mean (within 1 %)."""
     sc, sol = lit_room
-    g = np.linspace(0.0, 0.12, 16)
-    X, Y = np.meshgrid(0.62 + g, 0.3 + g)
-    x = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size)])
-    n = np.tile([0.0, 0.0, 1.0], (len(x), 1))
-    p = floor_polygon_at(sc, x)
+    x, n, p = penumbra_grid(sc)
     spread, mean = {}, {}
     for alloc in ("contribution", "uncertainty"):
         runs = np.array([shade(sol, x, n, p, "F", rays=8, seed=s, ray_allocation=alloc)
