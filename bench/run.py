@@ -354,7 +354,8 @@ def worker_radiosity(a, out):
                 measured.setdefault(k, []).insert(0, (0, secs))
         img = np.asarray(img, np.float64)
         if a.keep_images:
-            np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}.npy"),
+            tag = "u" if alloc == "uncertainty" else ""
+            np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}{tag}.npy"),
                     img.astype(np.float32))
         s = score.score(img, ref)
         if (m, r, alloc) in NOISE_SETTINGS and secs <= NOISE_MAX_SECONDS \
@@ -364,8 +365,8 @@ def worker_radiosity(a, out):
                 img2 = np.asarray(render_image(sol, cam, ls2, cancel=Deadline(
                     time.time() + min(a.deadline - time.time(), cap)))[0], np.float64)
                 rec["noise_4x4"] = noise_4x4(img, img2, ref)
-            except Cancelled:
-                pass
+            except Exception as e:        # cancelled or failed: the record keeps its errors
+                rec["noise_status"] = f"not measured: {_exc(e)}"
         out("record", **record(a.scene, "radiosity", **rec, seconds_local=secs,
                                seconds_total=seconds_global + secs,
                                shadow_rays_per_pixel=float(rs.get("shadow_rays_per_pixel", 0.0)),

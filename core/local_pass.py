@@ -394,7 +394,7 @@ def _fan_points(VT, fan0, idx, u1, u2, triangles=False):
 
 def stratified_pairs(rng, count, R, shift=None):
     """(u1, u2) for ``count`` sets of R samples: a jittered k x k grid when R = k^2, else u1
-    stratified in 1D and u2 in (0, 1); shape (count * R,).
+    stratified in 1D and u2 in [0, 1); shape (count * R,).
 
     ``shift`` (count, 2) in [0, 1): the sets' offsets, by default random (from ``rng``, which
     is not used when they are given). Given, sample j of a
@@ -1022,7 +1022,7 @@ class LocalPass:
                 pr = np.repeat(pts, Nr)
                 lp = inv[pts]                              # each drawing point's leaf
                 j = np.tile(np.arange(Nr), len(pts))
-                # systematic: one offset per point, from the leaf's lattice
+                # systematic: one offset per point, from its index in the sampling sequence
                 phi = sequence_offsets(origin[:1], seq[pts])[:, 0]
                 r = np.repeat(before[lp], Nr) + (j + np.repeat(phi, Nr)) / Nr \
                     * np.repeat(total[lp], Nr)

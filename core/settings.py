@@ -104,6 +104,8 @@ def validate_local(settings: "LocalPassSettings") -> None:
         problems.append(f"unknown local-pass method {settings.method!r}; use one of A-F")
     if int(settings.samples_per_pixel) < 1:
         problems.append("samples per pixel must be at least 1")
+    if int(settings.seed) < 0:
+        problems.append(f"the seed must be 0 or more, got {settings.seed}")
     if str(settings.method).upper() in "CDEF" and int(settings.rays) < 1:
         problems.append("the local pass needs at least 1 ray per point for methods C-F")
     if str(getattr(settings, "ray_allocation", "contribution")) not in RAY_ALLOCATIONS:

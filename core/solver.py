@@ -286,6 +286,8 @@ def _check_settings(s: SolverSettings):
         problems.append("memory budget must be > 0")
     if s.max_iterations < 1:
         problems.append("maximum iterations must be at least 1")
+    if int(s.seed) < 0:
+        problems.append(f"the seed must be 0 or more, got {s.seed}")
     if s.importance not in ("scene", "camera"):
         problems.append(f"importance must be 'scene' or 'camera', not {s.importance!r}")
     if problems:

@@ -68,6 +68,13 @@ def test_bad_input_exits_1_with_message(cli, ext, empty_scene, capsys):
     assert err.startswith("radiosity: error: ") and "Traceback" not in err
 
 
+def test_negative_seed_exits_1_with_message(cli, ext, saved_room, capsys):
+    needs_module(ext, "operators.gather", "core.solver")
+    assert cli(["render", "--seed", "-1"]) == 1
+    err = capsys.readouterr().err
+    assert "seed must be 0 or more" in err and "Traceback" not in err
+
+
 def test_solve(cli, ext, saved_room, capsys):
     needs_module(ext, "operators.gather", "core.solver")
     cache = ext_module("operators.cache")

@@ -599,6 +599,8 @@ def test_bad_settings_and_scenes_give_clear_errors():
         solver.solve(sc, SolverSettings(min_element_area=-1))
     with pytest.raises(SceneError, match="visibility rays"):
         solver.solve(sc, SolverSettings(visibility_rays=0))
+    with pytest.raises(SceneError, match="seed must be 0 or more"):
+        solver.solve(sc, SolverSettings(seed=-1))
     dark = scenes.furnace_box(emission=0.0)
     with pytest.raises(SceneError, match="no light"):
         solver.solve(dark)

@@ -705,6 +705,10 @@ def test_statistics_errors_and_cancel(lit_room):
         shade(sol, x, n, p, "Z")
     with pytest.raises(SceneError):
         shade(sol, x, n, p, "C", rays=0)
+    with pytest.raises(SceneError, match="seed must be 0 or more"):
+        shade(sol, x, n, p, "F", seed=-1)
+    with pytest.raises(ValueError, match="sequence has 3 indices"):
+        shade_points(sol, x, n, p, LocalPassSettings(method="F"), sequence=[0, 1, 2])
     ev = threading.Event(); ev.set()
     with pytest.raises(Cancelled):
         shade_points(sol, x, n, p, LocalPassSettings(method="C"), cancel=ev)
