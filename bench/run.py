@@ -14,8 +14,8 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
   point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link, and
   then F at 32 and 48 rays, the budgets where F's error crosses C's, and F with
-  ``ray_allocation='uncertainty'`` at 16, 24, 32, 64 and 96; C1 and those F settings also render a second
-  time with another seed, for their noise),
+  ``ray_allocation='uncertainty'`` at 16, 24, 32, 64 and 96; C1 and those F settings also
+  render a second time with another seed, for their noise),
   default 4 camera samples per pixel: seconds, shadow rays per pixel and the errors of
   ``../shared/tools/score.py`` (imported by path: rrmse, rrmse_4x4, p99) against
   ``REF_<scene>.exr``; and F (or E) against C at equal error;
@@ -354,8 +354,7 @@ def worker_radiosity(a, out):
                 measured.setdefault(k, []).insert(0, (0, secs))
         img = np.asarray(img, np.float64)
         if a.keep_images:
-            tag = "u" if alloc == "uncertainty" else ""
-            np.save(os.path.join(a.work, f"radiosity_{a.scene}_{m}{r or ''}{tag}.npy"),
+            np.save(os.path.join(a.work, f"radiosity_{a.scene}_{_setting(rec)}.npy"),
                     img.astype(np.float32))
         s = score.score(img, ref)
         if (m, r, alloc) in NOISE_SETTINGS and secs <= NOISE_MAX_SECONDS \
@@ -380,8 +379,7 @@ def noise_4x4(img1, img2, ref):
     the blocks of (img1 - img2) / sqrt(2), for two renders that differ only in their seed."""
     import numpy as np
     d = (np.asarray(img1, np.float64) - np.asarray(img2, np.float64)) / np.sqrt(2.0)
-    H, W = d.shape[0] // 4 * 4, d.shape[1] // 4 * 4
-    b = d[:H, :W].reshape(H // 4, 4, W // 4, 4, -1).mean(axis=(1, 3))
+    b = load_score().block_mean(d)                  # score.py's own 4x4 blocks
     return float(np.sqrt(np.mean(b ** 2)) / np.mean(ref))
 
 

@@ -133,7 +133,6 @@ are reproducible whatever the thread timing.
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from dataclasses import dataclass, field
 
@@ -145,7 +144,8 @@ from .geometry import shading_normals
 from .sampling import R2_SEQUENCE, sequence_offsets
 from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .settings import LocalPassSettings, check_cancel, in_order, report, validate_local
+from .settings import (LocalPassSettings, SolverSettings, check_cancel, in_order, report,
+                       validate_local)
 
 #: Worker threads for the shading chunks.
 THREADS = 2
@@ -434,10 +434,10 @@ class LocalPass:
         # rays per link of the global pass's visibility (a k x k grid): the sample size behind
         # the stored V, for ray_allocation='uncertainty'
         try:
-            vr = int(json.loads(solution.settings_json).get("visibility_rays", 16))
+            grid = SolverSettings.from_json(solution.settings_json).visibility_grid
         except (TypeError, ValueError, AttributeError):
-            vr = 16
-        self.visibility_rays = max(int(round(np.sqrt(vr))), 1) ** 2
+            grid = SolverSettings().visibility_grid
+        self.visibility_rays = grid ** 2
         nd = h.nodes
         n = nd.n
         self.kind = nd.kind[:n].copy()

@@ -99,7 +99,7 @@ class Refiner:
         self.dropped_s = np.zeros(0, np.int64)
         self.dropped_F = np.zeros(0)
         #: Visibility a pair whose rays were all blocked may still have (one ray's share).
-        self.hidden_share = 1.0 / max(int(round(np.sqrt(settings.visibility_rays))) ** 2, 1)
+        self.hidden_share = 1.0 / settings.visibility_grid ** 2
         self.weight = None
         self.gathered = None
 
@@ -326,7 +326,7 @@ class Refiner:
     def _ray_visibility(self, recv, src):
         """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
         memory, a cancel check per chunk)."""
-        k = max(int(round(np.sqrt(self.settings.visibility_rays))), 1)
+        k = self.settings.visibility_grid
         per = max(VISIBILITY_CHUNK // (k * k), 1)
         if len(recv) <= per:
             return self._ray_visibility_chunk(recv, src)
@@ -340,7 +340,7 @@ class Refiner:
         h = self.h
         nd = h.nodes
         M = len(recv)
-        k = max(int(round(np.sqrt(self.settings.visibility_rays))), 1)
+        k = self.settings.visibility_grid
         R = k * k
         u, v = stratified_2d(self.rng, M, k)
         ps, pt = shuffled(self.rng, *stratified_2d(self.rng, M, k))

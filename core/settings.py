@@ -60,6 +60,19 @@ class SolverSettings:
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
+    @property
+    def visibility_grid(self) -> int:
+        """Side k of the k x k grid of stratified rays per link (``visibility_rays`` rounded
+        to a square, at least 1): a link's stored V is measured by k * k rays."""
+        return max(int(round(float(self.visibility_rays) ** 0.5)), 1)
+
+    @classmethod
+    def from_json(cls, text: str) -> "SolverSettings":
+        """The settings :meth:`to_json` wrote (unknown keys ignored, missing ones default)."""
+        d = json.loads(text)
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
 
 METHODS = ("A", "B", "C", "D", "E", "F")
 #: How E and F share their ray budget among the links (LocalPassSettings.ray_allocation).
@@ -108,7 +121,7 @@ def validate_local(settings: "LocalPassSettings") -> None:
         problems.append(f"the seed must be 0 or more, got {settings.seed}")
     if str(settings.method).upper() in "CDEF" and int(settings.rays) < 1:
         problems.append("the local pass needs at least 1 ray per point for methods C-F")
-    if str(getattr(settings, "ray_allocation", "contribution")) not in RAY_ALLOCATIONS:
+    if str(settings.ray_allocation) not in RAY_ALLOCATIONS:
         problems.append(f"unknown ray allocation {settings.ray_allocation!r}; use one of "
                         + ", ".join(RAY_ALLOCATIONS))
     if not (0.0 <= float(settings.uniform_share) <= 1.0):

@@ -75,7 +75,8 @@ def test_f_against_c_at_equal_noise_uses_only_measured_noise(run):
     assert rows[1]["match_noise"] is None and rows[1]["c_noise_4x4"] is None
 
 
-def test_noise_4x4_is_the_block_rms_of_the_difference(run):
+def test_noise_4x4_is_the_block_rms_of_the_difference(run, shared_dir):
+    # (shared_dir: the 4x4 blocks are ../shared/tools/score.py's)
     import numpy as np
     rng = np.random.default_rng(0)
     ref = np.full((64, 64, 3), 2.0)
