@@ -88,11 +88,21 @@ the rays of the paper's allocation went to links every global ray had passed (V 
 proven), and only 1.5-3.8 % of those rays were blocked. The estimator below is the same, so
 both allocations are unbiased.
 
+The uncertainty allocation also shares the render's budget over the points
+(:meth:`LocalPass.point_draws`): a point gets N = ``rays`` x D_leaf / mean D draws (rounded, at
+least 1, at most :data:`MAX_DRAW_SHARE` x ``rays``), D_leaf the sum over its leaf's sampled
+entries of ``lum(B_src) F sqrt(V' (1 - V'))`` with F the link's receiver-averaged form factor --
+Neyman's allocation over points, since a point's variance with its best link allocation goes as
+D^2 / N. Penumbra points draw more, open ones fewer; each point's estimate stays unbiased for any
+N >= 1. 4 x 4 noise of F32 at equal mean rays, % of the image mean: Cornell box 0.16 -> 0.10,
+cornell_sphere (F24) 0.27 -> 0.20, roomfront 0.250 -> 0.234.
+
 The paper's CDF divides by the radiosity stored at the node; here the denominator is the sum of
 the c_i, which is what makes the CDF end at exactly 1 (the stored value is an average and differs
 from the sum). For F the sum runs over the non-fully-visible links only, as the paper says. The
 uniform share guarantees every contributing link a
-probability > 0. ``rays`` = N draws per point, systematic on the CDF: draw j of a point lands at
+probability > 0. N draws per point (``rays``, or the point's share above), systematic on the
+CDF: draw j of a point lands at
 (j + phi) / N, one offset phi per point (found by a binary search of the prefix sums). Each
 draw casts one ray -- except a draw on a link whose source faces away from that particular
 point (FF(x) = 0 although not over the whole leaf, which happens only where the source's plane
@@ -174,6 +184,8 @@ ON_PLANE_REL = 1e-6
 #: E and F: a link with ``rays * p_i`` at least this spans one draw spacing of the
 #: systematic draws (with a margin for the prefix sums' rounding): it always draws a ray.
 CERTAIN_DRAWS = 1.0 + 1e-6
+#: Most draws a point gets under the uncertainty allocation, as a multiple of ``rays``.
+MAX_DRAW_SHARE = 8
 
 _TWO_PI = 2.0 * np.pi
 
@@ -539,7 +551,7 @@ class LocalPass:
 
     def virtual_links(self):
         """The links with their sources opened for their receiver (see the module docstring):
-        a dict of arrays ``recv, src, V, flags`` sorted by receiver and the CSR ``start``."""
+        a dict of arrays ``recv, src, V, flags, F`` sorted by receiver and the CSR ``start``."""
         if self._virtual is not None:
             return self._virtual
         links = self.sol.links
@@ -554,17 +566,16 @@ class LocalPass:
                     & ((self.kind[src] == ELEMENT) | (self.kind[src] == CLUSTER))
                 if not op.any():
                     break
-                parts.append((recv[~op], src[~op], V[~op], fl[~op]))
+                parts.append((recv[~op], src[~op], V[~op], fl[~op], F[~op]))
                 kids, ow = self.h.children(src[op])
                 i = np.nonzero(op)[0][ow]
                 F = F[i] * nd.area[kids] / np.where(nd.area[src[i]] > 0, nd.area[src[i]], 1.0)
                 recv, src, V, fl = recv[i], kids, V[i], fl[i]
-        parts.append((recv, src, V, fl))
+        parts.append((recv, src, V, fl, F))
         r = np.concatenate([p[0] for p in parts])
         srt = np.argsort(r, kind="stable")
-        vl = {"recv": r[srt], "src": np.concatenate([p[1] for p in parts])[srt],
-              "V": np.concatenate([p[2] for p in parts])[srt],
-              "flags": np.concatenate([p[3] for p in parts])[srt]}
+        vl = {k: np.concatenate([p[j] for p in parts])[srt]
+              for j, k in enumerate(("recv", "src", "V", "flags", "F"))}
         vl["start"] = np.searchsorted(vl["recv"], np.arange(nd.n + 1))
         self._virtual = vl
         return vl
@@ -770,13 +781,17 @@ class LocalPass:
                 raise ValueError(f"sequence has {len(seq)} indices for {N} points")
             # one origin per render for the sampling sequence (see sequence_offsets)
             origin = np.random.default_rng([int(settings.seed), 0, 1]).random(3)
+            draws = np.zeros(N, np.int64)
+            if method in ("E", "F"):
+                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method)
+                stats["draws_per_point_max"] = int(draws.max()) if N else 0
 
             def work(ci):
                 check_cancel(cancel)
                 a, b = chunks[ci]
                 sel = idx[a:b]
                 return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
-                                              method, settings, seq[sel], origin)
+                                              method, settings, seq[sel], origin, draws[sel])
 
             for ci, (sel, res) in enumerate(in_order(work, len(chunks), THREADS)):
                 self._collect(H, stats, phase, sel, res)
@@ -797,6 +812,35 @@ class LocalPass:
         stats["unlocated_points"] = int((~ok).sum())
         report(progress, "shade", 1.0)
         return ShadeResult(B, H, stats)
+
+    def point_draws(self, leaves, ul, counts, settings, method):
+        """E's and F's draws per point (n,) for points on ``leaves`` (n,) (unique ``ul`` with
+        ``counts`` points each): ``rays`` each, or with ``ray_allocation='uncertainty'`` the
+        render's budget (``rays`` x points) shared over the leaves in proportion to the sum
+        over a leaf's sampled entries of lum(B_src) F V-spread (:meth:`_shade_chunk`'s weight,
+        with the link's receiver-averaged form factor F): Neyman's allocation over points, as
+        the entries' weights are over links. At least one draw per point (every sampled link
+        keeps a probability > 0, so each point stays unbiased), at most ``MAX_DRAW_SHARE`` x
+        ``rays``; rounded to the nearest integer."""
+        Nr = int(settings.rays)
+        if str(settings.ray_allocation) != "uncertainty" or not len(ul):
+            return np.full(len(leaves), Nr, np.int64)
+        vl = self.virtual_links()
+        lo, wi = self.chain_walk(ul)
+        ev = self._walk["v"][wi]
+        fl = vl["flags"][ev]
+        fully = (fl & FULLY_VISIBLE) > 0
+        V = np.where(fully, 1.0, vl["V"][ev]) if method == "F" else vl["V"][ev]
+        Vl = (V * self.visibility_rays + 1.0) / (self.visibility_rays + 2.0)
+        a = self.lum[vl["src"][ev]] * vl["F"][ev] * np.sqrt(Vl * (1.0 - Vl))
+        if method == "F":
+            a = np.where(fully, 0.0, a)
+        D = np.bincount(lo, weights=np.maximum(a, 0.0), minlength=len(ul))
+        mean = float((D * counts).sum() / max(counts.sum(), 1))
+        if not mean > 0:
+            return np.full(len(leaves), Nr, np.int64)
+        per_leaf = np.clip(np.rint(Nr * D / mean), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
+        return per_leaf[np.searchsorted(ul, leaves)]
 
     @staticmethod
     def _collect(H, stats, phase, sel, res):
@@ -834,9 +878,10 @@ class LocalPass:
         starts = np.concatenate([[0], ends[:-1]])
         return [(int(s), int(e)) for s, e in zip(starts, ends)]
 
-    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, seq, origin):
+    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, seq, origin, draws):
         """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.
-        ``on_fit`` (n,): the points whose normal is the one the fits were made with.
+        ``on_fit`` (n,): the points whose normal is the one the fits were made with; ``draws``
+        (n,): E's and F's draws per point (:meth:`point_draws`).
 
         Work per point: the fitted entries of its leaf enter through the leaf's summed
         polynomial (18 multiply-adds whatever their number); the other entries are evaluated
@@ -996,7 +1041,6 @@ class LocalPass:
                 for ch in range(3):
                     H[:, ch] += np.bincount(rp, weights=d * Be[re, ch], minlength=n)
         elif method in ("E", "F"):
-            Nr = int(settings.rays)
             # Leaf-level distribution over the sampled entries (the paper's: per node).
             S = (fmax > 0) if method == "E" else (fmax > 0) & ~fully
             if str(settings.ray_allocation) == "uncertainty":
@@ -1019,15 +1063,17 @@ class LocalPass:
                 cdf = np.cumsum(prob)
                 before = np.where(estart[:-1] > 0, cdf[np.maximum(estart[:-1] - 1, 0)], 0.0)
                 total = np.where(ecount > 0, cdf[np.maximum(estart[1:] - 1, 0)] - before, 0.0)
-                pr = np.repeat(pts, Nr)
+                Np = draws[pts]                            # each drawing point's draws
+                pr = np.repeat(pts, Np)
                 lp = inv[pts]                              # each drawing point's leaf
-                j = np.tile(np.arange(Nr), len(pts))
+                ds = np.concatenate([[0], np.cumsum(Np)])
+                j = np.arange(ds[-1]) - np.repeat(ds[:-1], Np)
                 # systematic: one offset per point, from its index in the sampling sequence
                 phi = sequence_offsets(origin[:1], seq[pts])[:, 0]
-                r = np.repeat(before[lp], Nr) + (j + np.repeat(phi, Nr)) / Nr \
-                    * np.repeat(total[lp], Nr)
+                r = np.repeat(before[lp], Np) + (j + np.repeat(phi, Np)) / np.repeat(Np, Np) \
+                    * np.repeat(total[lp], Np)
                 k = np.searchsorted(cdf, r, side="right")
-                k_lo, k_hi = np.repeat(estart[lp], Nr), np.repeat(estart[lp + 1], Nr)
+                k_lo, k_hi = np.repeat(estart[lp], Np), np.repeat(estart[lp + 1], Np)
                 np.clip(k, k_lo, k_hi - 1, out=k)
                 bad = prob[k] <= 0
                 if bad.any():
@@ -1069,9 +1115,10 @@ class LocalPass:
                     v[ci] = np.where(valid, 1.0 - np.where(blocked, wr, 0.0), Vbar[k[ci]])
                 vs = np.bincount(gi, weights=v, minlength=len(gp))
                 pk = prob[ge]
-                cert = Nr * pk >= CERTAIN_DRAWS
+                Ng = draws[gp]                           # the group's point's draws
+                cert = Ng * pk >= CERTAIN_DRAWS
                 vb = Vbar[ge]
-                d = np.where(cert, gf * (vs / ni - vb), gf * (vs - ni * vb) / (Nr * pk))
+                d = np.where(cert, gf * (vs / ni - vb), gf * (vs - ni * vb) / (Ng * pk))
                 for ch in range(3):
                     H[:, ch] += np.bincount(gp, weights=d * Be[ge, ch], minlength=n)
         times["rays"] += time.perf_counter() - t

@@ -87,7 +87,8 @@ class LocalPassSettings:
         by rays for every link, 'D' rays only for primary sources, 'E' a fixed budget of
         ``rays`` per point importance-sampled over the links, 'F' as E but fully visible links
         use B and get no rays. 'A_SMOOTH' is A interpolated between neighbouring elements.
-    rays : ray budget per point (E, F) or rays per link (C, D).
+    rays : ray budget per point (E, F; with ray_allocation 'uncertainty' the mean over the
+        points) or rays per link (C, D).
     samples_per_pixel : camera samples per pixel (stratified, box filter).
     uniform_share : share of E/F's ray budget spread uniformly over the sampled links so that no
         contributing link has probability 0.
@@ -95,7 +96,9 @@ class LocalPassSettings:
         paper's equation 5: in proportion to each link's stored contribution B F V) or
         'uncertainty' (in proportion to B F sqrt(V' (1 - V')), the standard deviation of a ray's
         answer, with V' the stored visibility by Laplace's rule over the global pass's rays:
-        rays go where the visibility is in doubt, not to links every ray already passed).
+        rays go where the visibility is in doubt, not to links every ray already passed); with
+        'uncertainty' the points share the render's budget too (``rays`` per point on average,
+        more where a leaf's summed spread is larger, at least 1).
     seed : random seed (results are reproducible).
     chunk_pairs : bound on (point, link) pairs held in memory at once.
     """

@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--rays", type=int, help="rays per point (E, F) or per link (C, D)")
     g.add_argument("--ray-allocation", choices=("contribution", "uncertainty"),
                    help="how E and F share their rays among the links: by contribution (the "
-                   "paper) or by contribution times the visibility's uncertainty")
+                   "paper) or by contribution times the visibility's uncertainty, which also "
+                   "shares them over the points (--rays is then their mean)")
     g.add_argument("--spp", type=int, dest="samples_per_pixel", help="samples per pixel")
     g.add_argument("--seed", type=int)
     g = p.add_argument_group("global pass")

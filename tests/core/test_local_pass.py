@@ -556,6 +556,37 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
         assert spread["z"][1] < 0.9 * spread["scrambled"][1], (method, spread)
 
 
+def test_uncertainty_allocation_shares_the_budget_over_points(lit_room):
+    """With ``ray_allocation='uncertainty'`` E's and F's draws per point follow the spread of
+    the point's leaf's light (:meth:`LocalPass.point_draws`): over penumbra points beside the
+    block and points in the open far from it, the mean is the budget (within 5 %), every point
+    draws at least once, and penumbra points draw at least 1.5 x as often as open ones
+    (measured with 16 rays: E 16.2 against 9.6, F 16.5 against 6.5). The paper's allocation
+    draws exactly ``rays`` everywhere."""
+    sc, sol = lit_room
+    xp, n_p, pp = penumbra_grid(sc)
+    rng = np.random.default_rng(8)
+    xf, nf, pf = points_on(sc, floor_polys(sc), rng, 60)
+    far = np.hypot(xf[:, 0] - 0.45, xf[:, 1] - 0.5) > 0.4
+    xf, nf, pf = xf[far][:256], nf[far][:256], pf[far][:256]
+    x, n, p = np.vstack([xp, xf]), np.vstack([n_p, nf]), np.concatenate([pp, pf])
+    lp = LocalPass(sol)
+    _, leaf = lp.locate(x, n, p)
+    ul, cnt = np.unique(leaf, return_counts=True)
+    for method in ("E", "F"):
+        st = LocalPassSettings(method=method, rays=16, ray_allocation="uncertainty")
+        res = lp.shade(x, n, p, st)
+        d = lp.point_draws(leaf, ul, cnt, st, method)
+        assert d.min() >= 1
+        assert d.mean() == pytest.approx(16, rel=0.05)
+        pen, opn = d[:len(xp)].mean(), d[len(xp):].mean()
+        assert pen > 1.5 * opn and opn < 16, (method, pen, opn)
+        assert res.stats["draws"] == d.sum()
+        fixed = LocalPassSettings(method=method, rays=16)
+        assert np.all(lp.point_draws(leaf, ul, cnt, fixed, method) == 16)
+        assert lp.shade(x, n, p, fixed).stats["draws"] == 16 * len(x)
+
+
 def test_uncertainty_allocation_lowers_F_s_noise_at_equal_rays(lit_room):
     """F with 8 rays at a 16 x 16 grid of floor points beside the block, 48 seeds: rays by
     contribution x a ray's standard deviation spread the points' values at least 25 % less than
