@@ -14,7 +14,7 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
   point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link, and
   then F at 32 and 48 rays, the budgets where F's error crosses C's, and F with
-  ``ray_allocation='uncertainty'`` at 16, 24, 32, 64 and 96; C1 and those F settings also
+  ``ray_allocation='uncertainty'`` at 8, 16, 24, 32, 48, 64 and 96; C1 and those F settings also
   render a second time with another seed, for their noise),
   default 4 camera samples per pixel: seconds, shadow rays per pixel and the errors of
   ``../shared/tools/score.py`` (imported by path: rrmse, rrmse_4x4, p99) against
@@ -37,7 +37,7 @@ a setting whose predicted time (from the same method at fewer rays, or Cycles at
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
 through the core's ``cancel`` protocol: both are recorded with a ``status`` other than "ok",
 never hidden. Order inside a scene: Cycles; solve; A, B, then F and E at 4, 16, 64 rays; C at
-1 ray per link (the cheapest C); F at 32, 48, and F (uncertainty) at 16, 24, 32, 64, 96; D at
+1 ray per link (the cheapest C); F at 32, 48, and F (uncertainty) at 8, 16, 24, 32, 48, 64, 96; D at
 4, 16, 64; C at 4, 16, 64.
 
 Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
@@ -87,9 +87,10 @@ C_EXTRA_RAYS = (1,)
 #: error crosses C's, and the comparison at equal error takes the fastest F at or below it.
 F_EXTRA_RAYS = (32, 48)
 #: F also with ``ray_allocation='uncertainty'`` (rays in proportion to a link's contribution
-#: times a ray's standard deviation, not the paper's contribution alone) at these budgets,
-#: after the extra F settings. Shown as e.g. "F16u".
-F_UNCERTAINTY_RAYS = (16, 24, 32, 64, 96)
+#: times a ray's standard deviation, not the paper's contribution alone, and shared over the
+#: points by the same measure) at these budgets (means per point), after the extra F
+#: settings. Shown as e.g. "F16u".
+F_UNCERTAINTY_RAYS = (8, 16, 24, 32, 48, 64, 96)
 #: Settings rendered a second time with another seed, for their noise (``noise_4x4``: the rms of
 #: the 4x4-block means of the two images' difference over sqrt(2), over the reference's mean),
 #: when the first render took at most NOISE_MAX_SECONDS: C and F estimate the same value, so
@@ -949,7 +950,8 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               "equal noise is equal expected error; the rrmse_4x4 column compares single "
               "images whose errors are mostly the global pass's and tie near it. A `u` marks "
               "F with `ray_allocation='uncertainty'` (rays by contribution times a ray's "
-              "standard deviation) instead of the paper's allocation by contribution. Goal of "
+              "standard deviation, over links and over points: `rays` is the mean per point) "
+              "instead of the paper's allocation by contribution. Goal of "
               "issue 5: at least 3×.")
     md.append("")
     if not fc:
