@@ -88,9 +88,10 @@ the rays of the paper's allocation went to links every global ray had passed (V 
 proven), and only 1.5-3.8 % of those rays were blocked. The estimator below is the same, so
 both allocations are unbiased.
 
-The uncertainty allocation also shares the render's budget over the points
-(:meth:`LocalPass.point_draws`): a point gets N = ``rays`` x D_leaf / mean D draws (rounded, at
-least 1, at most :data:`MAX_DRAW_SHARE` x ``rays``), D_leaf the sum over its leaf's sampled
+The uncertainty allocation also shares the budget over the points of one call (a render's
+pixels, a lightmap's texels, a mesh's vertices; :meth:`LocalPass.point_draws`): a point gets
+N proportional to D_leaf (rounded, at least 1, at most :data:`MAX_DRAW_SHARE` x ``rays``,
+scaled so that the points with D > 0 average ``rays``), D_leaf the sum over its leaf's sampled
 entries of ``lum(B_src) F sqrt(V' (1 - V'))`` with F the link's receiver-averaged form factor --
 Neyman's allocation over points, since a point's variance with its best link allocation goes as
 D^2 / N. Penumbra points draw more, open ones fewer; each point's estimate stays unbiased for any
@@ -774,17 +775,19 @@ class LocalPass:
             if method in ("C", "D"):
                 # C and D hold rays x pairs: bound those.
                 budget = max(budget // max(int(settings.rays), 1), 1)
-            chunks = self._chunks(leaf[idx], budget)
+            draws = np.zeros(N, np.int64)
+            if method in ("E", "F"):
+                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method)
+                stats["draws_per_point_max"] = int(draws.max()) if N else 0
+            # E and F hold draws besides pairs (up to MAX_DRAW_SHARE x rays for a point)
+            chunks = self._chunks(leaf[idx], budget,
+                                  draws[idx] if method in ("E", "F") else None)
             stats["chunks"] = len(chunks)
             seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
             if len(seq) != N:
                 raise ValueError(f"sequence has {len(seq)} indices for {N} points")
             # one origin per render for the sampling sequence (see sequence_offsets)
             origin = np.random.default_rng([int(settings.seed), 0, 1]).random(3)
-            draws = np.zeros(N, np.int64)
-            if method in ("E", "F"):
-                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method)
-                stats["draws_per_point_max"] = int(draws.max()) if N else 0
 
             def work(ci):
                 check_cancel(cancel)
@@ -815,13 +818,17 @@ class LocalPass:
 
     def point_draws(self, leaves, ul, counts, settings, method):
         """E's and F's draws per point (n,) for points on ``leaves`` (n,) (unique ``ul`` with
-        ``counts`` points each): ``rays`` each, or with ``ray_allocation='uncertainty'`` the
-        render's budget (``rays`` x points) shared over the leaves in proportion to the sum
-        over a leaf's sampled entries of lum(B_src) F V-spread (:meth:`_shade_chunk`'s weight,
-        with the link's receiver-averaged form factor F): Neyman's allocation over points, as
-        the entries' weights are over links. At least one draw per point (every sampled link
-        keeps a probability > 0, so each point stays unbiased), at most ``MAX_DRAW_SHARE`` x
-        ``rays``; rounded to the nearest integer."""
+        ``counts`` points each; the walk prepared for them, :meth:`prepare`): ``rays`` each,
+        or with ``ray_allocation='uncertainty'`` the call's budget shared over the points in
+        proportion to their leaf's D, the sum over its sampled entries of lum(B_src) F
+        V-spread (:meth:`_shade_chunk`'s weight, with the link's receiver-averaged form factor
+        F): Neyman's allocation over points, as the entries' weights are over links.
+
+        The budget is ``rays`` x the points with D > 0 (points with D = 0 have nothing to
+        sample and get 1 draw outside it). A point gets ``rint(s D)`` clamped to [1,
+        ``MAX_DRAW_SHARE`` x ``rays``], the scale s chosen so that the clamped shares average
+        ``rays``; the counts depend on the solution only, never on rays, so each point stays
+        unbiased (every sampled link keeps a probability > 0)."""
         Nr = int(settings.rays)
         if str(settings.ray_allocation) != "uncertainty" or not len(ul):
             return np.full(len(leaves), Nr, np.int64)
@@ -836,10 +843,26 @@ class LocalPass:
         if method == "F":
             a = np.where(fully, 0.0, a)
         D = np.bincount(lo, weights=np.maximum(a, 0.0), minlength=len(ul))
-        mean = float((D * counts).sum() / max(counts.sum(), 1))
-        if not mean > 0:
+        can = np.isfinite(D) & (D > 0)
+        n_can = float(counts[can].sum())
+        if n_can == 0:
             return np.full(len(leaves), Nr, np.int64)
-        per_leaf = np.clip(np.rint(Nr * D / mean), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
+        Dc, cc = D[can], counts[can]
+
+        def mean_draws(s):
+            return float((np.clip(s * Dc, 1, MAX_DRAW_SHARE * Nr) * cc).sum()) / n_can
+
+        # the clamps move the mean: bisect for the scale whose clamped shares average rays
+        # (the mean grows with s; below 1 it cannot go, so rays = 1 gives 1 everywhere)
+        lo_s, hi_s = 0.0, Nr * n_can / float((Dc * cc).sum())
+        while mean_draws(hi_s) < Nr and hi_s < 1e300:
+            hi_s *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo_s + hi_s)
+            lo_s, hi_s = (mid, hi_s) if mean_draws(mid) < Nr else (lo_s, mid)
+        s = lo_s
+        per_leaf = np.ones(len(ul), np.int64)
+        per_leaf[can] = np.clip(np.rint(s * Dc), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
         return per_leaf[np.searchsorted(ul, leaves)]
 
     @staticmethod
@@ -855,17 +878,18 @@ class LocalPass:
         for k, v in times.items():
             phase[k] += v
 
-    def _chunks(self, leaves_sorted, budget):
-        """[start, end) ranges of the leaf-sorted points, about equal in (point, link) pairs, as
-        many as ``budget`` pairs per chunk needs rounded up to a multiple of :data:`THREADS` (the
-        last round keeps every thread busy); a chunk exceeds ``budget`` by less than one point's
-        pairs."""
+    def _chunks(self, leaves_sorted, budget, extra=None):
+        """[start, end) ranges of the leaf-sorted points, about equal in (point, link) pairs
+        (plus ``extra`` (n,) per point: E's and F's draws), as many as ``budget`` per chunk
+        needs rounded up to a multiple of :data:`THREADS` (the last round keeps every thread
+        busy); a chunk exceeds ``budget`` by less than one point's share."""
         n = len(leaves_sorted)
         if n == 0:
             return []
         ul, inv = np.unique(leaves_sorted, return_inverse=True)
         lo, _ = self.chain_walk(ul)
-        cum = np.cumsum(np.bincount(lo, minlength=len(ul))[inv])
+        cost = np.bincount(lo, minlength=len(ul))[inv]
+        cum = np.cumsum(cost if extra is None else cost + extra)
         total = int(cum[-1])
         k = max(-(-total // max(int(budget), 1)), 1)
         if k == 1:

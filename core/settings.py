@@ -84,7 +84,7 @@ class LocalPassSettings:
     """Local pass (per-point irradiance reusing the links), methods A-F.
 
     method : 'A' leaf radiosity, 'B' point form factors + stored visibility, 'C' also visibility
-        by rays for every link, 'D' rays only for primary sources, 'E' a fixed budget of
+        by rays for every link, 'D' rays only for primary sources, 'E' a budget of
         ``rays`` per point importance-sampled over the links, 'F' as E but fully visible links
         use B and get no rays. 'A_SMOOTH' is A interpolated between neighbouring elements.
     rays : ray budget per point (E, F; with ray_allocation 'uncertainty' the mean over the
@@ -97,8 +97,9 @@ class LocalPassSettings:
         'uncertainty' (in proportion to B F sqrt(V' (1 - V')), the standard deviation of a ray's
         answer, with V' the stored visibility by Laplace's rule over the global pass's rays:
         rays go where the visibility is in doubt, not to links every ray already passed); with
-        'uncertainty' the points share the render's budget too (``rays`` per point on average,
-        more where a leaf's summed spread is larger, at least 1).
+        'uncertainty' the points of one call (a render's pixels, a bake's texels, a mesh's
+        vertices) share its budget too: ``rays`` per point on average over the points with
+        something to sample, more where a leaf's summed spread is larger, at least 1.
     seed : random seed (results are reproducible).
     chunk_pairs : bound on (point, link) pairs held in memory at once.
     """

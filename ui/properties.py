@@ -67,8 +67,8 @@ class RadiositySettings(bpy.types.PropertyGroup):
                 "in the global pass"),
                ('UNCERTAINTY', "Uncertainty",
                 "Rays in proportion to the light a link brings times how uncertain its "
-                "visibility is, shared over the pixels too (Rays per Point is then their "
-                "mean): fewer rays to links every global-pass ray passed and to pixels in "
+                "visibility is, shared over the pixels (texels, vertices) too (Rays per Point "
+                "is then their mean): fewer rays to links every global-pass ray passed and to pixels in "
                 "the open, more in penumbrae. Less noise for the same rays")),
         default=_LOCAL_DEFAULTS.ray_allocation.upper(),
         description="How methods E and F share their ray budget among the links")

@@ -585,6 +585,20 @@ def test_uncertainty_allocation_shares_the_budget_over_points(lit_room):
         fixed = LocalPassSettings(method=method, rays=16)
         assert np.all(lp.point_draws(leaf, ul, cnt, fixed, method) == 16)
         assert lp.shade(x, n, p, fixed).stats["draws"] == 16 * len(x)
+    # The budget is the paper's: over points on every surface (some with nothing to sample),
+    # the draws actually made match the paper's allocation's within 3 % (measured 1.2 %; exactly
+    # at 1 ray).
+    xa, na, pa = points_on(sc, np.arange(len(sc.poly_nverts)), rng, 12)
+    for method in ("E", "F"):
+        for rays in (1, 4, 16):
+            made = {a: lp.shade(xa, na, pa, LocalPassSettings(
+                method=method, rays=rays, ray_allocation=a)).stats["draws"]
+                for a in ("contribution", "uncertainty")}
+            if rays == 1:
+                assert made["uncertainty"] == made["contribution"], (method, made)
+            else:
+                assert made["uncertainty"] == pytest.approx(made["contribution"], rel=0.03), \
+                    (method, rays, made)
 
 
 def test_uncertainty_allocation_lowers_F_s_noise_at_equal_rays(lit_room):
