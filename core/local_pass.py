@@ -775,13 +775,16 @@ class LocalPass:
             if method in ("C", "D"):
                 # C and D hold rays x pairs: bound those.
                 budget = max(budget // max(int(settings.rays), 1), 1)
+            # the entries reaching each leaf: a point's (point, link) pairs
+            chain = self.chain_walk(ulv)
+            cost = np.repeat(np.bincount(chain[0], minlength=len(ulv)), ucnt)
             draws = np.zeros(N, np.int64)
             if method in ("E", "F"):
-                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method)
+                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method, chain)
                 stats["draws_per_point_max"] = int(draws.max()) if N else 0
-            # E and F hold draws besides pairs (up to MAX_DRAW_SHARE x rays for a point)
-            chunks = self._chunks(leaf[idx], budget,
-                                  draws[idx] if method in ("E", "F") else None)
+                # E and F hold draws besides pairs (up to MAX_DRAW_SHARE x rays for a point)
+                cost = cost + draws[idx]
+            chunks = self._chunks(cost, budget)
             stats["chunks"] = len(chunks)
             seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
             if len(seq) != N:
@@ -816,32 +819,29 @@ class LocalPass:
         report(progress, "shade", 1.0)
         return ShadeResult(B, H, stats)
 
-    def point_draws(self, leaves, ul, counts, settings, method):
+    def point_draws(self, leaves, ul, counts, settings, method, chain=None):
         """E's and F's draws per point (n,) for points on ``leaves`` (n,) (unique ``ul`` with
-        ``counts`` points each; the walk prepared for them, :meth:`prepare`): ``rays`` each,
+        ``counts`` points each; the walk prepared for them, :meth:`prepare`; ``chain``: its
+        :meth:`chain_walk` of ``ul`` if the caller has it): ``rays`` each,
         or with ``ray_allocation='uncertainty'`` the call's budget shared over the points in
         proportion to their leaf's D, the sum over its sampled entries of lum(B_src) F
-        V-spread (:meth:`_shade_chunk`'s weight, with the link's receiver-averaged form factor
+        :meth:`ray_spread` (the links' weight, here with the link's receiver-averaged form factor
         F): Neyman's allocation over points, as the entries' weights are over links.
 
         The budget is ``rays`` x the points with D > 0 (points with D = 0 have nothing to
         sample and get 1 draw outside it). A point gets ``rint(s D)`` clamped to [1,
         ``MAX_DRAW_SHARE`` x ``rays``], the scale s chosen so that the clamped shares average
-        ``rays``; the counts depend on the solution only, never on rays, so each point stays
-        unbiased (every sampled link keeps a probability > 0)."""
+        ``rays``; the counts depend on the solution only, never on a ray's answer, so each
+        point stays unbiased (every sampled link keeps a probability > 0)."""
         Nr = int(settings.rays)
         if str(settings.ray_allocation) != "uncertainty" or not len(ul):
             return np.full(len(leaves), Nr, np.int64)
         vl = self.virtual_links()
-        lo, wi = self.chain_walk(ul)
+        lo, wi = self.chain_walk(ul) if chain is None else chain
         ev = self._walk["v"][wi]
-        fl = vl["flags"][ev]
-        fully = (fl & FULLY_VISIBLE) > 0
-        V = np.where(fully, 1.0, vl["V"][ev]) if method == "F" else vl["V"][ev]
-        Vl = (V * self.visibility_rays + 1.0) / (self.visibility_rays + 2.0)
-        a = self.lum[vl["src"][ev]] * vl["F"][ev] * np.sqrt(Vl * (1.0 - Vl))
-        if method == "F":
-            a = np.where(fully, 0.0, a)
+        a = self.lum[vl["src"][ev]] * vl["F"][ev] * self.ray_spread(vl["V"][ev])
+        if method == "F":                               # fully visible links draw no ray
+            a = np.where((vl["flags"][ev] & FULLY_VISIBLE) > 0, 0.0, a)
         D = np.bincount(lo, weights=np.maximum(a, 0.0), minlength=len(ul))
         can = np.isfinite(D) & (D > 0)
         n_can = float(counts[can].sum())
@@ -865,6 +865,13 @@ class LocalPass:
         per_leaf[can] = np.clip(np.rint(s * Dc), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
         return per_leaf[np.searchsorted(ul, leaves)]
 
+    def ray_spread(self, V):
+        """A shadow ray's standard deviation sqrt(V' (1 - V')) for links of stored visibility V,
+        V' = (R V + 1) / (R + 2) by Laplace's rule over the R rays that measured V in the global
+        pass: the weight of ``ray_allocation='uncertainty'``."""
+        Vl = (V * self.visibility_rays + 1.0) / (self.visibility_rays + 2.0)
+        return np.sqrt(Vl * (1.0 - Vl))
+
     @staticmethod
     def _collect(H, stats, phase, sel, res):
         Hc, nrays, npairs, nff, times = res
@@ -878,18 +885,16 @@ class LocalPass:
         for k, v in times.items():
             phase[k] += v
 
-    def _chunks(self, leaves_sorted, budget, extra=None):
-        """[start, end) ranges of the leaf-sorted points, about equal in (point, link) pairs
-        (plus ``extra`` (n,) per point: E's and F's draws), as many as ``budget`` per chunk
-        needs rounded up to a multiple of :data:`THREADS` (the last round keeps every thread
-        busy); a chunk exceeds ``budget`` by less than one point's share."""
-        n = len(leaves_sorted)
+    @staticmethod
+    def _chunks(cost, budget):
+        """[start, end) ranges of the leaf-sorted points, about equal in ``cost`` (n,) per point
+        (its (point, link) pairs, plus E's and F's draws), as many as ``budget`` per chunk needs
+        rounded up to a multiple of :data:`THREADS` (the last round keeps every thread busy); a
+        chunk exceeds ``budget`` by less than one point's cost."""
+        n = len(cost)
         if n == 0:
             return []
-        ul, inv = np.unique(leaves_sorted, return_inverse=True)
-        lo, _ = self.chain_walk(ul)
-        cost = np.bincount(lo, minlength=len(ul))[inv]
-        cum = np.cumsum(cost if extra is None else cost + extra)
+        cum = np.cumsum(cost)
         total = int(cum[-1])
         k = max(-(-total // max(int(budget), 1)), 1)
         if k == 1:
@@ -1068,9 +1073,7 @@ class LocalPass:
             # Leaf-level distribution over the sampled entries (the paper's: per node).
             S = (fmax > 0) if method == "E" else (fmax > 0) & ~fully
             if str(settings.ray_allocation) == "uncertainty":
-                # a ray's standard deviation, V by Laplace's rule over the global pass's rays
-                Vl = (Vbar * self.visibility_rays + 1.0) / (self.visibility_rays + 2.0)
-                weight = np.sqrt(Vl * (1.0 - Vl))
+                weight = self.ray_spread(Vbar)                # a ray's standard deviation
             else:
                 weight = eV                                   # the paper's eq. 5: B F V
             c = np.where(S, Be.mean(axis=1) * fmean * weight, 0.0)

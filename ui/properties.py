@@ -68,8 +68,8 @@ class RadiositySettings(bpy.types.PropertyGroup):
                ('UNCERTAINTY', "Uncertainty",
                 "Rays in proportion to the light a link brings times how uncertain its "
                 "visibility is, shared over the pixels (texels, vertices) too (Rays per Point "
-                "is then their mean): fewer rays to links every global-pass ray passed and to pixels in "
-                "the open, more in penumbrae. Less noise for the same rays")),
+                "is then their mean): fewer rays to links every global-pass ray passed and to "
+                "pixels in the open, more in penumbrae. Less noise for the same rays")),
         default=_LOCAL_DEFAULTS.ray_allocation.upper(),
         description="How methods E and F share their ray budget among the links")
     samples_per_pixel: IntProperty(

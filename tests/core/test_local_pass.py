@@ -217,7 +217,7 @@ def test_chunks_are_balanced_over_the_threads(lit_room):
     per_point = np.bincount(lo, minlength=len(ul))[inv]
     total = int(per_point.sum())
     for budget in (total // 7, total // 3, 500, total, 10 * total):
-        ch = lp._chunks(leaf, budget)
+        ch = lp._chunks(per_point, budget)
         assert ch[0][0] == 0 and ch[-1][1] == len(leaf)
         assert all(a < b for a, b in ch) and all(ch[i][1] == ch[i + 1][0]
                                                  for i in range(len(ch) - 1))
