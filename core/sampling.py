@@ -76,12 +76,22 @@ def sequence_offsets(origin, sequence, entries=None):
     points instead of adding up. ``entries`` (m,): the source nodes, so that different links'
     patterns differ."""
     origin = np.asarray(origin, np.float64)
-    step = np.array([GOLDEN]) if len(origin) == 1 else np.array(R2_SEQUENCE)
-    out = origin + np.asarray(sequence, np.float64)[:, None] * step
-    if entries is not None:
-        out += np.asarray(entries, np.float64)[:, None] * np.array(ENTRY_OFFSET[:len(origin)])
-    out -= np.floor(out)
-    return out
+    d = len(origin)
+    step = (GOLDEN,) if d == 1 else R2_SEQUENCE
+    s = np.asarray(sequence, np.float64)
+    e = None if entries is None else np.asarray(entries, np.float64)
+    # One contiguous row per dimension (a (m, d) array's columns are strided: 5x slower),
+    # returned transposed as (m, d).
+    out = np.empty((d, len(s)))
+    tmp = np.empty(len(s)) if e is not None else None
+    for k in range(d):
+        c = out[k]
+        np.multiply(s, step[k], out=c)
+        c += origin[k]
+        if e is not None:
+            c += np.multiply(e, ENTRY_OFFSET[k], out=tmp)
+        c -= np.floor(c, out=tmp if tmp is not None else None)
+    return out.T
 
 
 def z_order(x, y):
