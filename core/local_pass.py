@@ -415,6 +415,8 @@ def stratified_pairs(rng, count, R, shift=None):
     uniform in its cell when the shift is, and sets with well-spread shifts (see
     :func:`sequence_offsets`) are stratified against one another too."""
     k = int(round(np.sqrt(R)))
+    if R == 1 and shift is not None:
+        return shift[:, 0].copy(), shift[:, 1].copy()     # (j + frac(shift)) / R with j = 0
     j = np.tile(np.arange(R), count)
     if shift is None:
         a, b = rng.random(count * R), rng.random(count * R)
