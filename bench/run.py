@@ -90,7 +90,7 @@ F_EXTRA_RAYS = (32, 48)
 #: times a ray's standard deviation, not the paper's contribution alone, and shared over the
 #: points by the same measure) at these budgets (means per point), after the extra F
 #: settings. Shown as e.g. "F16u".
-F_UNCERTAINTY_RAYS = (8, 16, 24, 32, 48, 64, 96)
+F_UNCERTAINTY_RAYS = (8, 16, 24, 32, 48, 64, 80, 96)
 #: Settings rendered a second time with another seed, for their noise (``noise_4x4``: the rms of
 #: the 4x4-block means of the two images' difference over sqrt(2), over the reference's mean),
 #: when the first render took at most NOISE_MAX_SECONDS: C and F estimate the same value, so
