@@ -1022,8 +1022,10 @@ class LocalPass:
 
         def ff_at(pt, e):
             """FF of entries e at points pt (arrays of equal length)."""
-            out = np.zeros(len(e))
             f = rfit[e]
+            if len(e) and f.all():                       # the common case: no masks
+                return np.clip(np.einsum("mk,mk->m", mono[pt], coefL[fit_row[e]]), 0.0, 1.0)
+            out = np.zeros(len(e))
             if f.any():
                 out[f] = np.clip(np.einsum("mk,mk->m", mono[pt[f]], coefL[fit_row[e[f]]]),
                                  0.0, 1.0)
@@ -1131,13 +1133,14 @@ class LocalPass:
                 u1a -= u1a >= 1.0
                 u2a = rank * 0.6180339887498949 + sh[gi, 1]
                 u2a -= np.floor(u2a)
-                v = Vbar[k].copy()
+                v = Vbar[k]                              # (a new array: fancy indexing)
                 if cast.any():
                     ci = np.nonzero(cast)[0]
                     cg = np.nonzero(castg)[0]
                     at = np.cumsum(castg) - 1            # group -> position among the cast ones
-                    blocked, valid, wr = self.shadow_rays(x[gp[cg]], nrm[gp[cg]], esrc[ge[cg]],
-                                                          u1a[ci], u2a[ci], inward[gp[cg]],
+                    gc = gp[cg]
+                    blocked, valid, wr = self.shadow_rays(x[gc], nrm[gc], esrc[ge[cg]],
+                                                          u1a[ci], u2a[ci], inward[gc],
                                                           rows=at[gi[ci]])
                     nrays = int(valid.sum())
                     # 1 - weight x blocked: unbiased, and exactly 1 when nothing blocks
