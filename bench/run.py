@@ -107,7 +107,7 @@ WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classro
            "scaling": 0.8}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
-               "p99", "status", "allocation", "noise_4x4")
+               "p99", "status", "allocation", "noise_4x4", "seconds_local_repeat")
 
 
 # ================================================================================ helpers
@@ -362,8 +362,11 @@ def worker_radiosity(a, out):
                 and a.deadline - time.time() > 3 * secs:
             ls2 = dataclasses.replace(ls, seed=ls.seed + 1)
             try:
+                t2 = time.perf_counter()
                 img2 = np.asarray(render_image(sol, cam, ls2, cancel=Deadline(
                     time.time() + min(a.deadline - time.time(), cap)))[0], np.float64)
+                # the same work with another seed: a second timing of the setting
+                rec["seconds_local_repeat"] = time.perf_counter() - t2
                 rec["noise_4x4"] = noise_4x4(img, img2, ref)
             except Exception as e:        # cancelled or failed: the record keeps its errors
                 rec["noise_status"] = f"not measured: {_exc(e)}"
@@ -843,17 +846,22 @@ def f_against_c(result):
     rrmse_4x4 is no higher than C's (``match``), and the fastest whose measured noise_4x4 is no
     higher than C's (``match_noise``, when C's noise was measured), with the ratios of C's
     seconds to theirs (local pass, and global + local). Issue 5's goal: F at least 3x faster
-    than C at equal or lower error."""
+    than C at equal or lower error.
+
+    At equal noise both sides rendered twice (two seeds, the same work), and each side's time
+    is the faster of its two renders (:func:`fastest_local`): on a shared machine a render can
+    only be slowed down, and a short one by a larger share."""
     out = []
     ok = [r for r in result["records"] if r["renderer"] == "radiosity" and r["status"] == "ok"
           and r["rrmse_4x4"] is not None]
 
-    def match(c, f, key):
+    def match(c, f, key, timing=lambda r: r["seconds_local"]):
+        cl, fl = timing(c), timing(f)
+        glob = c["seconds_total"] - c["seconds_local"]          # the same solution for both
         return {"method": f["method"], "rays": f["rays"], "allocation": f.get("allocation"),
-                key: f[key], "seconds_local": f["seconds_local"],
-                "seconds_total": f["seconds_total"],
-                "ratio_local": c["seconds_local"] / f["seconds_local"],
-                "ratio_total": c["seconds_total"] / f["seconds_total"]}
+                key: f[key], "seconds_local": fl, "seconds_total": glob + fl,
+                "c_seconds_local": cl,
+                "ratio_local": cl / fl, "ratio_total": (glob + cl) / (glob + fl)}
     for c in ok:
         if c["method"] != "C":
             continue
@@ -871,12 +879,19 @@ def f_against_c(result):
             noisy = [r for r in same if r.get("noise_4x4") is not None]
             quiet = [r for r in noisy if r["noise_4x4"] <= c["noise_4x4"]]
             if quiet:
-                row["match_noise"] = match(c, min(quiet, key=lambda r: r["seconds_local"]),
-                                           "noise_4x4")
+                row["match_noise"] = match(c, min(quiet, key=fastest_local), "noise_4x4",
+                                           fastest_local)
             elif noisy:
                 row["closest_noise"] = min(r["noise_4x4"] for r in noisy)
         out.append(row)
     return out
+
+
+def fastest_local(r):
+    """A record's local-pass seconds: the faster of its two renders where it rendered twice
+    (for its noise), else its one."""
+    rep = r.get("seconds_local_repeat")
+    return r["seconds_local"] if rep is None else min(r["seconds_local"], rep)
 
 
 def _f(x, fmt="{:.2f}", none="–"):
@@ -951,7 +966,9 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               "images whose errors are mostly the global pass's and tie near it. A `u` marks "
               "F with `ray_allocation='uncertainty'` (rays by contribution times a ray's "
               "standard deviation, over links and over points: `rays` is the mean per point) "
-              "instead of the paper's allocation by contribution. Goal of "
+              "instead of the paper's allocation by contribution. At equal noise both sides "
+              "rendered twice, and each side's local seconds are the faster of its two renders "
+              "(C's in brackets; the shared machine only ever slows a render down). Goal of "
               "issue 5: at least 3×.")
     md.append("")
     if not fc:
@@ -974,7 +991,8 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
             n = r.get("match_noise")
             if n:
                 n_cells = (f"{_setting(n)}, {_pct(n['noise_4x4'])}, {n['seconds_local']:.1f} s"
-                           f" | **{n['ratio_local']:.1f}×** / {n['ratio_total']:.1f}×")
+                           f" (C: {n['c_seconds_local']:.1f} s) | **{n['ratio_local']:.1f}×**"
+                           f" / {n['ratio_total']:.1f}×")
             elif r.get("c_noise_4x4") is None:
                 n_cells = "– (C's noise not measured) | –"
             else:

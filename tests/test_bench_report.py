@@ -15,11 +15,13 @@ def run():
     return mod
 
 
-def rec(method, rays, e, local, scene="s", status="ok", noise=None, allocation=None):
+def rec(method, rays, e, local, scene="s", status="ok", noise=None, allocation=None,
+        repeat=None):
     return {"scene": scene, "renderer": "radiosity", "method": method, "rays": rays,
             "rrmse_4x4": e, "seconds_local": local,
             "seconds_total": None if local is None else local + 10.0,
-            "status": status, "noise_4x4": noise, "allocation": allocation}
+            "status": status, "noise_4x4": noise, "allocation": allocation,
+            "seconds_local_repeat": repeat}
 
 
 def test_f_against_c_takes_the_fastest_E_or_F_at_no_higher_error(run):
@@ -88,3 +90,19 @@ def test_noise_4x4_is_the_block_rms_of_the_difference(run, shared_dir):
     # independent pixel noise of sd 0.1: 4x4 means have sd 0.1 / 4, over the mean 2
     assert run.noise_4x4(a, b, ref) == pytest.approx(0.1 / 4 / 2.0, rel=0.1)
     assert run.noise_4x4(a, a, ref) == 0.0
+
+
+def test_f_against_c_at_equal_noise_times_each_side_by_its_faster_render(run):
+    records = [rec("C", 1, 0.020, 30.0, noise=0.0030, repeat=27.0),
+               rec("F", 16, 0.0202, 4.0, noise=0.0028, repeat=5.0),   # 4.0 s is its faster
+               rec("F", 32, 0.0201, 4.5, noise=0.0029, repeat=3.6),   # 3.6 s: the match
+               rec("F", 48, 0.0199, 6.0, noise=0.0035, repeat=2.0)]   # noisier than C1
+    rows = run.f_against_c({"records": records})
+    n = rows[0]["match_noise"]
+    assert (n["rays"], n["seconds_local"], n["c_seconds_local"]) == (32, 3.6, 27.0)
+    assert n["ratio_local"] == pytest.approx(27.0 / 3.6)
+    assert n["ratio_total"] == pytest.approx((10.0 + 27.0) / (10.0 + 3.6))
+    # at equal rrmse_4x4 the first render of each, as before
+    m = rows[0]["match"]
+    assert (m["rays"], m["seconds_local"], m["ratio_local"]) == (48, 6.0, pytest.approx(5.0))
+    assert run.fastest_local(rec("F", 8, 0.02, 2.0)) == 2.0           # rendered once
