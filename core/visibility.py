@@ -113,7 +113,7 @@ class RayCaster:
 
         embreex's ``run`` has no tnear: a point closer to a wall than float32 resolves lands on
         (or behind) the wall and the wall is reported at t ~ 0. Such rays are continued from
-        just past that hit, at most ``passes`` times. Such rays are rare (137 of 1.4 million
+        just past that hit, at most ``passes`` times. They are rare (137 of 1.4 million
         occluded shadow rays on roomfront): an occlusion query over [0, epsilon] finds them,
         far cheaper than a first-hit query for every occluded ray.
         """
