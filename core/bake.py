@@ -65,6 +65,10 @@ RASTER_CHUNK = 1 << 19
 #: A texel centre this close (in texels) outside a triangle's edge counts as inside: a centre on
 #: an edge shared by two triangles is never lost to round-off (the deeper of the two takes it).
 EDGE_TOLERANCE = 1e-9
+#: A texel whose centre lies at least this deep (in texels) inside two or more triangles is an
+#: *overlap* of the UV map (faces sharing texels), not a shared edge: two triangles that only
+#: share an edge cannot both hold a centre this far from it.
+OVERLAP_DEPTH = 0.25
 
 #: Texel points are lifted off the surface by this fraction of the scene size along the
 #: geometric normal (the ray caster's own offset is 1e-5 of the scene size as well).
@@ -94,6 +98,8 @@ class Texels:
         (>= 0, summing to 1): the texel centre, or the triangle's nearest point to it
     conservative : (K,) bool, the texel's centre lies in no triangle (its square overlaps one)
     resolution : R
+    overlapping : the number of texels whose centre lies :data:`OVERLAP_DEPTH` deep in two or
+        more triangles (overlapping UVs: each such texel shows one of the faces)
     """
 
     index: np.ndarray
@@ -101,6 +107,7 @@ class Texels:
     bary: np.ndarray
     conservative: np.ndarray
     resolution: int
+    overlapping: int = 0
 
     @property
     def coverage(self) -> np.ndarray:
@@ -229,6 +236,7 @@ def rasterize_uv(tri_uv, resolution: int, *, conservative: bool = True, progress
     best_score = np.full(R * R, -np.inf)
     best_tri = np.full(R * R, -1, np.int64)
     pending_tex, pending_tri = [], []          # conservative candidates of uncovered texels
+    deep_tex = []                              # texels whose centre lies deep in a triangle
     for s in range(0, total, RASTER_CHUNK):
         check_cancel(cancel)
         _progress(progress, "texels", s / max(total, 1))
@@ -245,6 +253,7 @@ def rasterize_uv(tri_uv, resolution: int, *, conservative: bool = True, progress
         inside = depth >= -EDGE_TOLERANCE
         tex = (c0[t, 1] + oy) * R + (c0[t, 0] + ox)
         if inside.any():
+            deep_tex.append(tex[depth >= OVERLAP_DEPTH])
             tx, sc, tk = _best_per_texel(tex[inside], depth[inside], t[inside])
             # earlier chunks hold lower triangle indices: only a strictly better score replaces
             better = sc > best_score[tx]
@@ -269,6 +278,10 @@ def rasterize_uv(tri_uv, resolution: int, *, conservative: bool = True, progress
             best_score[tx] = sc
             best_tri[tx] = tk
     _progress(progress, "texels", 1.0)
+    overlapping = 0
+    if deep_tex:
+        _, n_deep = np.unique(np.concatenate(deep_tex), return_counts=True)
+        overlapping = int(np.count_nonzero(n_deep > 1))
 
     index = np.nonzero(best_tri >= 0)[0]
     tri = best_tri[index]
@@ -280,7 +293,8 @@ def rasterize_uv(tri_uv, resolution: int, *, conservative: bool = True, progress
     w = g[tri, :, 0] * q[:, :1] + g[tri, :, 1] * q[:, 1:] + c[tri]
     w = np.maximum(w, 0.0)
     w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-    return Texels(index=index, triangle=tri, bary=w, conservative=cons, resolution=R)
+    return Texels(index=index, triangle=tri, bary=w, conservative=cons, resolution=R,
+                  overlapping=overlapping)
 
 
 # ------------------------------------------------------------------------------ points
@@ -462,6 +476,7 @@ def bake_lightmap(solution, tri_uv, tri_positions, tri_normals, tri_polygons, re
     stats.update(resolution=R, triangles=int(T), triangles_used=int(len(keep)),
                  texels_covered=int(len(tex.index)),
                  texels_conservative=int(tex.conservative.sum()),
+                 texels_overlapping=int(tex.overlapping),
                  texels_dilated=int(filled.sum() - coverage.sum()), margin=int(margin),
                  bake_seconds={"raster": t_raster, "shade": t_shade,
                                "dilate": time.perf_counter() - t,

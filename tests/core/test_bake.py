@@ -176,6 +176,22 @@ def test_overlapping_triangles_one_per_texel_deepest_or_lowest():
     assert (t.triangle[both] == 0).any() and (t.triangle[both] == 1).any()
 
 
+def test_overlapping_uvs_are_counted_shared_edges_are_not():
+    R = 16
+    big = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    other = np.array([[0.3, 0.1], [1.0, 0.6], [0.3, 0.9]])
+    # the count is the texels whose centre lies OVERLAP_DEPTH texels deep in both (brute force)
+    q = texel_centres_uv(R).reshape(-1, 2)
+    deep = bake.OVERLAP_DEPTH / R
+    want = int(((edge_depth(big, q) >= deep) & (edge_depth(other, q) >= deep)).sum())
+    assert want > 10
+    assert bake.rasterize_uv(np.array([big, other]), R).overlapping == want
+    # a square's two triangles share the diagonal, and texel centres on it: no overlap
+    sq = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]])
+    assert bake.rasterize_uv(sq[TRIS], R).overlapping == 0
+    assert bake.rasterize_uv(sq[TRIS], 15, conservative=False).overlapping == 0
+
+
 def test_bad_input_is_a_scene_error(floor_solution):
     uv, pos, nrm, poly = floor_mesh()
     with pytest.raises(SceneError):
