@@ -33,22 +33,41 @@ def objects_missing_uv(context) -> list:
             if pipeline.lightmap_uv_name(ob) is None]
 
 
+#: Blender keeps at most this many UV maps per mesh.
+MAX_UV_MAPS = 8
+
+
 def create_lightmap_uv(context, ob, name: str = pipeline.LIGHTMAP_UV_DEFAULT) -> str:
-    """Add the UV map ``name`` to ``ob`` and fill it with Lightmap Pack (other maps untouched,
-    the active map restored)."""
+    """Add a new UV map ``name`` (Blender makes the name unique: an existing map of that name is
+    never reused or repacked) to ``ob`` and fill it with Lightmap Pack; the other maps are
+    untouched and the active one restored. Raises SceneError when the mesh has no free slot."""
+    from ..core.scene import SceneError
     me = ob.data
     uvs = me.uv_layers
+    if len(uvs) >= MAX_UV_MAPS:
+        raise SceneError(f"{ob.name} already has {len(uvs)} UV maps, Blender's maximum: remove "
+                         f"one, or set Object Properties > Radiosity Lightmap > UV Map to one of "
+                         f"them")
     old_active = uvs.active_index if len(uvs) else -1
-    layer = uvs.get(name) or uvs.new(name=name, do_init=False)
+    layer = uvs.new(name=name, do_init=False)
+    if layer is None:
+        raise SceneError(f"{ob.name}: Blender refused a new UV map")
+    made = layer.name
     uvs.active = layer
-    with context.temp_override(selected_objects=[ob], selected_editable_objects=[ob],
-                               active_object=ob, object=ob):
-        bpy.ops.uv.lightmap_pack(PREF_CONTEXT='ALL_FACES', PREF_PACK_IN_ONE=False,
-                                 PREF_NEW_UVLAYER=False)
+    try:
+        with context.temp_override(selected_objects=[ob], selected_editable_objects=[ob],
+                                   active_object=ob, object=ob):
+            bpy.ops.uv.lightmap_pack(PREF_CONTEXT='ALL_FACES', PREF_PACK_IN_ONE=False,
+                                     PREF_NEW_UVLAYER=False)
+    except Exception:
+        uvs.remove(uvs[made])
+        if old_active >= 0:
+            uvs.active_index = old_active
+        raise
     if old_active >= 0:
         uvs.active_index = old_active
-    ob.radiosity_lightmap.uv_map = layer.name
-    return layer.name
+    ob.radiosity_lightmap.uv_map = made
+    return made
 
 
 class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
@@ -59,8 +78,10 @@ class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
     operation = "bake_lightmaps"
 
+    # SKIP_SAVE: Blender would otherwise remember a confirmed True for the next click, and
+    # new objects would get UV maps without being asked.
     create_missing_uv: BoolProperty(
-        name="Create Missing UV Maps", default=False,
+        name="Create Missing UV Maps", default=False, options={'SKIP_SAVE'},
         description="Objects without a lightmap UV map get a new UV map 'Lightmap' made by "
                     "Lightmap Pack (their other UV maps are left alone)")
 
@@ -78,6 +99,7 @@ class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
         return self.execute(context)
 
     def before(self, context) -> bool:
+        from ..core.scene import SceneError
         self._created = []
         if self.create_missing_uv:
             for ob in objects_missing_uv(context):
@@ -87,7 +109,18 @@ class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
                     self.revert(context)
                     return False
                 old_setting = ob.radiosity_lightmap.uv_map
-                self._created.append((ob.name, create_lightmap_uv(context, ob), old_setting))
+                try:
+                    made = create_lightmap_uv(context, ob)
+                except Exception as e:
+                    self.revert(context)
+                    if isinstance(e, SceneError):
+                        msg = str(e)
+                    else:
+                        msg = f"{ob.name}: Lightmap Pack failed: {type(e).__name__}: {e}"
+                        print(msg)
+                    self.report({'ERROR'}, msg)
+                    return False
+                self._created.append((ob.name, made, old_setting))
         return True
 
     def revert(self, context) -> None:

@@ -128,6 +128,10 @@ def main(argv) -> int:
         print(f"radiosity: error: no scene named {a.scene!r}", file=sys.stderr)
         return 2
     operation = SUBCOMMANDS[a.command]
+    if a.save and operation not in ("bake_vertex", "bake_lightmaps"):
+        print(f"radiosity: error: --save is for bake-vertex and bake-lightmaps (a {a.command} "
+              f"writes its image to the output folder, not into the .blend)", file=sys.stderr)
+        return 2
     print(f"radiosity: {a.command} on scene {scene.name!r} of "
           f"{bpy.data.filepath or '(unsaved file)'}", flush=True)
     try:
@@ -156,7 +160,7 @@ def main(argv) -> int:
     print("radiosity: " + pipeline.format_summary(stats))
     for f in stats.get("files", []):
         print(f"radiosity: wrote {f}")
-    if a.save and operation in ("bake_vertex", "bake_lightmaps"):
+    if a.save:
         if not bpy.data.filepath:
             print("radiosity: error: --save needs a saved .blend", file=sys.stderr)
             return 1

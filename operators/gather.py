@@ -672,7 +672,10 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
             hidden += 1
             continue
         if t == "LIGHT":
-            lamp_seen += 1
+            ld = ob.data
+            # a lamp of zero power or a black colour lights nothing
+            if float(getattr(ld, "energy", 1.0)) * max(getattr(ld, "color", (1.0,))) > 0:
+                lamp_seen += 1
             continue
         n_mesh_like += 1
         slots = [s.material for s in ob.material_slots] or [None]

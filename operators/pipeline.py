@@ -106,6 +106,7 @@ class Result:
     lightmaps: list = field(default_factory=list)        # (MeshArrays, (R,R,3) radiance)
     seconds: dict = field(default_factory=dict)
     cache_file: Optional[str] = None
+    warnings: list = field(default_factory=list)         # found while computing
 
 
 # ---------------------------------------------------------------------------------- prepare
@@ -131,24 +132,63 @@ def lightmap_uv_name(ob) -> Optional[str]:
     return uvs.active.name if uvs.active is not None else None
 
 
+def _named_objects(scene, names) -> list:
+    missing = [n for n in names if scene.objects.get(n) is None]
+    if missing:
+        from ..core.scene import SceneError
+        raise SceneError(f"no object named {', '.join(missing)} in scene {scene.name!r}")
+    return [scene.objects[n] for n in names]
+
+
 def lightmap_objects(scene, names=None) -> list:
     """Objects to bake lightmaps for: ``names`` if given, else the enabled mesh objects."""
-    if names:
-        missing = [n for n in names if scene.objects.get(n) is None]
-        if missing:
-            from ..core.scene import SceneError
-            raise SceneError(f"no object named {', '.join(missing)} in scene {scene.name!r}")
-        obs = [scene.objects[n] for n in names]
+    if names is not None:
+        obs = _named_objects(scene, names)
     else:
         obs = [ob for ob in scene.objects if ob.type == 'MESH' and ob.radiosity_lightmap.enabled]
     return [ob for ob in obs if ob.type == 'MESH']
 
 
 def vertex_objects(scene, names=None) -> list:
-    if names:
-        return [scene.objects[n] for n in names if n in scene.objects
-                and scene.objects[n].type == 'MESH']
+    """Meshes to bake vertex radiosity on: ``names`` if given (an empty list is none, not all),
+    else every mesh object not hidden from rendering."""
+    if names is not None:
+        return [ob for ob in _named_objects(scene, names) if ob.type == 'MESH']
     return [ob for ob in scene.objects if ob.type == 'MESH' and not ob.hide_render]
+
+
+def gathered_objects(core_scene) -> set:
+    """Names of the objects whose own faces the gather took (not only their instances)."""
+    src = getattr(core_scene, "gather_source", None)
+    if src is None:
+        return set(core_scene.object_names)
+    return {name for name, inst in zip(src.object_original, src.object_is_instance) if not inst}
+
+
+def bake_skip_reason(ob, gathered: set, writes_mesh: bool) -> Optional[str]:
+    """Why ``ob`` cannot be baked (None if it can): results would be black or lost."""
+    if ob.library is not None or (writes_mesh and not ob.data.is_editable):
+        lib = ob.library or ob.data.library
+        where = f" from {lib.filepath}" if lib is not None else ""
+        return (f"{'it' if ob.library is not None else 'its mesh'} is linked{where} and a bake "
+                f"would not be saved (make it local first)")
+    if ob.name not in gathered:
+        return ("it is not rendered (hidden from rendering or in the viewport, or in a disabled "
+                "or excluded collection), so the solution has no light for it")
+    return None
+
+
+def check_output_folder(path: str) -> None:
+    """Make the folder ``path`` (if missing) and check that it is writable, before any work: a
+    run must not end in a failed write. SceneError otherwise."""
+    from ..core.scene import SceneError
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise SceneError(f"cannot create the output folder {path}: {e.strerror or e} (Output > "
+                         f"Output Folder)") from None
+    if not os.path.isdir(path) or not os.access(path, os.W_OK | os.X_OK):
+        raise SceneError(f"cannot write to the output folder {path} (Output > Output Folder)")
 
 
 def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, report=None,
@@ -214,47 +254,81 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
               or (prep.renders and (prep.write_exr or prep.write_png)))
     if writes:                          # only runs that write files resolve (and warn about) it
         prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)
+        check_output_folder(prep.output_dir)
 
     if prep.renders:
         if core_scene.camera is None:
-            raise SceneError("the scene has no camera: add one (or set Scene > Camera) to render")
+            why = [w for w in warnings if w.startswith("camera ")]
+            raise SceneError(why[0] if why else "the scene has no camera: add one (or set Scene > "
+                             "Camera) to render")
         prep.camera = core_scene.camera
-    elif operation == "bake_vertex":
-        for ob in vertex_objects(scene, objects):
-            if ob.data.users > 1 and any(m.object_name != ob.name and m.mesh_name == ob.data.name
-                                         for m in prep.meshes):
-                warnings.append(f"{ob.name}: shares its mesh with another object; skipped "
-                                f"(make it single-user to bake it separately)")
-                continue
-            m = read_mesh(ob, depsgraph, uv_name=_active_uv(ob))
-            if len(m.corner_positions) != m.n_corners_original:
-                warnings.append(f"{ob.name}: its modifiers change the topology; skipped (apply "
-                                f"them to bake vertex radiosity)")
-                continue
-            prep.meshes.append(m)
-        if not prep.meshes:
-            raise SceneError("no mesh to bake vertex radiosity on")
-    elif operation == "bake_lightmaps":
-        obs = lightmap_objects(scene, objects)
-        if not obs:
-            raise SceneError("no object has a lightmap enabled (Object Properties > Radiosity "
-                             "Lightmap > Bake Lightmap)")
-        no_uv = [ob.name for ob in obs if lightmap_uv_name(ob) is None]
-        if no_uv:
-            raise SceneError(f"no lightmap UV map on {', '.join(no_uv)}: add one, or let Bake "
-                             f"Lightmaps create '{LIGHTMAP_UV_DEFAULT}' with Lightmap Pack")
-        res_override = ov.pop("lightmap_resolution", None)
-        if res_override is not None and int(res_override) < 4:
-            raise SceneError(f"lightmap resolution must be at least 4 texels, got {res_override}")
-        for ob in obs:
-            lm = ob.radiosity_lightmap
-            prep.lightmaps.append((read_mesh(ob, depsgraph, uv_name=lightmap_uv_name(ob)),
-                                   int(lm.resolution if res_override is None else res_override),
-                                   int(lm.margin)))
+    elif operation in ("bake_vertex", "bake_lightmaps"):
+        vertex = operation == "bake_vertex"
+        if objects is not None and not objects:
+            raise SceneError("no mesh is selected: select the meshes to bake, or turn off "
+                             "Selected Only")
+        gathered = gathered_objects(core_scene)
+        skipped = []
+
+        def skip(ob, why):
+            skipped.append(f"{ob.name}: {why}")
+            warnings.append(f"{ob.name}: {why}; skipped")
+
+        if vertex:
+            for ob in vertex_objects(scene, objects):
+                why = bake_skip_reason(ob, gathered, writes_mesh=True)
+                if why:
+                    skip(ob, why)
+                    continue
+                if ob.data.users > 1 and any(m.object_name != ob.name
+                                             and m.mesh_name == ob.data.name
+                                             for m in prep.meshes):
+                    skip(ob, "shares its mesh with another object (make it single-user to bake "
+                             "it separately)")
+                    continue
+                m = read_mesh(ob, depsgraph, uv_name=_active_uv(ob))
+                if len(m.corner_positions) != m.n_corners_original:
+                    skip(ob, "its modifiers change the topology (apply them to bake vertex "
+                             "radiosity)")
+                    continue
+                prep.meshes.append(m)
+            if not prep.meshes:
+                raise SceneError("no mesh to bake vertex radiosity on" + _reasons(skipped))
+        else:
+            obs = lightmap_objects(scene, objects)
+            if not obs:
+                raise SceneError("no object has a lightmap enabled (Object Properties > Radiosity "
+                                 "Lightmap > Bake Lightmap)")
+            no_uv = [ob.name for ob in obs if lightmap_uv_name(ob) is None]
+            if no_uv:
+                raise SceneError(f"no lightmap UV map on {', '.join(no_uv)}: add one, or let Bake "
+                                 f"Lightmaps create '{LIGHTMAP_UV_DEFAULT}' with Lightmap Pack")
+            res_override = ov.pop("lightmap_resolution", None)
+            if res_override is not None and int(res_override) < 4:
+                raise SceneError(f"lightmap resolution must be at least 4 texels, got "
+                                 f"{res_override}")
+            for ob in obs:
+                why = bake_skip_reason(ob, gathered, writes_mesh=False)
+                if why:
+                    skip(ob, why)
+                    continue
+                lm = ob.radiosity_lightmap
+                m = read_mesh(ob, depsgraph, uv_name=lightmap_uv_name(ob))
+                prep.lightmaps.append((m, int(lm.resolution if res_override is None
+                                              else res_override), int(lm.margin)))
+            if not prep.lightmaps:
+                raise SceneError("no lightmap to bake" + _reasons(skipped))
     if ov:
         raise ValueError(f"unknown settings: {', '.join(sorted(ov))}")
     prep.seconds["gather"] = time.perf_counter() - t0
     return prep
+
+
+def _reasons(skipped: list) -> str:
+    if not skipped:
+        return ""
+    more = f" (and {len(skipped) - 3} more)" if len(skipped) > 3 else ""
+    return ": " + "; ".join(skipped[:3]) + more
 
 
 def _depsgraph_of(context, scene):
@@ -337,6 +411,9 @@ def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
                 rad[ok] = np.asarray(r.radiosity, np.float64)
                 stats = dict(getattr(r, "stats", {}) or {})
             stats["unmapped_corners"] = int((~ok).sum())
+            if not ok.any():
+                res.warnings.append(f"{m.object_name}: none of its faces is in the solution; "
+                                    f"its attribute holds no light")
             res.vertex.append((m, (rad / np.pi).astype(np.float32), stats))
             done += len(pts)
         seconds["shade"] = time.perf_counter() - t
@@ -354,8 +431,18 @@ def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
             sub = (lambda ph, f, i=i: cb(f"{m.object_name} {ph}", (i + f) / n))
             lm = bake_lightmap(sol, m.tri_uv[keep], m.tri_positions[keep],
                                m.tri_corner_normals[keep], tri_poly[keep], resolution,
-                               prep.local, margin=margin, progress=sub, cancel=cancel)
-            res.lightmaps.append((m, np.asarray(lm, np.float32)))
+                               prep.local, margin=margin, progress=sub, cancel=cancel,
+                               return_details=True)
+            over = lm.stats.get("texels_overlapping", 0)
+            if over:
+                res.warnings.append(f"{m.object_name}: its lightmap UV map overlaps ({over} "
+                                    f"texels lie in two or more faces; each shows one face's "
+                                    f"light): give every face its own UV space")
+            if not lm.stats.get("texels_covered", 0):
+                res.warnings.append(f"{m.object_name}: no face of it covers a texel of its "
+                                    f"lightmap (the UV map is empty, outside [0, 1] or too small "
+                                    f"for {resolution} x {resolution})")
+            res.lightmaps.append((m, np.asarray(lm.image, np.float32)))
         seconds["bake"] = time.perf_counter() - t
     check_cancel(cancel)
     return res
@@ -365,6 +452,7 @@ def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
 def summarize(prep: Prepared, res: Result) -> dict:
     """The json-able statistics of a run (what the panel's "Last Run" shows)."""
     st = dict(getattr(res.solution, "stats", {}) or {})
+    solved_from = set(getattr(getattr(res.solution, "scene", None), "warnings", None) or [])
     links = st.get("links")
     if links is None and isinstance(st.get("links_by_kind"), dict):
         links = int(sum(st["links_by_kind"].values()))
@@ -378,9 +466,12 @@ def summarize(prep: Prepared, res: Result) -> dict:
            "iterations": st.get("iterations"), "residual": st.get("residual"),
            "converged": st.get("converged"),
            "solver_seconds": st.get("seconds"),
-           # Gather warnings first, then the solver's own (memory budget, row corrections...).
+           # Gather warnings first, then the solver's own (memory budget, row corrections...):
+           # a solution's stats also hold the warnings of the gather it was solved from, which
+           # may be stale when the solution is reused.
            "warnings": list(prep.warnings) + [w for w in st.get("warnings", [])
-                                              if w not in prep.warnings]}
+                                              if w not in prep.warnings
+                                              and w not in solved_from] + list(res.warnings)}
     seconds = dict(prep.seconds)
     seconds.update(res.seconds)
     out["seconds"] = {k: round(float(v), 4) for k, v in seconds.items()}

@@ -23,7 +23,25 @@ def set_linear(img) -> None:
 
 
 def safe_filename(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "object"
+    """``name`` as a file name on every platform: letters of any script kept; path separators,
+    characters Windows forbids and control characters replaced by ``_``."""
+    out = re.sub(r'[\x00-\x1f\x7f<>:"/\\|?*]+', "_", name).strip(" .")
+    return out or "object"
+
+
+def unique_filenames(names) -> list:
+    """:func:`safe_filename` of each name, made unique (case-insensitively: macOS and Windows
+    file systems ignore case) by a ``_2``, ``_3``... suffix."""
+    used, out = set(), []
+    for n in names:
+        base = safe_filename(n)
+        cand, k = base, 1
+        while cand.casefold() in used:
+            k += 1
+            cand = f"{base}_{k}"
+        used.add(cand.casefold())
+        out.append(cand)
+    return out
 
 
 def _core_imageio():
@@ -36,11 +54,15 @@ def _core_imageio():
 
 
 def pixels_to_image(name: str, rgb: np.ndarray, *, existing_ok=True):
-    """A float, linear Image datablock holding ``rgb`` (H, W, 3), row 0 at the top."""
+    """A float, linear Image datablock holding ``rgb`` (H, W, 3), row 0 at the top.
+
+    An existing image of that name is reused only if it is still a generated float buffer (what
+    an earlier run made). One the user has saved, packed or replaced is never removed (nodes may
+    use it): it is renamed ``<name> (saved)`` and a new ``<name>`` made."""
     h, w = rgb.shape[:2]
     img = bpy.data.images.get(name) if existing_ok else None
     if img is not None and (not img.is_float or img.source != 'GENERATED'):
-        bpy.data.images.remove(img)
+        img.name = f"{name} (saved)"
         img = None
     if img is None:
         img = bpy.data.images.new(name, w, h, alpha=True, float_buffer=True)
@@ -101,7 +123,7 @@ def save_png_view_transformed(img, scene, path: str) -> None:
 
 
 def write_render(context, scene, rgb, prep, metadata: dict) -> list:
-    img = pixels_to_image(RENDER_IMAGE_NAME, rgb)
+    # The files first: a folder that cannot be written fails before the image is replaced.
     files = []
     if prep.write_exr or prep.write_png:
         os.makedirs(prep.output_dir, exist_ok=True)
@@ -109,6 +131,7 @@ def write_render(context, scene, rgb, prep, metadata: dict) -> list:
         path = os.path.join(prep.output_dir, prep.output_name + ".exr")
         _core_imageio().write_exr(path, rgb, metadata)
         files.append(path)
+    img = pixels_to_image(RENDER_IMAGE_NAME, rgb)
     if prep.write_png:
         path = os.path.join(prep.output_dir, prep.output_name + ".png")
         save_png_view_transformed(img, scene, path)
@@ -126,8 +149,17 @@ def write_vertex_colors(results) -> list:
             warnings.append(f"{m.object_name}: removed while baking; skipped")
             continue
         me = ob.data
+        if me.is_editmode:
+            warnings.append(f"{ob.name}: in Edit Mode when the bake finished; skipped (bake "
+                            f"again in Object Mode)")
+            continue
         if len(me.loops) != len(radiance):
             warnings.append(f"{ob.name}: its mesh changed while baking; skipped")
+            continue
+        other = me.attributes.get(VERTEX_ATTRIBUTE)
+        if other is not None and me.color_attributes.get(VERTEX_ATTRIBUTE) is None:
+            warnings.append(f"{ob.name}: has a non-colour attribute {VERTEX_ATTRIBUTE!r}; "
+                            f"skipped (rename it to bake)")
             continue
         attr = me.color_attributes.get(VERTEX_ATTRIBUTE)
         if attr is not None and (attr.domain != 'CORNER' or attr.data_type != 'FLOAT_COLOR'):
@@ -141,7 +173,7 @@ def write_vertex_colors(results) -> list:
         attr.data.foreach_set("color", rgba.ravel())
         me.color_attributes.active_color = attr
         try:
-            me.attributes.render_color_index = me.color_attributes.find(VERTEX_ATTRIBUTE)
+            me.attributes.render_color_index = me.color_attributes.find(attr.name)
         except (AttributeError, TypeError):
             pass
         me.update()
@@ -199,12 +231,17 @@ def write_lightmaps(results, prep):
     folder = os.path.join(prep.output_dir, "lightmaps")
     os.makedirs(folder, exist_ok=True)
     io = _core_imageio()
+    live = []
     for m, lm in results:
         ob = bpy.data.objects.get(m.object_name)
         if ob is None:
             warnings.append(f"{m.object_name}: removed while baking; skipped")
             continue
-        path = os.path.join(folder, safe_filename(ob.name) + ".exr")
+        live.append((ob, m, lm))
+    stems = unique_filenames(ob.name for ob, _, _ in live)
+    previewed = {}                              # material name -> the object its node shows
+    for (ob, m, lm), stem_name in zip(live, stems):
+        path = os.path.join(folder, stem_name + ".exr")
         io.write_exr(path, lm, {"radiosity:object": ob.name, "radiosity:uv_map": m.uv_name,
                                 "radiosity:method": prep.local.method})
         files.append(path)
@@ -221,5 +258,13 @@ def write_lightmaps(results, prep):
             save_png_view_transformed(img, bpy.data.scenes[prep.scene_name], stem + ".png")
             files.append(stem + ".png")
         if prep.lightmap_preview:
+            for slot in ob.material_slots:
+                mat = slot.material
+                if mat is not None and previewed.get(mat.name, ob.name) != ob.name:
+                    warnings.append(f"material {mat.name!r} is shared by {previewed[mat.name]} "
+                                    f"and {ob.name}: its '{LIGHTMAP_NODE}' node shows "
+                                    f"{ob.name}'s lightmap")
+                if mat is not None:
+                    previewed[mat.name] = ob.name
             preview_in_materials(ob, img, m.uv_name)
     return files, warnings
