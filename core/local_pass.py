@@ -155,6 +155,7 @@ from .geometry import shading_normals
 from .sampling import R2_SEQUENCE, sequence_offsets
 from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
+from .scene import SceneError
 from .settings import (LocalPassSettings, SolverSettings, check_cancel, in_order, report,
                        validate_local)
 
@@ -1741,8 +1742,11 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
 
     points (N, 3) on the surfaces, normals (N, 3) of the side being shaded (the back side of a
     two-sided polygon when it points against the polygon's normal), polygons (N,) index into
-    ``solution.scene``; uv (N, 2) texture coordinates for textured materials, or reflectance
-    (N, 3) to use instead of the material's (e.g. a texture averaged over a pixel);
+    ``solution.scene``, or -1 for a point on no polygon (as in the bake API: a dropped triangle,
+    an unmapped corner), which gets zero radiosity and irradiance, like a point on a dropped
+    (zero-area) polygon; any other index outside [0, P) raises :class:`SceneError`. uv (N, 2)
+    texture coordinates for textured materials, or reflectance (N, 3) to use instead of the
+    material's (e.g. a texture averaged over a pixel);
     sequence (N,) int: each point's index in the sampling sequence of :func:`sequence_offsets`
     (default: its index in the arrays). Number points close on the film or in the lightmap
     consecutively (Z order, :func:`core.sampling.z_order_ranks`) and their errors cancel locally.
@@ -1752,8 +1756,18 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     ``pairs_fast_ff`` / ``pairs_clipped_ff`` exactly), shadow rays, E/F's ``draws`` and
     ``draws_without_ray``, per-point means, the walk's size and fitted share, and seconds per
     phase (``seconds_phases``: locate, prepare_fits, links, form_factors, rays, sum; the last four
-    summed over the worker threads).
+    summed over the worker threads). With points on no polygon (-1), the statistics are those
+    of the other points, and ``points_without_polygon`` counts them.
     """
+    P = solution.scene.n_polygons
+    poly = np.asarray(polygons, np.int64).reshape(-1)
+    n_points = np.asarray(points).reshape(-1, 3).shape[0]
+    if len(poly) != n_points:
+        raise SceneError(f"shade_points: {n_points} points but {len(poly)} polygon indices")
+    bad = (poly < -1) | (poly >= P)
+    if bad.any():
+        raise SceneError(f"shade_points: polygon index {int(poly[bad][0])} is out of range: the "
+                         f"scene has {P} polygons (indices 0 to {P - 1}; -1 for no polygon)")
     lp = getattr(solution, "_local_pass", None)
     nk = shading_normals_key(solution.scene)
     # A reused solution may take newly gathered shading normals (smooth <-> flat edits): the
@@ -1762,5 +1776,26 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
         lp = LocalPass(solution)
         lp.normals_key = nk
         solution._local_pass = lp
-    return lp.shade(points, normals, polygons, settings or LocalPassSettings(), uv=uv,
-                    reflectance=reflectance, sequence=sequence, progress=progress, cancel=cancel)
+    none = poly < 0
+    if not none.any():
+        return lp.shade(points, normals, polygons, settings or LocalPassSettings(), uv=uv,
+                        reflectance=reflectance, sequence=sequence, progress=progress,
+                        cancel=cancel)
+    # Points on no polygon: shade the others (each keeping its index in the sampling sequence)
+    # and give these zeros.
+    on = np.nonzero(~none)[0]
+
+    def rows(a, width):
+        return None if a is None else np.asarray(a).reshape(-1, width)[on]
+
+    seq = np.arange(n_points) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
+    res = lp.shade(rows(points, 3), rows(normals, 3), poly[on], settings or LocalPassSettings(),
+                   uv=rows(uv, 2), reflectance=rows(reflectance, 3), sequence=seq[on],
+                   progress=progress, cancel=cancel)
+    B = np.zeros((n_points, 3), np.asarray(res.radiosity).dtype)
+    H = np.zeros((n_points, 3), np.asarray(res.irradiance).dtype)
+    B[on] = res.radiosity
+    H[on] = res.irradiance
+    stats = dict(res.stats or {})
+    stats["points_without_polygon"] = int(none.sum())
+    return ShadeResult(radiosity=B, irradiance=H, stats=stats)

@@ -47,6 +47,10 @@ class SceneError(ValueError):
     """Bad input that the user must fix; the message is meant for the user."""
 
 
+def _n_polygons(n: int) -> str:
+    return f"{n} polygon" if n == 1 else f"{n} polygons"
+
+
 @dataclass
 class Lamps:
     """Point, spot and sun lamps as a struct of arrays (L lamps). Area lamps are polygons.
@@ -149,6 +153,38 @@ class Camera:
     clip_start: float = 1e-3
     clip_end: float = 1e9
 
+    def validate(self) -> None:
+        """Raise :class:`SceneError` for a camera that cannot make rays (NaN, zero sizes)."""
+        if self.kind not in ("PERSP", "ORTHO"):
+            raise SceneError(f"camera kind must be 'PERSP' or 'ORTHO', got {self.kind!r}")
+        M = np.asarray(self.matrix_world, np.float64)
+        if M.shape != (4, 4):
+            raise SceneError(f"camera matrix_world must be 4 x 4, got shape {M.shape}")
+        if not np.all(np.isfinite(M)):
+            raise SceneError("the camera's matrix (its location or rotation) contains NaN or "
+                             "infinite values")
+        if np.any(np.linalg.norm(M[:3, :3], axis=0) == 0):
+            raise SceneError("the camera's matrix has a zero axis (scaled to zero): it has no "
+                             "view direction")
+        for n in ("width", "height"):
+            v = getattr(self, n)
+            try:
+                ok = float(v) >= 1 and float(v).is_integer()
+            except (TypeError, ValueError, OverflowError):
+                ok = False
+            if not ok:
+                raise SceneError(f"the camera's image {n} must be a whole number of pixels >= 1, "
+                                 f"got {v!r}")
+        for n in ("half_width", "half_height"):
+            v = float(getattr(self, n))
+            if not (np.isfinite(v) and v > 0):
+                raise SceneError(f"the camera's film size ({n}) must be finite and positive, "
+                                 f"got {v!r}")
+        for n in ("shift_x", "shift_y", "clip_start"):
+            v = float(getattr(self, n))
+            if not np.isfinite(v):
+                raise SceneError(f"the camera's {n} is NaN or infinite")
+
 
 @dataclass
 class Scene:
@@ -158,7 +194,8 @@ class Scene:
     ----------
     poly_vertices : (P, 4, 3) float64, world positions; triangles repeat vertex 2 in slot 3
     poly_nverts : (P,) int8, 3 or 4
-    poly_reflectance : (P, 3) float64 in [0, 1), diffuse albedo (mean over a texture)
+    poly_reflectance : (P, 3) float64 in [0, 1), diffuse albedo (mean over a texture); values
+        above 1 are clipped to 1 with a warning (:meth:`validate`)
     poly_emission : (P, 3) float64, emitted exitance of the front side, W/m^2 (= pi * radiance)
     poly_emits_back : (P,) bool, the back side emits ``poly_emission`` too
     poly_two_sided : (P,) bool, the back side receives and reflects light (open surfaces)
@@ -292,15 +329,40 @@ class Scene:
         return bool(np.any(self.poly_emission > 0) or len(self.lamps) > 0
                     or not self.sky.is_black)
 
+    def _objects_of(self, bad) -> str:
+        """The names of the objects holding the polygons ``bad`` (mask), for messages."""
+        names = sorted({self.object_names[i] for i in self.poly_object[bad]
+                        if 0 <= i < len(self.object_names)})
+        return ', '.join(names) or 'the scene'
+
     def validate(self) -> None:
-        """Raise :class:`SceneError` with a user-facing message for input the core cannot solve."""
+        """Raise :class:`SceneError` with a user-facing message for input the core cannot solve.
+
+        Checks the polygons (finite coordinates, 3 or 4 vertices, finite non-negative
+        reflectance and emission, shading normals), the lamps (finite fields, non-negative
+        intensity, radius, angle and spot size, a unit direction for spots and suns), the sky
+        (finite, non-negative radiance) and the camera (:meth:`Camera.validate`). Reflectance
+        above 1 is accepted and clipped to 1 by the solver; a warning naming the materials is
+        added to :attr:`warnings` (once).
+        """
         if self.n_polygons == 0:
             raise SceneError("the scene has no mesh faces to light")
         bad = ~np.all(np.isfinite(self.poly_vertices.reshape(self.n_polygons, -1)), axis=1)
         if bad.any():
-            names = sorted({self.object_names[i] for i in self.poly_object[bad]
-                            if 0 <= i < len(self.object_names)})
-            raise SceneError(f"NaN or infinite coordinates in {', '.join(names) or 'the scene'}")
+            raise SceneError(f"NaN or infinite coordinates in {self._objects_of(bad)}")
+        nv = np.asarray(self.poly_nverts)
+        if nv.shape != (self.n_polygons,):
+            raise SceneError(f"poly_nverts must hold one vertex count per polygon, shape "
+                             f"({self.n_polygons},); got {nv.shape}")
+        bad = (nv != 3) & (nv != 4)
+        if bad.any():
+            counts = sorted({int(c) for c in nv[bad]})
+            raise SceneError(f"polygons must have 3 or 4 vertices (poly_nverts): "
+                             f"{_n_polygons(int(bad.sum()))} in {self._objects_of(bad)} "
+                             f"{'has' if bad.sum() == 1 else 'have'} "
+                             f"{', '.join(map(str, counts))}")
+        self._validate_lamps()
+        self._validate_sky()
         if not self.has_light:
             raise SceneError("the scene has no light: no emissive material, no lamp and a black "
                              "world. Add an Emission material, a lamp or a world colour")
@@ -317,6 +379,83 @@ class Scene:
             if not np.all(np.isfinite(vn)):
                 raise SceneError("poly_vertex_normals (smooth shading normals) contain NaN or "
                                  "infinite values")
+        if self.camera is not None:
+            self.camera.validate()
+        over = np.any(np.asarray(self.poly_reflectance) > 1, axis=1)
+        if over.any():
+            mats = sorted({self.material_names[i] for i in self.poly_material[over]
+                           if 0 <= i < len(self.material_names)})
+            where = ("material" + ("s " if len(mats) > 1 else " ")
+                     + ", ".join(f"'{m}'" for m in mats)) if mats else "the scene"
+            msg = (f"reflectance above 1 in {where} ({_n_polygons(int(over.sum()))}) is clipped "
+                   "to 1: a surface cannot reflect more light than it receives")
+            if msg not in self.warnings:
+                self.warnings.append(msg)
+
+    def _validate_lamps(self) -> None:
+        lamps = self.lamps
+        L = len(lamps)
+        if L == 0:
+            return
+        shapes = {"position": (L, 3), "direction": (L, 3), "intensity": (L, 3), "radius": (L,),
+                  "angle": (L,), "spot_size": (L,), "spot_blend": (L,)}
+        for n, want in shapes.items():
+            got = np.shape(getattr(lamps, n))
+            if got != want:
+                raise SceneError(f"lamp arrays disagree: {n} has shape {got}, want {want} for "
+                                 f"{L} lamps")
+
+        def which(bad):
+            idx = np.nonzero(bad)[0]
+            names = [f"'{lamps.name[i]}' (lamp {i})" if i < len(lamps.name) else f"lamp {i}"
+                     for i in idx[:5]]
+            more = f" and {len(idx) - 5} more" if len(idx) > 5 else ""
+            return ", ".join(names) + more
+
+        kind = np.asarray(lamps.kind)
+        bad = ~np.isin(kind, list(LAMP_KIND_NAMES))
+        if bad.any():
+            raise SceneError(f"unknown lamp kind {sorted(set(kind[bad].tolist()))} for "
+                             f"{which(bad)}: want point ({LAMP_POINT}), spot ({LAMP_SPOT}) or "
+                             f"sun ({LAMP_SUN})")
+        for n in shapes:
+            a = np.asarray(getattr(lamps, n), np.float64).reshape(L, -1)
+            bad = ~np.all(np.isfinite(a), axis=1)
+            if bad.any():
+                raise SceneError(f"NaN or infinite lamp {n} for {which(bad)}")
+        bad = np.any(np.asarray(lamps.intensity) < 0, axis=1)
+        if bad.any():
+            raise SceneError(f"negative intensity for {which(bad)}: a lamp's power and colour "
+                             "must not be negative")
+        for n, what in (("radius", "radius"), ("angle", "sun angle"),
+                        ("spot_size", "spot size")):
+            bad = np.asarray(getattr(lamps, n)) < 0
+            if bad.any():
+                raise SceneError(f"negative {what} for {which(bad)}")
+        aimed = (kind == LAMP_SPOT) | (kind == LAMP_SUN)
+        length = np.linalg.norm(np.asarray(lamps.direction, np.float64), axis=1)
+        bad = aimed & ~(np.abs(length - 1.0) <= 1e-6)
+        if bad.any():
+            raise SceneError(f"the direction of {which(bad)} must be a unit vector, its length "
+                             f"is {', '.join(f'{x:.6g}' for x in length[bad][:5])}")
+
+    def _validate_sky(self) -> None:
+        rad = np.asarray(self.sky.radiance)
+        if not (rad.shape == (3,) or (rad.ndim == 3 and rad.shape[2] == 3 and rad.size > 0)):
+            raise SceneError(f"world (sky) radiance must be a colour (3,) or an equirectangular "
+                             f"map (H, W, 3); got shape {rad.shape}")
+        rad = rad.astype(np.float64, copy=False)
+        px = rad.reshape(-1, 3)
+        what = "world (sky) colour" if rad.ndim == 1 else "world (sky) map"
+        bad = ~np.all(np.isfinite(px), axis=1)
+        if bad.any():
+            where = "" if rad.ndim == 1 else f" in {int(bad.sum())} of {len(px)} pixels"
+            raise SceneError(f"NaN or infinite radiance in the {what}{where}")
+        bad = np.any(px < 0, axis=1)
+        if bad.any():
+            where = "" if rad.ndim == 1 else f" in {int(bad.sum())} of {len(px)} pixels"
+            raise SceneError(f"negative radiance in the {what}{where} (min {px.min():.4g}): "
+                             "the world must not emit negative light")
 
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:

@@ -759,7 +759,9 @@ def _statistics(h, links, B, H_down, ref, iterations, residual, settings, second
         "shaft_tests": int(ref.shaft_tests),
         "iterations": int(iterations),
         "residual": float(residual),
-        "converged": bool(residual < settings.iteration_tolerance),
+        # A non-finite radiosity (an infinite source) makes the relative change 0: not converged.
+        "converged": bool(residual < settings.iteration_tolerance and np.isfinite(residual)
+                          and np.isfinite(B).all()),
         "error_bound": float(bound),
         "energy": {"emitted_by_surfaces": emitted_surf, "delivered_by_lamps_and_sky": direct,
                    "received": received, "exitant": exitant, "absorbed": absorbed,
