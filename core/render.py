@@ -436,6 +436,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     Coverage is still found for the whole image (it is cheap and edges need neighbours).
     """
     settings = settings or LocalPassSettings()
+    camera.validate()                   # a camera passed in directly is checked like a scene's
     t0 = time.perf_counter()
     W, H = int(camera.width), int(camera.height)
     npx = W * H

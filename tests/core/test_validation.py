@@ -6,6 +6,8 @@ tiny resolution with loose solver settings (a solve takes well under a second).
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -247,6 +249,17 @@ def test_bad_cameras_are_errors(change, match):
         sc.validate()
     with pytest.raises(SceneError, match=match):
         sc.camera.validate()
+
+
+def test_render_image_checks_the_camera_it_is_given():
+    from core import render
+    sc = box()
+    sol = solver.solve(sc, LOOSE)
+    cam = copy.copy(sc.camera)
+    cam.width = cam.height = 8
+    cam.matrix_world = np.full((4, 4), np.nan)
+    with pytest.raises(SceneError, match="camera"):
+        render.render_image(sol, cam)
 
 
 def test_scene_without_camera_passes():
