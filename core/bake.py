@@ -440,7 +440,7 @@ def bake_lightmap(solution, tri_uv, tri_positions, tri_normals, tri_polygons, re
     tex.triangle = keep[tex.triangle]                 # indices into the caller's triangles
     t_raster = time.perf_counter() - t0
 
-    pts, nrm, _ = texel_points(tex, X, N, sc.size)
+    pts, nrm, _ = texel_points(tex, X, N, sc.offset_scale)
     tpoly = poly[tex.triangle]
     img = np.zeros((R * R, 3), np.float32)
     shade_stats = {}

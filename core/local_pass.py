@@ -444,7 +444,7 @@ class LocalPass:
         if self.caster is None:
             from .visibility import RayCaster
             self.caster = RayCaster(sc.poly_vertices, sc.poly_nverts, sc.poly_casts_shadow,
-                                    scene_size=sc.size)
+                                    scene_size=sc.offset_scale)
             solution._caster = self.caster
         self.order, self.start = solution.links_by_receiver()
         # rays per link of the global pass's visibility (a k x k grid): the sample size behind

@@ -149,7 +149,7 @@ class _Tracer:
         caster = getattr(solution, "_camera_caster", None)
         if caster is None:
             caster = RayCaster(sc.poly_vertices, sc.poly_nverts, sc.poly_camera_visible,
-                               scene_size=sc.size)
+                               scene_size=sc.offset_scale)
             solution._camera_caster = caster
         self.caster = caster
         normal = getattr(solution, "_poly_normals", None)

@@ -37,6 +37,9 @@ from .geometry import flat_corner_normals
 
 SCENE_FORMAT_VERSION = 1
 
+#: :attr:`Scene.offset_scale` is at most this many times the square root of the surface area.
+OFFSET_AREA_FACTOR = 3.0
+
 LAMP_POINT = 0
 LAMP_SPOT = 1
 LAMP_SUN = 2
@@ -323,6 +326,21 @@ class Scene:
         lo, hi = self.bounds()
         d = float(np.linalg.norm(hi - lo))
         return d if d > 0 else 1.0
+
+    @property
+    def offset_scale(self) -> float:
+        """The length that ray offsets and surface lifts are relative to: :attr:`size`, but at
+        most :data:`OFFSET_AREA_FACTOR` x the square root of the scene's surface area. The
+        bounding box of a room with one small object kilometres away is kilometres wide, while
+        the surfaces that need the offsets are the room's; for compact scenes (every shared
+        scene: diagonal / sqrt(area) is 0.7-1.4) this is the diagonal itself."""
+        from .geometry import polygon_normals_areas
+        d = self.size
+        if self.n_polygons == 0:
+            return d
+        _, area = polygon_normals_areas(self.poly_vertices, self.poly_nverts)
+        a = float(np.nansum(area))
+        return min(d, OFFSET_AREA_FACTOR * np.sqrt(a)) if a > 0 else d
 
     @property
     def has_light(self) -> bool:

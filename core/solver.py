@@ -57,7 +57,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         raise SceneError("every face of the scene has zero area")
     h = Hierarchy(scene, sides)
     caster = RayCaster(scene.poly_vertices, scene.poly_nverts, scene.poly_casts_shadow,
-                       scene_size=scene.size)
+                       scene_size=scene.offset_scale)
     nd = h.nodes
     # Primary source nodes.
     lamps = scene.lamps

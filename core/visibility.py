@@ -14,10 +14,16 @@ from .geometry import triangulate
 #: Rays per Embree call: large enough to amortise the call, small enough to bound memory.
 RAY_CHUNK = 1 << 21
 
-#: Ray offset as a fraction of the scene's size (bounding-box diagonal). float32 resolves about
-#: 6e-8 of the coordinate magnitude, so 1e-5 of the scene size is well above round-off while
-#: far below any feature the solver resolves (its minimum element is ~1e-3 of the scene size).
+#: Ray offset as a fraction of the scene's size (``Scene.offset_scale``: the bounding-box
+#: diagonal of a compact scene). float32 resolves about 6e-8 of the coordinate magnitude, so
+#: 1e-5 of the scene size is well above round-off while far below any feature the solver
+#: resolves (its minimum element is ~1e-3 of the scene size).
 RAY_EPSILON_REL = 1e-5
+#: ... but never below this many float32 steps at the geometry farthest from the centre: a
+#: room with an object kilometres away sits where float32 resolves only ~0.5 mm, and an offset
+#: below that lets rays hit the surface they leave (measured: a Cornell box 5 km from the
+#: centre renders 6 % dark at 10 um, right at 1 mm).
+FLOAT32_GUARD_STEPS = 2.0
 
 
 class RayCaster:
@@ -27,7 +33,7 @@ class RayCaster:
     ----------
     verts : (P, 4, 3) float64 padded polygons, nverts : (P,) int
     mask : (P,) bool or None, which polygons take part (e.g. ``poly_casts_shadow``)
-    scene_size : float, the length that ray offsets are relative to
+    scene_size : float, the length that ray offsets are relative to (``Scene.offset_scale``)
     """
 
     def __init__(self, verts: np.ndarray, nverts: np.ndarray, mask=None, scene_size=None):
@@ -47,7 +53,9 @@ class RayCaster:
             lo = hi = np.zeros(3)
         self.center = 0.5 * (lo + hi)
         self.size = float(scene_size) if scene_size else float(max(np.linalg.norm(hi - lo), 1e-30))
-        self.epsilon = RAY_EPSILON_REL * self.size
+        reach = float(np.abs(verts.reshape(-1, 3) - self.center).max()) if len(verts) else 0.0
+        self.epsilon = max(RAY_EPSILON_REL * self.size,
+                           FLOAT32_GUARD_STEPS * reach * float(np.finfo(np.float32).eps))
         self.rays_cast = 0
         self._scene = None
         if len(tris):

@@ -484,6 +484,27 @@ def test_scaled_and_translated_cornell_box_agrees_up_to_sampling(cornell_images,
     assert abs(img.mean() / ref.mean() - 1) < 0.02
 
 
+@pytest.mark.parametrize("far", [1e4, 1e5], ids=["10 km", "100 km"])
+def test_a_small_object_far_away_does_not_change_the_room(cornell_images, far):
+    """The Cornell box with one 1 cm black quad, unseen by the camera, ``far`` metres away: the
+    bounding box grows to ``far``, the room's light must not change. Ray offsets relative to
+    the bounding box (0.1 m at 10 km) lit the blocks' contact shadows 6-14x and the image 11 %
+    (review of 2026-12-22); offsets now follow the surface area's scale, floored at 2 float32
+    steps of the geometry's reach (1.2 mm at 5 km from the centre). Stated: the image mean
+    within 2 %, the mean absolute pixel difference at most 1.5 x a change of seed (10 km) and
+    2 x at 100 km, where float32 itself resolves only ~6 mm."""
+    sc, ref, other_seed = cornell_images
+    q = np.array([[[far, 0, 0], [far, 0, 0.01], [far, 0.01, 0.01], [far, 0.01, 0]]], float)
+    out = Scene.concat([sc, Scene.from_polygons(q, reflectance=0.0, camera_visible=False)])
+    out.camera = sc.camera
+    assert out.size > 0.9 * far and out.offset_scale < 5.0
+    img = _solve_render(out)
+    seed_noise = np.abs(other_seed - ref).mean()
+    allowed = 1.5 if far <= 1e4 else 2.0
+    assert np.abs(img - ref).mean() <= allowed * seed_noise, (np.abs(img - ref).mean(), seed_noise)
+    assert abs(img.mean() / ref.mean() - 1) < 0.02
+
+
 # ===================================================================== randomised suite
 N_RANDOM = 200
 
