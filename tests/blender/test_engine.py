@@ -179,7 +179,10 @@ def test_each_view_layer_gets_its_own_render(ext, engine_room, tmp_path, capfd):
     out, err = capfd.readouterr()
     assert "Traceback" not in out + err and not _reports(out + err), out + err
     assert len(engine.history) == 2                             # one engine run per layer
-    scene.render.image_settings.file_format = 'OPEN_EXR_MULTILAYER'
+    ims = scene.render.image_settings
+    if hasattr(ims, "media_type"):      # Blender 5: choose the multilayer media type first
+        ims.media_type = 'MULTI_LAYER_IMAGE'
+    ims.file_format = 'OPEN_EXR_MULTILAYER'
     path = tmp_path / "layers.exr"
     bpy.data.images["Render Result"].save_render(str(path))
     layers = _read_multilayer(path)
