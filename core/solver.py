@@ -160,13 +160,14 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         # Hemisphere coverage is measured once, for the final hierarchy; earlier passes only cap
         # rows at 1 (escape = 1 means "unknown, never scale up").
         last = p == passes - 1
+        dark = None
         if last:
-            escape = _escape_fraction(h, caster, rng, settings)
+            escape, dark = _escape_fraction(h, caster, rng, settings)
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         else:
             escape = np.ones(nd.n)
         B, H, H_down, iterations_p, residual, row_warn = _iterate(
-            h, links, fixed, settings, progress, cancel, B, escape)
+            h, links, fixed, settings, progress, cancel, B, escape, dark)
         iterations += iterations_p
         last_row_warnings = row_warn
         seconds["solve"] += time.perf_counter() - t
@@ -345,7 +346,10 @@ MAX_AMBIENT = 0.3
 
 
 def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
-    """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,).
+    """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,), and
+    ``dark``: None, or where the scene has black polygons (reflectance 0) the shares of the
+    hemisphere covered by sides that never radiate (black, not emitting) and by sides that absorb
+    everything (black), (n_nodes,) each.
 
     Cast ``rays_per_leaf`` stratified cosine-distributed rays from stratified points of every leaf
     element. A ray that leaves the scene, or meets the back of a one-sided polygon (the inside of
@@ -385,10 +389,19 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     covered = hit & (front | sc.poly_two_sided[np.maximum(poly, 0)])
     caster._last_escape_rays = len(p)
     out[leaf] = 1.0 - covered.reshape(-1, R).mean(axis=1)
-    return out
+    black = sc.poly_reflectance.max(axis=1) <= 0
+    if not black.any():
+        return out, None
+    q = np.maximum(poly, 0)
+    hit_black = covered & black[q]
+    hit_silent = hit_black & (sc.poly_emission[q].max(axis=1) <= 0)
+    silent_share, black_share = np.zeros(n), np.zeros(n)
+    silent_share[leaf] = hit_silent.reshape(-1, R).mean(axis=1)
+    black_share[leaf] = hit_black.reshape(-1, R).mean(axis=1)
+    return out, (silent_share, black_share)
 
 
-def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
+def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=None):
     """Jacobi iteration with push-pull. Returns B, H, H_down, iterations, residual, warnings.
 
     Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
@@ -399,6 +412,9 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     (the missing share sees what the leaf's links see on average). Elsewhere rows are only
     limited so that rho * row stays below :data:`MAX_CONTRACTION`. Lamps and sky are never
     scaled.
+
+    Black surfaces (``dark``, from :func:`_escape_fraction`) limit the completion
+    (:class:`_BlackSurfaces`).
     """
     nd = h.nodes
     n = nd.n
@@ -426,6 +442,10 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     push_down = plan.push
 
     target = 1.0 - escape
+    black = None
+    if dark is not None:
+        black = _BlackSurfaces(dark, rho, nd.emission[:n], rs, ss, ws, target,
+                               side=nd.side[:n], area=area, leaf=leaf)
     # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
     # normalised: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the ray
     # estimate of the covered share is noisy, so rows are left as the hierarchy made them,
@@ -435,7 +455,8 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape):
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    rows = _RowScales(plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl, projected)
+    rows = _RowScales(plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl, projected,
+                      black=black)
     row, scale = rows(None)
     col = np.ones(n)
     if closed.any():
@@ -577,6 +598,46 @@ BALANCE_ROUNDS = 50
 BALANCE_TOLERANCE = 1e-4
 
 
+class _BlackSurfaces:
+    """What black polygons (reflectance 0) change in the closed-leaf balances.
+
+    Links that carry no light (from a black source that does not emit, to a black receiver)
+    pass the power oracle at whatever level, their form factors unrefined: in a closed box with
+    black walls a floor leaf's link to the walls had F = 0.016 for walls that cover most of its
+    hemisphere, and completing that row (and balancing the emitter's column) gave the floor the
+    walls' share from the emitter: 2.4x its light. The rays of :func:`_escape_fraction` measure
+    the share of each leaf's hemisphere that such sides cover; 16 rays per leaf make that share
+    too noisy to normalise to, so it only *limits* a scale-up: a row (column) is raised at most
+    to what the links from sides that can radiate (to receivers that reflect) need to cover the
+    rest of the hemisphere (the rest of what the leaf sends). Scenes without a black polygon
+    never build this, and their balances are as before, bit for bit.
+    """
+
+    def __init__(self, dark, rho, emission, rs, ss, ws, target, side=None, area=None, leaf=None):
+        silent_share, black_share = dark
+        self.side, self.area, self.leaf = side, area, leaf
+        self.black_node = rho.max(axis=1) <= 0
+        silent_node = self.black_node & (emission.max(axis=1) <= 0)
+        self.ws_lit = np.where(silent_node[ss], 0.0, ws)          # from sides that can radiate
+        self.ws_reflecting = np.where(self.black_node[rs], 0.0, ws)   # to sides that reflect
+        self.target_lit = target - silent_share
+        self.reflecting_share = 1.0 - black_share
+
+
+    def raise_limit(self, wanted, have):
+        """Per leaf: at least 1, and ``wanted / have`` where that is larger (inf where have is
+        0), both summed over the leaves of a polygon side (area-weighted): 16 rays per leaf
+        measure a share of 0.2 within +-0.1, a side's leaves together within a few %."""
+        sel = self.leaf & (self.side >= 0)
+        k = np.maximum(self.side, 0)
+        ns = int(k.max()) + 1 if len(k) else 0
+        a = np.where(sel, self.area, 0.0)
+        W = np.bincount(k, weights=a * wanted, minlength=ns)[k]
+        Hv = np.bincount(k, weights=a * have, minlength=ns)[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(Hv > 0, np.maximum(W / np.where(Hv > 0, Hv, 1.0), 1.0), np.inf)
+
+
 class _RowScales:
     """``rows(col)``: the leaves' form-factor row sums with column scales ``col`` (None: all 1)
     and the row scales the iteration applies to them: on closed leaves the row is normalised to
@@ -586,19 +647,23 @@ class _RowScales:
     next to a lit one with 5 % of the lit room's light (two-rooms test); elsewhere rows are
     only capped so that rho * row < MAX_CONTRACTION (convergence needs nothing more, and
     capping rows at 1 would remove energy systematically: the hierarchy's row errors are
-    two-sided). Every scale is at least 0.5."""
+    two-sided). Every scale is at least 0.5. With black surfaces (``black``,
+    :class:`_BlackSurfaces`) black leaves are not normalised (they reflect nothing) and a
+    scale-up is limited as that class says."""
 
     def __init__(self, plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl=None,
-                 projected=None):
+                 projected=None, black=None):
         self.plan, self.leaf, self.inner, self.closed = plan, leaf, inner, closed
         self.rho_max = rho.max(axis=1)
         self.rs, self.ss, self.ws, self.target = rs, ss, ws, target
         self.from_cl = np.zeros(0, np.int64) if from_cl is None else from_cl
         self.projected = projected
+        self.black = black
+        self.row_closed = closed if black is None else closed & ~black.black_node
 
-    def __call__(self, col):
+    def _row(self, ws, col):
         n = len(self.leaf)
-        w = self.ws
+        w = ws
         if col is not None:
             # what a source sends carries its column scale, pulled up like B (a cluster
             # source's: projected towards the receiver, as its radiosity is)
@@ -607,14 +672,20 @@ class _RowScales:
             if len(self.from_cl):
                 Ds[self.from_cl] = self.projected(D)[:, 0]
             w = w * Ds
-        row = self.plan.push(np.bincount(self.rs, weights=w, minlength=n)[:, None])[:, 0]
+        return self.plan.push(np.bincount(self.rs, weights=w, minlength=n)[:, None])[:, 0]
+
+    def __call__(self, col):
+        row = self._row(self.ws, col)
         with np.errstate(divide="ignore", invalid="ignore"):
             pos = row > 0
             safe = np.where(pos, row, 1.0)
             xc = np.where(pos, np.clip(self.target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
+            if self.black is not None:
+                lit = self._row(self.black.ws_lit, col)
+                xc = np.minimum(xc, self.black.raise_limit(self.black.target_lit, lit))
             rr = self.rho_max * row
             cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
-        return row, np.where(self.closed, xc, np.maximum(cap, 0.5))
+        return row, np.where(self.row_closed, xc, np.maximum(cap, 0.5))
 
 
 def _balance_rows_and_columns(rows, area):
@@ -640,11 +711,21 @@ def _balance_rows_and_columns(rows, area):
         row, x_new = rows(col)
         # columns: the share of each closed leaf's power that arrives, with the row scales
         R = plan.pull_sum(np.where(leaf, area * x_new, 0.0))
-        U = plan.push_pulled(_sent_back(rows.from_cl, rows.projected, rs, ss, ws * R[rs], n))
+
+        def arriving(w):
+            U = plan.push_pulled(_sent_back(rows.from_cl, rows.projected, rs, ss, w * R[rs], n))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return np.where(area > 0, col * U / np.where(area > 0, area, 1.0), 1.0)
+
+        c = arriving(ws)
         with np.errstate(divide="ignore", invalid="ignore"):
-            c = np.where(area > 0, col * U / np.where(area > 0, area, 1.0), 1.0)
-            col_new = np.where(closed & (c > 0), np.clip(col / np.where(c > 0, c, 1.0), 0.5, 2.0),
-                               col)
+            up = np.clip(col / np.where(c > 0, c, 1.0), 0.5, 2.0)
+            if rows.black is not None and getattr(rows.black, "limit_columns", True):
+                # raised at most to what reaching the reflecting receivers needs
+                limit = rows.black.raise_limit(rows.black.reflecting_share,
+                                               arriving(rows.black.ws_reflecting))
+                up = np.minimum(up, col * limit)
+            col_new = np.where(closed & (c > 0), up, col)
         change = max(np.abs(x_new - x)[leaf].max(initial=0.0),
                      np.abs(col_new - col)[leaf].max(initial=0.0))
         x, col = x_new, col_new

@@ -36,11 +36,11 @@ def _last_pass(monkeypatch, sc, tol):
     real = solver._iterate
     monkeypatch.setattr(solver, "_iterate", lambda *a: calls.append(a) or real(*a))
     sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3, iteration_tolerance=tol))
-    h, links, fixed, settings, _, _, B0, escape = calls[-1]
+    h, links, fixed, settings, _, _, B0, escape, *dark = calls[-1]
 
     def run(start=B0, tolerance=1e-13):
         s = dataclasses.replace(settings, iteration_tolerance=tolerance, max_iterations=5000)
-        return real(h, links, fixed, s, None, None, start, escape)[0]
+        return real(h, links, fixed, s, None, None, start, escape, *dark)[0]
     return sol, run
 
 

@@ -401,6 +401,34 @@ def test_degenerate_form_factor_inputs():
         assert np.all(np.isfinite(G)) and np.all((G >= 0) & (G <= 1))
 
 
+@pytest.mark.parametrize("rho_floor", [0.8, 0.3])
+def test_closed_box_with_black_walls_stores_the_floors_direct_light(rho_floor):
+    """A closed unit box, the whole ceiling emitting E = 10, the floor of reflectance rho, the
+    four walls black: the floor receives only the ceiling's light, its mean radiosity is
+    exactly rho x 10 x F(floor -> ceiling) = rho x 10 x 0.19982. Links that carry no light (from
+    the black walls) pass the oracle unrefined, and completing the floor's rows with them gave
+    the floor 2.40x that (review of 2026-12-22); black surfaces now limit the completion
+    (``solver._BlackSurfaces``): measured 1.02x. Stated: within 5 %, no row-correction
+    warning, and method F at the floor's centre exact within 1 %."""
+    sc = scenes.box_with_emitter(rho=0.5, emission=10.0, subdivide=1)
+    c = sc.poly_vertices.mean(axis=1)
+    floor = np.isclose(c[:, 2], 0)
+    sc.poly_reflectance[:] = 0.0
+    sc.poly_reflectance[floor] = rho_floor
+    sol = solver.solve(sc, SolverSettings(**COARSE, min_element_area=1e-3))
+    nd = sol.nodes
+    lf = leaves(sol)
+    on_floor = lf[floor[sol.hierarchy.sides.polygon[nd.side[lf]]]]
+    a = nd.area[on_floor]
+    mean = (sol.B[on_floor, 0] * a).sum() / a.sum()
+    exact = rho_floor * 10 * 0.19982
+    assert abs(mean / exact - 1) < 0.05, mean / exact
+    assert not any("row correction" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
+    r = shade_points(sol, np.array([[0.5, 0.5, 0.0]]), np.array([[0.0, 0.0, 1.0]]),
+                     np.array([np.nonzero(floor)[0][0]]), LocalPassSettings(method="F", rays=16))
+    assert abs(r.radiosity[0, 0] / (rho_floor * 10 * 0.23954) - 1) < 0.01
+
+
 # ================================================================ scale and translation
 def _transformed(sc, s, t):
     out = copy.deepcopy(sc)
