@@ -179,15 +179,30 @@ def bake_skip_reason(ob, gathered: set, writes_mesh: bool) -> Optional[str]:
 
 
 def check_output_folder(path: str) -> None:
-    """Make the folder ``path`` (if missing) and check that it is writable, before any work: a
-    run must not end in a failed write. SceneError otherwise."""
+    """SceneError unless the folder ``path`` exists and is writable or can be made, checked
+    before any work (a run must not end in a failed write). A folder made for the check is
+    removed again: a cancelled or failed run leaves the disk as it was."""
     from ..core.scene import SceneError
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError as e:
-        raise SceneError(f"cannot create the output folder {path}: {e.strerror or e} (Output > "
-                         f"Output Folder)") from None
-    if not os.path.isdir(path) or not os.access(path, os.W_OK | os.X_OK):
+    path = os.path.abspath(path)
+    missing, probe = [], path
+    while not os.path.exists(probe):
+        missing.append(probe)
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            break
+        probe = parent
+    if missing:
+        try:
+            os.makedirs(path)
+        except OSError as e:
+            raise SceneError(f"cannot create the output folder {path}: {e.strerror or e} "
+                             f"(Output > Output Folder)") from None
+        for d in missing:                         # deepest first
+            try:
+                os.rmdir(d)
+            except OSError:
+                break
+    elif not os.path.isdir(path) or not os.access(path, os.W_OK | os.X_OK):
         raise SceneError(f"cannot write to the output folder {path} (Output > Output Folder)")
 
 

@@ -148,6 +148,18 @@ def test_an_output_folder_that_cannot_be_made_fails_before_any_work(room, tmp_pa
     assert room.radiosity.last_stats == last
 
 
+def test_the_output_folder_check_leaves_no_folder_behind(room, tmp_path):
+    # prepare checks the folder; a run cancelled or failing after it must leave no trace
+    room.radiosity.write_exr = True
+    room.radiosity.output_dir = str(tmp_path / "new" / "deeper") + os.sep
+    prep = ext_module("operators.pipeline").prepare(bpy.context, room, "render")
+    assert prep.output_dir == str(tmp_path / "new" / "deeper")
+    assert not (tmp_path / "new").exists()
+    res, err = run_op("render")
+    assert res == {'FINISHED'}, err
+    assert (tmp_path / "new" / "deeper" / "render.exr").exists()
+
+
 # ------------------------------------------------------------------------------ what gets baked
 def test_meshes_the_solution_never_saw_are_skipped_with_a_message(room):
     from blender_conftest import grid_quads, material, quad_object
