@@ -361,7 +361,7 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
     out = np.zeros(n)
     if not len(leaf):
-        return out
+        return out, None
     k = int(np.sqrt(rays_per_leaf))
     R = k * k
     u, v = stratified_2d(rng, len(leaf), k)
@@ -622,20 +622,28 @@ class _BlackSurfaces:
         self.ws_reflecting = np.where(self.black_node[rs], 0.0, ws)   # to sides that reflect
         self.target_lit = target - silent_share
         self.reflecting_share = 1.0 - black_share
+        # the limits apply only on sides whose rays met such sides: a black polygon elsewhere
+        # (an Emission-shader lamp is black, so is an object in another room) changes nothing
+        self.silent_seen = self._on_side(silent_share) > 0
+        self.black_seen = self._on_side(black_share) > 0
 
-
-    def raise_limit(self, wanted, have):
-        """Per leaf: at least 1, and ``wanted / have`` where that is larger (inf where have is
-        0), both summed over the leaves of a polygon side (area-weighted): 16 rays per leaf
-        measure a share of 0.2 within +-0.1, a side's leaves together within a few %."""
+    def _on_side(self, x):
+        """Per node: the area-weighted sum of ``x`` over the leaves of its polygon side."""
         sel = self.leaf & (self.side >= 0)
         k = np.maximum(self.side, 0)
         ns = int(k.max()) + 1 if len(k) else 0
-        a = np.where(sel, self.area, 0.0)
-        W = np.bincount(k, weights=a * wanted, minlength=ns)[k]
-        Hv = np.bincount(k, weights=a * have, minlength=ns)[k]
+        return np.bincount(k, weights=np.where(sel, self.area, 0.0) * x, minlength=ns)[k]
+
+
+    def raise_limit(self, wanted, have, seen):
+        """Per leaf: at least 1, and ``wanted / have`` where that is larger (inf where have is
+        0, or where ``seen`` is False), both summed over the leaves of a polygon side
+        (area-weighted): 16 rays per leaf measure a share of 0.2 within +-0.1, a side's leaves
+        together within a few %."""
+        W, Hv = self._on_side(wanted), self._on_side(have)
         with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(Hv > 0, np.maximum(W / np.where(Hv > 0, Hv, 1.0), 1.0), np.inf)
+            lim = np.where(Hv > 0, np.maximum(W / np.where(Hv > 0, Hv, 1.0), 1.0), np.inf)
+        return np.where(seen, lim, np.inf)
 
 
 class _RowScales:
@@ -682,7 +690,8 @@ class _RowScales:
             xc = np.where(pos, np.clip(self.target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
             if self.black is not None:
                 lit = self._row(self.black.ws_lit, col)
-                xc = np.minimum(xc, self.black.raise_limit(self.black.target_lit, lit))
+                xc = np.minimum(xc, self.black.raise_limit(self.black.target_lit, lit,
+                                                           self.black.silent_seen))
             rr = self.rho_max * row
             cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
         return row, np.where(self.row_closed, xc, np.maximum(cap, 0.5))
@@ -723,7 +732,8 @@ def _balance_rows_and_columns(rows, area):
             if rows.black is not None and getattr(rows.black, "limit_columns", True):
                 # raised at most to what reaching the reflecting receivers needs
                 limit = rows.black.raise_limit(rows.black.reflecting_share,
-                                               arriving(rows.black.ws_reflecting))
+                                               arriving(rows.black.ws_reflecting),
+                                               rows.black.black_seen)
                 up = np.minimum(up, col * limit)
             col_new = np.where(closed & (c > 0), up, col)
         change = max(np.abs(x_new - x)[leaf].max(initial=0.0),

@@ -401,6 +401,26 @@ def test_degenerate_form_factor_inputs():
         assert np.all(np.isfinite(G)) and np.all((G >= 0) & (G <= 1))
 
 
+@pytest.mark.parametrize("emission", [0.0, 1.0], ids=["black quad", "black emitting quad"])
+def test_a_black_polygon_elsewhere_leaves_a_closed_furnace_exact(emission):
+    """The closed furnace (rho 0.99) with a 1 cm black quad outside it, which no ray from
+    inside meets: the black-surface limit of the completion must not apply inside (it capped
+    every closed leaf of the scene: 0.949 of exact, worst leaf 8.3 %, in a review of the first
+    version; an Emission-shader lamp is such a black polygon). Stated: every leaf of the box
+    within 1 % of E / (1 - rho)."""
+    rho = 0.99
+    sc = scenes.furnace_box(rho=rho, emission=1.0, subdivide=2)
+    n_box = sc.n_polygons
+    q = np.array([[[3, 0, 0], [3, 0.01, 0], [3, 0.01, 0.01], [3, 0, 0.01]]], float)
+    sc = Scene.concat([sc, Scene.from_polygons(q, reflectance=0.0, emission=emission)])
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=1e-3, visibility_rays=4))
+    nd = sol.nodes
+    lf = leaves(sol)
+    box = lf[sol.hierarchy.sides.polygon[nd.side[lf]] < n_box]
+    err = np.abs(sol.B[box, 0] * (1 - rho) / 1.0 - 1)
+    assert err.max() < 0.01, err.max()
+
+
 @pytest.mark.parametrize("rho_floor", [0.8, 0.3])
 def test_closed_box_with_black_walls_stores_the_floors_direct_light(rho_floor):
     """A closed unit box, the whole ceiling emitting E = 10, the floor of reflectance rho, the
