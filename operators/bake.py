@@ -29,7 +29,9 @@ class RADIOSITY_OT_bake_vertex(RadiosityJobOperator, bpy.types.Operator):
 
 
 def objects_missing_uv(context) -> list:
-    return [ob for ob in pipeline.lightmap_objects(context.scene)
+    """Lightmap objects without their UV map, among those the bake will take (an object the
+    render does not see, or a linked one, is skipped by the bake: it gets no UV map either)."""
+    return [ob for ob in pipeline.lightmap_objects_to_bake(context, context.scene)
             if pipeline.lightmap_uv_name(ob) is None]
 
 

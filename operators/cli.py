@@ -138,7 +138,7 @@ def main(argv) -> int:
         if a.create_uv and operation == "bake_lightmaps":
             from .bake import create_lightmap_uv
             names = set(a.objects or [])
-            for ob in pipeline.lightmap_objects(scene, a.objects):
+            for ob in pipeline.lightmap_objects_to_bake(bpy.context, scene, a.objects):
                 if pipeline.lightmap_uv_name(ob) is None and (not names or ob.name in names):
                     uv = create_lightmap_uv(bpy.context, ob)
                     print(f"radiosity: created UV map {uv!r} on {ob.name}")

@@ -110,7 +110,7 @@ def triangle_polygons(scene, tri_positions: np.ndarray, tri_normals: np.ndarray,
     out = np.full(T, -1, np.int64)
     if T == 0 or scene.n_polygons == 0:
         return out
-    d = PROBE_OFFSET_REL * scene.size
+    d = PROBE_OFFSET_REL * scene.offset_scale
     c = tri_positions.mean(axis=1)
     n = tri_normals
     masks = []
@@ -122,7 +122,7 @@ def triangle_polygons(scene, tri_positions: np.ndarray, tri_normals: np.ndarray,
         if len(todo) == 0:
             break
         caster = RayCaster(scene.poly_vertices, scene.poly_nverts, mask=mask,
-                           scene_size=scene.size)
+                           scene_size=scene.offset_scale)
         t, poly, _, _, _ = caster.intersect(c[todo] + d * n[todo], -n[todo])
         ok = (poly >= 0) & (t <= 2.0 * d)
         out[todo[ok]] = poly[ok]

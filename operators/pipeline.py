@@ -165,6 +165,23 @@ def gathered_objects(core_scene) -> set:
     return {name for name, inst in zip(src.object_original, src.object_is_instance) if not inst}
 
 
+def rendered_object_names(context, scene) -> set:
+    """Names of the objects whose own faces a gather of ``scene`` would take (what the render
+    sees), from the evaluated depsgraph, before any gather: to leave the others alone early."""
+    from .gather import _render_visible_collections, _renders
+    dg = _depsgraph_of(context, scene)
+    cols = _render_visible_collections(dg.view_layer)
+    return {(inst.object.original or inst.object).name for inst in dg.object_instances
+            if not inst.is_instance and _renders(inst, cols)}
+
+
+def lightmap_objects_to_bake(context, scene, names=None) -> list:
+    """:func:`lightmap_objects` without those a bake would skip (not rendered, linked)."""
+    seen = rendered_object_names(context, scene)
+    return [ob for ob in lightmap_objects(scene, names)
+            if bake_skip_reason(ob, seen, writes_mesh=False) is None]
+
+
 def bake_skip_reason(ob, gathered: set, writes_mesh: bool) -> Optional[str]:
     """Why ``ob`` cannot be baked (None if it can): results would be black or lost."""
     if ob.library is not None or (writes_mesh and not ob.data.is_editable):
@@ -314,6 +331,14 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
             if not obs:
                 raise SceneError("no object has a lightmap enabled (Object Properties > Radiosity "
                                  "Lightmap > Bake Lightmap)")
+            kept = []
+            for ob in obs:                 # skipped objects first: they need no UV map
+                why = bake_skip_reason(ob, gathered, writes_mesh=False)
+                if why:
+                    skip(ob, why)
+                else:
+                    kept.append(ob)
+            obs = kept
             no_uv = [ob.name for ob in obs if lightmap_uv_name(ob) is None]
             if no_uv:
                 raise SceneError(f"no lightmap UV map on {', '.join(no_uv)}: add one, or let Bake "
@@ -323,10 +348,6 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
                 raise SceneError(f"lightmap resolution must be at least 4 texels, got "
                                  f"{res_override}")
             for ob in obs:
-                why = bake_skip_reason(ob, gathered, writes_mesh=False)
-                if why:
-                    skip(ob, why)
-                    continue
                 lm = ob.radiosity_lightmap
                 m = read_mesh(ob, depsgraph, uv_name=lightmap_uv_name(ob))
                 prep.lightmaps.append((m, int(lm.resolution if res_override is None
@@ -409,7 +430,7 @@ def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
             check_cancel(cancel)
             tri_poly = triangle_polygons(prep.core_scene, m.tri_positions, m.tri_face_normals,
                                          m.object_name)
-            pts, nrm, poly = corner_points(m, tri_poly, prep.core_scene.size)
+            pts, nrm, poly = corner_points(m, tri_poly, prep.core_scene.offset_scale)
             rad = np.zeros((len(pts), 3), np.float64)
             ok = poly >= 0
             stats = {}

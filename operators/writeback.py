@@ -22,10 +22,18 @@ def set_linear(img) -> None:
             return
 
 
+#: Device names Windows reserves (with any extension), case-insensitively.
+_WINDOWS_RESERVED = {"CON", "PRN", "AUX", "NUL", *(f"COM{i}" for i in range(1, 10)),
+                     *(f"LPT{i}" for i in range(1, 10))}
+
+
 def safe_filename(name: str) -> str:
     """``name`` as a file name on every platform: letters of any script kept; path separators,
-    characters Windows forbids and control characters replaced by ``_``."""
+    characters Windows forbids and control characters replaced by ``_``; a name Windows
+    reserves for a device (``CON``, ``nul.x``, ``COM1``...) gets a ``_`` suffix."""
     out = re.sub(r'[\x00-\x1f\x7f<>:"/\\|?*]+', "_", name).strip(" .")
+    if out.split(".")[0].upper() in _WINDOWS_RESERVED:
+        out += "_"
     return out or "object"
 
 

@@ -112,6 +112,8 @@ def test_lightmap_files_are_one_per_object_whatever_the_names(room):
     wb = ext_module("operators.writeback")
     assert wb.unique_filenames(["Wall 1", "Wall_1", "A:B", "A_B", "wall 1", "a/b", ".."]) == [
         "Wall 1", "Wall_1", "A_B", "A_B_2", "wall 1_2", "a_b_3", "object"]
+    assert wb.unique_filenames(["CON", "nul", "Com1", "aux.left", "Console"]) == [
+        "CON_", "nul_", "Com1_", "aux.left_", "Console"]
 
 
 def test_a_saved_render_image_is_kept_for_the_nodes_that_use_it(room, tmp_path):
@@ -160,6 +162,19 @@ def test_the_output_folder_check_leaves_no_folder_behind(room, tmp_path):
     assert (tmp_path / "new" / "deeper" / "render.exr").exists()
 
 
+def test_bake_probe_rays_are_local_with_an_object_far_away(ext):
+    # Two boards 0.3 m apart and a 1 cm quad 10 km away: each board's triangles must map to
+    # their own polygon (the probe started 1 m above them, relative to the bounding box).
+    Scene = ext_module("core.scene").Scene
+    boards = np.array([[[0, 0, z], [1, 0, z], [1, 1, z], [0, 1, z]] for z in (0.0, 0.3)], float)
+    far = np.array([[[1e4, 0, 0], [1e4, 0.01, 0], [1e4, 0.01, 0.01], [1e4, 0, 0.01]]], float)
+    sc = Scene.from_polygons(np.concatenate([boards, far]), reflectance=0.5)
+    tri = boards[:, [0, 1, 2]]                                        # one triangle per board
+    up = np.tile([0.0, 0.0, 1.0], (2, 1))
+    got = ext_module("operators.meshdata").triangle_polygons(sc, tri, up, None)
+    assert got.tolist() == [0, 1]
+
+
 # ------------------------------------------------------------------------------ what gets baked
 def test_meshes_the_solution_never_saw_are_skipped_with_a_message(room):
     from blender_conftest import grid_quads, material, quad_object
@@ -180,6 +195,21 @@ def test_meshes_the_solution_never_saw_are_skipped_with_a_message(room):
     _, err = run_op("bake_lightmaps", create_missing_uv=True)
     assert err is not None and "no lightmap to bake" in err and "Prop: it is not rendered" in err
     assert prop.radiosity_lightmap.image is None
+
+
+def test_a_skipped_lightmap_object_gets_no_uv_map_and_blocks_nothing(room):
+    from blender_conftest import grid_quads, material, quad_object
+    hidden = quad_object("Hidden", grid_quads(1, half=0.3, z=0.2), material("Grey"), uv=False)
+    hidden.hide_render = True
+    lightmap_on(hidden)
+    lightmap_on(bpy.data.objects["Floor"])
+    res, err = run_op("bake_lightmaps")                 # no UV map on Hidden: not a blocker
+    assert res == {'FINISHED'}, err
+    assert any(w.startswith("Hidden: it is not rendered") for w in stats(room)["warnings"])
+    res, err = run_op("bake_lightmaps", create_missing_uv=True)
+    assert res == {'FINISHED'}, err
+    assert len(hidden.data.uv_layers) == 0                # not unwrapped for nothing
+    assert hidden.radiosity_lightmap.image is None
 
 
 def test_selected_only_with_no_mesh_selected_bakes_nothing(room):
