@@ -335,12 +335,20 @@ class Scene:
         the surfaces that need the offsets are the room's; for compact scenes (every shared
         scene: diagonal / sqrt(area) is 0.7-1.4) this is the diagonal itself."""
         from .geometry import polygon_normals_areas
+        # cached for these vertex arrays (it is asked per mesh and per ray caster of a bake);
+        # the cache holds the arrays themselves, so a new array is never taken for them
+        cached = getattr(self, "_offset_scale_cache", None)
+        if (cached is not None and cached[0] is self.poly_vertices
+                and cached[1] is self.poly_nverts):
+            return cached[2]
         d = self.size
         if self.n_polygons == 0:
             return d
         _, area = polygon_normals_areas(self.poly_vertices, self.poly_nverts)
         a = float(np.nansum(area))
-        return min(d, OFFSET_AREA_FACTOR * np.sqrt(a)) if a > 0 else d
+        out = min(d, OFFSET_AREA_FACTOR * np.sqrt(a)) if a > 0 else d
+        self._offset_scale_cache = (self.poly_vertices, self.poly_nverts, out)
+        return out
 
     @property
     def has_light(self) -> bool:
