@@ -50,6 +50,11 @@ class SceneError(ValueError):
     """Bad input that the user must fix; the message is meant for the user."""
 
 
+def _names_at(names, index) -> list:
+    """The sorted distinct ``names[i]`` for the indices ``index`` that are in range."""
+    return sorted({names[i] for i in index if 0 <= i < len(names)})
+
+
 def _n_polygons(n: int) -> str:
     return f"{n} polygon" if n == 1 else f"{n} polygons"
 
@@ -357,9 +362,7 @@ class Scene:
 
     def _objects_of(self, bad) -> str:
         """The names of the objects holding the polygons ``bad`` (mask), for messages."""
-        names = sorted({self.object_names[i] for i in self.poly_object[bad]
-                        if 0 <= i < len(self.object_names)})
-        return ', '.join(names) or 'the scene'
+        return ', '.join(_names_at(self.object_names, self.poly_object[bad])) or 'the scene'
 
     def validate(self) -> None:
         """Raise :class:`SceneError` with a user-facing message for input the core cannot solve.
@@ -409,8 +412,7 @@ class Scene:
             self.camera.validate()
         over = np.any(np.asarray(self.poly_reflectance) > 1, axis=1)
         if over.any():
-            mats = sorted({self.material_names[i] for i in self.poly_material[over]
-                           if 0 <= i < len(self.material_names)})
+            mats = _names_at(self.material_names, self.poly_material[over])
             where = ("material" + ("s " if len(mats) > 1 else " ")
                      + ", ".join(f"'{m}'" for m in mats)) if mats else "the scene"
             msg = (f"reflectance above 1 in {where} ({_n_polygons(int(over.sum()))}) is clipped "
@@ -473,14 +475,16 @@ class Scene:
         rad = rad.astype(np.float64, copy=False)
         px = rad.reshape(-1, 3)
         what = "world (sky) colour" if rad.ndim == 1 else "world (sky) map"
+
+        def where(bad):
+            return "" if rad.ndim == 1 else f" in {int(bad.sum())} of {len(px)} pixels"
+
         bad = ~np.all(np.isfinite(px), axis=1)
         if bad.any():
-            where = "" if rad.ndim == 1 else f" in {int(bad.sum())} of {len(px)} pixels"
-            raise SceneError(f"NaN or infinite radiance in the {what}{where}")
+            raise SceneError(f"NaN or infinite radiance in the {what}{where(bad)}")
         bad = np.any(px < 0, axis=1)
         if bad.any():
-            where = "" if rad.ndim == 1 else f" in {int(bad.sum())} of {len(px)} pixels"
-            raise SceneError(f"negative radiance in the {what}{where} (min {px.min():.4g}): "
+            raise SceneError(f"negative radiance in the {what}{where(bad)} (min {px.min():.4g}): "
                              "the world must not emit negative light")
 
     # ------------------------------------------------------------------ persistence

@@ -613,15 +613,20 @@ class _BlackSurfaces:
     never build this, and their balances are as before, bit for bit.
     """
 
-    def __init__(self, dark, rho, emission, rs, ss, ws, target, side=None, area=None, leaf=None):
+    def __init__(self, dark, rho, emission, rs, ss, ws, target, side, area, leaf):
         silent_share, black_share = dark
-        self.side, self.area, self.leaf = side, area, leaf
+        # per leaf: its polygon side and its area weight in the side's sums
+        self._side = np.maximum(side, 0)
+        self._weight = np.where(leaf & (side >= 0), area, 0.0)
+        self._n_sides = int(self._side.max()) + 1 if len(side) else 0
         self.black_node = rho.max(axis=1) <= 0
         silent_node = self.black_node & (emission.max(axis=1) <= 0)
         self.ws_lit = np.where(silent_node[ss], 0.0, ws)          # from sides that can radiate
         self.ws_reflecting = np.where(self.black_node[rs], 0.0, ws)   # to sides that reflect
-        self.target_lit = target - silent_share
-        self.reflecting_share = 1.0 - black_share
+        # what the links must cover, summed per side: the hemisphere's share that sides which
+        # can radiate cover, and the share of what a leaf sends that reaches reflecting ones
+        self.lit_side = self._on_side(target - silent_share)
+        self.reflecting_side = self._on_side(1.0 - black_share)
         # the limits apply only on sides whose rays met such sides: a black polygon elsewhere
         # (an Emission-shader lamp is black, so is an object in another room) changes nothing
         self.silent_seen = self._on_side(silent_share) > 0
@@ -629,20 +634,18 @@ class _BlackSurfaces:
 
     def _on_side(self, x):
         """Per node: the area-weighted sum of ``x`` over the leaves of its polygon side."""
-        sel = self.leaf & (self.side >= 0)
-        k = np.maximum(self.side, 0)
-        ns = int(k.max()) + 1 if len(k) else 0
-        return np.bincount(k, weights=np.where(sel, self.area, 0.0) * x, minlength=ns)[k]
+        sums = np.bincount(self._side, weights=self._weight * x, minlength=self._n_sides)
+        return sums[self._side]
 
-
-    def raise_limit(self, wanted, have, seen):
-        """Per leaf: at least 1, and ``wanted / have`` where that is larger (inf where have is
-        0, or where ``seen`` is False), both summed over the leaves of a polygon side
-        (area-weighted): 16 rays per leaf measure a share of 0.2 within +-0.1, a side's leaves
-        together within a few %."""
-        W, Hv = self._on_side(wanted), self._on_side(have)
+    def raise_limit(self, wanted_side, have, seen):
+        """Per leaf: at least 1, and ``wanted_side / have`` where that is larger (inf where
+        have is 0, or where ``seen`` is False), ``have`` summed over the leaves of a polygon
+        side as ``wanted_side`` is (area-weighted): 16 rays per leaf measure a share of 0.2
+        within +-0.1, a side's leaves together within a few %."""
+        Hv = self._on_side(have)
         with np.errstate(divide="ignore", invalid="ignore"):
-            lim = np.where(Hv > 0, np.maximum(W / np.where(Hv > 0, Hv, 1.0), 1.0), np.inf)
+            lim = np.where(Hv > 0, np.maximum(wanted_side / np.where(Hv > 0, Hv, 1.0), 1.0),
+                           np.inf)
         return np.where(seen, lim, np.inf)
 
 
@@ -690,7 +693,7 @@ class _RowScales:
             xc = np.where(pos, np.clip(self.target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
             if self.black is not None:
                 lit = self._row(self.black.ws_lit, col)
-                xc = np.minimum(xc, self.black.raise_limit(self.black.target_lit, lit,
+                xc = np.minimum(xc, self.black.raise_limit(self.black.lit_side, lit,
                                                            self.black.silent_seen))
             rr = self.rho_max * row
             cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
@@ -729,9 +732,9 @@ def _balance_rows_and_columns(rows, area):
         c = arriving(ws)
         with np.errstate(divide="ignore", invalid="ignore"):
             up = np.clip(col / np.where(c > 0, c, 1.0), 0.5, 2.0)
-            if rows.black is not None and getattr(rows.black, "limit_columns", True):
+            if rows.black is not None:
                 # raised at most to what reaching the reflecting receivers needs
-                limit = rows.black.raise_limit(rows.black.reflecting_share,
+                limit = rows.black.raise_limit(rows.black.reflecting_side,
                                                arriving(rows.black.ws_reflecting),
                                                rows.black.black_seen)
                 up = np.minimum(up, col * limit)

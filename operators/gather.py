@@ -613,6 +613,8 @@ class GatherSource:
     object_original: list = field(default_factory=list)
     object_is_instance: list = field(default_factory=list)
     object_matrix: list = field(default_factory=list)
+    #: Why the scene's camera was not gathered (an unsupported kind...), or None.
+    camera_problem: Optional[str] = None
 
 
 def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolution=64):
@@ -806,11 +808,13 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
 
     lamps = _lamps_from_rows(lamp_rows)
     camera = None
+    camera_problem = None
     if sc.camera is not None:
         try:
             camera = gather_camera(dg, sc.camera)
         except SceneError as e:
-            log.warn(str(e))
+            camera_problem = str(e)
+            log.warn(camera_problem)
     if sky is None:
         sky = gather_world(sc, world_resolution, log.warnings)
 
@@ -879,7 +883,8 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
         warnings=log.warnings)
     out.gather_source = GatherSource(
         poly_face=np.concatenate([p.face for p in parts]).astype(np.int32),
-        object_original=originals, object_is_instance=is_inst, object_matrix=matrices)
+        object_original=originals, object_is_instance=is_inst, object_matrix=matrices,
+        camera_problem=camera_problem)
     out.validate()
     log.info(f"gathered {out.n_polygons} polygons ({int((nverts == 3).sum())} triangles, "
              f"{int((nverts == 4).sum())} quads) from {len(names)} objects, {len(lamps)} lamps")

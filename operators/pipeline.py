@@ -157,27 +157,19 @@ def vertex_objects(scene, names=None) -> list:
     return [ob for ob in scene.objects if ob.type == 'MESH' and not ob.hide_render]
 
 
-def gathered_objects(core_scene) -> set:
-    """Names of the objects whose own faces the gather took (not only their instances)."""
-    src = getattr(core_scene, "gather_source", None)
-    if src is None:
-        return set(core_scene.object_names)
-    return {name for name, inst in zip(src.object_original, src.object_is_instance) if not inst}
-
-
-def rendered_object_names(context, scene) -> set:
-    """Names of the objects whose own faces a gather of ``scene`` would take (what the render
-    sees), from the evaluated depsgraph, before any gather: to leave the others alone early."""
+def rendered_object_names(depsgraph) -> set:
+    """Names of the objects whose own faces a gather of the depsgraph takes (what the render
+    sees; :func:`operators.gather._renders`, the gather's own test)."""
     from .gather import _render_visible_collections, _renders
-    dg = _depsgraph_of(context, scene)
-    cols = _render_visible_collections(dg.view_layer)
-    return {(inst.object.original or inst.object).name for inst in dg.object_instances
+    cols = _render_visible_collections(depsgraph.view_layer)
+    return {(inst.object.original or inst.object).name for inst in depsgraph.object_instances
             if not inst.is_instance and _renders(inst, cols)}
 
 
 def lightmap_objects_to_bake(context, scene, names=None) -> list:
-    """:func:`lightmap_objects` without those a bake would skip (not rendered, linked)."""
-    seen = rendered_object_names(context, scene)
+    """:func:`lightmap_objects` without those a bake would skip (not rendered, linked), before
+    any gather: they need no UV map either."""
+    seen = rendered_object_names(_depsgraph_of(context, scene))
     return [ob for ob in lightmap_objects(scene, names)
             if bake_skip_reason(ob, seen, writes_mesh=False) is None]
 
@@ -290,16 +282,16 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
 
     if prep.renders:
         if core_scene.camera is None:
-            why = [w for w in warnings if w.startswith("camera ")]
-            raise SceneError(why[0] if why else "the scene has no camera: add one (or set Scene > "
-                             "Camera) to render")
+            why = getattr(getattr(core_scene, "gather_source", None), "camera_problem", None)
+            raise SceneError(why or "the scene has no camera: add one (or set Scene > Camera) to "
+                             "render")
         prep.camera = core_scene.camera
     elif operation in ("bake_vertex", "bake_lightmaps"):
         vertex = operation == "bake_vertex"
         if objects is not None and not objects:
             raise SceneError("no mesh is selected: select the meshes to bake, or turn off "
                              "Selected Only")
-        gathered = gathered_objects(core_scene)
+        gathered = rendered_object_names(depsgraph)
         skipped = []
 
         def skip(ob, why):

@@ -164,12 +164,11 @@ def write_vertex_colors(results) -> list:
         if len(me.loops) != len(radiance):
             warnings.append(f"{ob.name}: its mesh changed while baking; skipped")
             continue
-        other = me.attributes.get(VERTEX_ATTRIBUTE)
-        if other is not None and me.color_attributes.get(VERTEX_ATTRIBUTE) is None:
+        attr = me.color_attributes.get(VERTEX_ATTRIBUTE)
+        if attr is None and me.attributes.get(VERTEX_ATTRIBUTE) is not None:
             warnings.append(f"{ob.name}: has a non-colour attribute {VERTEX_ATTRIBUTE!r}; "
                             f"skipped (rename it to bake)")
             continue
-        attr = me.color_attributes.get(VERTEX_ATTRIBUTE)
         if attr is not None and (attr.domain != 'CORNER' or attr.data_type != 'FLOAT_COLOR'):
             me.color_attributes.remove(attr)
             attr = None
