@@ -122,15 +122,26 @@ rays too). The correction can make a point's sum negative in rare cases; H is cl
 
 Sampling sequence
 -----------------
-The random offsets -- phi, and the shift of each (point, link)'s targets on the source (C, D,
-E, F alike) -- are not independent from point to point. Each point has an index in a sampling
-sequence (``shade(sequence=...)``; the renderer and the lightmap baker number pixels and
-texels in Z order) and takes ``frac(origin + index * step)`` (:func:`core.sampling.
-sequence_offsets`; one random origin per render): each offset is uniform, so every point's
-estimate is unbiased as above, but neighbouring points take evenly spread offsets, so their
-errors partly cancel in any block of them. Noise of 4 x 4-pixel means, as a share of the mean
-(two seeds): Cornell box C1 0.27 -> 0.22 %, F16 0.44 -> 0.38 %; roomfront C1 0.19 -> 0.15 %,
-F32 0.41 -> 0.37 %; cornell_sphere C1 0.33 -> 0.32 %, F32 0.39 -> 0.36 %.
+The random offsets -- phi, and each ray's target on its source (C, D, E, F alike) -- are not
+independent from point to point. Each point has an index in a sampling sequence
+(``shade(sequence=...)``; the renderer and the lightmap baker number pixels and texels in Z
+order) and a chunk's points are taken in that order. Offsets are ``frac(origin + k * step)``
+(:func:`core.sampling.sequence_offsets`; one random origin per render) with k counted along
+what the offset serves (:func:`core.sampling.rank_among_equal`):
+
+* phi: k = the point's rank among the chunk's points of its leaf, whose CDF they share, so that
+  neighbouring points draw complementary links;
+* targets: k = the ray's rank among the chunk's rays to the same source (C, D: the (point,
+  link) pair's, its R rays stratified within it), so that the rays of neighbouring points to
+  one source are spread over it together, however few of the points draw that source.
+
+Each offset is uniform because the origin is, so every point's estimate is unbiased as above;
+but neighbouring points' errors partly cancel in any block of them. Noise of 4 x 4-pixel means,
+as a share of the mean (two seeds; against numbering targets by the point's own sequence index,
+phi likewise): Cornell box C1 0.23 -> 0.20 %, F16u 0.166 -> 0.148 %, F16 0.35 -> 0.32 %;
+cornell_sphere C1 0.32 -> 0.29 %, F16u 0.250 -> 0.218 %, F16 0.55 -> 0.45 %; roomfront
+C1 0.148 -> 0.135 %, F80u 0.141 -> 0.117 %. (Independent offsets, before any sequence: Cornell
+box C1 0.27 %, roomfront C1 0.19 %.)
 
 Performance
 -----------
@@ -139,7 +150,8 @@ pairs, at most ``settings.chunk_pairs`` each (C and D: pairs x rays), their numb
 :data:`THREADS` (7 chunks on 2 threads left one thread idle for the last); chunks run on the
 threads (numpy and Embree release the GIL). Every random number comes from the render's one
 sequence origin (``default_rng([seed, 0, 1])``) and the points' sequence indices, so results
-are reproducible whatever the thread timing.
+are reproducible whatever the thread timing (though not whatever the chunks: ranks are counted
+within one).
 """
 from __future__ import annotations
 
@@ -152,7 +164,7 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .geometry import shading_normals
-from .sampling import R2_SEQUENCE, sequence_offsets
+from .sampling import R2_SEQUENCE, rank_among_equal, sequence_offsets
 from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
 from .scene import SceneError
@@ -798,7 +810,9 @@ class LocalPass:
             def work(ci):
                 check_cancel(cancel)
                 a, b = chunks[ci]
+                # in sequence order: the rays to each source are numbered in it
                 sel = idx[a:b]
+                sel = sel[np.argsort(seq[sel], kind="stable")]
                 return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
                                               method, settings, seq[sel], origin, draws[sel])
 
@@ -1039,6 +1053,7 @@ class LocalPass:
         t = time.perf_counter()
         inward = None
         if method in "CDEF":
+            sid, slabel = np.unique(esrc, return_inverse=True)     # the entries' sources
             # Ray origins also step into the point's own leaf: a point on the edge it shares
             # with a perpendicular wall would otherwise shoot along that wall's plane.
             inward = nd.centroid[leaves] - x
@@ -1055,7 +1070,10 @@ class LocalPass:
             f = ff_at(rp, re)
             live = f > 0
             rp, re, f = rp[live], re[live], f[live]
-            shift = sequence_offsets(origin[1:], seq[rp], esrc[re])
+            # the pairs of one source numbered in the points' sequence order (see the module
+            # docstring): the neighbours' rays to a source are stratified against one another
+            shift = sequence_offsets(origin[1:], rank_among_equal(slabel[re], len(sid)),
+                                     esrc[re])
             u1, u2 = stratified_pairs(None, len(re), R, shift)
             if method == "D":
                 keep = (efl[re] & PRIMARY) > 0
@@ -1100,8 +1118,9 @@ class LocalPass:
                 lp = inv[pts]                              # each drawing point's leaf
                 ds = np.concatenate([[0], np.cumsum(Np)])
                 j = np.arange(ds[-1]) - np.repeat(ds[:-1], Np)
-                # systematic: one offset per point, from its index in the sampling sequence
-                phi = sequence_offsets(origin[:1], seq[pts])[:, 0]
+                # systematic: one offset per point, consecutive along the points of each leaf in the
+                # sequence order (the leaf's CDF is theirs): neighbours draw complementary links
+                phi = sequence_offsets(origin[:1], rank_among_equal(inv[pts], len(ul)))[:, 0]
                 r = np.repeat(before[lp], Np) + (j + np.repeat(phi, Np)) / np.repeat(Np, Np) \
                     * np.repeat(total[lp], Np)
                 k = np.searchsorted(cdf, r, side="right")
@@ -1125,23 +1144,21 @@ class LocalPass:
                 cast = castg[gi]
                 counts["draws"] = int(len(k))
                 counts["draws_without_ray"] = int((~cast).sum())
-                # The draws of one group aim at a randomly shifted Fibonacci lattice on the
-                # source (each target uniform: unbiased; together well spread).
-                rank = np.arange(len(k)) - np.flatnonzero(brk)[gi]
-                sh = sequence_offsets(origin[1:], seq[gp], esrc[ge])
-                # (mod 1, exactly as np.mod for these non-negative values, without its cost)
-                u1a = (rank + 0.5) / ni[gi] + sh[gi, 0]                 # in (0, 2)
-                u1a -= u1a >= 1.0
-                u2a = rank * 0.6180339887498949 + sh[gi, 1]
-                u2a -= np.floor(u2a)
                 v = Vbar[k]                              # (a new array: fancy indexing)
                 if cast.any():
                     ci = np.nonzero(cast)[0]
                     cg = np.nonzero(castg)[0]
                     at = np.cumsum(castg) - 1            # group -> position among the cast ones
                     gc = gp[cg]
+                    # Each ray's target on its source: the rays to one source numbered in the
+                    # points' sequence order (a point's own draws consecutively), so that
+                    # neighbouring points' rays to it are spread over it together (see the
+                    # module docstring); each target uniform, so unbiased.
+                    kc = k[ci]
+                    uv = sequence_offsets(origin[1:], rank_among_equal(slabel[kc], len(sid)),
+                                          esrc[kc])
                     blocked, valid, wr = self.shadow_rays(x[gc], nrm[gc], esrc[ge[cg]],
-                                                          u1a[ci], u2a[ci], inward[gc],
+                                                          uv[:, 0], uv[:, 1], inward[gc],
                                                           rows=at[gi[ci]])
                     nrays = int(valid.sum())
                     # 1 - weight x blocked: unbiased, and exactly 1 when nothing blocks

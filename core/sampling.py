@@ -70,9 +70,10 @@ def sequence_offsets(origin, sequence, entries=None):
     or :data:`R2_SEQUENCE` (d = 2), ``origin`` (d,) uniform random (one per render).
 
     Each offset is uniform because the origin is, so every estimate stays unbiased point by
-    point; but points with consecutive indices -- neighbours on the film, when the caller
-    numbers them in Z order -- get offsets spread evenly rather than independently (a
-    Cranley-Patterson rotated lattice), so their errors cancel in any block of neighbouring
+    point; but consecutive indices get offsets spread evenly rather than independently (a
+    Cranley-Patterson rotated lattice). The local pass counts the indices along neighbouring
+    points on the film (Z order; per leaf for the CDF offset, per source for the rays'
+    targets, :func:`rank_among_equal`), so their errors cancel in any block of neighbouring
     points instead of adding up. ``entries`` (m,): the source nodes, so that different links'
     patterns differ."""
     origin = np.asarray(origin, np.float64)
@@ -92,6 +93,24 @@ def sequence_offsets(origin, sequence, entries=None):
             c += np.multiply(e, ENTRY_OFFSET[k], out=tmp)
         c -= np.floor(c, out=tmp if tmp is not None else None)
     return out.T
+
+
+def rank_among_equal(keys, n_keys):
+    """Each entry's rank (m,) among the entries of ``keys`` (m,) equal to its own, in the
+    order given: ``[2, 0, 2, 2, 0] -> [0, 0, 1, 2, 1]``. ``keys`` are labels in
+    ``[0, n_keys)``; below 2^16 labels the sort is numpy's radix sort (linear). The local pass
+    numbers the rays to one source this way, in the order of the points' sampling sequence, so
+    that the rays of neighbouring points to that source take consecutive indices of
+    :func:`sequence_offsets`."""
+    keys = np.asarray(keys)
+    if n_keys <= 1 << 16:
+        keys = keys.astype(np.uint16)
+    order = np.argsort(keys, kind="stable")
+    count = np.bincount(keys, minlength=n_keys)
+    first = np.cumsum(count) - count                 # where each label's run starts in order
+    rank = np.empty(len(keys), np.int64)
+    rank[order] = np.arange(len(keys)) - first[keys[order]]
+    return rank
 
 
 def z_order(x, y):

@@ -11,7 +11,7 @@ from core import scenes, solver
 from core.geometry import polygon_normals_areas
 from core.hierarchy import ELEMENT, FULLY_VISIBLE
 from core.local_pass import LocalPass, shade_points
-from core.sampling import points_on_polygons, sequence_offsets, z_order_ranks
+from core.sampling import points_on_polygons, rank_among_equal, sequence_offsets, z_order_ranks
 from core.scene import LAMP_POINT, Lamps, Scene, SceneError, Sky
 from core.settings import Cancelled, LocalPassSettings, SolverSettings
 
@@ -532,11 +532,25 @@ def test_sequence_offsets_are_uniform_and_spread():
     assert len(np.unique((two[:, 0] * 2).astype(int) * 2 + (two[:, 1] * 2).astype(int))) == 4
 
 
+def test_rank_among_equal_counts_along_each_label():
+    keys = np.array([2, 0, 2, 2, 0, 1])
+    assert list(rank_among_equal(keys, 3)) == [0, 0, 1, 2, 1, 0]
+    # the same with labels beyond the radix sort's 16 bits
+    assert list(rank_among_equal(keys * 40_000, 80_001)) == [0, 0, 1, 2, 1, 0]
+    rng = np.random.default_rng(3)
+    k = rng.integers(0, 50, 10_000)
+    r = rank_among_equal(k, 50)
+    for lab in (0, 17, 49):
+        assert list(r[k == lab]) == list(range(int((k == lab).sum())))
+    assert len(rank_among_equal(np.zeros(0, np.int64), 0)) == 0
+
+
 def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
     """A 16 x 16 grid of floor points beside the block, where the emitter is partly hidden,
     shaded with 48 seeds numbered in Z order and numbered at random: the points' own spread is
-    the same (within 10 %), but the means of 4 x 4 blocks spread at least 10 % less in Z order
-    (measured 20 % less for C1 and F4)."""
+    the same (within 10 %), but the means of 4 x 4 blocks spread less in Z order: at least
+    10 % for C1 (measured 20 %), 20 % for F4 (measured 26 %; 20 % when its rays' targets were
+    numbered by the point's index rather than along the rays to each source)."""
     sc, sol = lit_room
     x, n, p = penumbra_grid(sc)
     ix, iy = np.tile(np.arange(16), 16), np.repeat(np.arange(16), 16)
@@ -553,7 +567,8 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
             spread[name] = (runs.std(axis=0).mean(), blocks.std(axis=0).mean())
         assert spread["z"][0] > 0
         assert 0.9 < spread["z"][0] / spread["scrambled"][0] < 1.1, (method, spread)
-        assert spread["z"][1] < 0.9 * spread["scrambled"][1], (method, spread)
+        assert spread["z"][1] < {"F": 0.8, "C": 0.9}[method] * spread["scrambled"][1], \
+            (method, spread)
 
 
 def test_uncertainty_allocation_shares_the_budget_over_points(lit_room):
