@@ -1035,15 +1035,17 @@ class LocalPass:
         fit_row = np.full(Ne, -1, np.int64)
         fit_row[re_] = np.arange(len(re_))
 
+        def fitted_ff(pt, e):
+            return np.clip(np.einsum("mk,mk->m", mono[pt], coefL[fit_row[e]]), 0.0, 1.0)
+
         def ff_at(pt, e):
             """FF of entries e at points pt (arrays of equal length)."""
             f = rfit[e]
             if len(e) and f.all():                       # the common case: no masks
-                return np.clip(np.einsum("mk,mk->m", mono[pt], coefL[fit_row[e]]), 0.0, 1.0)
+                return fitted_ff(pt, e)
             out = np.zeros(len(e))
             if f.any():
-                out[f] = np.clip(np.einsum("mk,mk->m", mono[pt[f]], coefL[fit_row[e[f]]]),
-                                 0.0, 1.0)
+                out[f] = fitted_ff(pt[f], e[f])
             g = ~fitted[e]
             if g.any():
                 out[g] = FFx[pstart[pt[g]] + rank[e[g]]]

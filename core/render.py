@@ -300,26 +300,29 @@ def _edge_pixels(kmin, kmax, W, H, seams=None, base=None, many=None):
     return np.nonzero(edge.ravel())[0]
 
 
-def _clip_square(px, py, U, V, nv):
+def _clip_square(px, py, U, V, nv, lines=None):
     """Exact area and centroid of pixel squares clipped by convex projected polygons.
 
-    px, py (G,) pixel corners; U, V (G, 4) projected vertices (triangles repeat vertex 2); returns
-    area (G,) in pixels and centroid (G, 2). A polygon covering the whole square or lying
-    inside it needs no clipping; the others: Sutherland-Hodgman of the square against each
-    polygon edge, in fixed-size arrays (at most 8 vertices: a square cut by 4 lines).
+    px, py (G,) pixel corners; U, V (G, 4) projected vertices (triangles repeat vertex 2);
+    ``lines``: their :func:`_edge_lines` if the caller has them. Returns area (G,) in pixels
+    and centroid (G, 2). A polygon covering the whole square or lying inside it needs no
+    clipping; the others: Sutherland-Hodgman of the square against each polygon edge, in
+    fixed-size arrays (at most 8 vertices: a square cut by 4 lines).
     """
     G = len(px)
+    lines = _edge_lines(U, V) if lines is None else lines
     if G > CLIP_BLOCK:
         # in blocks: bounds the (G, 16) temporaries below
         out = [_clip_square(px[s:s + CLIP_BLOCK], py[s:s + CLIP_BLOCK], U[s:s + CLIP_BLOCK],
-                            V[s:s + CLIP_BLOCK], nv[s:s + CLIP_BLOCK])
+                            V[s:s + CLIP_BLOCK], nv[s:s + CLIP_BLOCK],
+                            tuple(x[s:s + CLIP_BLOCK] for x in lines))
                for s in range(0, G, CLIP_BLOCK)]
         return np.concatenate([a for a, _ in out]), np.concatenate([c for _, c in out])
     # A polygon that covers the whole square (all four corners inside): area 1, centre (the
     # edge pixels of a small occluder in front of a large wall); only the others are clipped.
     cx4 = np.stack([px, px + 1, px + 1, px], axis=1)
     cy4 = np.stack([py, py, py + 1, py + 1], axis=1)
-    full = (_inside_distance(U, V, nv, cx4, cy4) >= 0).all(axis=1)
+    full = (_inside_distance(U, V, nv, cx4, cy4, lines) >= 0).all(axis=1)
     # A polygon inside the square (a far small one): its own area and centroid.
     within = ~full & ((U >= px[:, None]) & (U <= px[:, None] + 1)
                       & (V >= py[:, None]) & (V <= py[:, None] + 1)).all(axis=1)
@@ -331,7 +334,8 @@ def _clip_square(px, py, U, V, nv):
             area[w], cen[w] = _polygon_area_centroid(U[w], V[w], px[w], py[w])
         rest = np.nonzero(~full & ~within)[0]
         if len(rest):
-            area[rest], cen[rest] = _clip_square(px[rest], py[rest], U[rest], V[rest], nv[rest])
+            area[rest], cen[rest] = _clip_square(px[rest], py[rest], U[rest], V[rest], nv[rest],
+                                                 tuple(x[rest] for x in lines))
         return area, cen
     # Orientation of the projected polygon.
     sa = 0.5 * (U * np.roll(V, -1, axis=1) - np.roll(U, -1, axis=1) * V).sum(axis=1)
@@ -412,11 +416,11 @@ def _edge_lines(U, V):
     return -s * ey, s * ex, np.where(ok, s * (ey * U - ex * V), np.inf)
 
 
-def _inside_distance(U, V, nv, qx, qy):
+def _inside_distance(U, V, nv, qx, qy, lines=None):
     """Signed distance (pixels, > 0 inside) of points from projected convex polygons (M, 4):
     qx, qy (M,) one point per polygon, or (M, k) k points per polygon (each polygon's edge
-    lines, :func:`_edge_lines`, are formed once for its k points)."""
-    a, b, c = _edge_lines(U, V)
+    lines, :func:`_edge_lines`, are formed once for its k points; ``lines``: the caller's)."""
+    a, b, c = _edge_lines(U, V) if lines is None else lines
     if np.ndim(qx) == 2:
         a, b, c = a[:, :, None], b[:, :, None], c[:, :, None]
     dist = None
@@ -679,12 +683,13 @@ def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax, found=None):
         Up, Vp, front = project(tr.camera, sc.poly_vertices[p])
         ok = front.all(axis=1)
         px = (gpix[cand] % W).astype(np.float64); py = (gpix[cand] // W).astype(np.float64)
-        area, cen = _clip_square(px, py, Up, Vp, sc.poly_nverts[p])
+        lines = _edge_lines(Up, Vp)                # once, for the clipping and the test below
+        area, cen = _clip_square(px, py, Up, Vp, sc.poly_nverts[p], lines)
         # Occlusion test: every sample of the pixel deep inside the projection hits the polygon.
         # Pairs (sample, candidate group of the same pixel): samples are grouped by pixel.
         pstart = np.searchsorted(pix, gpix[cand])          # first sample of each candidate's pixel
         si = pstart[:, None] + np.arange(es)[None]          # (candidates, es) its pixel's samples
-        dist = _inside_distance(Up, Vp, sc.poly_nverts[p], U[si], V[si])
+        dist = _inside_distance(Up, Vp, sc.poly_nverts[p], U[si], V[si], lines)
         bad = (dist > EXACT_MARGIN) & (key[si] != gkey[cand][:, None])
         occluded = bad.any(axis=1)
         good = ok & ~occluded & np.isfinite(area)

@@ -84,14 +84,14 @@ def sequence_offsets(origin, sequence, entries=None):
     # One contiguous row per dimension (a (m, d) array's columns are strided: 5x slower),
     # returned transposed as (m, d).
     out = np.empty((d, len(s)))
-    tmp = np.empty(len(s)) if e is not None else None
+    tmp = np.empty(len(s))
     for k in range(d):
         c = out[k]
         np.multiply(s, step[k], out=c)
         c += origin[k]
         if e is not None:
             c += np.multiply(e, ENTRY_OFFSET[k], out=tmp)
-        c -= np.floor(c, out=tmp if tmp is not None else None)
+        c -= np.floor(c, out=tmp)
     return out.T
 
 
