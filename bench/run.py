@@ -89,8 +89,9 @@ F_EXTRA_RAYS = (32, 48)
 #: F also with ``ray_allocation='uncertainty'`` (rays in proportion to a link's contribution
 #: times a ray's standard deviation, not the paper's contribution alone, and shared over the
 #: points by the same measure) at these budgets (means per point), after the extra F
-#: settings. Shown as e.g. "F16u".
-F_UNCERTAINTY_RAYS = (8, 16, 24, 32, 48, 64, 80, 96)
+#: settings. Shown as e.g. "F16u". 56 and 72: roomfront's F crosses C1's noise between 64
+#: and 80, and a coarser grid would compare C with an F noisier than it needs to be.
+F_UNCERTAINTY_RAYS = (8, 16, 24, 32, 48, 56, 64, 72, 80, 96)
 #: Settings rendered a second time with another seed, for their noise (``noise_4x4``: the rms of
 #: the 4x4-block means of the two images' difference over sqrt(2), over the reference's mean),
 #: when the first render took at most NOISE_MAX_SECONDS: C and F estimate the same value, so

@@ -48,7 +48,8 @@ def test_the_local_plan_runs_the_cheapest_C_before_D_and_the_rest_of_C_last(run)
                     ("F", 64), ("E", 64), ("C", 1), ("F", 32), ("F", 48),
                     ("F", 8, "uncertainty"), ("F", 16, "uncertainty"),
                     ("F", 24, "uncertainty"), ("F", 32, "uncertainty"),
-                    ("F", 48, "uncertainty"), ("F", 64, "uncertainty"),
+                    ("F", 48, "uncertainty"), ("F", 56, "uncertainty"),
+                    ("F", 64, "uncertainty"), ("F", 72, "uncertainty"),
                     ("F", 80, "uncertainty"), ("F", 96, "uncertainty"), ("D", 4), ("D", 16),
                     ("D", 64), ("C", 4), ("C", 16), ("C", 64)]
     # F's in-between budgets only where C runs to compare with, and not twice
@@ -57,7 +58,9 @@ def test_the_local_plan_runs_the_cheapest_C_before_D_and_the_rest_of_C_last(run)
                                                ("F", 16, "uncertainty"),
                                                ("F", 24, "uncertainty"), ("F", 32, "uncertainty"),
                                                ("F", 48, "uncertainty"),
-                                               ("F", 64, "uncertainty"), ("F", 80, "uncertainty"),
+                                               ("F", 56, "uncertainty"),
+                                               ("F", 64, "uncertainty"),
+                                               ("F", 72, "uncertainty"), ("F", 80, "uncertainty"),
                                                ("F", 96, "uncertainty"), ("C", 4), ("C", 32)]
     assert run.local_plan("AEF", (4, 16)) == [("A", None), ("F", 4), ("E", 4), ("F", 16),
                                               ("E", 16)]
