@@ -14,8 +14,10 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
 * the **local pass** (``core.render.render_image``) for methods A-F at 4, 16 and 64 rays per
   point (A and B cast no rays, so they run once, ``rays = null``; C also at 1 ray per link, and
   then F at 32 and 48 rays, the budgets where F's error crosses C's, and F with
-  ``ray_allocation='uncertainty'`` at 8, 16, 24, 32, 48, 64 and 96; C1 and those F settings also
-  render a second time with another seed, for their noise),
+  ``ray_allocation='uncertainty'`` at 8, 16, 24, 32, 48, 56, 64, 72, 80 and 96; C1 and those F
+  settings also render a second time with another seed, for their noise, and then C1 and, per
+  allocation, the F with the fewest rays at or below C1's noise render three more times,
+  alternated: the *head-to-head* timing of the comparison at equal noise),
   default 4 camera samples per pixel: seconds, shadow rays per pixel and the errors of
   ``../shared/tools/score.py`` (imported by path: rrmse, rrmse_4x4, p99) against
   ``REF_<scene>.exr``; and F (or E) against C at equal error;
@@ -37,12 +39,13 @@ a setting whose predicted time (from the same method at fewer rays, or Cycles at
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
 through the core's ``cancel`` protocol: both are recorded with a ``status`` other than "ok",
 never hidden. Order inside a scene: Cycles; solve; A, B, then F and E at 4, 16, 64 rays; C at
-1 ray per link (the cheapest C); F at 32, 48, and F (uncertainty) at 8, 16, 24, 32, 48, 64, 96; D at
-4, 16, 64; C at 4, 16, 64.
+1 ray per link (the cheapest C); F at 32, 48, and F (uncertainty) at 8 to 96; the head-to-head;
+D at 4, 16, 64; C at 4, 16, 64.
 
 Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
 has exactly the issue's fields plus ``status``, ``allocation`` (E and F: "contribution" or
-"uncertainty") and ``noise_4x4`` (where measured)), ``latest.md`` (tables), ``error_vs_time.png``
+"uncertainty") and ``noise_4x4`` (where measured); ``head_to_head``: per scene its settings'
+seconds), ``latest.md`` (tables), ``error_vs_time.png``
 (log-log) and the README section between ``<!-- bench:start -->`` and ``<!-- bench:end -->``.
 ``--quick`` writes to ``out/bench-quick/`` and leaves the README alone.
 """
@@ -100,6 +103,11 @@ F_UNCERTAINTY_RAYS = (8, 16, 24, 32, 48, 56, 64, 72, 80, 96)
 NOISE_SETTINGS = {("C", 1, None), ("F", 32, None), ("F", 48, None)} | {
     ("F", r, "uncertainty") for r in F_UNCERTAINTY_RAYS}
 NOISE_MAX_SECONDS = 15.0
+#: After the noise settings: C1 and, per allocation, the F with the fewest rays at or below
+#: C1's noise render this many more times, alternated, so that a slow spell of the shared
+#: machine hits both sides of the comparison at equal noise alike (it moved single ratios by
+#: up to 40 %: the Cornell box 4.3x and 2.6x, roomfront 2.4x and 3.8x in two runs).
+HEAD_TO_HEAD_ROUNDS = 3
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
@@ -308,12 +316,19 @@ def worker_radiosity(a, out):
         **{**base, **{k: st[k] for k in keep if k in st}},
         warnings=[str(w)[:300] for w in st.get("warnings", [])][:20])
     plan = local_plan(a.methods, a.rays)
+    # the head-to-head timing runs after the last noise setting, before D and the costly C
+    last_noise = max((i for i, it in enumerate(plan)
+                      if (it[0], it[1], it[2] if len(it) > 2 else None) in NOISE_SETTINGS),
+                     default=None)
+    noise_runs = {}                                 # (method, rays, alloc) -> (noise, s, ls)
     local_start = time.time()
     cap = max(0.4 * (a.deadline - local_start), 20.0)
     measured = {}                                  # method -> [(rays, seconds), ...]
     ray_cost = {}                                  # method -> [(shadow rays, seconds), ...]
     base_pairs = {}                                # B's time and (point, link) pairs
-    for item in plan:
+    for i_item, item in enumerate(plan):
+        if last_noise is not None and i_item == last_noise + 1:
+            head_to_head(a, sol, cam, noise_runs, out)
         m, r = item[:2]
         alloc = item[2] if len(item) > 2 else None
         rec = dict(method=m, rays=r, spp=spp_default, width=W, height=H,
@@ -369,6 +384,8 @@ def worker_radiosity(a, out):
                 # the same work with another seed: a second timing of the setting
                 rec["seconds_local_repeat"] = time.perf_counter() - t2
                 rec["noise_4x4"] = noise_4x4(img, img2, ref)
+                noise_runs[(m, r, alloc)] = (rec["noise_4x4"],
+                                             min(secs, rec["seconds_local_repeat"]), ls)
             except Exception as e:        # cancelled or failed: the record keeps its errors
                 rec["noise_status"] = f"not measured: {_exc(e)}"
         out("record", **record(a.scene, "radiosity", **rec, seconds_local=secs,
@@ -377,6 +394,51 @@ def worker_radiosity(a, out):
                                **error_fields(s)),
             bias=s["bias"], render_stats={k: v for k, v in rs.items() if isinstance(v, (int, float, str))})
         del img
+    if last_noise is not None and last_noise == len(plan) - 1:
+        head_to_head(a, sol, cam, noise_runs, out)
+
+
+def head_to_head_picks(noise_runs):
+    """The settings of the head-to-head timing: C1 first, then per allocation the E or F
+    with the fewest rays whose noise is at or below C1's (fewest rays, not fastest: a render's
+    time is what is being measured again). [] without C1's noise."""
+    c = noise_runs.get(("C", 1, None))
+    if c is None:
+        return []
+    picks = [("C", 1, None)]
+    for alloc in (None, "uncertainty"):
+        quiet = [k for k, v in noise_runs.items()
+                 if k[0] in "EF" and k[2] == alloc and v[0] <= c[0]]
+        if quiet:
+            picks.append(min(quiet, key=lambda k: (k[1], k[0] == "E")))
+    return picks if len(picks) > 1 else []
+
+
+def head_to_head(a, sol, cam, noise_runs, out):
+    """Render :func:`head_to_head_picks` ``HEAD_TO_HEAD_ROUNDS`` more times, alternated
+    (the same seed and work as their first render), and write their seconds."""
+    from core.render import render_image
+    picks = head_to_head_picks(noise_runs)
+    if not picks:
+        return
+    need = HEAD_TO_HEAD_ROUNDS * sum(noise_runs[k][1] for k in picks)
+    left = a.deadline - time.time()
+    entries = [{"method": k[0], "rays": k[1], "allocation": k[2] or "contribution",
+                "noise_4x4": noise_runs[k][0], "seconds": []} for k in picks]
+    if need > 0.5 * left:
+        out("headtohead", scene=a.scene, entries=entries,
+            status=f"skipped: predicted {need:.0f} s, {max(left, 0):.0f} s left")
+        return
+    try:
+        for _ in range(HEAD_TO_HEAD_ROUNDS):
+            for k, e in zip(picks, entries):
+                t = time.perf_counter()
+                render_image(sol, cam, noise_runs[k][2], cancel=Deadline(a.deadline))
+                e["seconds"].append(time.perf_counter() - t)
+    except Exception as e:                  # cancelled at the deadline, or failed: say so
+        out("headtohead", scene=a.scene, entries=entries, status=f"stopped: {_exc(e)}")
+        return
+    out("headtohead", scene=a.scene, entries=entries, status="ok")
 
 
 def noise_4x4(img1, img2, ref):
@@ -578,6 +640,10 @@ def summary_line(d):
                 f"elements, {d['links']} links, peak {max(d['peak_memory_mb'].values()):.0f} MB")
     if t == "gather":
         return f"{d['scene']:>14} gathered {d['polygons']} polygons in {d['seconds']:.1f} s"
+    if t == "headtohead":
+        parts = [f"{e['method']}{e['rays']}{'u' if e['allocation'] == 'uncertainty' else ''} "
+                 + "/".join(f"{x:.2f}" for x in e["seconds"]) for e in d["entries"]]
+        return f"{d['scene']:>14} head-to-head ({d['status']}): " + ", ".join(parts) + " s"
     if t == "scaling":
         sec = d.get("seconds", {}).get("total")
         return f"  scaling {d['polygons']:>7} polygons: {d['status']}" + (
@@ -666,6 +732,7 @@ def run_benchmark(args):
     print(f"benchmark: {', '.join(args.scenes)}; budget {args.budget_minutes:g} min; "
           f"load average {machine['load_average_start']}; work folder {run.work}", flush=True)
     records, globals_, scaling, gathers, problems, details = [], {}, [], {}, [], []
+    head = {}                                         # scene -> its head-to-head timing
     # The scaling table runs before the last scene, so the last (classroom: the slowest and
     # least predictable) gets whatever the others left.
     blocks = list(args.scenes)
@@ -721,6 +788,8 @@ def run_benchmark(args):
         globals_[name] = gl
         if gl["status"] != "ok":
             problems.append(f"{name}: global pass: {gl['status']}")
+        head.update({name: {k: v for k, v in x.items() if k not in ("type", "time")}
+                     for x in lines if x["type"] == "headtohead"})
         recs = [x for x in lines if x["type"] == "record"]
         for x in recs:
             details.append(_detail(x))
@@ -750,6 +819,7 @@ def run_benchmark(args):
         "budget_seconds": budget,
         "cycles_seed": CYCLES_SEED,
         "records": records,
+        "head_to_head": [head[s] for s in args.scenes if s in head],
         "global_pass": [globals_[s] for s in args.scenes if s in globals_],
         "scaling": scaling,
         "gather": [{k: v for k, v in gathers[s].items() if k not in ("type", "time")}
@@ -882,10 +952,42 @@ def f_against_c(result):
             if quiet:
                 row["match_noise"] = match(c, min(quiet, key=fastest_local), "noise_4x4",
                                            fastest_local)
+                h2h = _head_to_head_match(result, c, quiet, match)
+                if h2h:
+                    row["match_noise"] = h2h
             elif noisy:
                 row["closest_noise"] = min(r["noise_4x4"] for r in noisy)
         out.append(row)
     return out
+
+
+def _head_to_head_match(result, c, quiet, match):
+    """The match at equal noise from the scene's head-to-head timing (:func:`head_to_head`),
+    if it ran for this C: each side timed by the fastest of all its renders (its first two and
+    the alternated rounds), the fastest F of the head-to-head the match. None otherwise."""
+    h = next((x for x in result.get("head_to_head", []) if x.get("scene") == c["scene"]
+              and x.get("status") == "ok"), None)
+    if h is None or not h["entries"]:
+        return None
+    first = h["entries"][0]
+    if (first["method"], first["rays"]) != ("C", c["rays"]):
+        return None
+
+    def key(r):
+        return (r["method"], r["rays"], r.get("allocation") or "contribution")
+    secs = {key(e): e["seconds"] for e in h["entries"]}
+    best = None
+    for f in quiet:
+        if key(f) in secs and secs[key(f)]:
+            t = min(secs[key(f)] + [fastest_local(f)])
+            if best is None or t < best[0]:
+                best = (t, f)
+    if best is None:
+        return None
+    tc = min(secs[key(c)] + [fastest_local(c)])
+    m = match(c, best[1], "noise_4x4", lambda r: tc if r is c else best[0])
+    m["head_to_head_rounds"] = len(secs[key(c)])
+    return m
 
 
 def fastest_local(r):
@@ -969,8 +1071,10 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               "standard deviation, over links and over points: `rays` is the mean per point) "
               "instead of the paper's allocation by contribution. At equal noise both sides "
               "rendered twice, and each side's local seconds are the faster of its two renders "
-              "(C's in brackets; the shared machine only ever slows a render down). Goal of "
-              "issue 5: at least 3×.")
+              "(C's in brackets; the shared machine only ever slows a render down); where the "
+              f"head-to-head ran, C1 and the fewest-ray F of each allocation at ≤ its noise "
+              f"rendered {HEAD_TO_HEAD_ROUNDS} more times, alternated, and each side's seconds "
+              "are the fastest of all its renders. Goal of issue 5: at least 3×.")
     md.append("")
     if not fc:
         md.append("No C setting ran in this run (skipped by the budget: see the records).")
@@ -992,8 +1096,10 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
             n = r.get("match_noise")
             if n:
                 n_cells = (f"{_setting(n)}, {_pct(n['noise_4x4'])}, {n['seconds_local']:.1f} s"
-                           f" (C: {n['c_seconds_local']:.1f} s) | **{n['ratio_local']:.1f}×**"
-                           f" / {n['ratio_total']:.1f}×")
+                           f" (C: {n['c_seconds_local']:.1f} s"
+                           + (f"; head-to-head, {n['head_to_head_rounds']} more alternated "
+                              "renders each" if n.get("head_to_head_rounds") else "")
+                           + f") | **{n['ratio_local']:.1f}×** / {n['ratio_total']:.1f}×")
             elif r.get("c_noise_4x4") is None:
                 n_cells = "– (C's noise not measured) | –"
             else:

@@ -109,3 +109,38 @@ def test_f_against_c_at_equal_noise_times_each_side_by_its_faster_render(run):
     m = rows[0]["match"]
     assert (m["rays"], m["seconds_local"], m["ratio_local"]) == (48, 6.0, pytest.approx(5.0))
     assert run.fastest_local(rec("F", 8, 0.02, 2.0)) == 2.0           # rendered once
+
+
+def test_head_to_head_picks_C1_and_the_fewest_rays_at_its_noise(run):
+    ls = object()
+    noise_runs = {("C", 1, None): (0.0014, 7.0, ls),
+                  ("F", 32, None): (0.0030, 2.0, ls), ("F", 48, None): (0.0013, 2.5, ls),
+                  ("F", 48, "uncertainty"): (0.0016, 2.2, ls),
+                  ("F", 72, "uncertainty"): (0.0012, 2.6, ls),
+                  ("F", 96, "uncertainty"): (0.0011, 3.0, ls)}
+    assert run.head_to_head_picks(noise_runs) == [("C", 1, None), ("F", 48, None),
+                                                  ("F", 72, "uncertainty")]
+    assert run.head_to_head_picks({k: v for k, v in noise_runs.items() if k[0] != "C"}) == []
+    # nothing as quiet as C1: no head-to-head
+    assert run.head_to_head_picks({("C", 1, None): (0.001, 7.0, ls),
+                                   ("F", 32, None): (0.003, 2.0, ls)}) == []
+
+
+def test_f_against_c_at_equal_noise_uses_the_head_to_head_times(run):
+    records = [rec("C", 1, 0.020, 9.0, noise=0.0014, repeat=8.0),
+               rec("F", 72, 0.020, 2.0, noise=0.0012, allocation="uncertainty", repeat=2.9),
+               rec("F", 96, 0.020, 2.4, noise=0.0011, allocation="uncertainty", repeat=2.5)]
+    h2h = {"scene": "s", "status": "ok", "entries": [
+        {"method": "C", "rays": 1, "allocation": "contribution", "seconds": [7.0, 7.5, 7.2]},
+        {"method": "F", "rays": 72, "allocation": "uncertainty", "seconds": [2.6, 2.4, 2.5]}]}
+    # without it: each side's faster of its two renders, the fastest quiet F
+    m = run.f_against_c({"records": records})[0]["match_noise"]
+    assert (m["rays"], m["seconds_local"], m["c_seconds_local"]) == (72, 2.0, 8.0)
+    # with it: the fastest of all renders of each side in it (F96 took no part)
+    m = run.f_against_c({"records": records, "head_to_head": [h2h]})[0]["match_noise"]
+    assert (m["rays"], m["seconds_local"], m["c_seconds_local"]) == (72, 2.0, 7.0)
+    assert m["ratio_local"] == pytest.approx(3.5) and m["head_to_head_rounds"] == 3
+    # a skipped one, or one for another scene, changes nothing
+    for other in ({**h2h, "status": "skipped: predicted 90 s"}, {**h2h, "scene": "t"}):
+        m = run.f_against_c({"records": records, "head_to_head": [other]})[0]["match_noise"]
+        assert m["c_seconds_local"] == 8.0 and "head_to_head_rounds" not in m
