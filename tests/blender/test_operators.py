@@ -159,13 +159,15 @@ def test_settings_overrides_reach_the_core(ext, room):
                                        "visibility_rays": 3, "ray_allocation": "uncertainty"})
     assert (prep.local.method, prep.local.rays, prep.local.seed) == ("C", 7, 5)
     assert prep.local.ray_allocation == "uncertainty"
-    # the panel's setting reaches the core too (the paper's allocation by default)
-    assert pipeline.prepare(bpy.context, room, "solve").local.ray_allocation == "contribution"
-    room.radiosity.ray_allocation = 'UNCERTAINTY'
+    # the panel's setting reaches the core too (the uncertainty allocation by default, not the
+    # core's paper's one)
+    assert pipeline.prepare(bpy.context, room, "solve").local.ray_allocation == "uncertainty"
+    room.radiosity.ray_allocation = 'CONTRIBUTION'
     try:
-        assert pipeline.prepare(bpy.context, room, "solve").local.ray_allocation == "uncertainty"
+        assert pipeline.prepare(bpy.context, room, "solve").local.ray_allocation == \
+            "contribution"
     finally:
-        room.radiosity.ray_allocation = 'CONTRIBUTION'
+        room.radiosity.ray_allocation = 'UNCERTAINTY'
     assert (prep.solver.visibility_rays, prep.solver.seed) == (3, 5)
     with pytest.raises(ValueError, match="unknown settings: bogus"):
         pipeline.prepare(bpy.context, room, "solve", overrides={"bogus": 1})
