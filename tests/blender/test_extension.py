@@ -1,6 +1,7 @@
 """The package installed as a real extension: registration, panels, operators, re-registration."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 
@@ -65,7 +66,9 @@ def test_settings_defaults_match_core(ext, empty_scene):
     s = empty_scene.radiosity
     assert s.method == "F"
     assert s.to_solver_settings() == settings_mod.SolverSettings()
-    assert s.to_local_settings() == settings_mod.LocalPassSettings()
+    # the panel's one deliberate difference: the uncertainty allocation (ui/properties.py)
+    assert s.to_local_settings() == dataclasses.replace(settings_mod.LocalPassSettings(),
+                                                        ray_allocation="uncertainty")
     ob = bpy.data.objects.new("Empty", None)
     assert ob.radiosity_lightmap.enabled is False
     assert ob.radiosity_lightmap.resolution == 128
