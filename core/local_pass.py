@@ -95,8 +95,9 @@ scaled so that the points with D > 0 average ``rays``), D_leaf the sum over its 
 entries of ``lum(B_src) F sqrt(V' (1 - V'))`` with F the link's receiver-averaged form factor --
 Neyman's allocation over points, since a point's variance with its best link allocation goes as
 D^2 / N. Penumbra points draw more, open ones fewer; each point's estimate stays unbiased for any
-N >= 1. 4 x 4 noise of F32 at equal mean rays, % of the image mean: Cornell box 0.16 -> 0.10,
-cornell_sphere (F24) 0.27 -> 0.20, roomfront 0.250 -> 0.234.
+N >= 1. 4 x 4 noise of F32 at equal mean rays, % of the image mean (measured before the rays
+were numbered along the points, below): Cornell box 0.16 -> 0.10, cornell_sphere (F24) 0.27 ->
+0.20, roomfront 0.250 -> 0.234.
 
 The paper's CDF divides by the radiosity stored at the node; here the denominator is the sum of
 the c_i, which is what makes the CDF end at exactly 1 (the stored value is an average and differs
