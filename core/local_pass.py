@@ -95,7 +95,12 @@ scaled so that the points with D > 0 average ``rays``), D_leaf the sum over its 
 entries of ``lum(B_src) F sqrt(V' (1 - V'))`` with F the link's receiver-averaged form factor --
 Neyman's allocation over points, since a point's variance with its best link allocation goes as
 D^2 / N. Penumbra points draw more, open ones fewer; each point's estimate stays unbiased for any
-N >= 1. 4 x 4 noise of F32 at equal mean rays, % of the image mean (measured before the rays
+N >= 1. Points may carry ``weights`` w, their share of the value they are averaged into: the
+renderer passes an edge pixel's coverage shares, so a pixel's value is sum w_g B_g and Neyman's
+allocation is N proportional to w D, with the budget ``rays`` x sum w -- ``rays`` per pixel, not
+per shading point. On the shared scenes (F16u box and sphere, F64u roomfront, on 962e3f0) that cut
+the rays per pixel by 3 / 12 / 15 % and raised the 4 x 4 noise by 1.5 / 3.7 / 4.2 %: the rays
+needed for a given noise (rays x noise^2) fell by 0 / 5 / 8 %. 4 x 4 noise of F32 at equal mean rays, % of the image mean (measured before the rays
 were numbered along the points, below): Cornell box 0.16 -> 0.10, cornell_sphere (F24) 0.27 ->
 0.20, roomfront 0.250 -> 0.234.
 
@@ -743,7 +748,8 @@ class LocalPass:
 
     # ------------------------------------------------------------------ shading
     def shade(self, points, normals, polygons, settings: LocalPassSettings, *, uv=None,
-              reflectance=None, sequence=None, progress=None, cancel=None) -> ShadeResult:
+              reflectance=None, sequence=None, weights=None, progress=None,
+              cancel=None) -> ShadeResult:
         t0 = time.perf_counter()
         validate_local(settings)
         method = str(settings.method).upper()
@@ -751,6 +757,10 @@ class LocalPass:
         normals = np.asarray(normals, np.float64).reshape(-1, 3)
         polygons = np.asarray(polygons, np.int64).reshape(-1)
         N = len(points)
+        if weights is not None:
+            weights = np.asarray(weights, np.float64).reshape(-1)
+            if len(weights) != N or not np.all(np.isfinite(weights) & (weights >= 0)):
+                raise ValueError(f"weights must be {N} finite values >= 0, one per point")
         sol = self.sol
         sides = self.h.sides
         side, leaf = self.locate(points, normals, polygons)
@@ -796,7 +806,8 @@ class LocalPass:
             cost = np.repeat(np.bincount(chain[0], minlength=len(ulv)), ucnt)
             draws = np.zeros(N, np.int64)
             if method in ("E", "F"):
-                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method, chain)
+                wts = None if weights is None else weights[idx]
+                draws[idx] = self.point_draws(leaf[idx], ulv, ucnt, settings, method, chain, wts)
                 stats["draws_per_point_max"] = int(draws.max()) if N else 0
                 # E and F hold draws besides pairs (up to MAX_DRAW_SHARE x rays for a point)
                 cost = cost + draws[idx]
@@ -837,7 +848,7 @@ class LocalPass:
         report(progress, "shade", 1.0)
         return ShadeResult(B, H, stats)
 
-    def point_draws(self, leaves, ul, counts, settings, method, chain=None):
+    def point_draws(self, leaves, ul, counts, settings, method, chain=None, weights=None):
         """E's and F's draws per point (n,) for points on ``leaves`` (n,) (unique ``ul`` with
         ``counts`` points each; the walk prepared for them, :meth:`prepare`; ``chain``: its
         :meth:`chain_walk` of ``ul`` if the caller has it): ``rays`` each,
@@ -850,10 +861,16 @@ class LocalPass:
         sample and get 1 draw outside it). A point gets ``rint(s D)`` clamped to [1,
         ``MAX_DRAW_SHARE`` x ``rays``], the scale s chosen so that the clamped shares average
         ``rays``; the counts depend on the solution only, never on a ray's answer, so each
-        point stays unbiased (every sampled link keeps a probability > 0)."""
+        point stays unbiased (every sampled link keeps a probability > 0).
+
+        ``weights`` (n,) >= 0, optional: each point's share of the value it is averaged into (an
+        edge pixel's coverage share); a point then gets ``rint(s w D)`` and the budget is
+        ``rays`` x the sum of the weights of the points with w D > 0 (see the module docstring).
+        """
         Nr = int(settings.rays)
         if str(settings.ray_allocation) != "uncertainty" or not len(ul):
             return np.full(len(leaves), Nr, np.int64)
+        w = np.ones(len(leaves)) if weights is None else np.asarray(weights, np.float64)
         vl = self.virtual_links()
         lo, wi = self.chain_walk(ul) if chain is None else chain
         ev = self._walk["v"][wi]
@@ -861,27 +878,28 @@ class LocalPass:
         if method == "F":                               # fully visible links draw no ray
             a = np.where((vl["flags"][ev] & FULLY_VISIBLE) > 0, 0.0, a)
         D = np.bincount(lo, weights=np.maximum(a, 0.0), minlength=len(ul))
-        can = np.isfinite(D) & (D > 0)
-        n_can = float(counts[can].sum())
+        Dp = D[np.searchsorted(ul, leaves)] * w                  # each point's weighted D
+        can = np.isfinite(Dp) & (Dp > 0)
+        n_can = float(w[can].sum())
         if n_can == 0:
             return np.full(len(leaves), Nr, np.int64)
-        Dc, cc = D[can], counts[can]
+        Dc = Dp[can]
 
         def mean_draws(s):
-            return float((np.clip(s * Dc, 1, MAX_DRAW_SHARE * Nr) * cc).sum()) / n_can
+            return float(np.clip(s * Dc, 1, MAX_DRAW_SHARE * Nr).sum()) / n_can
 
         # the clamps move the mean: bisect for the scale whose clamped shares average rays
         # (the mean grows with s; below 1 it cannot go, so rays = 1 gives 1 everywhere)
-        lo_s, hi_s = 0.0, Nr * n_can / float((Dc * cc).sum())
+        lo_s, hi_s = 0.0, Nr * n_can / float(Dc.sum())
         while mean_draws(hi_s) < Nr and hi_s < 1e300:
             hi_s *= 2.0
         for _ in range(60):
             mid = 0.5 * (lo_s + hi_s)
             lo_s, hi_s = (mid, hi_s) if mean_draws(mid) < Nr else (lo_s, mid)
         s = lo_s
-        per_leaf = np.ones(len(ul), np.int64)
-        per_leaf[can] = np.clip(np.rint(s * Dc), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
-        return per_leaf[np.searchsorted(ul, leaves)]
+        out = np.ones(len(leaves), np.int64)
+        out[can] = np.clip(np.rint(s * Dc), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
+        return out
 
     def ray_spread(self, V):
         """A shadow ray's standard deviation sqrt(V' (1 - V')) for links of stored visibility V,
@@ -1756,7 +1774,7 @@ def shading_normals_key(scene):
 
 
 def shade_points(solution, points, normals, polygons, settings: LocalPassSettings | None = None, *,
-                 uv=None, reflectance=None, sequence=None, progress=None,
+                 uv=None, reflectance=None, sequence=None, weights=None, progress=None,
                  cancel=None) -> ShadeResult:
     """Radiosity and irradiance at surface points (see the module docstring).
 
@@ -1770,6 +1788,10 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     sequence (N,) int: each point's index in the sampling sequence of :func:`sequence_offsets`
     (default: its index in the arrays). Number points close on the film or in the lightmap
     consecutively (Z order, :func:`core.sampling.z_order_ranks`) and their errors cancel locally.
+    weights (N,) >= 0: each point's share of the value it is averaged into (an edge pixel's
+    coverage share; default 1): under ``ray_allocation='uncertainty'`` E's and F's budget is
+    ``rays`` per unit of weight, shared in proportion to weight x the leaf's spread
+    (:meth:`LocalPass.point_draws`); ignored otherwise.
 
     Returns a :class:`ShadeResult`; ``stats`` holds the method, points, pairs (point, link)
     and how their form factors were found (``pairs_interpolated`` through the fits,
@@ -1799,8 +1821,8 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     none = poly < 0
     if not none.any():
         return lp.shade(points, normals, polygons, settings or LocalPassSettings(), uv=uv,
-                        reflectance=reflectance, sequence=sequence, progress=progress,
-                        cancel=cancel)
+                        reflectance=reflectance, sequence=sequence, weights=weights,
+                        progress=progress, cancel=cancel)
     # Points on no polygon: shade the others (each keeping its index in the sampling sequence)
     # and give these zeros.
     on = np.nonzero(~none)[0]
@@ -1811,6 +1833,7 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     seq = np.arange(n_points) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
     res = lp.shade(rows(points, 3), rows(normals, 3), poly[on], settings or LocalPassSettings(),
                    uv=rows(uv, 2), reflectance=rows(reflectance, 3), sequence=seq[on],
+                   weights=None if weights is None else np.asarray(weights).reshape(-1)[on],
                    progress=progress, cancel=cancel)
     B = np.zeros((n_points, 3), np.asarray(res.radiosity).dtype)
     H = np.zeros((n_points, 3), np.asarray(res.irradiance).dtype)

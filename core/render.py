@@ -28,6 +28,8 @@ Coverage and shading are decoupled
    pixels; the exact clipped region's centroid, or the mean of the group's samples), computed
    exactly in float64 by intersecting that camera ray with the polygon's plane and clamped into
    the polygon. Textured materials use the mean texture reflectance over the group's samples.
+   Each group's share is also its weight in E's and F's ray budget under the uncertainty
+   allocation (:data:`PIXEL_WEIGHTED_DRAWS`): ``rays`` per pixel, not per group.
 4. **Compose** -- pixel = sum over its groups of share x radiance; world samples see the sky.
 
 A pixel inside one polygon costs one local-pass evaluation however many samples found it.
@@ -56,6 +58,10 @@ EDGE_SAMPLES = 16
 #: Camera samples of edge pixels whose remaining share is split among two or more groups by
 #: their samples alone (an occluded polygon beside the world, say): a 16 x 16 grid.
 MIXED_SAMPLES = 256
+#: E and F under the uncertainty allocation: the groups of an edge pixel share its ray budget
+#: in proportion to their coverage x their leaf's spread (``weights`` of
+#: :func:`core.local_pass.shade_points`). False: each group draws as a whole pixel would.
+PIXEL_WEIGHTED_DRAWS = True
 
 #: Candidate groups clipped against their pixel at once (bounds the temporaries).
 CLIP_BLOCK = 1 << 13
@@ -602,7 +608,8 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     rho_override = np.concatenate(g_rho)[shade] if g_rho is not None else None
     t = time.perf_counter()
     res = shade_points(solution, pts, nrm, poly[shade], settings, reflectance=rho_override,
-                       sequence=zseq, progress=progress, cancel=cancel)
+                       sequence=zseq, weights=g_w[shade] if PIXEL_WEIGHTED_DRAWS else None,
+                       progress=progress, cancel=cancel)
     t_shade = time.perf_counter() - t
     rad = res.radiosity / np.pi * g_w[shade, None]
     for c in range(3):

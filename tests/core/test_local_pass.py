@@ -485,11 +485,14 @@ def test_E_and_F_are_unbiased_estimates_of_C(lit_room):
     np.add.at(se_c, lo, (Bsrc * Fp) ** 2 * 0.25 / R)
     se_c = np.sqrt(se_c)
     Bm = shade(sol, x, n, p, "B").irradiance.mean(axis=1)
-    for method, alloc in (("E", "contribution"), ("F", "contribution"), ("E", "uncertainty"),
-                          ("F", "uncertainty")):
-        runs = np.array([shade(sol, x, n, p, method, rays=8, seed=s,
-                               ray_allocation=alloc).irradiance.mean(axis=1)
-                         for s in range(160)])
+    # the last: draws shared by weights (as an edge pixel's groups by coverage), 8 per unit
+    wts = np.where(np.arange(len(x)) % 3 == 0, 0.2, 1.0)
+    for method, alloc, w in (("E", "contribution", None), ("F", "contribution", None),
+                             ("E", "uncertainty", None), ("F", "uncertainty", None),
+                             ("F", "uncertainty", wts)):
+        runs = np.array([shade_points(sol, x, n, p, LocalPassSettings(
+            method=method, rays=8, seed=s, ray_allocation=alloc), weights=w)
+            .irradiance.mean(axis=1) for s in range(160)])
         mean = runs.mean(axis=0)
         se = runs.std(axis=0, ddof=1) / np.sqrt(len(runs))
         z = np.abs(mean - C) / np.sqrt(se ** 2 + se_c ** 2 + 1e-30)
@@ -614,6 +617,40 @@ def test_uncertainty_allocation_shares_the_budget_over_points(lit_room):
             else:
                 assert made["uncertainty"] == pytest.approx(made["contribution"], rel=0.03), \
                     (method, rays, made)
+
+
+def test_uncertainty_allocation_shares_the_budget_by_weight(lit_room):
+    """Points with ``weights`` (an edge pixel's groups, by coverage): the budget is ``rays`` per
+    unit of weight (the draws of the points with something to sample sum to 16 x their weights
+    within 5 %; measured E +1.1 %, F +2.9 %), a point's draws go as its weight (the same
+    penumbra points at weight 1/4 draw a quarter as often, within 15 %, measured 0.251 and
+    0.250; rounding and the floor of 1 move it), a point of weight 0 still draws once, and
+    weights of 1 change nothing; bad weights are refused."""
+    sc, sol = lit_room
+    xp, n_p, pp = penumbra_grid(sc)
+    x, n, p = np.vstack([xp, xp]), np.vstack([n_p, n_p]), np.concatenate([pp, pp])
+    w = np.concatenate([np.ones(len(xp)), np.full(len(xp), 0.25)])
+    w[0] = 0.0
+    lp = LocalPass(sol)
+    _, leaf = lp.locate(x, n, p)
+    ul, cnt = np.unique(leaf, return_counts=True)
+    for method in ("E", "F"):
+        st = LocalPassSettings(method=method, rays=16, ray_allocation="uncertainty")
+        res = lp.shade(x, n, p, st, weights=w)               # (prepares the walk)
+        d = lp.point_draws(leaf, ul, cnt, st, method, weights=w)
+        assert d.min() >= 1 and d[0] == 1
+        assert d[1:].sum() == pytest.approx(16 * w[1:].sum(), rel=0.05), (method, d.sum())
+        k = len(xp)
+        assert d[k + 1:].sum() == pytest.approx(0.25 * d[1:k].sum(), rel=0.15), method
+        assert np.array_equal(lp.point_draws(leaf, ul, cnt, st, method),
+                              lp.point_draws(leaf, ul, cnt, st, method, weights=np.ones(len(x))))
+        assert res.stats["draws"] == d.sum()
+        # the paper's allocation ignores weights: exactly rays per point
+        fixed = LocalPassSettings(method=method, rays=16)
+        assert shade_points(sol, x, n, p, fixed, weights=w).stats["draws"] == 16 * len(x)
+    for bad in (w[:-1], np.where(w == 1, -1.0, w), np.where(w == 1, np.nan, w)):
+        with pytest.raises(ValueError, match="weights"):
+            shade_points(sol, x, n, p, st, weights=bad)
 
 
 def test_uncertainty_allocation_lowers_F_s_noise_at_equal_rays(lit_room):

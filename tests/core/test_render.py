@@ -252,6 +252,25 @@ def test_no_seams_at_polygon_edges():
     assert np.all(lum >= lo * 0.97 - floor), np.argwhere(lum < lo * 0.97 - floor)
 
 
+def test_uncertainty_draws_are_rays_per_pixel_not_per_group(cornell_small, monkeypatch):
+    """F under the uncertainty allocation: an edge pixel's groups share the pixel's budget by
+    coverage, so the image draws at most 16 times per pixel (measured 13.5: groups with nothing
+    to sample draw once, outside the budget) although it has more groups than pixels; with the
+    groups drawing as whole pixels (PIXEL_WEIGHTED_DRAWS off) it draws more than 16 per pixel
+    (measured 16.4) and at least 10 % more in all (measured 22 %), for the same estimate (image
+    means within 1 %)."""
+    sc, sol = cornell_small
+    s = LocalPassSettings(method="F", rays=16, ray_allocation="uncertainty")
+    img, st = render.render_image(sol, sc.camera, s)
+    assert st["shading_points"] > 1.05 * st["pixels_shaded"]
+    assert st["draws"] <= 16 * st["pixels_shaded"]
+    monkeypatch.setattr(render, "PIXEL_WEIGHTED_DRAWS", False)
+    img2, st2 = render.render_image(sol, sc.camera, s)
+    assert st2["draws"] > 16 * st2["pixels_shaded"]
+    assert st2["draws"] > 1.1 * st["draws"]
+    assert img.mean() == pytest.approx(img2.mean(), rel=0.01)
+
+
 def test_pixel_subset_matches_the_full_image_and_statistics(cornell_small):
     sc, sol = cornell_small
     s = LocalPassSettings(method="F", rays=4)
