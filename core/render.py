@@ -12,10 +12,12 @@ Coverage and shading are decoupled
 2. **Edges** -- a pixel is an edge pixel when its samples disagree *or any of its 8 neighbours
    saw something else* (an edge that runs close to a pixel border is missed by the pixel's own
    samples but not by its neighbours'). Keys that differ only across a *smooth seam* (two
-   facets of one smooth-shaded surface, :func:`smooth_seams`) do not make an edge: the shading is
-   continuous there (a smooth sphere's facets cost the edge pass 40 % of its pixels before), and a
-   pixel whose samples saw three keys or more always is one. Edge pixels are resampled with
-   :data:`EDGE_SAMPLES` rays.
+   facets of one smooth-shaded surface, or two coplanar flat polygons of one surface,
+   :func:`smooth_seams`) do not make an edge: the shading is continuous there (a smooth sphere's
+   facets cost the edge pass 40 % of its pixels before; on roomfront the coplanar seams were
+   25 % of its edge pixels), and a pixel whose samples saw three keys or more always is one.
+   A pixel across a seam is shaded at its centre, on the polygon its centre's ray hits. Edge
+   pixels are resampled with :data:`EDGE_SAMPLES` rays.
    Each (pixel, key) pair is a *group*. Its share of the pixel is, where possible, **exact**: the
    polygon is projected onto the film and clipped against the pixel square (a convex polygon
    clipped by a square); the exact area is used when every sample that falls inside that
@@ -205,12 +207,16 @@ def smooth_seams(scene):
 
     Shading is continuous across such a seam -- it is no more a discontinuity than an element
     boundary inside a polygon -- so a pixel that straddles one needs no exact coverage: the
-    facets of a smooth-shaded sphere are not edges. Flat shading (no ``poly_vertex_normals``)
-    has no smooth seams."""
+    facets of a smooth-shaded sphere are not edges. With flat shading (no
+    ``poly_vertex_normals``) each corner's normal is its polygon's, so the seams are the edges
+    between coplanar polygons of one surface: a wall or a table top built of several quads."""
     vn = getattr(scene, "poly_vertex_normals", None)
     P = int(scene.n_polygons)
-    if vn is None or P < 2:
+    if P < 2:
         return np.zeros(0, np.int64)
+    normal, _ = scene.poly_normals_areas()
+    if vn is None:
+        vn = np.repeat(np.asarray(normal, np.float64)[:, None, :], 4, axis=1)
     V = np.ascontiguousarray(scene.poly_vertices, np.float64).reshape(-1, 3) + 0.0   # -0 -> +0
     _, vid = np.unique(V, axis=0, return_inverse=True)
     vid = vid.reshape(P, 4)
@@ -239,7 +245,6 @@ def smooth_seams(scene):
     vn = np.asarray(vn, np.float64)
     for c_p, c_q in ((ca[same], ca[same + 1]), (cb[same], cb[same + 1])):
         ok &= np.abs(vn[p, c_p] - vn[q, c_q]).max(axis=1) <= 1e-5
-    normal, _ = scene.poly_normals_areas()
     ok &= np.einsum("ij,ij->i", normal[p], normal[q]) > 0
     for attr in _SEAM_ATTRS:
         a = np.asarray(getattr(scene, attr))
@@ -531,9 +536,18 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     is_edge = np.zeros(npx, bool); is_edge[edge] = True
     edge = edge[wanted[edge]]
     inner = np.nonzero(~is_edge & wanted)[0]
-    # Interior pixels: one group each, at the pixel centre.
+    # Interior pixels: one group each, at the pixel centre. One that straddles a seam (two
+    # keys) takes the polygon its centre's ray hits: with the other one the point would be
+    # clamped onto the seam, up to half a pixel from the centre (in a steep gradient a 2 x
+    # error on roomfront's ceiling).
+    ikey = kmin[inner].copy()
+    split = np.nonzero(kmax[inner] != ikey)[0]
+    if len(split):
+        cp = inner[split]
+        kc, _, _ = tr.trace((cp % W + 0.5) / W, (cp // W + 0.5) / H)
+        ikey[split] = np.where(kc == kmax[cp], kc, ikey[split])
     g_pix = [inner]
-    g_key = [kmin[inner]]
+    g_key = [ikey]
     g_w = [np.ones(len(inner))]
     g_film = [np.stack([inner % W + 0.5, inner // W + 0.5], 1)]
     g_sky = [sky_sum[inner] / spp] if sky_sum is not None else None

@@ -416,7 +416,7 @@ def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are(monkeyp
     nv = np.r_[snv, 4]
     sc = Scene.from_polygons(q, nverts=nv, reflectance=0.5,
                              lamps=Lamps().add(LAMP_POINT, position=(1.0, 0.5, 2.0), intensity=(20, 20, 20)))
-    assert len(render.smooth_seams(sc)) == 0         # no vertex normals: flat shading, no seams
+    assert len(render.smooth_seams(sc)) == 0         # flat shading: no two facets coplanar
     nrm, _ = sc.poly_normals_areas()
     corner = np.concatenate([vn, np.repeat(nrm[-1][None, None], 4, 1)])
     sc.poly_vertex_normals = corner
@@ -448,6 +448,33 @@ def test_smooth_seams_are_not_edges_but_silhouettes_and_flat_creases_are(monkeyp
     sc.poly_vertex_normals = corner
     sc.poly_material = np.zeros(len(q), np.int64); sc.poly_material[40] = 1
     assert len(render.smooth_seams(sc)) == len(seams) - 2 * 4
+
+
+def test_coplanar_flat_polygons_meet_at_seams_shaded_at_the_pixel_centre(monkeypatch):
+    """A flat-shaded floor built of two quads that share the edge x = 0.01 (inside a pixel
+    column, left of its centre), under a point lamp 5 cm above the edge (a steep gradient): the
+    edge is a seam, so no pixel is an edge pixel (with seams ignored a column of them is), and
+    every pixel, seam pixels included, equals the one-quad floor's within 0.5 % (method B is
+    deterministic; the fits differ). A seam pixel is shaded where its centre lies: with its point
+    clamped onto the seam instead, half a pixel off, its column came out 7.7 % too bright."""
+    lamp = Lamps().add(LAMP_POINT, position=(0.0, 0.0, 0.05), intensity=(1.0, 1.0, 1.0))
+    cam = ortho_down(W=32, H=32, half=0.5, z=5.0)
+    one = Scene.from_polygons(rect(-2, 2, -2, 2, 0.0)[None], reflectance=0.5, lamps=lamp)
+    two = Scene.from_polygons(np.stack([rect(-2, 0.01, -2, 2, 0.0), rect(0.01, 2, -2, 2, 0.0)]),
+                              reflectance=0.5, lamps=lamp)
+    assert len(render.smooth_seams(two)) == 2              # front and back of the shared edge
+    img = {}
+    for name, sc in (("one", one), ("two", two)):
+        sol = solver.solve(sc, FAST)
+        img[name], st = render.render_image(sol, cam, LocalPassSettings(method="B"))
+        assert st["edge_pixels"] == 0, name
+    rel = np.abs(img["two"].astype(float) - img["one"]) / img["one"]
+    assert rel.max() < 0.005, (rel.max(), np.unravel_index(rel.argmax(), rel.shape))
+    with monkeypatch.context() as mp:
+        mp.setattr(render, "smooth_seams", lambda scene: np.zeros(0, np.int64))
+        sol._smooth_seams = None
+        _, st = render.render_image(sol, cam, LocalPassSettings(method="B"))
+    assert st["edge_pixels"] >= 32
 
 
 def test_smooth_seams_of_polygons_that_share_no_edge_or_only_a_repeated_vertex():
