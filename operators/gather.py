@@ -241,9 +241,15 @@ def _dot(a, b):
 
 
 def _quad_ok(q: np.ndarray) -> np.ndarray:
-    """(Q,) bool: quads (Q, 4, 3) that are planar (within PLANAR_TOL) and strictly convex."""
+    """(Q,) bool: quads (Q, 4, 3) that are planar (within PLANAR_TOL) and strictly convex.
+    A quad with a non-finite coordinate is not (quietly: the gather names its object later)."""
     if len(q) == 0:
         return np.zeros(0, bool)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return _quad_ok_finite(q) & np.isfinite(q).reshape(len(q), -1).all(axis=1)
+
+
+def _quad_ok_finite(q):
     v = [q[:, i] for i in range(4)]
     d1 = v[2] - v[0]
     d2 = v[3] - v[1]

@@ -12,6 +12,7 @@ import hashlib
 import json
 import os
 import threading
+import warnings
 
 import numpy as np
 import pytest
@@ -197,10 +198,15 @@ def test_nan_or_infinite_coordinates_name_the_object(ext, room, tmp_path, capsys
     me.update()
     before = blend_state()
     for name in ("solve", "solve_and_render", "bake_vertex"):
-        result, msg = run_operator(name)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            result, msg = run_operator(name)
         captured = capsys.readouterr()
         assert result is None and "nan or infinite" in msg.lower() and "Block" in msg, msg
         assert "Traceback" not in msg + captured.out + captured.err
+        # the message alone: no numpy warnings about the bad values on the console
+        assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], \
+            [str(w.message) for w in caught]
         assert blend_state() == before
     assert files_in(tmp_path / "out") == []
 
