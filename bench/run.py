@@ -1068,7 +1068,7 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               "equal noise is equal expected error; the rrmse_4x4 column compares single "
               "images whose errors are mostly the global pass's and tie near it. A `u` marks "
               "F with `ray_allocation='uncertainty'` (rays by contribution times a ray's "
-              "standard deviation, over links and over points: `rays` is the mean per point) "
+              "standard deviation, over links and over points: `rays` is the mean per pixel) "
               "instead of the paper's allocation by contribution. At equal noise both sides "
               "rendered twice, and each side's local seconds are the faster of its two renders "
               "(C's in brackets; the shared machine only ever slows a render down); where the "
