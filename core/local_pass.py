@@ -95,14 +95,17 @@ scaled so that the points with D > 0 average ``rays``), D_leaf the sum over its 
 entries of ``lum(B_src) F sqrt(V' (1 - V'))`` with F the link's receiver-averaged form factor --
 Neyman's allocation over points, since a point's variance with its best link allocation goes as
 D^2 / N. Penumbra points draw more, open ones fewer; each point's estimate stays unbiased for any
-N >= 1. Points may carry ``weights`` w, their share of the value they are averaged into: the
-renderer passes an edge pixel's coverage shares, so a pixel's value is sum w_g B_g and Neyman's
-allocation is N proportional to w D, with the budget ``rays`` x sum w -- ``rays`` per pixel, not
-per shading point. On the shared scenes (F16u box and sphere, F64u roomfront, on 962e3f0) that cut
-the rays per pixel by 3 / 12 / 15 % and raised the 4 x 4 noise by 1.5 / 3.7 / 4.2 %: the rays
-needed for a given noise (rays x noise^2) fell by 0 / 5 / 8 %. 4 x 4 noise of F32 at equal mean rays, % of the image mean (measured before the rays
+N >= 1. 4 x 4 noise of F32 at equal mean rays, % of the image mean (measured before the rays
 were numbered along the points, below): Cornell box 0.16 -> 0.10, cornell_sphere (F24) 0.27 ->
 0.20, roomfront 0.250 -> 0.234.
+
+Points may carry ``weights`` w in [0, 1], their share of the value they are averaged into: the
+renderer passes an edge pixel's coverage shares, so a pixel's value is sum w_g B_g, Neyman's
+allocation is N proportional to w D, and the budget is ``rays`` x sum w -- on average over the
+image ``rays`` per pixel rather than per shading point (points with D = 0 draw once, outside
+it). On the shared scenes (F16u box and sphere, F64u roomfront, on 962e3f0's solutions) that
+cut the rays per pixel by 3 / 12 / 15 % and raised the 4 x 4 noise by 1.5 / 3.7 / 4.2 %: the
+rays needed for a given noise (rays x noise^2) fell by 0 / 5 / 8 %.
 
 The paper's CDF divides by the radiosity stored at the node; here the denominator is the sum of
 the c_i, which is what makes the CDF end at exactly 1 (the stored value is an average and differs
@@ -758,9 +761,7 @@ class LocalPass:
         polygons = np.asarray(polygons, np.int64).reshape(-1)
         N = len(points)
         if weights is not None:
-            weights = np.asarray(weights, np.float64).reshape(-1)
-            if len(weights) != N or not np.all(np.isfinite(weights) & (weights >= 0)):
-                raise ValueError(f"weights must be {N} finite values >= 0, one per point")
+            weights = _check_weights(weights, N)
         sol = self.sol
         sides = self.h.sides
         side, leaf = self.locate(points, normals, polygons)
@@ -863,14 +864,15 @@ class LocalPass:
         ``rays``; the counts depend on the solution only, never on a ray's answer, so each
         point stays unbiased (every sampled link keeps a probability > 0).
 
-        ``weights`` (n,) >= 0, optional: each point's share of the value it is averaged into (an
-        edge pixel's coverage share); a point then gets ``rint(s w D)`` and the budget is
-        ``rays`` x the sum of the weights of the points with w D > 0 (see the module docstring).
+        ``weights`` (n,) in [0, 1], optional: each point's share of the value it is averaged
+        into (an edge pixel's coverage share); a point then gets ``rint(s w D)`` and the budget
+        is ``rays`` x the sum of the weights of the points with w D > 0 (see the module
+        docstring): a point of weight 0 draws once. The bisection runs over classes of points
+        with equal draws: leaves, or with weights (leaf, weight) pairs.
         """
         Nr = int(settings.rays)
         if str(settings.ray_allocation) != "uncertainty" or not len(ul):
             return np.full(len(leaves), Nr, np.int64)
-        w = np.ones(len(leaves)) if weights is None else np.asarray(weights, np.float64)
         vl = self.virtual_links()
         lo, wi = self.chain_walk(ul) if chain is None else chain
         ev = self._walk["v"][wi]
@@ -878,28 +880,44 @@ class LocalPass:
         if method == "F":                               # fully visible links draw no ray
             a = np.where((vl["flags"][ev] & FULLY_VISIBLE) > 0, 0.0, a)
         D = np.bincount(lo, weights=np.maximum(a, 0.0), minlength=len(ul))
-        Dp = D[np.searchsorted(ul, leaves)] * w                  # each point's weighted D
-        can = np.isfinite(Dp) & (Dp > 0)
-        n_can = float(w[can].sum())
+        pos = np.searchsorted(ul, leaves)
+        if weights is None:                             # classes: the leaves
+            inv, cw, cn, cD = pos, np.ones(len(ul)), np.asarray(counts, np.float64), D
+        else:                                           # classes: (leaf, weight) pairs
+            w = np.asarray(weights, np.float64)
+            order = np.lexsort((w, pos))
+            ps, ws = pos[order], w[order]
+            brk = np.ones(len(ps), bool)
+            brk[1:] = (ps[1:] != ps[:-1]) | (ws[1:] != ws[:-1])
+            inv = np.empty(len(ps), np.int64)
+            inv[order] = np.cumsum(brk) - 1
+            first = np.flatnonzero(brk)
+            cw = ws[first]
+            cn = np.diff(np.append(first, len(ps))).astype(np.float64)
+            with np.errstate(invalid="ignore"):          # an infinite D at weight 0
+                cD = D[ps[first]] * cw
+        can = np.isfinite(cD) & (cD > 0)
+        n_can = float((cw[can] * cn[can]).sum())
         if n_can == 0:
-            return np.full(len(leaves), Nr, np.int64)
-        Dc = Dp[can]
+            return np.where(cw[inv] > 0, Nr, 1).astype(np.int64)
+        Dc, nc = cD[can], cn[can]
 
         def mean_draws(s):
-            return float(np.clip(s * Dc, 1, MAX_DRAW_SHARE * Nr).sum()) / n_can
+            return float((np.clip(s * Dc, 1, MAX_DRAW_SHARE * Nr) * nc).sum()) / n_can
 
         # the clamps move the mean: bisect for the scale whose clamped shares average rays
-        # (the mean grows with s; below 1 it cannot go, so rays = 1 gives 1 everywhere)
-        lo_s, hi_s = 0.0, Nr * n_can / float(Dc.sum())
+        # (the mean grows with s; below 1 it cannot go, so rays = 1 gives 1 everywhere; with
+        # weights <= 1 the largest shares reach it)
+        lo_s, hi_s = 0.0, Nr * n_can / float((Dc * nc).sum())
         while mean_draws(hi_s) < Nr and hi_s < 1e300:
             hi_s *= 2.0
         for _ in range(60):
             mid = 0.5 * (lo_s + hi_s)
             lo_s, hi_s = (mid, hi_s) if mean_draws(mid) < Nr else (lo_s, mid)
         s = lo_s
-        out = np.ones(len(leaves), np.int64)
-        out[can] = np.clip(np.rint(s * Dc), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
-        return out
+        per_class = np.ones(len(cD), np.int64)
+        per_class[can] = np.clip(np.rint(s * Dc), 1, MAX_DRAW_SHARE * Nr).astype(np.int64)
+        return per_class[inv]
 
     def ray_spread(self, V):
         """A shadow ray's standard deviation sqrt(V' (1 - V')) for links of stored visibility V,
@@ -1773,6 +1791,15 @@ def shading_normals_key(scene):
                            digest_size=16).hexdigest()
 
 
+def _check_weights(weights, n):
+    """ValueError unless ``weights`` has n values in [0, 1] (NaN fails)."""
+    w = np.asarray(weights, np.float64).reshape(-1)
+    if len(w) != n or not np.all((w >= 0) & (w <= 1)):
+        raise ValueError(f"weights must be {n} values in [0, 1], one per point (got {len(w)}"
+                         + (")" if len(w) != n else ", some outside [0, 1] or NaN)"))
+    return w
+
+
 def shade_points(solution, points, normals, polygons, settings: LocalPassSettings | None = None, *,
                  uv=None, reflectance=None, sequence=None, weights=None, progress=None,
                  cancel=None) -> ShadeResult:
@@ -1788,8 +1815,8 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     sequence (N,) int: each point's index in the sampling sequence of :func:`sequence_offsets`
     (default: its index in the arrays). Number points close on the film or in the lightmap
     consecutively (Z order, :func:`core.sampling.z_order_ranks`) and their errors cancel locally.
-    weights (N,) >= 0: each point's share of the value it is averaged into (an edge pixel's
-    coverage share; default 1): under ``ray_allocation='uncertainty'`` E's and F's budget is
+    weights (N,) in [0, 1]: each point's share of the value it is averaged into (an edge
+    pixel's coverage share; default 1): under ``ray_allocation='uncertainty'`` E's and F's budget is
     ``rays`` per unit of weight, shared in proportion to weight x the leaf's spread
     (:meth:`LocalPass.point_draws`); ignored otherwise.
 
@@ -1806,6 +1833,8 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     n_points = np.asarray(points).reshape(-1, 3).shape[0]
     if len(poly) != n_points:
         raise SceneError(f"shade_points: {n_points} points but {len(poly)} polygon indices")
+    if weights is not None:
+        weights = _check_weights(weights, n_points)
     bad = (poly < -1) | (poly >= P)
     if bad.any():
         raise SceneError(f"shade_points: polygon index {int(poly[bad][0])} is out of range: the "

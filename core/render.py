@@ -31,7 +31,7 @@ Coverage and shading are decoupled
    exactly in float64 by intersecting that camera ray with the polygon's plane and clamped into
    the polygon. Textured materials use the mean texture reflectance over the group's samples.
    Each group's share is also its weight in E's and F's ray budget under the uncertainty
-   allocation (:data:`PIXEL_WEIGHTED_DRAWS`): ``rays`` per pixel, not per group.
+   allocation (:data:`PIXEL_WEIGHTED_DRAWS`): on average ``rays`` per pixel, not per group.
 4. **Compose** -- pixel = sum over its groups of share x radiance; world samples see the sky.
 
 A pixel inside one polygon costs one local-pass evaluation however many samples found it.
@@ -201,7 +201,8 @@ _SEAM_ATTRS = ("poly_material", "poly_object", "poly_two_sided", "poly_emits_bac
 
 def smooth_seams(scene):
     """Sorted codes ``lo * (2P + 2) + hi`` of the key pairs (lo < hi) that meet at a *smooth
-    seam*: two polygons sharing an edge (both vertices at bitwise equal positions) with equal
+    seam*: two polygons sharing an edge (both vertices at bitwise equal positions; no third
+    polygon on it) with equal
     shading normals at both ends (smooth shading), the same orientation and the same material,
     object, reflectance, emission and sidedness; the front keys pair and so do the back keys.
 
@@ -235,9 +236,11 @@ def smooth_seams(scene):
     code = np.minimum(va, vb) * np.int64(vid.max() + 1) + np.maximum(va, vb)
     order = np.argsort(code, kind="stable")
     code, pe, ca, cb = code[order], pe[order], ca[order], cb[order]
-    # Consecutive records share the edge (of three polygons on one edge, the first and the
-    # third are not paired: that only leaves an edge pixel where a seam could be).
-    same = np.nonzero(code[1:] == code[:-1])[0]
+    # Consecutive records share the edge. An edge of three or more polygons (a wall standing
+    # on the line between two floor quads) is no seam: seen edge-on, the wall would hide
+    # nothing in a pixel and yet divide its light.
+    _, cinv, ccount = np.unique(code, return_inverse=True, return_counts=True)
+    same = np.nonzero((code[1:] == code[:-1]) & (ccount[cinv[1:]] == 2))[0]
     if not len(same):
         return np.zeros(0, np.int64)
     p, q = pe[same], pe[same + 1]
@@ -622,7 +625,8 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     rho_override = np.concatenate(g_rho)[shade] if g_rho is not None else None
     t = time.perf_counter()
     res = shade_points(solution, pts, nrm, poly[shade], settings, reflectance=rho_override,
-                       sequence=zseq, weights=g_w[shade] if PIXEL_WEIGHTED_DRAWS else None,
+                       sequence=zseq,
+                       weights=np.minimum(g_w[shade], 1.0) if PIXEL_WEIGHTED_DRAWS else None,
                        progress=progress, cancel=cancel)
     t_shade = time.perf_counter() - t
     rad = res.radiosity / np.pi * g_w[shade, None]

@@ -624,8 +624,10 @@ def test_uncertainty_allocation_shares_the_budget_by_weight(lit_room):
     unit of weight (the draws of the points with something to sample sum to 16 x their weights
     within 5 %; measured E +1.1 %, F +2.9 %), a point's draws go as its weight (the same
     penumbra points at weight 1/4 draw a quarter as often, within 15 %, measured 0.251 and
-    0.250; rounding and the floor of 1 move it), a point of weight 0 still draws once, and
-    weights of 1 change nothing; bad weights are refused."""
+    0.250; rounding and the floor of 1 move it), a point of weight 0 still draws once, weights
+    of 1 draw as no weights and weights of 1/2 half as often (within 10 %, measured +6 %: more
+    points sit at the floor of 1); weights outside [0, 1], NaN or of the wrong length are
+    refused."""
     sc, sol = lit_room
     xp, n_p, pp = penumbra_grid(sc)
     x, n, p = np.vstack([xp, xp]), np.vstack([n_p, n_p]), np.concatenate([pp, pp])
@@ -642,15 +644,26 @@ def test_uncertainty_allocation_shares_the_budget_by_weight(lit_room):
         assert d[1:].sum() == pytest.approx(16 * w[1:].sum(), rel=0.05), (method, d.sum())
         k = len(xp)
         assert d[k + 1:].sum() == pytest.approx(0.25 * d[1:k].sum(), rel=0.15), method
-        assert np.array_equal(lp.point_draws(leaf, ul, cnt, st, method),
-                              lp.point_draws(leaf, ul, cnt, st, method, weights=np.ones(len(x))))
+        # without weights the classes are the leaves: equal draws on a leaf, and the same
+        # draws as weights of 1 (classes of (leaf, weight) pairs); weights of 1/2 everywhere
+        # halve the budget (rays per unit of weight)
+        d0 = lp.point_draws(leaf, ul, cnt, st, method)
+        assert all(len(np.unique(d0[leaf == u])) == 1 for u in ul)
+        assert np.array_equal(d0, lp.point_draws(leaf, ul, cnt, st, method,
+                                                 weights=np.ones(len(x))))
+        dh = lp.point_draws(leaf, ul, cnt, st, method, weights=np.full(len(x), 0.5))
+        assert dh.sum() == pytest.approx(0.5 * d0.sum(), rel=0.1)       # measured +6 %: floors of 1
         assert res.stats["draws"] == d.sum()
         # the paper's allocation ignores weights: exactly rays per point
         fixed = LocalPassSettings(method=method, rays=16)
         assert shade_points(sol, x, n, p, fixed, weights=w).stats["draws"] == 16 * len(x)
-    for bad in (w[:-1], np.where(w == 1, -1.0, w), np.where(w == 1, np.nan, w)):
+    for bad in (w[:-1], np.where(w == 1, -1.0, w), np.where(w == 1, np.nan, w), w + 0.5):
         with pytest.raises(ValueError, match="weights"):
             shade_points(sol, x, n, p, st, weights=bad)
+    # checked against all the points, before those on no polygon (-1) are set aside
+    p_none = p.copy(); p_none[-1] = -1
+    with pytest.raises(ValueError, match=f"weights must be {len(x)} values"):
+        shade_points(sol, x, n, p_none, st, weights=w[:-1])
 
 
 def test_uncertainty_allocation_lowers_F_s_noise_at_equal_rays(lit_room):

@@ -456,13 +456,18 @@ def test_coplanar_flat_polygons_meet_at_seams_shaded_at_the_pixel_centre(monkeyp
     edge is a seam, so no pixel is an edge pixel (with seams ignored a column of them is), and
     every pixel, seam pixels included, equals the one-quad floor's within 0.5 % (method B is
     deterministic; the fits differ). A seam pixel is shaded where its centre lies: with its point
-    clamped onto the seam instead, half a pixel off, its column came out 7.7 % too bright."""
+    clamped onto the seam instead, half a pixel off, its column came out 7.7 % too bright. An
+    edge with a third polygon on it (a wall standing there) is no seam."""
     lamp = Lamps().add(LAMP_POINT, position=(0.0, 0.0, 0.05), intensity=(1.0, 1.0, 1.0))
     cam = ortho_down(W=32, H=32, half=0.5, z=5.0)
     one = Scene.from_polygons(rect(-2, 2, -2, 2, 0.0)[None], reflectance=0.5, lamps=lamp)
     two = Scene.from_polygons(np.stack([rect(-2, 0.01, -2, 2, 0.0), rect(0.01, 2, -2, 2, 0.0)]),
                               reflectance=0.5, lamps=lamp)
     assert len(render.smooth_seams(two)) == 2              # front and back of the shared edge
+    # a wall standing on the shared edge (an edge of three polygons): no seam
+    wall = np.array([[0.01, -2, 0.0], [0.01, 2, 0.0], [0.01, 2, 1.0], [0.01, -2, 1.0]])
+    three = Scene.from_polygons(np.concatenate([two.poly_vertices, wall[None]]), reflectance=0.5)
+    assert len(render.smooth_seams(three)) == 0
     img = {}
     for name, sc in (("one", one), ("two", two)):
         sol = solver.solve(sc, FAST)
