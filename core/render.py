@@ -202,9 +202,9 @@ _SEAM_ATTRS = ("poly_material", "poly_object", "poly_two_sided", "poly_emits_bac
 def smooth_seams(scene):
     """Sorted codes ``lo * (2P + 2) + hi`` of the key pairs (lo < hi) that meet at a *smooth
     seam*: two polygons sharing an edge (both vertices at bitwise equal positions; no third
-    polygon on it) with equal
-    shading normals at both ends (smooth shading), the same orientation and the same material,
-    object, reflectance, emission and sidedness; the front keys pair and so do the back keys.
+    polygon on it) with equal shading normals at both ends (smooth shading), the same
+    orientation and the same material, object, reflectance, emission and sidedness; the front
+    keys pair and so do the back keys.
 
     Shading is continuous across such a seam -- it is no more a discontinuity than an element
     boundary inside a polygon -- so a pixel that straddles one needs no exact coverage: the
