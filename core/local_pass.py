@@ -1862,7 +1862,7 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
     seq = np.arange(n_points) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
     res = lp.shade(rows(points, 3), rows(normals, 3), poly[on], settings or LocalPassSettings(),
                    uv=rows(uv, 2), reflectance=rows(reflectance, 3), sequence=seq[on],
-                   weights=None if weights is None else np.asarray(weights).reshape(-1)[on],
+                   weights=None if weights is None else weights[on],
                    progress=progress, cancel=cancel)
     B = np.zeros((n_points, 3), np.asarray(res.radiosity).dtype)
     H = np.zeros((n_points, 3), np.asarray(res.irradiance).dtype)
