@@ -43,6 +43,18 @@ def polygon_centroids(verts: np.ndarray, nverts: np.ndarray) -> np.ndarray:
     return np.where((nverts == 3)[:, None], tri, quad)
 
 
+def triangle_solid_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Solid angle (...) of the triangles whose corners are at ``a, b, c`` (..., 3) relative to
+    the viewpoint (any lengths): van Oosterom and Strackee's ``tan(omega / 2) = |a . (b x c)| /
+    (|a||b||c| + (a . b)|c| + (a . c)|b| + (b . c)|a|)``, with atan2 so that a denominator at or
+    below 0 (omega >= pi) is exact too; 0 for a degenerate triangle or one seen edge-on."""
+    la, lb, lc = (np.sqrt(np.einsum("...k,...k->...", x, x)) for x in (a, b, c))
+    num = np.abs(np.einsum("...k,...k->...", a, np.cross(b, c)))
+    den = la * lb * lc + np.einsum("...k,...k->...", a, b) * lc \
+        + np.einsum("...k,...k->...", a, c) * lb + np.einsum("...k,...k->...", b, c) * la
+    return 2.0 * np.arctan2(num, den)
+
+
 def polygon_bounds(verts: np.ndarray):
     """Axis-aligned bounds (N, 3), (N, 3); padding vertices repeat real ones so they are harmless."""
     return verts.min(axis=1), verts.max(axis=1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import polygon_point, polygon_point_grid
+from .geometry import polygon_point, polygon_point_grid, triangle_solid_angle
 
 
 def stratified_2d(rng, n_sets: int, k: int):
@@ -44,6 +44,103 @@ def points_on_polygons_grid(verts, nverts, s, t):
     the polygons."""
     ps, pt = square_to_polygon_params(np.asarray(nverts)[:, None], s, t)
     return polygon_point_grid(verts, nverts, ps, pt)
+
+
+def cosine_directions(normals, a, b):
+    """Cosine-distributed unit directions (N, 3) about unit ``normals`` (N, 3) from uniform
+    numbers a, b (N,) in [0, 1) (Malley's method: uniform on the disc, projected up): the share
+    of such rays that hit a surface estimates the form factor to it."""
+    r = np.sqrt(a)
+    phi = 2 * np.pi * b
+    helper = np.where(np.abs(normals[:, :1]) > 0.9, np.array([[0.0, 1, 0]]), np.array([[1.0, 0, 0]]))
+    t1 = np.cross(normals, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(normals, t1)
+    z = np.sqrt(np.maximum(1 - r * r, 0))
+    return (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2 + z[:, None] * normals
+
+
+def _unit(v):
+    n = np.sqrt(np.einsum("...k,...k->...", v, v))
+    return v / np.where(n > 0, n, 1.0)[..., None]
+
+
+def spherical_triangle_directions(a, b, c, u, v):
+    """Unit directions (..., 3) distributed uniformly in solid angle over the spherical triangles
+    with unit corners a, b, c (..., 3), from uniform numbers u, v (...) in [0, 1) (Arvo,
+    "Stratified sampling of spherical triangles", SIGGRAPH 1995: u picks the sub-triangle of
+    area u * omega, v the point along its far edge; stratified u, v give stratified directions).
+
+    Seen from a point next to a polygon, a direction uniform in the polygon's solid angle and
+    weighted by the receiving cosine has a bounded weight however close the two are, where a
+    point uniform on the polygon's area has the unbounded kernel cos cos / r^2. Triangles must be
+    proper (solid angle > 0, each side < pi); callers give the tiny ones area samples."""
+    ca, cb, cc = (np.einsum("...k,...k->...", x, y) for x, y in ((b, c), (a, c), (a, b)))
+    # the angles at the corners, between the great circles through them
+    def corner(p, q, r):
+        return np.arccos(np.clip(np.einsum("...k,...k->...", _unit(q - np.einsum("...k,...k->...", q, p)[..., None] * p),
+                                           _unit(r - np.einsum("...k,...k->...", r, p)[..., None] * p)), -1.0, 1.0))
+    alpha, beta, gamma = corner(a, b, c), corner(b, c, a), corner(c, a, b)
+    area = np.maximum(alpha + beta + gamma - np.pi, 0.0)
+    part = u * area
+    s, t = np.sin(part - alpha), np.cos(part - alpha)
+    uu = t - np.cos(alpha)
+    vv = s + np.sin(alpha) * cc
+    den = (vv * s + uu * t) * np.sin(alpha)
+    q = np.where(np.abs(den) > 0, ((vv * t - uu * s) * np.cos(alpha) - vv) / np.where(np.abs(den) > 0, den, 1.0), 1.0)
+    q = np.clip(q, -1.0, 1.0)
+    c_hat = q[..., None] * a + np.sqrt(np.maximum(1 - q * q, 0.0))[..., None] * _unit(c - cb[..., None] * a)
+    z = np.clip(1.0 - v * (1.0 - np.einsum("...k,...k->...", c_hat, b)), -1.0, 1.0)
+    d = z[..., None] * b + np.sqrt(np.maximum(1 - z * z, 0.0))[..., None] * _unit(
+        c_hat - np.einsum("...k,...k->...", c_hat, b)[..., None] * b)
+    return _unit(d)
+
+
+#: Below this solid angle (sr) a polygon is sampled by area: its directions are then uniform in
+#: solid angle to within its angular size, and Arvo's formulas lose digits.
+SMALL_SOLID_ANGLE = 1e-4
+
+
+def polygon_solid_angle_samples(x, normals, verts, nverts, poly_normals, u, v):
+    """Points on polygons seen from points ``x``, uniform in the polygon's solid angle, and the
+    weight of each as a sample of the form factor.
+
+    Parameters
+    ----------
+    x : (N, 3) receiving points, normals : (N, 3) their unit normals
+    verts : (N, 4, 3) padded source polygons, nverts : (N,), poly_normals : (N, 3) their unit
+        normals (a polygon radiates from its front only)
+    u, v : (N,) uniform numbers in [0, 1) (u chooses between a quad's two triangles by their
+        solid angles and is then reused)
+
+    Returns
+    -------
+    y : (N, 3) points on the polygons
+    w : (N,) ``omega * max(n_x . dir, 0)``, 0 where x is not in front of the polygon: the
+        mean of ``w / pi`` over directions uniform in the solid angle omega is the point's form
+        factor to the polygon, and ``sum w V / sum w`` the share of it that the rays find open.
+    """
+    r = verts - x[:, None, :]
+    quad = np.asarray(nverts) == 4
+    om1 = triangle_solid_angle(r[:, 0], r[:, 1], r[:, 2])
+    om2 = np.where(quad, triangle_solid_angle(r[:, 0], r[:, 2], r[:, 3]), 0.0)
+    om = om1 + om2
+    first = u * np.where(om > 0, om, 1.0) < om1
+    uu = np.where(first, u * om / np.where(om1 > 0, om1, 1.0),
+                  (u * om - om1) / np.where(om2 > 0, om2, 1.0))
+    uu = np.clip(uu, 0.0, 1.0 - 1e-12)
+    b = np.where(first[:, None], r[:, 1], r[:, 2])
+    c = np.where(first[:, None], r[:, 2], r[:, 3])
+    d = spherical_triangle_directions(_unit(r[:, 0]), _unit(b), _unit(c), uu, v)
+    height = -np.einsum("ij,ij->i", r[:, 0], poly_normals)           # x in front of the plane
+    along = -np.einsum("ij,ij->i", d, poly_normals)
+    y = x + d * (height / np.where(along > 0, along, 1.0))[:, None]
+    small = om < SMALL_SOLID_ANGLE
+    if small.any():
+        y[small] = points_on_polygons(verts[small], np.asarray(nverts)[small], u[small], v[small])
+        d[small] = _unit(y[small] - x[small])
+    w = om * np.maximum(np.einsum("ij,ij->i", normals, d), 0.0)
+    return y, np.where(((height > 0) & (along > 0)) | (small & (height > 0)), w, 0.0)
 
 
 def pick_by_area(rng, cum_area, starts, ends, count):

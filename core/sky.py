@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import triangle_solid_angle
+
 # Cube faces: (axis, sign) -> the face's outward axis and two tangent axes spanning it.
 _FACES = [(0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1)]
 
@@ -54,14 +56,8 @@ def cells(n: int):
     return corners, centers, solid
 
 
-def _tri_solid_angle(a, b, c):
-    num = np.abs(np.einsum("ij,ij->i", a, np.cross(b, c)))
-    den = 1 + np.einsum("ij,ij->i", a, b) + np.einsum("ij,ij->i", b, c) + np.einsum("ij,ij->i", a, c)
-    return 2 * np.arctan2(num, den)
-
-
 def _quad_solid_angle(q):
-    return _tri_solid_angle(q[:, 0], q[:, 1], q[:, 2]) + _tri_solid_angle(q[:, 0], q[:, 2], q[:, 3])
+    return triangle_solid_angle(q[:, 0], q[:, 1], q[:, 2]) + triangle_solid_angle(q[:, 0], q[:, 2], q[:, 3])
 
 
 def sample_cell_directions(corners: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -162,6 +162,52 @@ class RayCaster:
                 break
         return blocked
 
+    def sees(self, origins: np.ndarray, targets: np.ndarray, polygons: np.ndarray) -> np.ndarray:
+        """True where the first surface met on the way from ``origins`` to ``targets`` (both
+        (N, 3); each target lies on polygon ``polygons[i]``) is that polygon, or nothing.
+
+        A shadow test of the open segment would find two coincident polygons (a box face
+        flush with another object's face, a decal on a wall) both visible, and their light
+        counted twice; a ray meets one of them first, as Cycles' rays do. The ray starts
+        ``epsilon`` off the origin and reaches ``epsilon`` past the target; a hit closer to the
+        origin than float32 resolves is skipped as in :meth:`ray_blocked`."""
+        origins = np.asarray(origins, np.float64)
+        u = np.subtract(np.asarray(targets, np.float64), origins)
+        length = np.sqrt(np.einsum("ij,ij->i", u, u))
+        u *= np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)[:, None]
+        n = len(origins)
+        out = np.ones(n, bool)
+        if self._scene is None or n == 0:
+            return out
+        self.rays_cast += n
+        eps = self.epsilon
+        polygons = np.asarray(polygons, np.int64)
+        for s in range(0, n, RAY_CHUNK):
+            e = min(s + RAY_CHUNK, n)
+            o = np.empty((e - s, 3), np.float32)
+            np.subtract(origins[s:e] + u[s:e] * eps, self.center, out=o, casting="unsafe")
+            d = u[s:e].astype(np.float32)
+            t = np.maximum(length[s:e], 0.0).astype(np.float32)      # = (L - eps) + eps
+            r = self._scene.run(o, d, dists=t, output=1)
+            prim = np.asarray(r["primID"]).astype(np.int64)
+            th = np.asarray(r["tfar"], np.float32)
+            hit = prim >= 0
+            poly = np.where(hit, self.tri_polygon[np.maximum(prim, 0)], -1)
+            ok = ~hit | (poly == polygons[s:e])
+            # Hits within float32 resolution of the origin: continue from just past them once.
+            near = hit & ~ok & (th < np.float32(eps))
+            if near.any():
+                i = np.nonzero(near)[0]
+                step = th[i] + np.float32(eps)
+                r2 = self._scene.run(o[i] + d[i] * step[:, None], d[i],
+                                     dists=np.maximum(t[i] - step, np.float32(0)), output=1)
+                p2 = np.asarray(r2["primID"]).astype(np.int64)
+                h2 = p2 >= 0
+                ok[i] = ~h2 | (np.where(h2, self.tri_polygon[np.maximum(p2, 0)], -1)
+                               == polygons[s:e][i])
+            out[s:e] = ok
+        return out
+
     # ------------------------------------------------------------------ primary rays
     def intersect(self, origins: np.ndarray, directions: np.ndarray, tnear=0.0):
         """First hits of rays: (t (N,), polygon (N,) or -1, triangle (N,) or -1, b1, b2).
