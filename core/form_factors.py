@@ -37,6 +37,7 @@ __all__ = [
     "EDGE_TOL_REL", "CHEAP_ERR_C", "ISOTROPIC_COS", "point_to_polygon", "directions_to_polygon_at_infinity",
     "element_to_element", "element_to_element_cheap", "cheap_error_estimate",
     "element_to_element_auto", "cluster_form_factor", "clamped_cosine_series", "auto_order", "receiver_quadrature",
+    "graded_receiver_quadrature", "shared_edge", "touching_side", "GRADED",
 ]
 
 #: A point closer than this fraction of the source polygon's size to the source's plane is
@@ -386,6 +387,23 @@ def _gauss01(q):
     return _GAUSS_CACHE[q]
 
 
+def _bilinear_rule(verts, nverts, S, T, W):
+    """Points (N, K, 3) and weights (N, K) of the parametric rule (S, T, W) (K,) on polygons:
+    the bilinear map of the square (a triangle is the quad with vertex 3 = vertex 2, Duffy's
+    collapsed square), weights times the map's Jacobian, so they sum to the area."""
+    verts = np.asarray(verts, np.float64)
+    v = verts.copy()
+    v[:, 3] = np.where((np.asarray(nverts) == 3)[:, None], verts[:, 2], verts[:, 3])
+    s = np.asarray(S, np.float64)[None, :, None]
+    t = np.asarray(T, np.float64)[None, :, None]
+    v0, v1, v2, v3 = (v[:, k][:, None, :] for k in range(4))
+    p = (1 - s) * (1 - t) * v0 + s * (1 - t) * v1 + s * t * v2 + (1 - s) * t * v3
+    ds = (1 - t) * (v1 - v0) + t * (v2 - v3)
+    dt = (1 - s) * (v3 - v0) + s * (v2 - v1)
+    jac = np.linalg.norm(np.cross(ds, dt), axis=2)
+    return p, jac * np.asarray(W, np.float64)[None]
+
+
 def receiver_quadrature(verts, nverts, order):
     """Quadrature points and weights on polygons: ``order x order`` Gauss points.
 
@@ -402,20 +420,175 @@ def receiver_quadrature(verts, nverts, order):
     -------
     points : (N, order**2, 3) float64, weights : (N, order**2) float64
     """
+    g, w = _gauss01(order)
+    return _bilinear_rule(verts, nverts, np.repeat(g, order), np.tile(g, order),
+                          np.outer(w, w).ravel())
+
+
+#: Gauss points per direction in each cell of :func:`graded_receiver_quadrature`, the fewest
+#: halvings towards the touching edge, and the most.
+GRADED_ORDER = 6
+GRADED_LEVELS = 3
+GRADED_MAX_LEVELS = 5
+_GRADED_CACHE: dict = {}
+
+
+def _graded_cells(q, levels, aspect=0):
+    """The parametric rule (S, T, W) graded towards the side s = 0: strips [1/2, 1],
+    [1/4, 1/2], ..., [0, 2^-levels] across it, each cut along it into cells about as long as
+    wide for a receiver ``2^aspect`` times as long along the edge as across it, each cell with
+    q x q Gauss points (cached)."""
+    key = (q, levels, aspect)
+    if key not in _GRADED_CACHE:
+        g, w = _gauss01(q)
+        S, T, W = [], [], []
+        edges = [1.0 / 2 ** k for k in range(levels + 1)] + [0.0]
+        for a, b in zip(edges[1:], edges[:-1]):
+            nt = int(np.clip(round(2.0 ** aspect / (b - a)), 1, 2 ** GRADED_MAX_LEVELS))
+            for j in range(nt):
+                t0, t1 = j / nt, (j + 1) / nt
+                ss, tt = np.meshgrid(a + (b - a) * g, t0 + (t1 - t0) * g, indexing="ij")
+                S.append(ss.ravel()); T.append(tt.ravel())
+                W.append(np.outer(w * (b - a), w * (t1 - t0)).ravel())
+        _GRADED_CACHE[key] = (np.concatenate(S), np.concatenate(T), np.concatenate(W))
+    return _GRADED_CACHE[key]
+
+
+def _graded_shape(recv_verts, side, src_verts):
+    """Per pair, the levels and aspect class of :func:`_graded_cells`: halvings until the
+    finest strip is below the source's extent (the length the value varies on next to the
+    edge), and the receiver's length along the edge over its width across it, as a power of 2
+    (-2 ... 2)."""
+    rv = np.asarray(recv_verts, np.float64)
+    mids = 0.5 * np.stack([rv[:, 3] + rv[:, 0], rv[:, 1] + rv[:, 2], rv[:, 0] + rv[:, 1],
+                           rv[:, 2] + rv[:, 3]], axis=1)                        # (N, 4, 3)
+    ends = np.stack([rv[:, [3, 0]], rv[:, [1, 2]], rv[:, [0, 1]], rv[:, [2, 3]]], axis=1)
+    i = np.arange(len(rv))
+    opposite = np.array([1, 0, 3, 2])[side]
+    width = np.linalg.norm(mids[i, opposite] - mids[i, side], axis=1)
+    e = ends[i, side]
+    length = np.linalg.norm(e[:, 1] - e[:, 0], axis=1)
+    sv = np.asarray(src_verts, np.float64)
+    extent = np.linalg.norm(sv.max(axis=1) - sv.min(axis=1), axis=1)
+    ratio = width / np.maximum(np.minimum(extent, np.maximum(length, 1e-300)), 1e-300)
+    # (a margin keeps round-off at powers of 2 from choosing: scaled and translated copies of
+    # a pair take the same rule)
+    levels = np.clip(np.ceil(np.log2(np.maximum(ratio, 1.0)) - 1e-6) + GRADED_LEVELS,
+                     GRADED_LEVELS, GRADED_MAX_LEVELS).astype(int)
+    aspect = np.clip(np.floor(np.log2(np.maximum(length, 1e-300) /
+                                      np.maximum(width, 1e-300)) + 0.5 + 1e-6), -2, 2).astype(int)
+    return levels, aspect
+
+
+def graded_receiver_quadrature(verts, nverts, side, order=GRADED_ORDER, levels=None,
+                               src_verts=None):
+    """A composite rule on polygons graded towards one side of each one's parameter square.
+
+    Next to a source that touches a receiver's edge (the shared edge of two perpendicular
+    walls, a box standing on a floor) the point-to-source value has a log-type singularity
+    along the edge and at its ends, where a tensor Gauss rule converges only as order**-4
+    (order 8: 6e-4 relative for perpendicular rectangles of unequal sides, 5e-2 for acute
+    wedges of triangles). Cells that halve towards the edge (at least :data:`GRADED_LEVELS`
+    times, more while the finest strip is wider than the source), cut about square along it,
+    bring that to below 1e-4 and 1e-3 with order 6 (``tests/core/test_form_factors.py``).
+
+    ``side`` (N,): 0 the side s = 0, 1 s = 1, 2 t = 0, 3 t = 1 of the bilinear square (for a
+    triangle, the collapsed square of :func:`receiver_quadrature`: t = 0 is edge v0 v1, s = 0
+    edge v0 v2, s = 1 edge v1 v2). ``levels``: a fixed number of halvings for every pair
+    (square cells for a square receiver), else from ``src_verts`` (N, 4, 3) per pair.
+    Returns points (N, K, 3) and weights (N, K) summing to the area; with per-pair shapes K is
+    the largest and the others' weights are padded with zeros."""
     verts = np.asarray(verts, np.float64)
+    side = np.asarray(side)
+    N = len(side)
+    if levels is not None or src_verts is None:
+        lv = np.full(N, GRADED_LEVELS if levels is None else int(levels))
+        asp = np.zeros(N, int)
+    else:
+        lv, asp = _graded_shape(verts, side, src_verts)
+    shapes = sorted(set(zip(lv.tolist(), asp.tolist())))
+    rules = {sh: _graded_cells(int(order), *sh) for sh in shapes}
+    K = max(len(r[0]) for r in rules.values())
+    S = np.zeros((N, K)); T = np.zeros((N, K)); W = np.zeros((N, K))
+    for sh, (S0, T0, W0) in rules.items():
+        m = (lv == sh[0]) & (asp == sh[1])
+        k = len(S0)
+        for j, (ss, tt) in enumerate(((S0, T0), (1 - S0, T0), (T0, S0), (T0, 1 - S0))):
+            mm = m & (side == j)
+            S[mm, :k], T[mm, :k] = ss, tt
+        W[m, :k] = W0
+        S[m, k:], T[m, k:] = 0.5, 0.5
     v = verts.copy()
     v[:, 3] = np.where((np.asarray(nverts) == 3)[:, None], verts[:, 2], verts[:, 3])
-    g, w = _gauss01(order)
-    s = np.repeat(g, order)[None, :, None]                     # (1, q*q, 1)
-    t = np.tile(g, order)[None, :, None]
-    W = np.outer(w, w).ravel()
-    v0, v1, v2, v3 = (v[:, k][:, None, :] for k in range(4))
+    s, t = S[:, :, None], T[:, :, None]
+    v0, v1, v2, v3 = (v[:, j][:, None, :] for j in range(4))
     p = (1 - s) * (1 - t) * v0 + s * (1 - t) * v1 + s * t * v2 + (1 - s) * t * v3
     ds = (1 - t) * (v1 - v0) + t * (v2 - v3)
     dt = (1 - s) * (v3 - v0) + s * (v2 - v1)
-    jac = np.linalg.norm(np.cross(ds, dt), axis=2)
-    return p, jac * W[None]
+    return p, np.linalg.norm(np.cross(ds, dt), axis=2) * W
 
+
+def shared_edge(recv_verts, recv_nverts, src_verts, src_nverts, rel_tol=1e-6):
+    """Whether each receiver has an edge along an edge of its source (N,) bool, and which side
+    of its parameter square that edge is (as :func:`touching_side` numbers them; -1 for none):
+    the receiver edge's ends lie on the source edge's line within ``rel_tol`` of the pair's
+    size and the two edges overlap by more than that (adjacent elements of perpendicular walls,
+    whatever their levels in the quadtree)."""
+    rv = np.asarray(recv_verts, np.float64)
+    sv = np.asarray(src_verts, np.float64)
+    o = rv[:, :1]
+    rv, sv = rv - o, sv - o
+    size = np.maximum(np.abs(rv).max(axis=(1, 2)), np.abs(sv).max(axis=(1, 2)))
+    tol = rel_tol * np.maximum(size, 1e-300)
+    # receiver edges in square-side order: s = 0 v3 v0, s = 1 v1 v2, t = 0 v0 v1, t = 1 v2 v3
+    ra = rv[:, [3, 1, 0, 2]]
+    rb = rv[:, [0, 2, 1, 3]]
+    sa = sv
+    sb = np.roll(sv, -1, axis=1)
+    e = sb - sa                                                       # (N, 4, 3) source edges
+    le = np.linalg.norm(e, axis=2)
+    u = e / np.maximum(le, 1e-300)[:, :, None]
+    best = np.full(len(rv), -1)
+    for i in range(4):
+        a, b = ra[:, i][:, None], rb[:, i][:, None]                    # (N, 1, 3)
+        ta = np.einsum("njk,njk->nj", a - sa, u)
+        tb = np.einsum("njk,njk->nj", b - sa, u)
+        da = np.linalg.norm(a - sa - ta[:, :, None] * u, axis=2)
+        db = np.linalg.norm(b - sa - tb[:, :, None] * u, axis=2)
+        lo = np.maximum(np.minimum(ta, tb), 0.0)
+        hi = np.minimum(np.maximum(ta, tb), le)
+        t = tol[:, None]
+        on = (da <= t) & (db <= t) & (hi - lo > t) & (le > t) \
+            & (np.linalg.norm(b - a, axis=2) > t)
+        hit = on.any(axis=1) & (best < 0)
+        if i == 3:
+            hit &= np.asarray(recv_nverts) == 4
+        best[hit] = i
+    return best >= 0, best
+
+
+def touching_side(recv_verts, recv_nverts, src_verts):
+    """Which side of each receiver's parameter square (0: s = 0, 1: s = 1, 2: t = 0, 3: t = 1,
+    as :func:`graded_receiver_quadrature` takes it) lies nearest its source (N,): the receiver
+    edge whose midpoint is nearest to a source vertex or edge midpoint (a triangle's collapsed
+    side t = 1 is never chosen)."""
+    rv = np.asarray(recv_verts, np.float64)
+    sv = np.asarray(src_verts, np.float64)
+    # receiver edges per square side: s = 0 is v3 v0, s = 1 is v1 v2, t = 0 is v0 v1, t = 1 is v2 v3
+    mid = 0.5 * np.stack([rv[:, 3] + rv[:, 0], rv[:, 1] + rv[:, 2], rv[:, 0] + rv[:, 1],
+                          rv[:, 2] + rv[:, 3]], axis=1)                       # (N, 4, 3)
+    probe = np.concatenate([sv, 0.5 * (sv + np.roll(sv, -1, axis=1))], axis=1)  # (N, 8, 3)
+    d = np.linalg.norm(mid[:, :, None] - probe[:, None], axis=3).min(axis=2)   # (N, 4)
+    d[:, 3] = np.where(np.asarray(recv_nverts) == 3, np.inf, d[:, 3])
+    # the first side within round-off of the nearest, so that ties choose alike in scaled and
+    # translated copies of a pair
+    near = d <= d.min(axis=1, keepdims=True) * (1 + 1e-9) + 1e-300
+    return np.argmax(near, axis=1)
+
+
+#: The ``order`` that asks :func:`element_to_element` for the graded rule of
+#: :func:`graded_receiver_quadrature` instead of a tensor Gauss rule.
+GRADED = 0
 
 #: Receiver-quadrature points per internal chunk of :func:`element_to_element`.
 E2E_CHUNK_POINTS = 1 << 15
@@ -438,7 +611,9 @@ def auto_order(recv_verts, recv_nverts, src_verts, src_nverts):
     point-to-source value over the receiver, whose length scale is the gap between the two
     elements. With ``g = max(d - r_r - r_s, 0) / r_r`` (centroid distance ``d``, bounding radii
     ``r_r``, ``r_s``): order 2 when ``g > 8``, 3 when ``g > 2``, 5 when ``g > 0.5``, 6 when
-    ``g > 0.1``, else 8 (touching and overlapping bounding spheres). Measured on random facing
+    ``g > 0.1``, else 8 (touching and overlapping bounding spheres), and :data:`GRADED` for
+    pairs that share an edge (:func:`shared_edge`: the rule of
+    :func:`graded_receiver_quadrature`, towards that edge). Measured on random facing
     pairs of quads and triangles (``bench/bench_form_factors.py``, reference order 24), the
     relative error's 99th percentile is then 3e-4 / 6e-5 / 1e-5 / 4e-5 / 4e-5 for g in
     [8, 30] / [2, 8] / [0.5, 2] / [0.1, 0.5] / [0, 0.1], and its maximum 2e-3. Worse: nearly
@@ -452,11 +627,17 @@ def auto_order(recv_verts, recv_nverts, src_verts, src_nverts):
     _, _, rr, rs, d = _sizes_distance(np.asarray(recv_verts, float), recv_nverts,
                                       np.asarray(src_verts, float), src_nverts)
     g = np.maximum(d - rr - rs, 0.0) / np.where(rr > 0, rr, 1.0)
-    return np.select([g > 8.0, g > 2.0, g > 0.5, g > 0.1], [2, 3, 5, 6], 8)
+    order = np.select([g > 8.0, g > 2.0, g > 0.5, g > 0.1], [2, 3, 5, 6], 8)
+    near = np.nonzero(order == 8)[0]
+    if len(near):
+        share, _ = shared_edge(np.asarray(recv_verts, float)[near], np.asarray(recv_nverts)[near],
+                               np.asarray(src_verts, float)[near], np.asarray(src_nverts)[near])
+        order[near[share]] = GRADED
+    return order
 
 
 def element_to_element(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_normals=None,
-                       src_normals=None, order=None, one_sided=True):
+                       src_normals=None, order=None, one_sided=True, gradient=False):
     """Area-averaged form factor receiver <- source, with its uncertainty, for pairs.
 
     ``F = (1 / A_r) * integral over the receiver of point_to_polygon(x -> source) dA_x``, the outer
@@ -480,9 +661,12 @@ def element_to_element(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_n
     recv_verts, src_verts : (N, 4, 3) float64 padded polygons
     recv_nverts, src_nverts : (N,) 3 | 4
     recv_normals, src_normals : (N, 3) float64 or None (Newell normals if None)
-    order : int, (N,) int or None. Gauss points per parametric direction on the receiver;
-        None: :func:`auto_order`.
+    order : int, (N,) int or None. Gauss points per parametric direction on the receiver,
+        or :data:`GRADED` for the rule of :func:`graded_receiver_quadrature` towards the edge
+        nearest the source; None: :func:`auto_order`.
     one_sided : bool or (N,) bool, see :func:`point_to_polygon`
+
+    gradient : also return the gradient of the point-to-source value over the receiver
 
     Returns
     -------
@@ -490,6 +674,11 @@ def element_to_element(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_n
     dF : (N,) float64 >= 0, ``max_k |F(x_k -> source) - F|`` over the receiver's quadrature points
         (RenderPark's Delta K): the spread the refinement oracle compares against its threshold.
         It is 0 only when the value is the same at every point (e.g. a coplanar pair).
+    G : (N, 3) float64, with ``gradient``: the slope in the receiver's plane of the
+        least-squares line through the point values (weighted by the rule), so that
+        ``F + G . (c - c_r)`` is the value's mean over a part of the receiver with centroid c
+        (``c_r`` the receiver's area centroid) to first order: what a receiver's children take
+        of the link (:mod:`core.solver`).
     """
     rv = np.asarray(recv_verts, np.float64)
     sv = np.asarray(src_verts, np.float64)
@@ -508,14 +697,47 @@ def element_to_element(recv_verts, recv_nverts, src_verts, src_nverts, *, recv_n
     order = np.broadcast_to(np.asarray(order, int), (N,))
     F = np.zeros(N)
     dF = np.zeros(N)
+    G = np.zeros((N, 3))
     for q in np.unique(order):
         sel = np.nonzero(order == q)[0]
-        step = max(1, E2E_CHUNK_POINTS // (q * q))
+        per = len(_graded_cells(GRADED_ORDER, GRADED_MAX_LEVELS, 3)[0]) if q == GRADED else q * q
+        step = max(1, E2E_CHUNK_POINTS // per)
         for s in range(0, len(sel), step):
             ii = sel[s:s + step]
-            F[ii], dF[ii] = _e2e_chunk(rv[ii], rn_[ii], sv[ii], sn_[ii], recv_normals[ii],
-                                       src_normals[ii], int(q), one_sided[ii])
-    return F, dF
+            F[ii], dF[ii], G[ii] = _e2e_chunk(rv[ii], rn_[ii], sv[ii], sn_[ii], recv_normals[ii],
+                                              src_normals[ii], int(q), one_sided[ii])
+    return (F, dF, G) if gradient else (F, dF)
+
+
+def _linear_fit(pts, w, ff, F, normals, verts, upper=1.0):
+    """Slopes (m, 3) in the receivers' planes (normals (m, 3)) of the weighted least-squares
+    lines through values ``ff`` (m, K) at points ``pts`` (m, K, 3) with weights ``w`` (m, K),
+    about their weighted means ``F`` (m,) at the weighted centroids; 0 where the points do not
+    span the plane. Each slope is limited so that the line stays within [0, ``upper``] over the
+    receiver (``verts`` (m, 4, 3), its vertices; a slope limiter: next to a shared edge the value is far from linear, and an
+    unlimited line fitted to it would hand a child more than the whole hemisphere, or less than
+    nothing)."""
+    wsum = np.maximum(w.sum(axis=1), 1e-300)
+    c = np.einsum("mk,mkj->mj", w, pts) / wsum[:, None]
+    x = pts - c[:, None]
+    a = np.where(np.abs(normals[:, :1]) > 0.9, np.array([[0.0, 1, 0]]), np.array([[1.0, 0, 0]]))
+    e1 = np.cross(normals, a)
+    e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
+    e2 = np.cross(normals, e1)
+    u = np.einsum("mkj,mj->mk", x, e1)
+    v = np.einsum("mkj,mj->mk", x, e2)
+    y = ff - F[:, None]
+    suu, suv, svv = (w * u * u).sum(1), (w * u * v).sum(1), (w * v * v).sum(1)
+    suy, svy = (w * u * y).sum(1), (w * v * y).sum(1)
+    det = suu * svv - suv * suv
+    ok = det > 1e-12 * (suu + svv) ** 2
+    det = np.where(ok, det, 1.0)
+    ga = np.where(ok, (svv * suy - suv * svy) / det, 0.0)
+    gb = np.where(ok, (suu * svy - suv * suy) / det, 0.0)
+    g = ga[:, None] * e1 + gb[:, None] * e2
+    reach = np.abs(np.einsum("mkj,mj->mk", np.asarray(verts, np.float64) - c[:, None], g)).max(axis=1)
+    room = np.maximum(np.minimum(F, upper - F), 0.0)
+    return g * np.minimum(1.0, room / np.maximum(reach, 1e-300))[:, None]
 
 
 def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
@@ -534,15 +756,23 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
     plain = ~zero & ~straddle
     F = np.zeros(n)
     dF = np.zeros(n)
+    G = np.zeros((n, 3))
     if plain.any():
         i = np.nonzero(plain)[0]
-        pts, w = receiver_quadrature(_collapse_towards(rv[i], rn_[i], sv[i]), rn_[i], q)
+        if q == GRADED:
+            share, side = shared_edge(rv[i], rn_[i], sv[i], sn_[i])
+            side = np.where(share, side, touching_side(rv[i], rn_[i], sv[i]))
+            pts, w = graded_receiver_quadrature(rv[i], rn_[i], side, src_verts=sv[i])
+        else:
+            pts, w = receiver_quadrature(_collapse_towards(rv[i], rn_[i], sv[i]), rn_[i], q)
         ff = _ff_at(pts, nr[i], sv[i], sn_[i], ns[i], one_sided[i])
         wsum = w.sum(axis=1)
         ok = wsum > 0
         Fi = np.where(ok, (ff * w).sum(axis=1) / np.where(ok, wsum, 1.0), 0.0)
         F[i] = Fi
-        dF[i] = np.where(ok, np.abs(ff - Fi[:, None]).max(axis=1), 0.0)
+        # (a graded rule's padding points weigh 0 and are no part of the spread)
+        dF[i] = np.where(ok, np.where(w > 0, np.abs(ff - Fi[:, None]), 0.0).max(axis=1), 0.0)
+        G[i] = _linear_fit(pts, w, ff, Fi, nr[i], rv[i])
     if straddle.any():
         # The receiver crosses the source's plane: the value has a kink there (and is 0 behind a
         # one-sided source), so each side is integrated on its own, clipped to that side.
@@ -550,6 +780,7 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
         R = np.ascontiguousarray(rv[i].transpose(2, 1, 0))      # (3, 4, m)
         tot = np.zeros(len(i))
         spread_pts = []
+        all_pts, all_w = [], []
         for sgn in (1.0, -1.0):
             Q, valid = _sutherland_hodgman(R, sgn * hr[i].T)
             Q = Q.transpose(2, 1, 0)                             # (m, 8, 3)
@@ -565,7 +796,7 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
             pnv = np.stack([np.where(m >= 4, 4, 3), np.full(len(i), 3)], axis=1)
             pieces = _collapse_towards(pieces.reshape(-1, 4, 3), pnv.ravel(),
                                        np.repeat(sv[i], 2, axis=0))
-            pts, w = receiver_quadrature(pieces, pnv.ravel(), q)
+            pts, w = receiver_quadrature(pieces, pnv.ravel(), GRADED_ORDER if q == GRADED else q)
             pts = pts.reshape(len(i), -1, 3)
             w = w.reshape(len(i), -1)
             ff = np.zeros(w.shape)
@@ -576,11 +807,15 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
                 ff[ev] = _ff_at(pts[ev], nr[j], sv[j], sn_[j], ns[j], one_sided[j])
             tot += (ff * w).sum(axis=1)
             spread_pts.append(np.where(w > 0, ff, np.nan))
+            all_pts.append(pts)
+            all_w.append(w)
         Fi = tot / area[i]
         F[i] = Fi
         allff = np.concatenate(spread_pts, axis=1)
         dF[i] = np.nanmax(np.abs(allff - Fi[:, None]), axis=1)
-    return np.clip(F, 0.0, 1.0), dF
+        G[i] = _linear_fit(np.concatenate(all_pts, axis=1), np.concatenate(all_w, axis=1),
+                           np.nan_to_num(allff), Fi, nr[i], rv[i])
+    return np.clip(F, 0.0, 1.0), dF, G
 
 
 def _collapse_towards(verts, nverts, src_verts):

@@ -9,8 +9,8 @@ import pytest
 
 from core.form_factors import (
     CHEAP_ERR_C, cheap_error_estimate, cluster_form_factor, directions_to_polygon_at_infinity,
-    element_to_element, element_to_element_auto, element_to_element_cheap, point_to_polygon,
-    receiver_quadrature,
+    element_to_element, element_to_element_auto, element_to_element_cheap,
+    graded_receiver_quadrature, point_to_polygon, receiver_quadrature, touching_side,
 )
 from core.geometry import polygon_centroids, polygon_normals_areas
 
@@ -271,6 +271,79 @@ def test_perpendicular_squares_sharing_an_edge():
     assert F[0] == pytest.approx(ff_perpendicular_common_edge(0.5, 2), rel=1e-4)
 
 
+@pytest.mark.parametrize("w, h", [(2, 0.5), (0.5, 2), (3, 1), (1, 3), (0.1, 1), (1, 0.1),
+                                  (0.2, 5)])
+def test_perpendicular_rectangles_sharing_an_edge_at_auto_order(w, h):
+    """Issue 29: every pair sharing an edge within 1e-4 at auto_order (the tensor rule of order
+    8 was 6e-4 off at W = 3, H = 1): the graded rule towards the shared edge, on every one of
+    the receiver's four sides (the quad's vertices rotated)."""
+    floor = quad([0, 0, 0], [w, 0, 0], [w, 1, 0], [0, 1, 0])
+    wall = quad([0, 0, 0], [0, 1, 0], [0, 1, h], [0, 0, h])
+    ref = ff_perpendicular_common_edge(w, h)
+    rotated = np.array([np.roll(floor[0], k, axis=0) for k in range(4)])
+    F, _ = element_to_element(rotated, np.full(4, 4), np.repeat(wall, 4, 0), np.full(4, 4))
+    np.testing.assert_allclose(F, ref, rtol=1e-4)
+    F2, _ = element_to_element(wall, np.array([4]), floor, np.array([4]))
+    assert F2[0] == pytest.approx(ff_perpendicular_common_edge(h, w), rel=1e-4)
+
+
+def test_wedges_sharing_an_edge_converge_with_the_graded_rule():
+    """Random quads and triangles meeting along a common edge at dihedral angles from 17 to 160
+    degrees, against the graded rule refined to convergence (order 10, 6 levels): within 1e-3
+    at auto_order (the tensor rule of order 8 is 5 % off on acute wedges of triangles)."""
+    rng = np.random.default_rng(1)
+    R, S, NR, NS = [], [], [], []
+
+    def rev(v, nv):
+        return v[[0, 3, 2, 1]] if nv == 4 else v[[0, 2, 1, 1]]
+
+    for _ in range(120):
+        L = rng.uniform(0.3, 2); wr, ws = rng.uniform(0.1, 3), rng.uniform(0.1, 3)
+        ang = rng.uniform(0.3, 2.8)
+        d = np.array([0, np.cos(ang), np.sin(ang)])
+        if rng.random() < 0.4:
+            r = np.array([[0, 0, 0], [L, 0, 0], [rng.uniform(0, L), wr, 0], [0, 0, 0]]); r[3] = r[2]
+            nr = 3
+        else:
+            r = np.array([[0, 0, 0], [L, 0, 0], [L, wr, 0], [0, wr, 0]], float); nr = 4
+        if rng.random() < 0.4:
+            s = np.array([[0, 0, 0], [L, 0, 0], [rng.uniform(0, L), 0, 0] + ws * d, [0, 0, 0]])
+            s[3] = s[2]; ns = 3
+        else:
+            s = np.array([[0, 0, 0], [L, 0, 0], [L, 0, 0] + ws * d, ws * d]); ns = 4
+        rn, _ = polygon_normals_areas(r[None], np.array([nr]))
+        sn, _ = polygon_normals_areas(s[None], np.array([ns]))
+        cr = polygon_centroids(r[None], np.array([nr]))[0]
+        cs = polygon_centroids(s[None], np.array([ns]))[0]
+        if rn[0] @ (cs - cr) < 0:
+            r = rev(r, nr)
+        if sn[0] @ (cr - cs) < 0:
+            s = rev(s, ns)
+        R.append(r); S.append(s); NR.append(nr); NS.append(ns)
+    R, S, NR, NS = map(np.array, (R, S, NR, NS))
+    rn, _ = polygon_normals_areas(R, NR)
+    sn, _ = polygon_normals_areas(S, NS)
+    pts, w = graded_receiver_quadrature(R, NR, touching_side(R, NR, S), 10, 7)
+    K = pts.shape[1]
+    f = point_to_polygon(pts.reshape(-1, 3), np.repeat(rn, K, 0), np.repeat(S, K, 0),
+                         np.repeat(NS, K), poly_normals=np.repeat(sn, K, 0)).reshape(-1, K)
+    ref = (f * w).sum(1) / w.sum(1)
+    F, _ = element_to_element(R, NR, S, NS)
+    assert np.all(ref > 0)
+    np.testing.assert_allclose(F, ref, rtol=1e-3)
+
+
+def test_graded_rule_weights_are_areas():
+    V = np.array([quad([0, 0, 0], [2, 0, 0], [2.5, 1, 0], [0, 1.5, 0])[0],
+                  [[0, 0, 0], [1, 0, 0], [0.3, 2, 0], [0.3, 2, 0]]])
+    nv = np.array([4, 3])
+    _, area = polygon_normals_areas(V, nv)
+    for side in range(4):
+        p, w = graded_receiver_quadrature(V, nv, np.full(2, side))
+        np.testing.assert_allclose(w.sum(1), area, rtol=1e-12)
+        assert np.all(p[:, :, 2] == 0)
+
+
 def test_receiver_straddling_the_source_plane():
     # A 2 x 1 floor running under a unit wall at x = 0 (facing +x): the half behind the wall sees
     # nothing of a one-sided wall, each half sees its side of a two-sided one.
@@ -439,7 +512,10 @@ def test_invariance_under_translation_and_scaling(scale, shift):
     n4 = np.full(4, 4)
     F0, d0 = element_to_element(R, n4, S, n4)
     F1, d1 = element_to_element(R * scale + shift, n4, S * scale + shift, n4)
-    np.testing.assert_allclose(F1, F0, rtol=1e-9)
+    # The small pair scaled by 1e-3 and moved to 100 m is 6e-5 m wide: its vertices carry
+    # float64's 1.4e-14 m, 2e-10 of its size, which the graded rule's points next to the edge
+    # turn into up to 2e-9 of F.
+    np.testing.assert_allclose(F1, F0, rtol=5e-9)
     np.testing.assert_allclose(d1, d0, rtol=1e-7, atol=1e-12)
 
 
