@@ -19,21 +19,20 @@ channel. Per unit area these give
   half the two-sided area for a two-sided one face-on (whose mean normal is 0, so that the
   first order saw a quarter of its area whatever its orientation);
 * its **projected radiosity** towards w: power over projected area, ``sum A_i B_i k_i(w) /
-  sum A_i k_i(w)``. A cluster used to send its area-averaged radiosity in every direction: a
-  two-sided wall lit on one side sent half its lit side's radiosity into the room, and a box
-  lit from above sent its dark underside's share upwards.
+  sum A_i k_i(w)``, not its area-averaged radiosity: a two-sided wall lit on one side sends
+  its lit side's radiosity towards the lit side's half-space only, and a box lit from above
+  sends its dark underside's share downwards, not up.
 
 Both are what a link whose source is a cluster carries: its form factor has the projected area
 in it (:func:`core.form_factors.cluster_form_factor` with ``src_moments``), and the solver and
 the local pass multiply it by the projected radiosity towards the receiver instead of the
-cluster's mean (``solver._iterate``, ``local_pass.LocalPass._source_radiosity``). The solver's
-transposes -- the column balance of closed rooms and the camera's gathered importance -- send a
-cluster link's share back to the cluster's sides by their weight in that projected radiosity
-(:meth:`ProjectedRadiosity.adjoint`), so closed rooms stay in energy balance.
+cluster's mean (``solver._iterate``, ``local_pass.LocalPass._source_radiosity``).
 
 The quadratic ``q`` is chosen exact face-on and behind and mean-preserving rather than the
-truncated Legendre series (see :func:`core.form_factors.clamped_cosine_series`). Receiving
-clusters still push what they gather to all their contents alike.
+truncated Legendre series (see :func:`core.form_factors.clamped_cosine_series`). A receiving
+cluster hands what it gathers to its sides by their orientation towards the source
+(:class:`ClusterReception`), so a two-sided object received as a cluster lights the side that
+faces the light.
 """
 from __future__ import annotations
 
@@ -145,36 +144,6 @@ class ProjectedRadiosity:
         self.q = series / np.where(self.shows, G, 1.0)[:, None]
         self.area_over_projected = area / np.where(self.shows, G, area)
 
-    def adjoint(self, y: np.ndarray, n_nodes: int) -> np.ndarray:
-        """The transpose of a call (its linear part), as a deposit per node (n_nodes,) for a
-        transpose-pull (``solver._PullPlan.push_pulled``) to spread down by area: each pair's
-        ``y`` (k,) goes to the cluster's sides in proportion to their weight in its projected
-        radiosity, ``A_i q_k(n_i)`` (summing to 1), deposited at each side's root element;
-        pairs whose cluster shows no area towards them fall back to the mean, deposited at the
-        cluster node itself."""
-        p = self.projection
-        nd = p.h.nodes
-        y = np.asarray(y, np.float64)[self.order]
-        shows = self.shows
-        ys = np.where(shows, y, 0.0)
-        S = len(p._side_root)
-        a, b = nd.side_start[self.unique], nd.side_end[self.unique]
-        U = len(self.unique)
-        # per cluster the summed series, entered at the start of its side range and taken out
-        # at its end: a cumulative sum then gives each side the sum over the clusters it is in
-        Y = np.add.reduceat(ys[:, None] * self.q, self.first, axis=0) if U else np.zeros((0, 10))
-        D = np.empty((S + 1, 10))
-        for j in range(10):
-            D[:, j] = np.bincount(a, weights=Y[:, j], minlength=S + 1) \
-                - np.bincount(b, weights=Y[:, j], minlength=S + 1)
-        per_side = np.einsum("ij,ij->i", p._face, np.cumsum(D[:-1], axis=0))          # (S,)
-        root = p._side_root
-        out = np.bincount(np.maximum(root, 0), weights=np.where(root >= 0, per_side, 0.0),
-                          minlength=n_nodes)
-        out += np.bincount(self.clusters[self.order], weights=np.where(shows, 0.0, y),
-                           minlength=n_nodes)
-        return out
-
     def __call__(self, B: np.ndarray, cum: np.ndarray | None = None) -> np.ndarray:
         """(k, C) from node radiosities B (n, C) (or their cumulative moments ``cum``, when
         the caller already has them); the cluster's mean radiosity where it shows no area, or
@@ -194,6 +163,92 @@ class ProjectedRadiosity:
         out = np.empty_like(P)
         out[self.order] = np.where(self.shows[:, None], P, mean)
         return out
+
+
+class ClusterReception:
+    """How receiving clusters hand what their links gather to their contents: by orientation.
+
+    A link whose receiver is a cluster carries ``F V B_s``, the irradiance averaged over all the
+    cluster's surface (its form factor is the area average over the contents, facing or not).
+    A side of normal ``n`` inside the cluster receives, of that average, the share its
+    orientation gives it, ``q(n . w) / k_r`` with ``w`` the direction from the receiver to the
+    source, ``q`` the clamped cosine's quadratic stand-in and ``k_r`` the cluster's projected
+    area per unit area towards ``w`` (:mod:`core.clusters`): the shares average to 1 over the
+    contents by area, so the cluster receives the same power, but a wall's room side gets it
+    and its outside (a two-sided polygon's back) does not, and a box lit from above gets it
+    on its top. A cluster that shows less than :data:`MIN_PROJECTED` of its area towards the
+    source spreads the irradiance evenly (the ratio is ill-conditioned there).
+
+    ``recv`` (k,) are the links' receiving clusters and ``w`` (k, 3) the unit directions
+    towards their sources. A call :meth:`distribute` turns per-link irradiances into
+    irradiance at the side root elements; :meth:`gathered` is its transpose.
+    """
+
+    def __init__(self, hierarchy, recv: np.ndarray, w: np.ndarray):
+        from .form_factors import clamped_cosine_series
+        h = hierarchy
+        nd = h.nodes
+        self.h = h
+        self.recv = np.asarray(recv, np.int64)
+        k = len(self.recv)
+        series = clamped_cosine_series(np.asarray(w, np.float64).reshape(k, 3))   # (k, 10)
+        k_r = np.einsum("kj,kj->k", series, h.normal_moments(self.recv))
+        even = np.zeros((k, 10))
+        even[:, 0] = 1.0                                  # [1, n, n n^T] -> 1 for every n
+        shows = k_r >= MIN_PROJECTED
+        self.coef = np.where(shows[:, None], series / np.where(shows, k_r, 1.0)[:, None], even)
+        self.order = np.argsort(self.recv, kind="stable")
+        self.clusters, self.first = np.unique(self.recv[self.order], return_index=True)
+        sd = h.sides
+        order = h.side_order
+        self._side_nodes = h.side_root[order]                 # side roots in cluster order
+        self._moments = normal_moments(sd.normal[order])       # (S, 10)
+        self._start = nd.side_start[self.clusters]
+        self._end = nd.side_end[self.clusters]
+
+    def __len__(self):
+        return len(self.recv)
+
+    def distribute(self, value: np.ndarray, n_nodes: int) -> np.ndarray:
+        """Irradiance (n_nodes, C) at the side root elements from per-link irradiances
+        ``value`` (k, C) of links received by clusters (0 elsewhere)."""
+        value = np.asarray(value, np.float64)
+        C = value.shape[1]
+        S = len(self._side_nodes)
+        out = np.zeros((n_nodes, C))
+        if not len(self.recv):
+            return out
+        prod = (self.coef[self.order][:, :, None] * value[self.order][:, None, :]).reshape(-1, 10 * C)
+        G = np.add.reduceat(prod, self.first, axis=0)                        # (U, 10 C)
+        # each side takes the sum over the clusters whose side range holds it: entered at the
+        # start of each range and taken out at its end, summed along the side order
+        D = np.empty((S + 1, 10 * C))
+        for j in range(10 * C):
+            D[:, j] = np.bincount(self._start, weights=G[:, j], minlength=S + 1) \
+                - np.bincount(self._end, weights=G[:, j], minlength=S + 1)
+        per_side = np.cumsum(D[:-1], axis=0).reshape(S, 10, C)
+        Hs = np.einsum("sj,sjc->sc", self._moments, per_side)
+        ok = self._side_nodes >= 0
+        for c in range(C):
+            out[:, c] = np.bincount(self._side_nodes[ok], weights=Hs[ok, c], minlength=n_nodes)
+        return out
+
+    def gathered(self, u: np.ndarray) -> np.ndarray:
+        """The transpose of :meth:`distribute` for one channel: per link (k,), the sum over the
+        receiving cluster's sides of ``u`` at their root elements (``u`` (n_nodes,)) times
+        each side's share."""
+        S = len(self._side_nodes)
+        us = np.where(self._side_nodes >= 0, u[np.maximum(self._side_nodes, 0)], 0.0)
+        cum = np.concatenate([np.zeros((1, 10)), np.cumsum(us[:, None] * self._moments, axis=0)])
+        per_cluster = cum[self._end] - cum[self._start]                        # (U, 10)
+        inv = np.searchsorted(self.clusters, self.recv)
+        return np.einsum("kj,kj->k", self.coef, per_cluster[inv])
+
+    def share(self, links_pos: np.ndarray, sides: np.ndarray) -> np.ndarray:
+        """The share (m,) that link ``links_pos`` (positions in ``recv``) hands to a side
+        ``sides`` (m,) inside its cluster."""
+        n = self.h.sides.normal[sides]
+        return np.einsum("mj,mj->m", self.coef[links_pos], normal_moments(n))
 
 
 def directions(from_nodes_centre: np.ndarray, to_centre: np.ndarray) -> np.ndarray:

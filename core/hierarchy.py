@@ -37,7 +37,7 @@ FULLY_VISIBLE = 1     # shaft culling proved nothing lies between the two nodes
 PRIMARY = 2           # the source is a primary light source (emitter, lamp, sky)
 
 LEAF_CLUSTER_SIZE = 4
-SOLUTION_FORMAT_VERSION = 1
+SOLUTION_FORMAT_VERSION = 2
 
 
 class Sides:
@@ -396,7 +396,14 @@ class Hierarchy:
 
 
 class Links:
-    """Struct-of-arrays link table: ``recv``, ``src``, ``F`` (H_recv += F V B_src), ``V``, ``flags``."""
+    """Struct-of-arrays link table: ``recv``, ``src``, ``F`` (H_recv += F V B_src), ``V``,
+    ``flags``, ``grad`` (M, 3): the slope of the form factor over an element receiver, in its
+    plane (:func:`core.form_factors.element_to_element`'s ``G``; 0 where not measured), so
+    that a part of the receiver with centroid c takes ``F + grad . (c - centroid)``; and
+    ``sgrad`` (M, 3): the slope over an element source
+    (:meth:`core.refinement.Refiner.source_slopes`)."""
+
+    FIELDS = ("recv", "src", "F", "V", "flags", "grad", "sgrad")
 
     def __init__(self):
         self.recv = np.zeros(0, np.int64)
@@ -404,23 +411,28 @@ class Links:
         self.F = np.zeros(0)
         self.V = np.zeros(0)
         self.flags = np.zeros(0, np.uint8)
+        self.grad = np.zeros((0, 3))
+        self.sgrad = np.zeros((0, 3))
 
     def __len__(self):
         return int(self.recv.shape[0])
 
-    def extend(self, recv, src, F, V, flags):
+    def extend(self, recv, src, F, V, flags, grad=None, sgrad=None):
         self.recv = np.concatenate([self.recv, recv])
         self.src = np.concatenate([self.src, src])
         self.F = np.concatenate([self.F, F])
         self.V = np.concatenate([self.V, V])
         self.flags = np.concatenate([self.flags, flags.astype(np.uint8)])
+        self.grad = np.concatenate([self.grad, np.zeros((len(recv), 3)) if grad is None else grad])
+        self.sgrad = np.concatenate([self.sgrad,
+                                     np.zeros((len(recv), 3)) if sgrad is None else sgrad])
 
     def keep(self, mask):
-        for n in ("recv", "src", "F", "V", "flags"):
+        for n in self.FIELDS:
             setattr(self, n, getattr(self, n)[mask])
 
     def nbytes(self):
-        return sum(getattr(self, n).nbytes for n in ("recv", "src", "F", "V", "flags"))
+        return sum(getattr(self, n).nbytes for n in self.FIELDS)
 
     def by_receiver(self, n_nodes: int):
         """CSR view: (order, start (n_nodes + 1,)) so that links of node i are
@@ -491,7 +503,7 @@ class Solution:
         """Write the solution to one ``.npz`` (format :data:`SOLUTION_FORMAT_VERSION`)."""
         nd = self.nodes
         arrays = {"node_" + k: nd.view(k) for k in Nodes.FIELDS}
-        for k in ("recv", "src", "F", "V", "flags"):
+        for k in Links.FIELDS:
             arrays["link_" + k] = getattr(self.links, k)
         arrays.update(B=self.B, H=self.H, H_down=self.H_down, lamp_index=self.lamp_index,
                       sky_index=self.sky_index, sky_corners=self.sky_corners,
@@ -533,7 +545,7 @@ class Solution:
             h.lamp_nodes = np.nonzero(nd.kind[:n] == LAMP)[0]
             h.sky_nodes = np.nonzero(nd.kind[:n] == SKY)[0]
             links = Links()
-            for k in ("recv", "src", "F", "V", "flags"):
+            for k in Links.FIELDS:
                 setattr(links, k, z["link_" + k])
             return Solution(scene, h, links, z["B"], z["H"], z["H_down"], meta["stats"],
                             meta["settings"], z["lamp_index"], z["sky_index"], z["sky_corners"])
