@@ -40,7 +40,6 @@ import importlib
 import importlib.util
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -75,7 +74,10 @@ def mem_available_mb() -> float:
 
 
 def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    from core.process_memory import peak_resident_mb
+    return peak_resident_mb()
 
 
 class Guard:

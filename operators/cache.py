@@ -22,15 +22,31 @@ MEMORY_SLOTS = 3
 _memory: "OrderedDict[str, object]" = OrderedDict()
 
 
+def user_folder(name: str) -> str:
+    """A folder of this extension's own user data (``name`` inside it): Blender's
+    ``extension_path_user`` for the installed extension, kept apart from other programs' files
+    and removed with the extension; the system temp folder where Blender has none for it (an
+    add-on loaded from a path, as the tests do)."""
+    root = __package__.rpartition(".")[0] if __package__ else ""
+    try:
+        import bpy
+        base = bpy.utils.extension_path_user(root, create=True)
+    except Exception:                    # not installed as an extension, or no bpy
+        base = ""
+    if not base:
+        base = os.path.join(tempfile.gettempdir(), "radiosity")
+    return os.path.join(base, name)
+
+
 def cache_dir() -> str:
-    return os.environ.get("RADIOSITY_CACHE_DIR") or os.path.join(tempfile.gettempdir(),
-                                                                 "radiosity_cache")
+    return os.environ.get("RADIOSITY_CACHE_DIR") or user_folder("cache")
 
 
 _CODE_DIGEST = None
 #: The core modules a solution depends on: a cached solution made by other code is not reused.
-_SOLUTION_MODULES = ("scene", "geometry", "sampling", "form_factors", "hierarchy", "refinement",
-                     "shafts", "visibility", "lamps", "sky", "solver", "settings", "importance")
+_SOLUTION_MODULES = ("scene", "geometry", "sampling", "form_factors", "hierarchy", "clusters",
+                     "refinement", "shafts", "visibility", "lamps", "sky", "solver", "settings",
+                     "importance")
 
 
 def _code_digest() -> str:

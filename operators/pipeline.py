@@ -18,7 +18,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -111,11 +110,12 @@ class Result:
 
 # ---------------------------------------------------------------------------------- prepare
 def output_folder(scene_settings, warnings: list) -> str:
-    """The absolute output folder; a '//' path of an unsaved file goes to the temp folder."""
+    """The absolute output folder; a '//' path of an unsaved file goes to the extension's
+    user folder (:func:`cache.user_folder`)."""
     import bpy
     raw = scene_settings.output_dir or "//radiosity/"
     if raw.startswith("//") and not bpy.data.filepath:
-        path = os.path.join(tempfile.gettempdir(), "radiosity", raw[2:])
+        path = os.path.join(cache.user_folder("unsaved"), raw[2:])
         warnings.append(f"the .blend is not saved: writing to {path}")
         return os.path.normpath(path)
     return os.path.normpath(bpy.path.abspath(raw))
