@@ -31,10 +31,11 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .sampling import (pick_by_area, points_on_polygons, points_on_polygons_grid, shuffled,
-                       stratified_2d)
+from .sampling import (pick_by_area, points_on_polygons, points_on_polygons_grid,
+                       polygon_solid_angle_samples, shuffled, stratified_2d)
 from .settings import check_cancel, report
 from .shafts import cull
+
 
 #: Bytes per candidate link held while a refinement round runs (arrays plus temporaries).
 BYTES_PER_LINK = 64
@@ -98,29 +99,30 @@ class Refiner:
         self.dropped_r = np.zeros(0, np.int64)
         self.dropped_s = np.zeros(0, np.int64)
         self.dropped_F = np.zeros(0)
-        #: Visibility a pair whose rays were all blocked may still have (one ray's share).
-        self.hidden_share = 1.0 / settings.visibility_grid ** 2
+        self.dropped_neff = np.zeros(0)
+        self.link_neff = np.zeros(0)
         self.weight = None
         self.gathered = None
 
     # ------------------------------------------------------------------ estimates
     def estimate(self, recv, src):
-        """F (M,) and dF (M,) for candidate pairs."""
+        """F (M,), dF (M,) and the slope of F over element receivers G (M, 3) (0 where not
+        measured: cluster ends, sky cells) for candidate pairs."""
         h = self.h
         nd = h.nodes
         M = len(recv)
         F = np.zeros(M)
         dF = np.zeros(M)
+        G = np.zeros((M, 3))
         kr = nd.kind[recv]
         ks = nd.kind[src]
         # Surfaces <-> surfaces.
         m = (kr == ELEMENT) & (ks == ELEMENT)
         if m.any():
             r, s = recv[m], src[m]
-            f, df = ff.element_to_element(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s],
-                                          recv_normals=nd.normal[r], src_normals=nd.normal[s],
-                                          order=self._refine_order(r, s))
-            F[m], dF[m] = f, df
+            F[m], dF[m], G[m] = ff.element_to_element(
+                nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s], recv_normals=nd.normal[r],
+                src_normals=nd.normal[s], order=self._refine_order(r, s), gradient=True)
         # Any cluster end (surface or cluster source).
         m = ((kr == CLUSTER) & ((ks == CLUSTER) | (ks == ELEMENT))) | ((kr == ELEMENT) & (ks == CLUSTER))
         if m.any():
@@ -141,11 +143,11 @@ class Refiner:
         # Lamps.
         m = ks == LAMP
         if m.any():
-            F[m], dF[m] = self._lamp_estimate(recv[m], src[m])
+            F[m], dF[m], G[m] = self._lamp_estimate(recv[m], src[m])
         m = ks == SKY
         if m.any():
             F[m], dF[m] = self._sky_estimate(recv[m], src[m])
-        return F, dF
+        return F, dF, G
 
     def _refine_order(self, r, s):
         """Receiver quadrature order per element pair: :data:`REFINE_ORDER` for far pairs, more
@@ -154,7 +156,49 @@ class Refiner:
         two nearly parallel planes a few centimetres apart got F = 0.03 instead of 0.11."""
         nd = self.h.nodes
         o = ff.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
-        return np.clip(o, REFINE_ORDER, REFINE_ORDER_NEAR)
+        return np.clip(np.where(o == ff.GRADED, REFINE_ORDER_NEAR, o), REFINE_ORDER,
+                       REFINE_ORDER_NEAR)
+
+    def source_slopes(self, recv, src):
+        """Per accepted element pair (M, 3): how the transfer changes across the source, to
+        first order. By reciprocity the share of a part of the source with centroid c and area
+        a in what the receiver takes from it is ``(a / A_r) F(c -> r)``, and the slope of the
+        point value ``F(y -> r)`` over the source comes from the reverse pair (its spread's
+        slope, :func:`core.form_factors.element_to_element`), scaled by ``A_s / A_r``: the
+        receiver takes ``F B_s + slope . M1_s`` with M1_s the source's first moment of
+        radiosity about its centroid (:class:`core.solver._Transport`). 0 for other pairs."""
+        nd = self.h.nodes
+        out = np.zeros((len(recv), 3))
+        m = np.nonzero((nd.kind[recv] == ELEMENT) & (nd.kind[src] == ELEMENT))[0]
+        if not len(m):
+            return out
+        r, s = recv[m], src[m]
+        # the reverse pair at the refinement's orders (its slope only; the forward F is kept)
+        _, _, g = ff.element_to_element(nd.verts[s], nd.nverts[s], nd.verts[r], nd.nverts[r],
+                                        recv_normals=nd.normal[s], src_normals=nd.normal[r],
+                                        order=self._refine_order(s, r), gradient=True)
+        out[m] = g * (nd.area[s] / np.maximum(nd.area[r], 1e-300))[:, None]
+        return out
+
+    def accurate_form_factors(self, recv, src, F, G):
+        """The stored form factor of accepted element pairs (in place in F (M,)): at the
+        refinement's orders a pair that touches along an edge is off by up to 1 % (order 5;
+        the oracle needs only its spread), so touching pairs take the graded rule
+        (:func:`core.form_factors.graded_receiver_quadrature`) and the others
+        :func:`core.form_factors.auto_order`'s, once, when they become links; their slopes G
+        (M, 3) with them."""
+        nd = self.h.nodes
+        m = np.nonzero((nd.kind[recv] == ELEMENT) & (nd.kind[src] == ELEMENT))[0]
+        if not len(m):
+            return
+        r, s = recv[m], src[m]
+        o = ff.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
+        redo = np.nonzero((o == ff.GRADED) | (o > REFINE_ORDER_NEAR))[0]
+        if len(redo):
+            r, s = r[redo], s[redo]
+            F[m[redo]], _, G[m[redo]] = ff.element_to_element(
+                nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s], recv_normals=nd.normal[r],
+                src_normals=nd.normal[s], order=o[redo], gradient=True)
 
     def _quadrature(self, nodes, k=3):
         """k*k receiver points per element (N, k*k, 3) at cell centres of the parameter square."""
@@ -171,7 +215,7 @@ class Refiner:
         nd = h.nodes
         lamps = h.scene.lamps
         li = self.lamp_index[src]
-        F = np.zeros(len(recv)); dF = np.zeros(len(recv))
+        F = np.zeros(len(recv)); dF = np.zeros(len(recv)); G = np.zeros((len(recv), 3))
         el = nd.kind[recv] == ELEMENT
         if el.any():
             r = recv[el]
@@ -180,6 +224,10 @@ class Refiner:
             f = lamp_mod.irradiance_factor(lamps, np.repeat(li[el], K), pts.reshape(-1, 3),
                                            nd.normal[rep], h.size).reshape(-1, K)
             F[el] = f.mean(axis=1)
+            # (the k x k cell centres weigh alike: the area each stands for, up to the map's
+            # twist)
+            G[el] = ff._linear_fit(pts, np.ones(f.shape), f, F[el], nd.normal[r], nd.verts[r],
+                                   upper=np.inf)
             dF[el] = np.abs(f - F[el][:, None]).max(axis=1)
             # Points between quadrature nodes may be brighter (a lamp close to a surface):
             # the spread between the centre and the corners bounds that too.
@@ -196,7 +244,7 @@ class Refiner:
             near = np.maximum(d - rad, 1e-3 * h.size)
             F[cl] = np.where(sun, 0.25, 0.25 / np.maximum(d, 1e-300) ** 2)
             dF[cl] = np.where(sun, 1.0, 1.0 / near ** 2)
-        return F, dF
+        return F, dF, G
 
     def _sky_estimate(self, recv, src):
         h = self.h
@@ -215,15 +263,19 @@ class Refiner:
 
     # ------------------------------------------------------------------ visibility
     def link_visibility(self, recv, src, inherited_fv):
-        """Visibility V (M,) in [0, 1] and the fully-visible flag (M,) for accepted pairs."""
+        """Visibility V (M,) in [0, 1], the fully-visible flag (M,) and the effective number of
+        rays behind V (M,; inf where shaft culling proved it) for accepted pairs."""
         h = self.h
         nd = h.nodes
         M = len(recv)
         V = np.ones(M)
+        n_eff = np.full(M, np.inf)
+        F_rays = np.full(M, np.nan)
+        F_se = np.full(M, np.nan)
         fv = inherited_fv.copy()
         todo = np.nonzero(~fv)[0]
         if not len(todo):
-            return V, fv
+            return V, fv, n_eff, F_rays, F_se
         # Shaft culling for links whose ends are surfaces or primary sources.
         kr, ks = nd.kind[recv], nd.kind[src]
         shaftable = (kr == ELEMENT) & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))
@@ -236,7 +288,8 @@ class Refiner:
             fv[t[empty]] = True
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)
         if len(todo):
-            V[todo] = self._ray_visibility(recv[todo], src[todo])
+            V[todo], n_eff[todo], F_rays[todo], F_se[todo] = self._ray_visibility(recv[todo],
+                                                                                   src[todo])
             # A second, deeper search where every ray got through, with the exact hull test:
             # the only links that can still be proven, and the ones whose rays in E and F
             # would be spent for nothing. A link with a blocked ray is partly hidden, and is
@@ -247,7 +300,8 @@ class Refiner:
                                           np.full(len(again), MAX_FRONTIER_UNBLOCKED),
                                           all_axes=True)
                 fv[again[empty]] = True
-        return V, fv
+                n_eff[again[empty]] = np.inf
+        return V, fv, n_eff, F_rays, F_se
 
     def _shaft_empty(self, rr, ss, limit, all_axes=False):
         """Shaft culling (:func:`core.shafts.cull`) of links from receiver elements ``rr`` to
@@ -297,6 +351,34 @@ class Refiner:
             hi[m] = rh + c.max(axis=1)
         return lo, hi
 
+    def _source_polygons(self, nodes, u, v):
+        """The polygon each visibility ray aims at, for source nodes (M,) and their rays'
+        uniform numbers u, v (M, R): the element itself, or a side of a cluster chosen by area
+        (``u`` is reused for the choice, ``v`` untouched). Returns verts (M, R, 4, 3), nverts
+        (M, R), normals (M, R, 3), the inverse of each polygon's probability (M, R) and the
+        scene polygon it belongs to (M, R)."""
+        h = self.h
+        nd = h.nodes
+        M, R = u.shape
+        verts = np.repeat(nd.verts[nodes][:, None], R, axis=1)
+        nverts = np.repeat(nd.nverts[nodes][:, None], R, axis=1)
+        normals = np.repeat(nd.normal[nodes][:, None], R, axis=1)
+        inv_p = np.ones((M, R))
+        sd = h.sides
+        poly = np.repeat(sd.polygon[np.maximum(nd.side[nodes], 0)][:, None], R, axis=1)
+        cl = nd.kind[nodes] == CLUSTER
+        if cl.any():
+            c = nodes[cl]
+            sides_idx = pick_by_area(self.rng, self.cum_side_area, nd.side_start[c],
+                                     nd.side_end[c], R)
+            side = h.side_order[sides_idx]
+            poly[cl] = sd.polygon[side]
+            verts[cl] = sd.verts[side]
+            nverts[cl] = sd.nverts[side]
+            normals[cl] = sd.normal[side]
+            inv_p[cl] = nd.area[c][:, None] / np.maximum(sd.area[side], 1e-300)
+        return verts, nverts, normals, inv_p, poly
+
     def _end_points(self, nodes, u, v, partner_center):
         """Sample points (M, R, 3) and their normals on link ends for stratified (u, v) (M, R).
 
@@ -323,24 +405,23 @@ class Refiner:
             nrm[cl] = sd.normal[side].reshape(-1, R, 3)
         return pts, nrm
 
-    def _ray_visibility(self, recv, src):
+    def _ray_visibility(self, recv, src, k=None):
         """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
-        memory, a cancel check per chunk)."""
-        k = self.settings.visibility_grid
+        memory, a cancel check per chunk); ``k`` x ``k`` rays per pair (default the settings')."""
+        k = self.settings.visibility_grid if k is None else k
         per = max(VISIBILITY_CHUNK // (k * k), 1)
         if len(recv) <= per:
-            return self._ray_visibility_chunk(recv, src)
-        out = np.empty(len(recv))
+            return self._ray_visibility_chunk(recv, src, k)
+        out = np.empty((4, len(recv)))
         for s in range(0, len(recv), per):
             check_cancel(self.cancel)
-            out[s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per])
-        return out
+            out[:, s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per], k)
+        return out[0], out[1], out[2], out[3]
 
-    def _ray_visibility_chunk(self, recv, src):
+    def _ray_visibility_chunk(self, recv, src, k):
         h = self.h
         nd = h.nodes
         M = len(recv)
-        k = self.settings.visibility_grid
         R = k * k
         u, v = stratified_2d(self.rng, M, k)
         ps, pt = shuffled(self.rng, *stratified_2d(self.rng, M, k))
@@ -356,28 +437,24 @@ class Refiner:
         weight = np.ones((M, R))
         surf = (ks == ELEMENT) | (ks == CLUSTER)
         if surf.any():
-            tgt, tn = self._end_points(src[surf], ps[surf], pt[surf], None)
-            # Each ray counts with the point-to-point kernel cos(theta_r) cos(theta_s) / r^2 of
-            # its two ends: V is then the share of the *transfer* that is unblocked, the factor
-            # the link's form factor is multiplied by. Counting rays uniformly underestimates
-            # it: long, grazing paths (small kernel) are blocked more often than short, direct
-            # ones (Cornell box: stored indirect light was 5-11 % below method C's). Pairs below
-            # either end's horizon carry no light and weigh 0 -- at a cluster end too, whose
-            # form factor counts only its projected area towards the other end: rays from the
-            # far side of a box cluster, blocked by the box itself, made cluster links in a
-            # closed room 20 % too dark. r^2 is clamped at a share of the larger end's area so
-            # that adjacent elements' near-singular pairs cannot dominate the ratio. A link with
-            # no ray above both horizons falls back to the unweighted share of open rays.
-            d = tgt - o[surf]
-            r2 = np.einsum("mrk,mrk->mr", d, d)
-            cr = np.einsum("mrk,mrk->mr", on[surf], d)
-            cs = -np.einsum("mrk,mrk->mr", tn, d)
-            r2 = np.maximum(r2, 0.05 * np.maximum(nd.area[recv[surf]], nd.area[src[surf]])[:, None])
-            dist = np.sqrt(r2)
-            weight[surf] = np.maximum(cr, 0) / dist * np.maximum(cs, 0) / dist / r2
-            tgt = tgt + tn * eps
-            blocked[surf] = self.caster.segment_blocked(origin[surf].reshape(-1, 3),
-                                                        tgt.reshape(-1, 3)).reshape(-1, R)
+            # Each ray goes from a point on the receiver to a direction uniform in the solid
+            # angle of a source polygon (the source element, or a side of the source cluster
+            # chosen by area), weighted by the receiving cosine times that solid angle over the
+            # polygon's probability (:func:`core.sampling.polygon_solid_angle_samples`): the
+            # weights sample the unoccluded transfer and V = sum w open / sum w is the share of
+            # it that gets through, the factor the form factor is multiplied by. The weights
+            # stay bounded next to a shared edge or corner, where the point-to-point kernel
+            # cos cos / r^2 diverges, so near pairs need no clamp (clamping it biased V low
+            # wherever short, open paths meet long, blocked ones). A receiving point behind a
+            # one-sided source, or a source below its horizon, weighs 0.
+            sv, snv, sn, inv_p, spoly = self._source_polygons(src[surf], ps[surf], pt[surf])
+            m = int(surf.sum())
+            y, w = polygon_solid_angle_samples(
+                o[surf].reshape(-1, 3), on[surf].reshape(-1, 3), sv.reshape(-1, 4, 3),
+                snv.ravel(), sn.reshape(-1, 3), ps[surf].ravel(), pt[surf].ravel())
+            weight[surf] = (w * inv_p.ravel()).reshape(m, R)
+            blocked[surf] = ~self.caster.sees(origin[surf].reshape(-1, 3), y,
+                                              spoly.ravel()).reshape(-1, R)
         lm = ks == LAMP
         if lm.any():
             li = np.repeat(self.lamp_index[src[lm]], R)
@@ -399,9 +476,18 @@ class Refiner:
         weight = np.where(valid, weight, 0.0)
         w_all = weight.sum(axis=1)
         w_open = np.where(blocked, 0.0, weight).sum(axis=1)
+        # How many rays the weighted share rests on: (sum w)^2 / sum w^2, R for equal weights,
+        # about 1 when one short path outweighs the rest (Kish's effective sample size).
+        w2 = np.einsum("mr,mr->m", weight, weight)
+        n_eff = np.where(w2 > 0, w_all * w_all / np.where(w2 > 0, w2, 1.0), 0.0)
         # No ray above both horizons: fall back to the unweighted share of open rays.
-        return np.where(w_all > 0, w_open / np.where(w_all > 0, w_all, 1.0),
-                        1.0 - blocked.mean(axis=1))
+        V = np.where(w_all > 0, w_open / np.where(w_all > 0, w_all, 1.0),
+                     1.0 - blocked.mean(axis=1))
+        # The rays to surface and cluster sources sample the unoccluded transfer too: the mean
+        # weight over pi is an unbiased estimate of the area-averaged form factor.
+        F_rays = np.where(surf, w_all / (np.pi * R), np.nan)
+        F_se = np.where(surf, weight.std(axis=1) / (np.pi * np.sqrt(R)), np.nan)
+        return V, np.where(w_all > 0, n_eff, float(R)), F_rays, F_se
 
     # ------------------------------------------------------------------ the loop
     def splittable(self, nodes):
@@ -437,11 +523,12 @@ class Refiner:
                 src = np.concatenate([src[~selfl], new_s])
                 inherited_fv = np.concatenate([inherited_fv[~selfl], np.zeros(len(new_r), bool)])
                 continue
-            F, dF = self.estimate(recv, src)
+            F, dF, G = self.estimate(recv, src)
             # A zero estimate with a positive bound (a cluster whose centre is behind the other
             # end) may still exchange light: keep it so that it is opened.
             live = (F > 0) | (dF > 0)
             recv, src, inherited_fv, F, dF = recv[live], src[live], inherited_fv[live], F[live], dF[live]
+            G = G[live]
             if not len(recv):
                 break
             scale = self.transfer_scale(recv, src)
@@ -470,9 +557,21 @@ class Refiner:
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
-            V, fv = self.link_visibility(recv[ai], src[ai], inherited_fv[ai])
+            V, fv, n_eff, F_rays, F_se = self.link_visibility(recv[ai], src[ai], inherited_fv[ai])
+            # An element receiving from a cluster keeps the rays' estimate of its form factor:
+            # unbiased, where the clusters' closed form is not (it sees a near cluster through
+            # its box centre and misses what lies above the receiver's horizon beside it), at
+            # most 1; and where that estimate's own standard error could carry more than the
+            # threshold (a small side of the cluster close by, drawn by area), the pair is
+            # opened instead. A receiving cluster keeps the closed form, whose projected area
+            # k_r is the one its sides' shares divide by: the share a side takes of it never
+            # exceeds its whole hemisphere, where the rays' estimate, made over all the sides,
+            # would hand a side facing the source more than that.
+            use = (nd.kind[recv[ai]] == ELEMENT) & (nd.kind[src[ai]] == CLUSTER) & np.isfinite(F_rays)
+            F[ai[use]] = np.minimum(F_rays[use], 1.0)
+            unsure = use & (scale[ai] * np.nan_to_num(F_se) > threshold)
             unblocked = scale[ai] * F[ai]
-            partial = (unblocked * self.visibility_uncertainty(V, fv) > threshold) \
+            partial = ((unblocked * self.visibility_uncertainty(V, n_eff) > threshold) | unsure) \
                 & (can_r[ai] | can_s[ai]) & may_split
             # Pairs dropped that way are kept aside: a later pass, with solved radiosity or the
             # camera's importance, may find them worth splitting (see :meth:`revisit_dropped`).
@@ -482,12 +581,18 @@ class Refiner:
                 self.dropped_r = np.concatenate([self.dropped_r, recv[g]])
                 self.dropped_s = np.concatenate([self.dropped_s, src[g]])
                 self.dropped_F = np.concatenate([self.dropped_F, F[g]])
+                self.dropped_neff = np.concatenate([self.dropped_neff, n_eff[gone]])
             split[ai[partial]] = True
-            ok = ~partial & (V > 0)
+            ok = ~partial & (V > 0) & (F[ai] > 0)
             acc = ai[ok]
+            Fa, Ga = F[acc], G[acc]
+            self.accurate_form_factors(recv[acc], src[acc], Fa, Ga)
+            F[acc], G[acc] = Fa, Ga
             flags = np.where(fv[ok], FULLY_VISIBLE, 0) | np.where(self.is_primary[src[acc]], PRIMARY, 0)
-            links.extend(recv[acc], src[acc], F[acc], V[ok], flags)
+            links.extend(recv[acc], src[acc], F[acc], V[ok], flags, G[acc],
+                         self.source_slopes(recv[acc], src[acc]))
             self.link_dF = np.concatenate([self.link_dF, dF[acc]])
+            self.link_neff = np.concatenate([self.link_neff, n_eff[ok]])
             # Split: the larger splittable end.
             si = np.nonzero(split)[0]
             if not len(si):
@@ -524,16 +629,21 @@ class Refiner:
         scale = self.rho_max[recv] * self.bmax[src] * self.h.nodes.area[recv]
         return scale if self.weight is None else scale * self.weight[recv]
 
-    def visibility_uncertainty(self, V, fv):
+    @staticmethod
+    def visibility_uncertainty(V, n_eff):
         """How much of a link's unoccluded transfer its visibility estimate may be off by (M,).
 
-        0 where shaft culling proved the link fully visible; 1 where rays disagreed (0 < V < 1:
-        a shadow boundary crosses the link); :attr:`hidden_share` (one ray's share) where all
-        rays agreed but nothing proved it: a whole floor triangle 220 m wide has V = 1 towards
-        the sun by 16 rays, although the 10 m room standing on it is dark; and 16 rays between
-        two clusters in a cluttered room are often all blocked where a tenth of the transfer
-        gets through."""
-        return np.where(fv, 0.0, np.where((V > 0) & (V < 1), 1.0, self.hidden_share))
+        0 where shaft culling proved the link fully visible (``n_eff`` inf); 1 where rays
+        disagreed (0 < V < 1: a shadow boundary crosses the link); where all rays agreed but
+        nothing proved it, Laplace's rule of succession over the ``n_eff`` effective rays,
+        ``1 / (n_eff + 2)``: a whole floor triangle 220 m wide has V = 1 towards the sun by 16
+        rays, although the 10 m room standing on it is dark; and the rays between two clusters
+        in a cluttered room are often all blocked where a tenth of the transfer gets through --
+        the more so when most of them join points below the other end's horizon and weigh
+        nothing, leaving one or two that count."""
+        proven = ~np.isfinite(n_eff)
+        ne = np.where(proven, 0.0, n_eff)
+        return np.where(proven, 0.0, np.where((V > 0) & (V < 1), 1.0, 1.0 / (ne + 2.0)))
 
     def revisit_dropped(self, threshold):
         """Pairs an earlier pass dropped because none of their rays got through, whose hidden
@@ -542,8 +652,10 @@ class Refiner:
         r, s = self.dropped_r, self.dropped_s
         if not len(r):
             return r, s
-        back = self.transfer_scale(r, s) * self.dropped_F * self.hidden_share > threshold
+        back = self.transfer_scale(r, s) * self.dropped_F \
+            * self.visibility_uncertainty(np.zeros(len(r)), self.dropped_neff) > threshold
         self.dropped_r, self.dropped_s, self.dropped_F = r[~back], s[~back], self.dropped_F[~back]
+        self.dropped_neff = self.dropped_neff[~back]
         return r[back], s[back]
 
     def _over_budget(self, pending):

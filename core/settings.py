@@ -34,6 +34,11 @@ class SolverSettings:
         later pass solves, then re-refines the links whose error with the solved radiosity
         still exceeds the threshold. The stopping rule is this count (default 2: on the Cornell
         box the second pass adds 3.8 % to the links, a third 0.04 %).
+    row_normalisation : on leaves whose whole hemisphere sees surfaces (closed rooms), scale
+        the links' form-factor rows to that covered share (``core.solver._RowScales``): a
+        safety net for furnaces at reflectance near 1 where the links are too coarse; off, rows
+        are only kept below ``core.solver.MAX_CONTRACTION``.
+        ``stats['row_correction']`` says how much it corrects (or, off, would).
     visibility_rays : stratified rays per partially visible surface link.
     memory_budget_mb : refinement stops (with a warning) before links and elements exceed it.
     sky_resolution : cube-map cells per cube face edge for a textured sky (1 for constant).
@@ -51,6 +56,7 @@ class SolverSettings:
     iteration_tolerance: float = 1e-4
     max_iterations: int = 2000
     refine_passes: int = 2
+    row_normalisation: bool = False
     visibility_rays: int = 16
     memory_budget_mb: float = 4096.0
     sky_resolution: int = 4

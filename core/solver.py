@@ -22,13 +22,12 @@ make the iteration diverge.
 """
 from __future__ import annotations
 
-import resource
 import time
 
 import numpy as np
 
 from . import sky as sky_mod
-from .clusters import ProjectedRadiosity, directions as cluster_directions
+from .clusters import ClusterReception, ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hierarchy, Links,
                         Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
@@ -36,10 +35,7 @@ from .scene import Scene, SceneError
 from .settings import SolverSettings, check_cancel, report
 from .visibility import RayCaster
 from .importance import ViewImportance
-
-
-def _peak_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+from .process_memory import peak_resident_mb
 
 
 def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None,
@@ -70,6 +66,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     n0 = nd.n
     lamp_index = np.full(n0, -1, np.int64); lamp_index[lamp_nodes] = np.arange(len(lamps))
     sky_index = np.full(n0, -1, np.int64); sky_index[sky_nodes] = lit
+    h.lamp_index, h.sky_index, h.sky_corners = lamp_index, sky_index, corners
     fixed_B = np.zeros((n0, 3))
     fixed_B[lamp_nodes] = lamps.intensity
     fixed_B[sky_nodes] = np.pi * L_cells[lit]
@@ -81,7 +78,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     ref.cum_side_area = np.cumsum(sides.area[h.side_order])
     _init_refine_state(ref, h, fixed_B)
     seconds["hierarchy"] = time.perf_counter() - t0
-    peak["hierarchy"] = _peak_mb()
+    peak["hierarchy"] = peak_resident_mb()
 
     total_area = float(sides.area.sum())
     emitted = float((sides.emission.max(axis=1) * sides.area).sum())
@@ -136,8 +133,8 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             # could carry more than the threshold (a sun link accepted on a large floor element
             # in pass 1 must be split once the camera says the floor matters).
             scale = ref.transfer_scale(links.recv, links.src)
-            partial = scale * links.F * ref.visibility_uncertainty(
-                links.V, (links.flags & FULLY_VISIBLE) > 0) > threshold
+            partial = scale * links.F * ref.visibility_uncertainty(links.V, ref.link_neff) \
+                > threshold
             redo = ((scale * ref.link_dF > threshold) | partial) \
                 & (ref.splittable(links.recv) | ref.splittable(links.src))
             back_r, back_s = ref.revisit_dropped(threshold)
@@ -148,12 +145,13 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             keep = ~redo
             links.keep(keep)
             ref.link_dF = ref.link_dF[keep]
+            ref.link_neff = ref.link_neff[keep]
         else:
             cand_fv = np.zeros(len(cand_r), bool)
         if len(cand_r):
             ref.refine(cand_r, cand_s, cand_fv, threshold)
         seconds["refine"] += time.perf_counter() - t
-        peak["refine"] = _peak_mb()
+        peak["refine"] = peak_resident_mb()
         check_cancel(cancel)
         t = time.perf_counter()
         fixed = np.zeros((nd.n, 3)); fixed[:n0] = fixed_B
@@ -166,17 +164,18 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         else:
             escape = np.ones(nd.n)
-        B, H, H_down, iterations_p, residual, row_warn = _iterate(
+        B, H, H_down, iterations_p, residual, row_warn, row_correction = _iterate(
             h, links, fixed, settings, progress, cancel, B, escape, dark)
         iterations += iterations_p
         last_row_warnings = row_warn
         seconds["solve"] += time.perf_counter() - t
-        peak["solve"] = _peak_mb()
+        peak["solve"] = peak_resident_mb()
     warnings += last_row_warnings + ref.warnings
     seconds["total"] = time.perf_counter() - t0
     stats = _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,
                         warnings, sides)
     stats["coverage_rays"] = coverage_rays
+    stats["row_correction"] = row_correction
     stats["importance"] = None if view is None else {
         "film_samples": int(view.n_film), "hit_share": float(view.hit_share),
         "effective_area": float(view.effective_area), "image_radiosity": float(ref.image_radiosity),
@@ -185,6 +184,31 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
                    _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners)
     report(progress, "solve", 1.0)
     return sol
+
+
+def leaf_transfer(solution, leaves, links):
+    """The ``F V`` that link ``links[i]`` delivers to leaf ``leaves[i]`` (both (K,), the link
+    received by the leaf or one of its ancestors) in the iteration, before any row scaling:
+    an element hands it down by the link's slope, a cluster by orientation (see
+    :class:`_Transport`)."""
+    lk = solution.links
+    h = solution.hierarchy
+    nd = h.nodes
+    leaves = np.asarray(leaves, np.int64)
+    links = np.asarray(links, np.int64)
+    out = lk.F[links] * lk.V[links]
+    el = np.nonzero(nd.kind[lk.recv[links]] == ELEMENT)[0]
+    if len(el):
+        d = nd.centroid[leaves[el]] - nd.centroid[lk.recv[links[el]]]
+        out[el] += lk.V[links[el]] * np.einsum("mk,mk->m", lk.grad[links[el]], d)
+    cl = np.nonzero(nd.kind[lk.recv[links]] == CLUSTER)[0]
+    if len(cl):
+        r, s = lk.recv[links[cl]], lk.src[links[cl]]
+        w = link_directions(h, r, s, solution.lamp_index, solution.sky_index,
+                            solution.sky_corners)
+        rec = ClusterReception(h, r, w)
+        out[cl] *= rec.share(np.arange(len(cl)), nd.side[leaves[cl]])
+    return out
 
 
 #: Refining for the camera, the first (view-independent) pass's threshold is this many times
@@ -237,9 +261,7 @@ def _gathered_importance(h, links, W):
     area (``push_pulled``). The transpose, not reciprocity: the hierarchy's links in the two
     directions are estimated separately. It is exact but for cluster sources, whose share goes
     to their contents by area although they send each receiver their projected radiosity
-    (:mod:`core.clusters`): the exact share, :func:`_sent_back`, is kept for the column
-    balance, where energy depends on it, and spared here, where the weight only orders
-    refinement. Jacobi iteration to :data:`IMPORTANCE_TOLERANCE`."""
+    (:mod:`core.clusters`): the weight only orders refinement. Jacobi iteration to :data:`IMPORTANCE_TOLERANCE`."""
     nd = h.nodes
     n = nd.n
     kind = nd.kind[:n]
@@ -249,13 +271,16 @@ def _gathered_importance(h, links, W):
     plan = _PullPlan(h.ancestors_levels(), nd.parent[:n], area)
     surf = (kind[links.src] == ELEMENT) | (kind[links.src] == CLUSTER)
     rs, ss, ws = links.recv[surf], links.src[surf], (links.F * links.V)[surf]
+    transport = _Transport(h, rs, link_directions(h, rs, ss, h.lamp_index, h.sky_index,
+                                                  h.sky_corners), ws, np.zeros((len(rs), 3)),
+                           plan)
     rho = nd.rho[:n].mean(axis=1)
     w = np.where(leaf, W[:n] * area, 0.0)
     y = w.copy()
     gy = np.zeros(n)
     for _ in range(IMPORTANCE_ITERATIONS):
-        u = plan.pull_sum(np.where(leaf, rho * y, 0.0))
-        gy = np.where(leaf, plan.push_pulled(np.bincount(ss, weights=ws * u[rs], minlength=n)), 0.0)
+        gy = np.where(leaf, plan.push_pulled(np.bincount(
+            ss, weights=transport.transpose(rho * y), minlength=n)), 0.0)
         y_new = w + gy
         den = float(y_new.sum())
         change = float(np.abs(y_new - y).sum()) / den if den > 0 else 0.0
@@ -318,6 +343,7 @@ def _init_refine_state(ref, h, fixed_B):
         np.logical_or.at(ref.is_primary, par, ref.is_primary[lv])
         np.logical_and.at(ref.all_emit, par, ref.all_emit[lv])
     ref.link_dF = np.zeros(0)
+    ref.link_neff = np.zeros(0)
 
 
 def _ambient_bmax(ref, h, H_amb):
@@ -355,7 +381,7 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     element. A ray that leaves the scene, or meets the back of a one-sided polygon (the inside of
     a closed mesh), sees no radiating surface. In a closed scene this is exactly 0.
     """
-    from .sampling import points_on_polygons_grid, stratified_2d, shuffled
+    from .sampling import cosine_directions, points_on_polygons_grid, stratified_2d, shuffled
     nd = h.nodes
     n = nd.n
     leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
@@ -369,13 +395,7 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     rep = np.repeat(leaf, R)
     p = points_on_polygons_grid(nd.verts[leaf], nd.nverts[leaf], u, v).reshape(-1, 3)
     nrm = nd.normal[rep]
-    # Cosine-weighted directions around the normal (Malley's method).
-    r = np.sqrt(a.ravel()); phi = 2 * np.pi * b.ravel()
-    helper = np.where(np.abs(nrm[:, :1]) > 0.9, np.array([[0.0, 1, 0]]), np.array([[1.0, 0, 0]]))
-    t1 = np.cross(nrm, helper); t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(nrm, t1)
-    z = np.sqrt(np.maximum(1 - r * r, 0))
-    d = (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2 + z[:, None] * nrm
+    d = cosine_directions(nrm, a.ravel(), b.ravel())
     t, poly, _, _, _ = caster.intersect(p + nrm * caster.epsilon, d)
     # A hit covers the direction only if it sees a side that radiates towards the leaf: the
     # front of a polygon, or the back of a two-sided one. The inside of a closed mesh does not.
@@ -434,6 +454,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     surf = (kind[src] == ELEMENT) | (kind[src] == CLUSTER)
     rs, ss, ws = recv[surf], src[surf], w[surf]
     rp, sp, wp = recv[~surf], src[~surf], w[~surf]
+    dirs = link_directions(h, recv, src, h.lamp_index, h.sky_index, h.sky_corners)
+    slope = links.grad * links.V[:, None]
+    source_slope = links.sgrad * links.V[:, None]
+    transport = _Transport(h, rs, dirs[surf], ws, slope[surf], plan, ss, source_slope[surf])
+    transport_p = _Transport(h, rp, dirs[~surf], wp, slope[~surf], plan)
     # Cluster sources send their projected radiosity towards each receiver (core.clusters):
     # the clamped-cosine series of the link's direction, fixed, and the cluster's radiosity
     # moments, gathered from the sides every iteration.
@@ -455,22 +480,28 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    rows = _RowScales(plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl, projected,
-                      black=black)
-    row, scale = rows(None)
-    col = np.ones(n)
-    if closed.any():
-        scale, col, row = _balance_rows_and_columns(rows, area)
+    rows = _RowScales(plan, leaf, inner, closed, rho, transport, ss, ws, target, from_cl,
+                      projected, black=black)
+    row, scale = rows()
+    need = scale
+    if not settings.row_normalisation:
+        # measured, not applied: rows are only kept below MAX_CONTRACTION
+        rows = _RowScales(plan, leaf, inner, np.zeros(n, bool), rho, transport, ss, ws,
+                          target, from_cl, projected)
+        row, scale = rows()
+    off = np.abs(need - 1)
+    row_correction = {"share_over_5pct": float(np.mean(off[leaf] > 0.05)) if leaf.any() else 0.0,
+                      "max": float(off[leaf].max(initial=0.0)),
+                      "applied": bool(settings.row_normalisation)}
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():
-        warnings.append(f"{int(far.sum())} of {int(leaf.sum())} elements needed a form-factor "
-                        f"row correction above 5 % (max {np.abs(scale[far] - 1).max():.2f}); "
-                        f"a smaller refinement tolerance reduces it")
+        warnings.append(
+            f"the links of {int(far.sum())} of {int(leaf.sum())} surface elements cover their "
+            f"view of the scene {np.abs(scale[far] - 1).max():.0%} off at worst, and their "
+            f"light was scaled to fit: a smaller Refinement Tolerance makes the links finer")
     # Irradiance from lamps and the sky is constant over the iterations.
-    H_prim = np.zeros((n, 3))
-    for c in range(3):
-        H_prim[:, c] = np.bincount(rp, weights=wp * fixed_B[sp, c], minlength=n)
-    H_prim_down = push_down(H_prim)
+    H_prim = transport_p.gather(fixed_B[sp])
+    H_prim_down = transport_p.deliver(fixed_B[sp])
     if B0 is None:
         B = fixed_B.copy()
         B[leaf] = E[leaf]
@@ -492,25 +523,18 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     residual = np.inf
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
-    balanced = bool(np.any(col[leaf] != 1.0))
     rates, last_change = [], None
     for it in range(1, settings.max_iterations + 1):
         if it % 8 == 0:
             check_cancel(cancel)
             report(progress, "solve", min(0.99, it / max(settings.max_iterations, 1)))
-        if balanced:
-            # What the sources send, with their column scale (pulled like B).
-            Bs = B.copy()
-            Bs[leaf] *= col[leaf, None]
-            Bs = plan.pull(Bs, inner)
-        else:
-            Bs = B
+        Bs = B
         Bl = Bs[ss]
         if len(from_cl):
             Bl[from_cl] = projected(Bs)
-        for c in range(3):
-            H[:, c] = np.bincount(rs, weights=ws * Bl[:, c], minlength=n)
-        H_down = push_down(H)
+        extra = transport.source_variation(Bs)
+        H = transport.gather(Bl, extra)
+        H_down = transport.deliver(Bl, extra, gathered=H)
         H_down[leaf] *= scale[leaf, None]
         H_down += H_prim_down
         B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
@@ -552,7 +576,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     if contraction >= 1:
         warnings.append("the iteration may not converge: a reflectance times a form-factor row "
                         "sum reaches 1")
-    return B, H + H_prim, H_down, it, float(residual), warnings
+    return B, H + H_prim, H_down, it, float(residual), warnings, row_correction
 
 
 #: Ratios of successive changes whose largest stands for the contraction where the row bound
@@ -563,6 +587,157 @@ OBSERVED_RATES = 3
 #: times ``iteration_tolerance`` (see ``_iterate``): 1 % at the default 1e-4. On the classroom
 #: that needs about 60 iterations of the last pass where the mean alone stopped after 4.
 MAX_NORM_FACTOR = 100.0
+
+
+class _Transport:
+    """What a set of links delivers, and where: the links' ``F V`` (``weight`` (M,)) times a
+    per-link factor (their sources' radiosity, or 1 for a row sum) arrives at the receiving
+    nodes, pushed down to the leaves.
+
+    * An element receiver hands its irradiance to its children by the link's slope
+      (``slope`` (M, 3), ``grad V``: :attr:`core.hierarchy.Links.grad`): a child with centroid
+      c takes ``F + grad . (c - c_r)`` of it, to first order what the child's own form factor
+      would be (a leaf beside the shared edge of two walls takes more of the other wall than
+      one in the middle); the children's shares average to the receiver's by area, so the
+      power delivered is the same.
+    * A cluster receiver hands its irradiance to its sides by orientation
+      (:class:`core.clusters.ClusterReception`).
+
+    :meth:`deliver` is that at every node (n, C), :meth:`transpose` its transpose per link
+    (the camera's importance)."""
+
+    def __init__(self, h, recv, directions, weight, slope, plan, src=None, source_slope=None):
+        nd = h.nodes
+        n = nd.n
+        self.n = n
+        self.recv = recv
+        self.src = src
+        # the links whose source's radiosity varies across it matters (element sources):
+        # they take ``source_slope . M1_s`` besides ``F V B_s``
+        self._ss_links = np.zeros(0, np.int64)
+        if source_slope is not None:
+            sl = np.asarray(source_slope, np.float64)
+            self._ss_links = np.nonzero(np.abs(sl).sum(axis=1) > 0)[0]
+            self._ss = sl[self._ss_links]
+        self.weight = weight
+        self.plan = plan
+        self.to_cluster = np.nonzero(nd.kind[recv] == CLUSTER)[0]
+        self.to_element = np.nonzero(nd.kind[recv] != CLUSTER)[0]
+        self.reception = ClusterReception(h, recv[self.to_cluster], directions[self.to_cluster])
+        sl = np.asarray(slope, np.float64)[self.to_element]
+        moving = np.abs(sl).sum(axis=1) > 0
+        self._slope_links = self.to_element[moving]
+        self._slope = sl[moving]
+        self._centroid = nd.centroid[:n]
+        self._leaf = (nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0)
+        self._inner = ~self._leaf & ((nd.kind[:n] == ELEMENT) | (nd.kind[:n] == CLUSTER))
+        self._area = nd.area[:n]
+
+    def source_variation(self, B):
+        """Per link (M, C): what the variation of its source's radiosity across the source adds
+        to the link, ``source_slope . M1_s`` (0 but for element sources), from node
+        radiosities B (n, C) (leaves, pulled up): M1_s = sum over the source's leaves of
+        ``(A_l / A_s) B_l (c_l - c_s)``."""
+        out = np.zeros((len(self.recv), B.shape[1]))
+        if not len(self._ss_links):
+            return out
+        C = B.shape[1]
+        Bc = np.empty((self.n, 3 * C))
+        for c in range(C):
+            Bc[:, 3 * c:3 * c + 3] = np.where(self._leaf[:, None],
+                                              B[:self.n, c, None] * self._centroid, 0.0)
+        P = self.plan.pull(Bc, self._inner)
+        s = self.src[self._ss_links]
+        for c in range(C):
+            M1 = P[s, 3 * c:3 * c + 3] - B[s, c, None] * self._centroid[s]
+            out[self._ss_links, c] = np.einsum("mk,mk->m", self._ss, M1)
+        return out
+
+    def gather(self, factor, extra=None):
+        """Irradiance (n, C) gathered at the receiving nodes (before the push) from per-link
+        factors (M, C), plus per-link irradiances ``extra`` (M, C) (:meth:`source_variation`)."""
+        values = self.weight[:, None] * np.asarray(factor, np.float64)
+        if extra is not None:
+            values = values + extra
+        C = values.shape[1]
+        H = np.empty((self.n, C))
+        r = self.recv[self.to_element]
+        v = values[self.to_element]
+        for c in range(C):
+            H[:, c] = np.bincount(r, weights=v[:, c], minlength=self.n)
+        if len(self.to_cluster):
+            H += self.reception.distribute(values[self.to_cluster], self.n)
+        return H
+
+    def deliver(self, factor, extra=None, gathered=None):
+        """Irradiance (n, C) at every node, its ancestors' pushed down to it, from per-link
+        factors (M, C) (and ``extra``, as :meth:`gather`); at the leaves with the slopes'
+        share (see the class). ``gathered``: :meth:`gather` of the same arguments, when the
+        caller has it already."""
+        factor = np.asarray(factor, np.float64)
+        H = self.plan.push(self.gather(factor, extra) if gathered is None else gathered)
+        if len(self._slope_links):
+            C = factor.shape[1]
+            r = self.recv[self._slope_links]
+            f = factor[self._slope_links]
+            # per node: G = sum of slope x factor (3 C) and G . c_r (C), summed down the
+            # hierarchy; a leaf at c takes G . c - sum (G . c_r)
+            acc = np.empty((self.n, 4 * C))
+            cr = self._centroid[r]
+            for c in range(C):
+                g = self._slope * f[:, c, None]
+                for k in range(3):
+                    acc[:, 4 * c + k] = np.bincount(r, weights=g[:, k], minlength=self.n)
+                acc[:, 4 * c + 3] = np.bincount(r, weights=np.einsum("mk,mk->m", g, cr),
+                                                minlength=self.n)
+            acc = self.plan.push(acc)
+            lf = self._leaf
+            cl = self._centroid[lf]
+            for c in range(C):
+                H[lf, c] += np.einsum("mk,mk->m", acc[lf, 4 * c:4 * c + 3], cl) - acc[lf, 4 * c + 3]
+        # (the orientation's quadratic dips a little below 0 for sides turned away from a
+        # source, and a leaf can take nothing else: no light is less than none)
+        np.maximum(H, 0.0, out=H)
+        return H
+
+    def transpose(self, y):
+        """The transpose of :meth:`deliver` for one channel at the leaves: per link (M,), the
+        sum over the leaves below its receiver of ``y`` (n,; leaves only) times the share of
+        the link's factor that each receives."""
+        y = np.where(self._leaf, np.asarray(y, np.float64), 0.0)
+        u = self.plan.pull_sum(y)
+        out = np.empty(len(self.recv))
+        r = self.recv[self.to_element]
+        out[self.to_element] = self.weight[self.to_element] * u[r]
+        if len(self._slope_links):
+            u1 = np.stack([self.plan.pull_sum(y * self._centroid[:, k]) for k in range(3)], 1)
+            r = self.recv[self._slope_links]
+            out[self._slope_links] += np.einsum("mk,mk->m", self._slope,
+                                                u1[r] - self._centroid[r] * u[r, None])
+        if len(self.to_cluster):
+            out[self.to_cluster] = self.weight[self.to_cluster] * self.reception.gathered(u)
+        return out
+
+
+def link_directions(h, recv, src, lamp_index, sky_index, sky_corners):
+    """Unit directions (M, 3) from each link's receiver (its box centre) towards its source:
+    a surface or cluster source's box centre, a lamp's position (a sun's direction), a sky
+    cell's centre direction."""
+    nd = h.nodes
+    c_r = 0.5 * (nd.lo[recv] + nd.hi[recv])
+    tgt = 0.5 * (nd.lo[src] + nd.hi[src])
+    w = tgt - c_r
+    ks = nd.kind[src]
+    lamps = h.scene.lamps
+    m = np.nonzero(ks == LAMP)[0]
+    if len(m):
+        li = lamp_index[src[m]]
+        sun = lamps.kind[li] == 2
+        w[m] = np.where(sun[:, None], -lamps.direction[li], lamps.position[li] - c_r[m])
+    m = np.nonzero(ks == SKY)[0]
+    if len(m):
+        w[m] = sky_corners[sky_index[src[m]]].sum(axis=1)
+    return cluster_directions(np.zeros_like(w), w)
 
 
 def _cluster_sources(h, rs, ss):
@@ -579,38 +754,17 @@ def _cluster_sources(h, rs, ss):
     return from_cl, ProjectedRadiosity(h.projection, s, cluster_directions(c_s, c_r))
 
 
-def _sent_back(from_cl, projected, rs, ss, y, n):
-    """Per node (n,): what the links carry back to their sources (``y`` (M,) per link) for a
-    transpose-pull to spread down, the transpose of gathering: at the source node, except
-    that a cluster source's share goes to its sides by their weight in its projected radiosity
-    (:meth:`core.clusters.ProjectedRadiosity.adjoint`)."""
-    if not len(from_cl):
-        return np.bincount(ss, weights=y, minlength=n)
-    keep = np.ones(len(ss), bool)
-    keep[from_cl] = False
-    out = np.bincount(ss[keep], weights=y[keep], minlength=n)
-    return out + projected.adjoint(y[from_cl], n)
-
-
-#: Row and column scaling rounds of :func:`_balance_rows_and_columns` at most, and the change of
-#: the scales at which they stop.
-BALANCE_ROUNDS = 50
-BALANCE_TOLERANCE = 1e-4
-
-
 class _BlackSurfaces:
-    """What black polygons (reflectance 0) change in the closed-leaf balances.
+    """What black polygons (reflectance 0) change in the closed-leaf row normalisation.
 
-    Links that carry no light (from a black source that does not emit, to a black receiver)
-    pass the power oracle at whatever level, their form factors unrefined: in a closed box with
-    black walls a floor leaf's link to the walls had F = 0.016 for walls that cover most of its
-    hemisphere, and completing that row (and balancing the emitter's column) gave the floor the
-    walls' share from the emitter: 2.4x its light. The rays of :func:`_escape_fraction` measure
-    the share of each leaf's hemisphere that such sides cover; 16 rays per leaf make that share
-    too noisy to normalise to, so it only *limits* a scale-up: a row (column) is raised at most
-    to what the links from sides that can radiate (to receivers that reflect) need to cover the
-    rest of the hemisphere (the rest of what the leaf sends). Scenes without a black polygon
-    never build this, and their balances are as before, bit for bit.
+    Links that carry no light (from a black source that does not emit) pass the power oracle at
+    whatever level, their form factors unrefined: in a closed box with black walls a floor
+    leaf's link to the walls can have F = 0.016 for walls that cover most of its hemisphere,
+    and completing that row gives the floor the walls' share from the emitter. The rays of
+    :func:`_escape_fraction` measure the share of each leaf's hemisphere that such sides
+    cover; 16 rays per leaf make that share too noisy to normalise to, so it only *limits* a
+    scale-up: a row is raised at most to what the links from sides that can radiate need to
+    cover the rest of the hemisphere. Scenes without a black polygon never build this.
     """
 
     def __init__(self, dark, rho, emission, rs, ss, ws, target, side, area, leaf):
@@ -621,16 +775,13 @@ class _BlackSurfaces:
         self._n_sides = int(self._side.max()) + 1 if len(side) else 0
         self.black_node = rho.max(axis=1) <= 0
         silent_node = self.black_node & (emission.max(axis=1) <= 0)
-        self.ws_lit = np.where(silent_node[ss], 0.0, ws)          # from sides that can radiate
-        self.ws_reflecting = np.where(self.black_node[rs], 0.0, ws)   # to sides that reflect
+        self.lit = np.where(silent_node[ss], 0.0, 1.0)            # from sides that can radiate
         # what the links must cover, summed per side: the hemisphere's share that sides which
-        # can radiate cover, and the share of what a leaf sends that reaches reflecting ones
+        # can radiate cover
         self.lit_side = self._on_side(target - silent_share)
-        self.reflecting_side = self._on_side(1.0 - black_share)
         # the limits apply only on sides whose rays met such sides: a black polygon elsewhere
         # (an Emission-shader lamp is black, so is an object in another room) changes nothing
         self.silent_seen = self._on_side(silent_share) > 0
-        self.black_seen = self._on_side(black_share) > 0
 
     def _on_side(self, x):
         """Per node: the area-weighted sum of ``x`` over the leaves of its polygon side."""
@@ -650,8 +801,7 @@ class _BlackSurfaces:
 
 
 class _RowScales:
-    """``rows(col)``: the leaves' form-factor row sums with column scales ``col`` (None: all 1)
-    and the row scales the iteration applies to them: on closed leaves the row is normalised to
+    """``rows()``: the leaves' form-factor row sums and the row scales the iteration applies to them: on closed leaves the row is normalised to
     ``target`` (the covered share of the hemisphere), down, or up by at most MAX_AMBIENT of the
     hemisphere -- the completion is local (the leaf's own links, scaled), not an ambient term
     shared by all closed leaves (Cohen et al. 1988's scene mean), which lit a closed dark room
@@ -662,92 +812,34 @@ class _RowScales:
     :class:`_BlackSurfaces`) black leaves are not normalised (they reflect nothing) and a
     scale-up is limited as that class says."""
 
-    def __init__(self, plan, leaf, inner, closed, rho, rs, ss, ws, target, from_cl=None,
+    def __init__(self, plan, leaf, inner, closed, rho, transport, ss, ws, target, from_cl=None,
                  projected=None, black=None):
         self.plan, self.leaf, self.inner, self.closed = plan, leaf, inner, closed
         self.rho_max = rho.max(axis=1)
-        self.rs, self.ss, self.ws, self.target = rs, ss, ws, target
+        self.transport = transport
+        self.rs, self.ss, self.ws, self.target = transport.recv, ss, ws, target
         self.from_cl = np.zeros(0, np.int64) if from_cl is None else from_cl
         self.projected = projected
         self.black = black
         self.row_closed = closed if black is None else closed & ~black.black_node
 
-    def _row(self, ws, col):
-        n = len(self.leaf)
-        w = ws
-        if col is not None:
-            # what a source sends carries its column scale, pulled up like B (a cluster
-            # source's: projected towards the receiver, as its radiosity is)
-            D = self.plan.pull(np.where(self.leaf, col, 0.0)[:, None], self.inner)
-            Ds = D[self.ss, 0]
-            if len(self.from_cl):
-                Ds[self.from_cl] = self.projected(D)[:, 0]
-            w = w * Ds
-        return self.plan.push(np.bincount(self.rs, weights=w, minlength=n)[:, None])[:, 0]
+    def _row(self, factor):
+        """Row sums (n,) of the links times a per-link ``factor`` (M,)."""
+        return self.transport.deliver(factor[:, None])[:, 0]
 
-    def __call__(self, col):
-        row = self._row(self.ws, col)
+    def __call__(self):
+        row = self._row(np.ones(len(self.ws)))
         with np.errstate(divide="ignore", invalid="ignore"):
             pos = row > 0
             safe = np.where(pos, row, 1.0)
             xc = np.where(pos, np.clip(self.target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
             if self.black is not None:
-                lit = self._row(self.black.ws_lit, col)
+                lit = self._row(self.black.lit)
                 xc = np.minimum(xc, self.black.raise_limit(self.black.lit_side, lit,
                                                            self.black.silent_seen))
             rr = self.rho_max * row
             cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
         return row, np.where(self.row_closed, xc, np.maximum(cap, 0.5))
-
-
-def _balance_rows_and_columns(rows, area):
-    """Row scales ``x`` and column scales ``d`` (n,) of the leaves' surface transport so that a
-    closed leaf's row sums to its covered share *and* everything a closed leaf sends arrives.
-
-    The transport from leaf s to leaf r is ``K_rs = x_r (sum of the links from an ancestor of s
-    to an ancestor of r) d_s``, as the iteration applies it: gathering pulls ``d * B`` up the
-    hierarchy (area-weighted) and pushes the scaled irradiance down. Exact form factors are
-    reciprocal, ``A_r F_rs = A_s F_sr``, so in a closed side both the row sum_s F_rs and the
-    column sum_r A_r F_rs / A_s are 1; the hierarchy's estimates are not (each link is estimated
-    on its own), and normalising rows alone left closed rooms up to 6 % off energy balance (a
-    source whose column exceeds 1 sends more power than it emits). Both are restored by
-    alternating the two normalisations (Sinkhorn's iteration), on closed leaves only: rows as
-    :class:`_RowScales` sets them, columns to 1 within [0.5, 2]. Other leaves keep ``d = 1``.
-
-    Returns (x, d, row) with ``row`` the leaves' row sums with ``d`` (before ``x``)."""
-    plan, leaf, closed, rs, ss, ws = rows.plan, rows.leaf, rows.closed, rows.rs, rows.ss, rows.ws
-    n = len(leaf)
-    col = np.ones(n)
-    x = np.ones(n)
-    for _ in range(BALANCE_ROUNDS):
-        row, x_new = rows(col)
-        # columns: the share of each closed leaf's power that arrives, with the row scales
-        R = plan.pull_sum(np.where(leaf, area * x_new, 0.0))
-
-        def arriving(w):
-            U = plan.push_pulled(_sent_back(rows.from_cl, rows.projected, rs, ss, w * R[rs], n))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                return np.where(area > 0, col * U / np.where(area > 0, area, 1.0), 1.0)
-
-        c = arriving(ws)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            up = np.clip(col / np.where(c > 0, c, 1.0), 0.5, 2.0)
-            if rows.black is not None:
-                # raised at most to what reaching the reflecting receivers needs
-                limit = rows.black.raise_limit(rows.black.reflecting_side,
-                                               arriving(rows.black.ws_reflecting),
-                                               rows.black.black_seen)
-                up = np.minimum(up, col * limit)
-            col_new = np.where(closed & (c > 0), up, col)
-        change = max(np.abs(x_new - x)[leaf].max(initial=0.0),
-                     np.abs(col_new - col)[leaf].max(initial=0.0))
-        x, col = x_new, col_new
-        if change < BALANCE_TOLERANCE:
-            break
-    # End on the rows: they bound the iteration's contraction, the columns only need to be
-    # close.
-    row, x = rows(col)
-    return x, col, row
 
 
 def _extend(B0, n):
@@ -861,6 +953,7 @@ def _statistics(h, links, B, H_down, ref, iterations, residual, settings, second
                    "received": received, "exitant": exitant, "absorbed": absorbed,
                    "escaped": emitted_surf + direct - absorbed},
         "seconds": {k: float(v) for k, v in seconds.items()},
-        "peak_memory_mb": {k: float(v) for k, v in peak.items()},
+        # None where the platform does not say (core.process_memory)
+        "peak_memory_mb": {k: (None if v is None else float(v)) for k, v in peak.items()},
         "warnings": list(warnings),
     }

@@ -119,7 +119,7 @@ class RADIOSITY_PT_render_solver(_RenderSubPanel, bpy.types.Panel):
     bl_label = "Global Pass"
     draw = _prop_list("refine_for", "refine_tolerance", "min_element_area", "visibility_rays",
                       "iteration_tolerance", "max_iterations", "memory_budget_mb",
-                      "cache_to_file")
+                      "row_normalisation", "cache_to_file")
 
 
 class RADIOSITY_PT_render_output(_RenderSubPanel, bpy.types.Panel):

@@ -72,7 +72,7 @@ class RadiositySettings(bpy.types.PropertyGroup):
                 "pixels in the open, more in penumbrae. Less noise for the same rays")),
         # The panel's default is not the core's (LocalPassSettings keeps the paper's eq. 5,
         # E and F as the paper defines them): at equal rays it had 0.4-0.6x the paper's 4x4
-        # noise on every shared scene (README), in about the same time, both unbiased.
+        # noise on every shared scene (bench/README.md), in about the same time, both unbiased.
         default='UNCERTAINTY',
         description="How methods E and F share their ray budget among the links")
     samples_per_pixel: IntProperty(
@@ -126,6 +126,13 @@ class RadiositySettings(bpy.types.PropertyGroup):
         name="Visibility Rays", default=_SOLVER_DEFAULTS.visibility_rays, min=1, soft_max=256,
         description="Rays estimating the visibility of each partly visible link in the global "
                     "pass. More: less error in the solution, slower refinement")
+    row_normalisation: BoolProperty(
+        name="Normalise Closed Rooms", default=_SOLVER_DEFAULTS.row_normalisation,
+        description="Where an element sees surfaces all round (a closed room), scale its "
+                    "links to cover exactly its view: keeps a closed room with very bright "
+                    "walls from losing light when the links are too coarse, at the cost of "
+                    "moving light between near and far surfaces. The Last Run "
+                    "panel's row correction says how much it would correct")
 
     # ---------------------------------------------------------------- outputs
     output_dir: StringProperty(
@@ -177,6 +184,7 @@ class RadiositySettings(bpy.types.PropertyGroup):
             iteration_tolerance=_f(self.iteration_tolerance),
             max_iterations=int(self.max_iterations),
             visibility_rays=int(self.visibility_rays),
+            row_normalisation=bool(self.row_normalisation),
             memory_budget_mb=_f(self.memory_budget_mb),
             seed=int(self.seed),
             importance="camera" if self.refine_for == 'CAMERA' else "scene")

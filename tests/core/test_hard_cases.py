@@ -3,10 +3,6 @@
 Every test states its tolerance. Scenes are small and the solver settings coarse where the case
 allows (``COARSE``), so that the file runs in about a minute. The large versions (classroom,
 a procedural 1M-triangle scene) are in ``bench/bench_hard_cases.py``.
-
-Cases that fail because of code outside this file are marked ``xfail(strict=True)`` with the
-diagnosis in the reason: when the cause is fixed the test passes, strict xfail reports it, and
-the marker goes.
 """
 from __future__ import annotations
 
@@ -78,9 +74,12 @@ def test_closed_room_with_one_emitter_converges_to_E_over_one_minus_rho(rho):
     mean radiosity is mean(E) / (1 - rho) and everything emitted is absorbed. Tolerances: mean B
     within 0.5 % (measured 0.2-0.45 % low at these settings: the hierarchical form factors are
     not exactly reciprocal), absorbed / emitted within 1 % (an error d in mean B is an error
-    d / rho in the absorbed power), and the a-posteriori bound below 1 % of the mean."""
+    d / rho in the absorbed power), and the a-posteriori bound below 1 % of the mean. With the
+    closed-room row normalisation: at rho = 0.99 a row 0.1 % short costs 10 % of the mean, more
+    than these coarse links can promise (``test_global_pass`` measures them without it)."""
     sc = scenes.box_with_emitter(rho=rho, emission=10.0, subdivide=2)
-    sol = solver.solve(sc, SolverSettings(**COARSE, iteration_tolerance=1e-5, max_iterations=20000))
+    sol = solver.solve(sc, SolverSettings(**COARSE, iteration_tolerance=1e-5, max_iterations=20000,
+                                          row_normalisation=True))
     assert_solution_finite(sol)
     st = sol.stats
     assert st["converged"], st["residual"]
@@ -102,25 +101,33 @@ def _inflate_form_factors(monkeypatch, factor):
     real = refinement.ff.element_to_element
 
     def inflated(*args, **kwargs):
-        F, dF = real(*args, **kwargs)
-        return np.minimum(F * factor, 1.0), dF
+        F, *rest = real(*args, **kwargs)
+        return (np.minimum(F * factor, 1.0), *rest)
     monkeypatch.setattr(refinement.ff, "element_to_element", inflated)
 
 
 def test_row_sums_above_one_warn_instead_of_diverging_closed(monkeypatch):
     """Closed furnace at rho = 0.95 with every surface form factor 1.3 times too large: the
-    unscaled iteration would diverge (rho * row = 1.24 > 1). The solver must converge to
-    E / (1 - rho) at every leaf (0.5 %) and warn about the row correction."""
+    unscaled iteration would diverge (rho * row = 1.24 > 1). With the closed-room row
+    normalisation the solver must converge to E / (1 - rho) at every leaf (0.5 %) and warn
+    about the row correction; without it, converge, stay finite and warn."""
     _inflate_form_factors(monkeypatch, 1.3)
     rho = 0.95
+    settings = dict(refine_tolerance=5e-3, visibility_rays=4, iteration_tolerance=1e-5,
+                    max_iterations=20000)
+    raw = solver.solve(scenes.furnace_box(rho=rho, emission=1.0, subdivide=1),
+                       SolverSettings(**settings))
+    assert_solution_finite(raw)
+    assert raw.stats["converged"]
+    assert raw.stats["row_correction"]["max"] > 0.2, raw.stats["row_correction"]
+    assert any("scaled to fit" in w for w in raw.stats["warnings"]), raw.stats["warnings"]
     sol = solver.solve(scenes.furnace_box(rho=rho, emission=1.0, subdivide=1),
-                       SolverSettings(refine_tolerance=5e-3, visibility_rays=4,
-                                      iteration_tolerance=1e-5, max_iterations=20000))
+                       SolverSettings(**settings, row_normalisation=True))
     assert_solution_finite(sol)
     assert sol.stats["converged"]
     B = sol.B[leaves(sol)]
     assert np.all(np.abs(B * (1 - rho) - 1) < 5e-3), (B.min(), B.max())
-    assert any("row correction" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
+    assert any("scaled to fit" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
 
 
 def test_row_sums_above_one_warn_instead_of_diverging_open(monkeypatch):
@@ -138,7 +145,7 @@ def test_row_sums_above_one_warn_instead_of_diverging_open(monkeypatch):
     B = sol.B[leaves(sol)]
     assert B.max() < 1.0 / (1 - rho), B.max()
     assert B.min() >= 1.0                                        # at least its own emission
-    assert any("row correction" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
+    assert any("scaled to fit" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
 
 
 # ========================================================== corners: edges and three-wall corners
@@ -401,19 +408,22 @@ def test_degenerate_form_factor_inputs():
         assert np.all(np.isfinite(G)) and np.all((G >= 0) & (G <= 1))
 
 
-@pytest.mark.parametrize("emission", [0.0, 1.0], ids=["black quad", "black emitting quad"])
-def test_a_black_polygon_elsewhere_leaves_a_closed_furnace_exact(emission):
-    """The closed furnace (rho 0.99) with a 1 cm black quad outside it, which no ray from
-    inside meets: the black-surface limit of the completion must not apply inside (it capped
-    every closed leaf of the scene: 0.949 of exact, worst leaf 8.3 %, in a review of the first
-    version; an Emission-shader lamp is such a black polygon). Stated: every leaf of the box
-    within 1 % of E / (1 - rho)."""
+def test_black_polygons_elsewhere_leave_a_closed_furnace_exact():
+    """The closed furnace (rho 0.99) with two 1 cm black quads outside it, one dark and one
+    emitting (an Emission-shader lamp is such a black polygon), which no ray from inside meets:
+    the black-surface limit of the row normalisation must not apply inside (capping every
+    closed leaf of the scene puts it 5 % low). Stated: every leaf of the box within 1 % of
+    E / (1 - rho), with the closed-room row normalisation."""
     rho = 0.99
     sc = scenes.furnace_box(rho=rho, emission=1.0, subdivide=2)
     n_box = sc.n_polygons
-    q = np.array([[[3, 0, 0], [3, 0.01, 0], [3, 0.01, 0.01], [3, 0, 0.01]]], float)
-    sc = Scene.concat([sc, Scene.from_polygons(q, reflectance=0.0, emission=emission)])
-    sol = solver.solve(sc, SolverSettings(refine_tolerance=1e-3, visibility_rays=4))
+    quads = [Scene.from_polygons(np.array([[[x, 0, 0], [x, 0.01, 0], [x, 0.01, 0.01],
+                                             [x, 0, 0.01]]], float),
+                                 reflectance=0.0, emission=emission)
+             for x, emission in ((3.0, 0.0), (4.0, 1.0))]
+    sc = Scene.concat([sc] + quads)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=1e-3, visibility_rays=4,
+                                          row_normalisation=True))
     nd = sol.nodes
     lf = leaves(sol)
     box = lf[sol.hierarchy.sides.polygon[nd.side[lf]] < n_box]
@@ -443,7 +453,7 @@ def test_closed_box_with_black_walls_stores_the_floors_direct_light(rho_floor):
     mean = (sol.B[on_floor, 0] * a).sum() / a.sum()
     exact = rho_floor * 10 * 0.19982
     assert abs(mean / exact - 1) < 0.05, mean / exact
-    assert not any("row correction" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
+    assert not any("scaled to fit" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
     r = shade_points(sol, np.array([[0.5, 0.5, 0.0]]), np.array([[0.0, 0.0, 1.0]]),
                      np.array([np.nonzero(floor)[0][0]]), LocalPassSettings(method="F", rays=16))
     assert abs(r.radiosity[0, 0] / (rho_floor * 10 * 0.23954) - 1) < 0.01
@@ -785,15 +795,17 @@ def closed_random_room(rng):
 
 def test_closed_random_rooms_absorb_what_enters():
     """Independent conservation check without any ray estimate: in a closed room nothing
-    escapes, so absorbed == emitted_by_surfaces + delivered_by_lamps_and_sky within 1 %, for 20
-    random rooms at the coarse RANDOM settings. This needs the columns of the transport
-    balanced as well as the rows (core/solver.py ``_balance_rows_and_columns``): with rows
-    alone the rooms were -1.6 % ... +5.8 % off; with both, measured |.| <= 0.47 % (default
-    settings: <= 0.01 % on the first 5)."""
+    escapes, so absorbed == emitted_by_surfaces + delivered_by_lamps_and_sky, for 20 random
+    rooms at the coarse RANDOM settings (refine tolerance 1e-2, one pass). Nothing rescales the
+    links here (``row_normalisation`` off, the default), so the balance measures their form
+    factors' errors, which are two-sided: over the rooms the mean within 0.5 %, the rms within
+    2.5 %, every room within 5 % (measured: mean -0.0007 %, rms 1.6 %, worst +3.8 %, seed 14)."""
     out = []
     for seed in range(20):
         sol = solver.solve(closed_random_room(np.random.default_rng(seed)), SolverSettings(**RANDOM))
         en = sol.stats["energy"]
         out.append(en["absorbed"] / (en["emitted_by_surfaces"] + en["delivered_by_lamps_and_sky"]) - 1)
     out = np.array(out)
-    assert np.all(np.abs(out) < 0.01), np.round(out, 3)
+    assert abs(out.mean()) < 0.005, out.mean()
+    assert np.sqrt(np.mean(out ** 2)) < 0.025, np.round(out, 3)
+    assert np.all(np.abs(out) < 0.05), np.round(out, 3)

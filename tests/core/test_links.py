@@ -1,0 +1,202 @@
+"""The global pass's links against ray gathers (issue 29): the visibility estimator, coincident
+polygons, clusters received by orientation, slopes handed to children, and the link audit on a
+cluttered room, all before any row is rescaled."""
+import numpy as np
+import pytest
+
+from core import scenes, solver
+from core.clusters import ClusterReception
+from core.form_factors import point_to_polygon
+from core.geometry import polygon_normals_areas, triangle_solid_angle
+from core.hierarchy import CLUSTER, ELEMENT, Hierarchy, Sides
+from core.link_audit import LeafGather, chain_links, sample_leaves
+from core.sampling import polygon_solid_angle_samples, spherical_triangle_directions
+from core.scene import Scene
+from core.settings import SolverSettings
+from core.visibility import RayCaster
+
+
+def leaves(sol):
+    nd = sol.nodes
+    return np.nonzero((nd.kind[: nd.n] == ELEMENT) & (nd.child_start[: nd.n] < 0))[0]
+
+
+# ------------------------------------------------------------------------------ sampling
+def test_spherical_triangle_directions_are_uniform_in_solid_angle():
+    """Arvo's sampler: every direction inside the triangle, and each of its four midpoint
+    sub-triangles takes its share of the solid angle (within 4 standard deviations)."""
+    a, b, c = (np.array(v, float) / np.linalg.norm(v) for v in
+               ([1, 0.2, 0.1], [0.1, 1, 0.3], [0.2, 0.3, 1]))
+    N = 200_000
+    rng = np.random.default_rng(0)
+    d = spherical_triangle_directions(np.tile(a, (N, 1)), np.tile(b, (N, 1)),
+                                      np.tile(c, (N, 1)), rng.random(N), rng.random(N))
+
+    def inside(x, y, z):
+        return ((d @ np.cross(x, y)) * (z @ np.cross(x, y)) >= -1e-12) \
+            & ((d @ np.cross(y, z)) * (x @ np.cross(y, z)) >= -1e-12) \
+            & ((d @ np.cross(z, x)) * (y @ np.cross(z, x)) >= -1e-12)
+
+    assert inside(a, b, c).all()
+    m = lambda x, y: (x + y) / np.linalg.norm(x + y)
+    ab, bc, ca = m(a, b), m(b, c), m(c, a)
+    total = triangle_solid_angle(a, b, c)
+    for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca)):
+        share = triangle_solid_angle(*t) / total
+        got = inside(*t).mean()
+        assert abs(got - share) < 4 * np.sqrt(share * (1 - share) / N), (got, share)
+
+
+@pytest.mark.parametrize("near", [False, True])
+def test_solid_angle_samples_estimate_the_point_form_factor(near):
+    """The weights of polygon_solid_angle_samples over pi average to the exact point form
+    factor, for a far polygon (sampled by area) and one whose edge passes 1e-3 from the point
+    (where area samples' kernel cos cos / r^2 has no bounded variance; these weights do)."""
+    rng = np.random.default_rng(1)
+    x = np.zeros(3)
+    n = np.array([0.0, 0.0, 1.0])
+    if near:
+        V = np.array([[0.001, -1, 0], [0.001, 1, 0], [0.001, 1, 2], [0.001, -1, 2]], float)
+    else:
+        V = np.array([[10, 0, 5], [10, 0.01, 5], [10, 0.01, 5.01], [10, 0, 5.01]], float)
+    pn, _ = polygon_normals_areas(V[None], np.array([4]))
+    if pn[0] @ (x - V[0]) < 0:
+        V = V[[0, 3, 2, 1]]
+        pn = -pn
+    N = 200_000
+    y, w = polygon_solid_angle_samples(np.tile(x, (N, 1)), np.tile(n, (N, 1)),
+                                       np.tile(V, (N, 1, 1)), np.full(N, 4), np.tile(pn, (N, 1)),
+                                       rng.random(N), rng.random(N))
+    exact = point_to_polygon(x[None], n[None], V[None], np.array([4]), poly_normals=pn)[0]
+    est = w.mean() / np.pi
+    sd = w.std() / np.pi / np.sqrt(N)
+    assert exact > 0
+    assert abs(est - exact) < 4 * sd + 1e-12, (est, exact, sd)
+    assert np.abs((y - V[0]) @ pn[0]).max() < 1e-12          # the points lie on the polygon
+    if near:
+        assert w.max() <= 2 * np.pi                           # bounded: omega cos <= 2 pi
+
+
+# ---------------------------------------------------------------------------- visibility
+def test_a_ray_sees_one_of_two_coincident_polygons():
+    """Two unit squares in the plane z = 1 facing down, one over the other (a decal), and a
+    point below: every ray towards either one meets exactly one of them first, so their
+    transfers add up to one square's, not two (the open-segment test saw both)."""
+    sq = np.array([[0, 0, 1], [0, 1, 1], [1, 1, 1], [1, 0, 1]], float)       # faces -z
+    sc = Scene.from_polygons(np.stack([sq, sq]), reflectance=0.5)
+    caster = RayCaster(sc.poly_vertices, sc.poly_nverts, scene_size=sc.offset_scale)
+    rng = np.random.default_rng(2)
+    N = 4000
+    o = np.column_stack([rng.uniform(0.2, 0.8, N), rng.uniform(0.2, 0.8, N), np.zeros(N)])
+    t = np.column_stack([rng.uniform(0.05, 0.95, N), rng.uniform(0.05, 0.95, N), np.ones(N)])
+    a = caster.sees(o, t, np.zeros(N, np.int64))
+    b = caster.sees(o, t, np.ones(N, np.int64))
+    assert np.all(a ^ b)
+    # a wall in between blocks both
+    wall = np.array([[[0, 0, 0.5], [1, 0, 0.5], [1, 1, 0.5], [0, 1, 0.5]]], float)
+    sc2 = Scene.from_polygons(np.concatenate([sq[None], wall]), reflectance=0.5, two_sided=True)
+    c2 = RayCaster(sc2.poly_vertices, sc2.poly_nverts, scene_size=sc2.offset_scale)
+    assert not c2.sees(o, t, np.zeros(N, np.int64)).any()
+
+
+# -------------------------------------------------------------------- cluster reception
+def test_a_cluster_hands_a_two_sided_wall_its_light_on_the_lit_side():
+    """A two-sided wall (two sides in one cluster) lit from its front: the front side takes the
+    whole share, the back (whose normal points away) none, and the shares average to 1 by area
+    for any direction, so the cluster receives the same power."""
+    wall = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]], float)   # faces +z
+    sc = Scene.from_polygons(wall, reflectance=0.5, two_sided=True)
+    sides = Sides(sc)
+    h = Hierarchy(sc, sides)
+    root = h.root
+    assert h.nodes.kind[root] == CLUSTER
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(50, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    rec = ClusterReception(h, np.full(50, root), w)
+    front, back = sides.front_side[0], sides.back_side[0]
+    sf = rec.share(np.arange(50), np.full(50, front))
+    sb = rec.share(np.arange(50), np.full(50, back))
+    np.testing.assert_allclose(0.5 * (sf + sb), 1.0, rtol=1e-12)
+    up = ClusterReception(h, np.array([root]), np.array([[0.0, 0.0, 1.0]]))
+    assert up.share(np.array([0]), np.array([front]))[0] == pytest.approx(2.0)
+    assert up.share(np.array([0]), np.array([back]))[0] == pytest.approx(0.0, abs=1e-12)
+
+
+# ------------------------------------------------------------------------------- the audit
+def cluttered_room(seed=0):
+    """A 4 x 4 x 2.5 m room whose x = 0 wall glows, with a row of five chairs (a seat, a back and
+    four legs of thin boxes each) between it and the far wall x = 4."""
+    rng = np.random.default_rng(seed)
+    room = scenes.box_faces([0, 0, 0], [4, 4, 2.5], inward=True, subdivide=2)
+    parts = [room]
+    for i in range(5):
+        y0 = 0.3 + 0.75 * i
+        x0 = 1.8 + rng.uniform(-0.2, 0.2)
+        parts.append(scenes.box_faces([x0, y0, 0.45], [x0 + 0.45, y0 + 0.45, 0.5], inward=False))
+        parts.append(scenes.box_faces([x0 + 0.4, y0, 0.5], [x0 + 0.45, y0 + 0.45, 1.0],
+                                      inward=False))
+        for lx, ly in ((0, 0), (0.4, 0), (0, 0.4), (0.4, 0.4)):
+            parts.append(scenes.box_faces([x0 + lx, y0 + ly, 0.0],
+                                          [x0 + lx + 0.05, y0 + ly + 0.05, 0.45], inward=False))
+    verts = np.concatenate(parts)
+    em = np.zeros((len(verts), 3))
+    em[:len(room)][np.isclose(room[:, :, 0], 0).all(axis=1)] = 5.0
+    return Scene.from_polygons(verts, reflectance=0.6, emission=em)
+
+
+@pytest.fixture(scope="module")
+def clutter_solution():
+    return solver.solve(cluttered_room(), SolverSettings(row_normalisation=False))
+
+
+def test_far_wall_rows_match_a_ray_gather_behind_the_chairs(clutter_solution):
+    """Issue 29: every leaf of the far wall, seen past the chairs, against 4,096 cosine rays from
+    its points: the row of its links and its ancestors' (slopes and orientation included, no
+    rescaling) within 7 % of the share of its hemisphere that the rays find covered, 2 % on
+    average; and no more than 0.5 % of the rays' hits in no link's source. Measured: 0.959 to
+    1.061, mean 1.006, the extremes on leaves along the floor and ceiling edges. A receiver
+    that hands every leaf its average irradiance gives 0.83-1.33 here."""
+    sol = clutter_solution
+    nd = sol.nodes
+    lf = leaves(sol)
+    far = lf[np.isclose(nd.centroid[lf, 0], 4.0) & (nd.normal[lf, 0] < -0.9)]
+    assert len(far) > 50
+    caster = RayCaster(sol.scene.poly_vertices, sol.scene.poly_nverts,
+                       scene_size=sol.scene.offset_scale)
+    g = LeafGather(sol, caster, far, rays=4096, rng=np.random.default_rng(1))
+    stored, _ = g.row_sums()
+    ratio = stored / g.covered
+    assert np.all(np.abs(ratio - 1) < 0.07), (ratio.min(), ratio.max())
+    assert abs(ratio.mean() - 1) < 0.02, ratio.mean()
+    assert g.uncovered.mean() < 0.005, g.uncovered.mean()
+
+
+def test_cluttered_room_links_agree_with_rays_by_kind(clutter_solution):
+    """Per link kind, the summed stored F V of leaves sampled by area over the rays' estimate,
+    within 4 % (element-element) and 10 % (cluster links)."""
+    sol = clutter_solution
+    caster = RayCaster(sol.scene.poly_vertices, sol.scene.poly_nverts,
+                       scene_size=sol.scene.offset_scale)
+    rng = np.random.default_rng(4)
+    g = LeafGather(sol, caster, sample_leaves(sol, 200, rng), rays=2048, rng=rng)
+    s = g.summary()
+    assert s["kinds"]["element-element"]["ratio"] == pytest.approx(1.0, abs=0.04)
+    assert s["kinds"]["cluster-element"]["ratio"] == pytest.approx(1.0, abs=0.10)
+    assert s["doubly_covered"] == 0.0
+    assert sol.stats["row_correction"]["applied"] is False
+
+
+def test_chain_links_are_the_leaf_and_its_ancestors_links():
+    sol = solver.solve(scenes.box_with_emitter(subdivide=2), SolverSettings())
+    lf = leaves(sol)[:20]
+    owner, link = chain_links(sol, lf)
+    nd = sol.nodes
+    for i, L in enumerate(lf):
+        anc = []
+        x = L
+        while x >= 0:
+            anc.append(x)
+            x = nd.parent[x]
+        want = np.sort(np.nonzero(np.isin(sol.links.recv, anc))[0])
+        np.testing.assert_array_equal(np.sort(link[owner == i]), want)
