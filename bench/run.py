@@ -4,7 +4,7 @@
     make bench                                   # = .venv/py311/bin/python bench/run.py
     .venv/py313/bin/python bench/run.py          # the same with Blender 5.3's Cycles
     .venv/py311/bin/python bench/run.py --quick  # one scene, a few settings, ~3 min
-    .venv/py311/bin/python bench/run.py --report-only   # redo md / png / README from latest.json
+    .venv/py311/bin/python bench/run.py --report-only   # redo the reports from latest.json
 
 For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront, classroom):
 
@@ -29,11 +29,11 @@ For every scene of ``../shared/scenes`` (cornell_box, cornell_sphere, roomfront,
   rooms of 1k, 4k, 16k and 64k polygons, plus the classroom.
 
 Each piece runs in its own subprocess (one at a time, never in parallel): the gather and Cycles
-workers import bpy, the radiosity workers do not, so their peak memory (``ru_maxrss``) is the
+workers import bpy, the radiosity workers do not, so their peak resident memory is the
 solver's and not Blender's. Workers stream JSON lines, so a worker that is stopped keeps what it
 measured.
 
-Time budget (``--budget-minutes``, default 28): the budget is split into blocks (one per scene
+Time budget (``--budget-minutes``, default 38): the budget is split into blocks (one per scene
 and one for the scaling table; time a block does not use passes on to the next). Inside a block
 a setting whose predicted time (from the same method at fewer rays, or Cycles at fewer samples)
 does not fit is **skipped**, and a solve or render that overruns its deadline is cancelled
@@ -45,9 +45,13 @@ D at 4, 16, 64; C at 4, 16, 64.
 Writes ``bench/results/latest.json`` (``{"machine", "date", "records": [...], ...}``; each record
 has exactly the issue's fields plus ``status``, ``allocation`` (E and F: "contribution" or
 "uncertainty") and ``noise_4x4`` (where measured); ``head_to_head``: per scene its settings'
-seconds), ``latest.md`` (tables), ``error_vs_time.png``
-(log-log) and the README section between ``<!-- bench:start -->`` and ``<!-- bench:end -->``.
-``--quick`` writes to ``out/bench-quick/`` and leaves the README alone.
+seconds; ``pictures``: per scene of COMPARE_SCENES the setting whose image is kept),
+``latest.md`` (tables), ``error_vs_time.png`` (log-log), ``compare_<scene>.png`` (the most
+accurate product image beside the Cycles reference, for COMPARE_SCENES), the full report in
+``bench/README.md`` between ``<!-- bench:start -->`` and ``<!-- bench:end -->``, and in
+``README.md`` a short table between ``<!-- results:start -->`` and ``<!-- results:end -->`` and
+the comparison pictures between ``<!-- picture:start -->`` and ``<!-- picture:end -->``.
+``--quick`` writes to ``out/bench-quick/`` and leaves both READMEs alone.
 """
 from __future__ import annotations
 
@@ -60,7 +64,6 @@ import json
 import math
 import os
 import platform
-import resource
 import shutil
 import subprocess
 import sys
@@ -76,8 +79,13 @@ SCENES_DIR = SHARED / "scenes"
 SCORE_PY = SHARED / "tools" / "score.py"
 RESULTS = REPO / "bench" / "results"
 README = REPO / "README.md"
+BENCH_README = REPO / "bench" / "README.md"
 LOG = REPO / "out" / "bench-workers.log"          # Blender's chatter goes here, not committed
+#: Generated sections: the full report in bench/README.md; the short results table and the
+#: comparison pictures in README.md.
 MARK_START, MARK_END = "<!-- bench:start -->", "<!-- bench:end -->"
+RESULTS_START, RESULTS_END = "<!-- results:start -->", "<!-- results:end -->"
+PICTURE_START, PICTURE_END = "<!-- picture:start -->", "<!-- picture:end -->"
 
 SCENES = ("cornell_box", "cornell_sphere", "roomfront", "classroom")
 METHODS = ("A", "B", "C", "D", "E", "F")
@@ -108,11 +116,21 @@ NOISE_MAX_SECONDS = 15.0
 #: machine hits both sides of the comparison at equal noise alike (it moved single ratios by
 #: up to 40 %: the Cornell box 4.3x and 2.6x, roomfront 2.4x and 3.8x in two runs).
 HEAD_TO_HEAD_ROUNDS = 3
+#: Scenes whose most accurate product image (lowest rrmse_4x4) the radiosity worker keeps, for
+#: ``compare_<scene>.png``: the product beside the Cycles reference, shown in README.md.
+COMPARE_SCENES = ("cornell_box", "roomfront")
+#: Tone mapping of the comparison pictures, the same for both images: the exposure puts the
+#: reference's COMPARE_PERCENTILE-th percentile of luminance at COMPARE_KEY, then the sRGB
+#: transfer function of the clamped values.
+COMPARE_PERCENTILE = 95.0
+COMPARE_KEY = 0.8
+#: Comparison pictures narrower than this (pixels, both images) are enlarged by a whole factor.
+COMPARE_MIN_WIDTH = 640
 CYCLES_SEED = 12345
 SCALING_SIZES = (1000, 4000, 16000, 64000)
 #: Share of the budget per block (renormalised over the blocks still to run).
-#: The classroom's global pass, refined for the camera, takes about 5 min of its block.
-WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 2.5,
+#: The classroom's global pass, refined for the camera, takes most of its block.
+WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classroom": 4.0,
            "scaling": 0.8}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
@@ -312,9 +330,20 @@ def worker_radiosity(a, out):
             "links_by_kind", "fully_visible_share", "fully_visible_links", "rays",
             "shaft_tests", "iterations", "residual", "converged", "error_bound", "energy",
             "seconds", "peak_memory_mb")
+    # The link audit (bench/audit_links.py): the stored links against a ray gather, before any
+    # row is rescaled; and how much the solver's row normalisation corrects (or would).
+    try:
+        sys.path.insert(0, str(REPO / "bench"))
+        from audit_links import audit_solution
+        audit = audit_solution(sol)
+    except Exception as e:                                   # the audit must not cost the run
+        audit = {"status": f"error: {_exc(e)}"}
     out("global", scene=a.scene, status="ok",
         **{**base, **{k: st[k] for k in keep if k in st}},
+        row_correction=st.get("row_correction"), audit=audit,
         warnings=[str(w)[:300] for w in st.get("warnings", [])][:20])
+    agreement = {}                                 # method A and F64's images, per polygon
+    kept_error = None                              # rrmse_4x4 of the image kept for COMPARE_SCENES
     plan = local_plan(a.methods, a.rays)
     # the head-to-head timing runs after the last noise setting, before D and the costly C
     last_noise = max((i for i, it in enumerate(plan)
@@ -370,6 +399,11 @@ def worker_radiosity(a, out):
             for k in "DEF":
                 measured.setdefault(k, []).insert(0, (0, secs))
         img = np.asarray(img, np.float64)
+        if (m == "A" and r is None) or (m == "F" and r == AGREEMENT_RAYS and alloc is None):
+            agreement[m] = img
+            if len(agreement) == 2:
+                out("agreement", scene=a.scene, **polygon_agreement(sol, cam, agreement["A"],
+                                                                    agreement["F"]))
         if a.keep_images:
             np.save(os.path.join(a.work, f"radiosity_{a.scene}_{_setting(rec)}.npy"),
                     img.astype(np.float32))
@@ -393,9 +427,60 @@ def worker_radiosity(a, out):
                                shadow_rays_per_pixel=float(rs.get("shadow_rays_per_pixel", 0.0)),
                                **error_fields(s)),
             bias=s["bias"], render_stats={k: v for k, v in rs.items() if isinstance(v, (int, float, str))})
+        if a.scene in COMPARE_SCENES and (kept_error is None or s["rrmse_4x4"] < kept_error):
+            # the most accurate image so far (the first of equals, as the report's min picks)
+            kept_error = s["rrmse_4x4"]
+            name = f"product_{a.scene}.npy"
+            np.save(os.path.join(a.work, name), img.astype(np.float32))
+            out("image", scene=a.scene, method=m, rays=r, allocation=rec["allocation"],
+                rrmse_4x4=s["rrmse_4x4"], seconds_total=seconds_global + secs, file=name)
         del img
     if last_noise is not None and last_noise == len(plan) - 1:
         head_to_head(a, sol, cam, noise_runs, out)
+
+
+#: Method F's rays in the per-polygon comparison of A and F.
+AGREEMENT_RAYS = 64
+#: Polygons the comparison counts: those whose pixel centres number at least this many.
+AGREEMENT_MIN_PIXELS = 100
+
+
+def polygon_agreement(sol, cam, img_a, img_f):
+    """Per polygon covering at least AGREEMENT_MIN_PIXELS pixel centres, its mean radiance in
+    method A's image against method F's: the solution's stored radiosity against the local
+    pass's gather through the same links (they disagree wherever a leaf's links are short).
+    Returns the worst relative difference, the polygon (and object) it is on, the count, and
+    the share of those polygons within 2 %."""
+    import numpy as np
+    from core.render import camera_rays
+    from core.visibility import RayCaster
+    sc = sol.scene
+    W, H = int(cam.width), int(cam.height)
+    py, px = np.mgrid[0:H, 0:W]
+    o, d = camera_rays(cam, ((px + 0.5) / W).ravel(), ((py + 0.5) / H).ravel())
+    caster = RayCaster(sc.poly_vertices, sc.poly_nverts, sc.poly_camera_visible,
+                       scene_size=sc.offset_scale)
+    _, poly, _, _, _ = caster.intersect(o, d)
+    em = sc.poly_emission.max(axis=1) > 0
+    ok = (poly >= 0) & ~em[np.maximum(poly, 0)]
+    a = img_a.mean(axis=2).ravel()
+    f = img_f.mean(axis=2).ravel()
+    cnt = np.bincount(poly[ok], minlength=sc.n_polygons)
+    sa = np.bincount(poly[ok], weights=a[ok], minlength=sc.n_polygons)
+    sf = np.bincount(poly[ok], weights=f[ok], minlength=sc.n_polygons)
+    big = np.nonzero((cnt >= AGREEMENT_MIN_PIXELS) & (sf > 0))[0]
+    if not len(big):
+        return {"polygons": 0}
+    rel = sa[big] / sf[big] - 1
+    w = int(np.argmax(np.abs(rel)))
+    p = int(big[w])
+    names = getattr(sc, "object_names", None)
+    obj = int(sc.poly_object[p]) if getattr(sc, "poly_object", None) is not None else None
+    return {"polygons": int(len(big)), "worst": float(rel[w]), "worst_polygon": p,
+            "worst_object": (names[obj] if names and obj is not None and obj < len(names)
+                             else obj), "worst_pixels": int(cnt[p]),
+            "within_2pct": float(np.mean(np.abs(rel) <= 0.02)),
+            "mean_abs": float(np.mean(np.abs(rel)))}
 
 
 def head_to_head_picks(noise_runs):
@@ -497,7 +582,10 @@ def predict_rays(ray_cost, base, rays):
 
 
 def _maxrss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """This worker's peak resident memory in MiB (None where the platform does not say)."""
+    core_modules()
+    from core.process_memory import peak_resident_mb
+    return peak_resident_mb()
 
 
 def procedural_room(n_polygons: int, seed: int = 1):
@@ -644,6 +732,8 @@ def summary_line(d):
         parts = [f"{e['method']}{e['rays']}{'u' if e['allocation'] == 'uncertainty' else ''} "
                  + "/".join(f"{x:.2f}" for x in e["seconds"]) for e in d["entries"]]
         return f"{d['scene']:>14} head-to-head ({d['status']}): " + ", ".join(parts) + " s"
+    if t == "image":
+        return f"{d['scene']:>14} keeps the image of {_setting(d)} for the comparison picture"
     if t == "scaling":
         sec = d.get("seconds", {}).get("total")
         return f"  scaling {d['polygons']:>7} polygons: {d['status']}" + (
@@ -733,6 +823,7 @@ def run_benchmark(args):
           f"load average {machine['load_average_start']}; work folder {run.work}", flush=True)
     records, globals_, scaling, gathers, problems, details = [], {}, [], {}, [], []
     head = {}                                         # scene -> its head-to-head timing
+    pictures = {}                                     # scene -> the kept image's setting
     # The scaling table runs before the last scene, so the last (classroom: the slowest and
     # least predictable) gets whatever the others left.
     blocks = list(args.scenes)
@@ -790,6 +881,14 @@ def run_benchmark(args):
             problems.append(f"{name}: global pass: {gl['status']}")
         head.update({name: {k: v for k, v in x.items() if k not in ("type", "time")}
                      for x in lines if x["type"] == "headtohead"})
+        kept = [x for x in lines if x["type"] == "image"]
+        if kept:
+            pictures[name] = {k: v for k, v in kept[-1].items() if k not in ("type", "time",
+                                                                             "load")}
+        for x in lines:
+            if x["type"] == "agreement":
+                gl["a_vs_f"] = {k: v for k, v in x.items() if k not in ("type", "time", "scene",
+                                                                        "load")}
         recs = [x for x in lines if x["type"] == "record"]
         for x in recs:
             details.append(_detail(x))
@@ -820,6 +919,7 @@ def run_benchmark(args):
         "cycles_seed": CYCLES_SEED,
         "records": records,
         "head_to_head": [head[s] for s in args.scenes if s in head],
+        "pictures": [pictures[s] for s in args.scenes if s in pictures],
         "global_pass": [globals_[s] for s in args.scenes if s in globals_],
         "scaling": scaling,
         "gather": [{k: v for k, v in gathers[s].items() if k not in ("type", "time")}
@@ -831,7 +931,8 @@ def run_benchmark(args):
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "latest.json").write_text(json.dumps(result, indent=1) + "\n")
-    write_reports(result, out_dir, update_readme=not args.no_readme and not args.quick)
+    write_reports(result, out_dir, update_readme=not args.no_readme and not args.quick,
+                  images=run.work)
     run.log.close()
     if args.keep_images:
         dst = Path(args.keep_images)
@@ -842,7 +943,8 @@ def run_benchmark(args):
     else:
         shutil.rmtree(run.work, ignore_errors=True)
     print(f"done in {wall / 60:.1f} min; wrote {out_dir / 'latest.json'}, latest.md, "
-          f"error_vs_time.png" + ("" if args.no_readme or args.quick else " and the README"))
+          f"error_vs_time.png, the comparison pictures"
+          + ("" if args.no_readme or args.quick else ", bench/README.md and README.md"))
     for p in problems:
         print("PROBLEM: " + p)
     return 0
@@ -1152,6 +1254,57 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
                   f"{_f(max(peak.values()) if peak else None, '{:.0f}')} | "
                   f"{_f(g.get('iterations'), '{}')} | {g['status']} |")
     md.append("")
+    # ---- link audit
+    md.append("### Link audit (before any rescaling)")
+    md.append("")
+    md.append("`bench/audit_links.py` on each solution above: 300 leaves sampled by area and 300 "
+              "by the camera's view importance, 1,024 cosine rays from points on each, every "
+              "hit attributed to the links of the leaf's chain whose source holds it. Row / "
+              "covered: a leaf's summed stored F V over the share of its hemisphere the rays "
+              "find covered; uncovered / doubly covered: shares of the rays whose hit lies in no "
+              "/ two or more links' sources; per kind: summed stored F V over the rays' "
+              "estimate (the spread: the geometric standard deviation of that ratio over leaves "
+              "with at least 32 hits). Row correction: the share of leaves whose row the "
+              "solver's normalisation scales by more than 5 % (or would, where it is off), and "
+              "the largest factor.")
+    md.append("")
+    audits = {g["scene"]: g["audit"] for g in result.get("global_pass", [])
+              if isinstance(g.get("audit"), dict) and "by_area" in g["audit"]}
+    if audits:
+        sys.path.insert(0, str(REPO / "bench"))
+        from audit_links import table as audit_table
+        md.append(audit_table(audits))
+        md.append("")
+        md.append("| scene | row correction > 5 % | largest | applied |")
+        md.append("|---|---|---|---|")
+        for g in result.get("global_pass", []):
+            rc = g.get("row_correction") or {}
+            if rc:
+                md.append(f"| {g['scene']} | {_pct(rc.get('share_over_5pct'))} | "
+                          f"{_f(rc.get('max'), '{:.2f}')} | {rc.get('applied')} |")
+    else:
+        md.append("No audit in this run.")
+    md.append("")
+    agreements = [(g["scene"], g["a_vs_f"]) for g in result.get("global_pass", [])
+                  if g.get("a_vs_f")]
+    md.append(f"### Method A against F{AGREEMENT_RAYS} per polygon")
+    md.append("")
+    md.append(f"The mean radiance of every polygon whose pixel centres number at least "
+              f"{AGREEMENT_MIN_PIXELS}, in A's image (the solution's stored radiosity) over F's "
+              "(the local pass's gather through the same links): where a leaf's links are "
+              "short, F shows it and A does not. Goal: within 2 % on every such polygon.")
+    md.append("")
+    md.append("| scene | polygons | within 2 % | mean abs. difference | worst (polygon, object, "
+              "pixels) |")
+    md.append("|---|---|---|---|---|")
+    for scene, x in agreements:
+        if not x.get("polygons"):
+            md.append(f"| {scene} | 0 | – | – | – |")
+            continue
+        md.append(f"| {scene} | {x['polygons']} | {_pct(x['within_2pct'])} | "
+                  f"{_pct(x['mean_abs'])} | {x['worst']:+.1%} ({x['worst_polygon']}, "
+                  f"{x['worst_object']}, {x['worst_pixels']}) |")
+    md.append("")
     # ---- scaling
     md.append("### Global pass scaling: time and peak memory against polygons")
     md.append("")
@@ -1268,22 +1421,153 @@ def plot(result, path):
     plt.close(fig)
 
 
-def write_reports(result, out_dir: Path, update_readme: bool):
+def write_reports(result, out_dir: Path, update_readme: bool, images=None):
+    """The plot, latest.md, and with ``update_readme`` the generated sections of bench/README.md
+    (the full report) and README.md (the short table and the pictures). ``images``: the work
+    folder of a run, whose kept product images and references become ``compare_<scene>.png``
+    (None, as with ``--report-only``: the pictures already in ``out_dir`` stay)."""
     png = out_dir / "error_vs_time.png"
     try:
         plot(result, png)
     except ImportError as e:
         print(f"no plot: {e} (pip install -r requirements/bench-py3XX.txt)")
+    if images is not None:
+        write_comparisons(result, Path(images), out_dir)
     (out_dir / "latest.md").write_text(markdown(result) + "\n")
     if update_readme:
-        rel = os.path.relpath(png, README.parent)
-        section = markdown(result, plot_rel=rel)
-        text = README.read_text()
-        if MARK_START not in text or MARK_END not in text:
-            raise SystemExit(f"README.md has no {MARK_START} ... {MARK_END} section")
-        a = text.index(MARK_START) + len(MARK_START)
-        b = text.index(MARK_END)
-        README.write_text(text[:a] + "\n" + section + "\n" + text[b:])
+        report = markdown(result, plot_rel=os.path.relpath(png, BENCH_README.parent))
+        replace_sections({
+            BENCH_README: [(MARK_START, MARK_END, report)],
+            README: [(PICTURE_START, PICTURE_END, readme_pictures(result, out_dir)),
+                     (RESULTS_START, RESULTS_END, readme_results(result))]})
+
+
+def replace_sections(files):
+    """Rewrite the text between each (start, end) marker pair of each file ({path: [(start,
+    end, text), ...]}). A marker counts only on a line of its own (prose may quote it). Every
+    file and marker is checked before any file is written."""
+    def span(text, start, end):
+        lines = text.splitlines(keepends=True)
+        offsets = [0]
+        for x in lines:
+            offsets.append(offsets[-1] + len(x))
+        a = next((i for i, x in enumerate(lines) if x.strip() == start), None)
+        b = next((i for i, x in enumerate(lines) if x.strip() == end and a is not None
+                  and i > a), None)
+        return None if b is None else (offsets[a + 1], offsets[b])
+
+    texts = {}
+    for path, parts in files.items():
+        text = path.read_text()
+        for start, end, _ in parts:
+            if span(text, start, end) is None:
+                raise SystemExit(f"{path} has no {start} ... {end} section (each marker on a "
+                                 "line of its own)")
+        texts[path] = text
+    for path, parts in files.items():
+        text = texts[path]
+        for start, end, section in parts:
+            a, b = span(text, start, end)
+            text = text[:a] + section.rstrip("\n") + "\n" + text[b:]
+        path.write_text(text)
+
+
+def readme_results(result):
+    """README.md's short table: per scene the product's most accurate setting (lowest
+    rrmse_4x4), its error and seconds (global + local), and Cycles' seconds at that error
+    (:func:`speedups`), then which code and machine, and a link to the full report."""
+    m = result.get("machine", {})
+    rows = result.get("speedup") or speedups(result)
+    spp = sorted({s["cycles_spp"] for s in rows if s.get("cycles_spp")})
+    md = ["| scene | best setting | rrmse_4x4 | seconds (global + local) | Cycles' seconds at "
+          "that error |", "|---|---|---|---|---|"]
+    for s in rows:
+        a = s.get("most_accurate")
+        if a:
+            md.append(f"| {s['scene']} | {_setting(a)} | {_pct(a['rrmse_4x4'])} | "
+                      f"{_f(a.get('seconds_total'), '{:.1f}')} | "
+                      f"{_f(a.get('cycles_seconds_at_e'), '{:.1f}')} |")
+        else:
+            md.append(f"| {s['scene']} | – | {_pct(s.get('min_rrmse_4x4'))} | – | – |")
+    md.append("")
+    commit = ((result.get("source") or {}).get("commit") or "?")[:12]
+    md.append(f"Setting: method and rays per point, `u` for *Ray Allocation: Uncertainty*. "
+              f"Cycles' seconds at the product's error e: t · (e_ref / e)² from its "
+              f"{'/'.join(map(str, spp)) or '?'}-sample render (time t, error e_ref) in the same "
+              f"run, on commit {commit}, {m.get('cpu', '?')} ({m.get('cpu_count', '?')} cores), "
+              f"Cycles from bpy {m.get('bpy', '?')}. Full report: "
+              f"[bench/README.md]({os.path.relpath(BENCH_README, README.parent)}).")
+    return "\n".join(md)
+
+
+def readme_pictures(result, out_dir: Path):
+    """README.md's pictures: ``compare_<scene>.png`` of this result's kept images, where the
+    file exists (it is made by a run, not by ``--report-only``)."""
+    md = []
+    for p in result.get("pictures", []):
+        f = out_dir / f"compare_{p['scene']}.png"
+        if f.exists():
+            md.append(f"![{p['scene']}: the product ({_setting(p)}, left) and the Cycles "
+                      f"reference (right)]({os.path.relpath(f, README.parent)})")
+    if not md:
+        return ("*The pictures of the product beside the Cycles reference are made by "
+                "`make bench`.*")
+    return "\n".join(md)
+
+
+def tone_map(img, exposure):
+    """Display values in [0, 1]: the sRGB transfer function of clamp(img * exposure)."""
+    import numpy as np
+    x = np.clip(np.nan_to_num(np.asarray(img, np.float64) * exposure), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def comparison_picture(product, reference, path, left, right):
+    """A PNG of two linear (H, W, 3) images side by side, labelled, with one tone mapping
+    (:func:`tone_map`, the exposure from the reference: COMPARE_KEY at its
+    COMPARE_PERCENTILE-th percentile of luminance)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    ref = np.asarray(reference, np.float64)[..., :3]
+    level = np.percentile(ref.mean(axis=2), COMPARE_PERCENTILE)
+    exposure = COMPARE_KEY / level if level > 0 else 1.0
+    H, W = ref.shape[:2]
+    k = max(1, math.ceil(COMPARE_MIN_WIDTH / (2 * W)))
+    gap, label = 8, 30                                   # pixels
+    canvas = np.ones((H * k, 2 * W * k + gap, 3))
+    for i, img in enumerate((product, ref)):
+        x = np.repeat(np.repeat(tone_map(np.asarray(img)[..., :3], exposure), k, 0), k, 1)
+        canvas[:, i * (W * k + gap):i * (W * k + gap) + W * k] = x
+    dpi = 100
+    h_total = H * k + label
+    fig = plt.figure(figsize=(canvas.shape[1] / dpi, h_total / dpi), dpi=dpi)
+    ax = fig.add_axes([0, 0, 1, H * k / h_total])
+    ax.imshow(canvas, interpolation="nearest")
+    ax.set_axis_off()
+    for i, text in enumerate((left, right)):
+        fig.text((i * (W * k + gap) + W * k / 2) / canvas.shape[1], 1 - label / 2 / h_total,
+                 text, ha="center", va="center", fontsize=8.5)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def write_comparisons(result, work: Path, out_dir: Path):
+    """``compare_<scene>.png`` in ``out_dir`` for each kept image of the run in ``work``."""
+    import numpy as np
+    for p in result.get("pictures", []):
+        prod, ref = work / p["file"], work / f"REF_{p['scene']}.npy"
+        if not (prod.exists() and ref.exists()):
+            continue
+        try:
+            comparison_picture(np.load(prod), np.load(ref), out_dir / f"compare_{p['scene']}.png",
+                               f"Radiosity {_setting(p)}: {p['seconds_total']:.1f} s, "
+                               f"rrmse_4x4 {_pct(p['rrmse_4x4'])}",
+                               f"Cycles reference (REF_{p['scene']}.exr)")
+        except ImportError as e:
+            print(f"no comparison picture: {e} (pip install -r requirements/bench-py3XX.txt)")
+            return
 
 
 # ================================================================================ main
@@ -1297,25 +1581,27 @@ def main(argv=None):
                                  epilog="\n".join(__doc__.splitlines()[1:8]))
     ap.add_argument("--quick", action="store_true",
                     help="cornell_box only, methods A/E/F at 4 and 16 rays, Cycles 16/64 spp, "
-                         "scaling at 1k polygons; writes out/bench-quick/, not the README")
+                         "scaling at 1k polygons; writes out/bench-quick/, not the READMEs")
     ap.add_argument("--scenes", type=_csv(str), default=list(SCENES))
     ap.add_argument("--methods", type=_csv(str), default=list(METHODS))
     ap.add_argument("--rays", type=_csv(int), default=list(RAYS))
     ap.add_argument("--spp", type=_csv(int), default=list(CYCLES_SPP), help="Cycles samples")
     ap.add_argument("--scaling-sizes", type=_csv(int), default=list(SCALING_SIZES))
     ap.add_argument("--no-scaling", dest="scaling", action="store_false")
-    ap.add_argument("--budget-minutes", type=float, default=28.0)
+    ap.add_argument("--budget-minutes", type=float, default=38.0)
     ap.add_argument("--cycles-share", type=float, default=0.7,
                     help="most of a scene's block Cycles may use")
     ap.add_argument("--solve-share", type=float, default=0.7,
                     help="most of the rest of a scene's block the global pass may use")
     ap.add_argument("--out", default=str(RESULTS))
-    ap.add_argument("--no-readme", action="store_true")
+    ap.add_argument("--no-readme", action="store_true",
+                    help="leave README.md and bench/README.md alone")
     ap.add_argument("--keep-images", metavar="DIR", default=None,
                     help="copy the renders (Cycles EXR, radiosity .npy) here (the workers' log is "
                          "always out/bench-workers.log)")
     ap.add_argument("--report-only", action="store_true",
-                    help="rewrite latest.md, the plot and the README from latest.json")
+                    help="rewrite latest.md, the plot, bench/README.md and README.md's table "
+                         "from latest.json (the comparison pictures stay as they are)")
     # worker mode (internal)
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--work", help=argparse.SUPPRESS)

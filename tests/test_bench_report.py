@@ -144,3 +144,61 @@ def test_f_against_c_at_equal_noise_uses_the_head_to_head_times(run):
     for other in ({**h2h, "status": "skipped: predicted 90 s"}, {**h2h, "scene": "t"}):
         m = run.f_against_c({"records": records, "head_to_head": [other]})[0]["match_noise"]
         assert m["c_seconds_local"] == 8.0 and "head_to_head_rounds" not in m
+
+
+def cycles(spp, secs, e, scene="s"):
+    return {"scene": scene, "renderer": "cycles", "method": None, "rays": None, "spp": spp,
+            "rrmse_4x4": e, "seconds_total": secs, "status": "ok"}
+
+
+def test_readme_table_takes_the_most_accurate_setting_and_cycles_time_at_its_error(run):
+    records = [cycles(64, 10.0, 0.04), cycles(256, 40.0, 0.02),
+               rec("F", 16, 0.030, 2.0), rec("F", 32, 0.025, 3.0, allocation="uncertainty"),
+               rec("C", 4, 0.020, None, status="skipped: predicted 90 s")]
+    result = {"records": records, "machine": {"cpu": "CPU", "cpu_count": 2, "bpy": "4.5"},
+              "source": {"commit": "0123456789abcdef"}}
+    result["speedup"] = run.speedups(result)
+    md = run.readme_results(result)
+    # F32u (2.5 %, 13 s) is the most accurate that ran; Cycles reaches 2.5 % in 40 (2/2.5)^2 s
+    assert "| s | F32u | 2.50 % | 13.0 | 25.6 |" in md
+    assert "0123456789ab" in md and "bench/README.md" in md
+
+
+def test_generated_sections_are_found_only_on_lines_of_their_own(run, tmp_path):
+    f = tmp_path / "R.md"
+    f.write_text("Prose quotes `<!-- a -->` and `<!-- b -->`.\n\n<!-- a -->\nold\n<!-- b -->\nend\n")
+    run.replace_sections({f: [("<!-- a -->", "<!-- b -->", "new\ntable")]})
+    assert f.read_text() == ("Prose quotes `<!-- a -->` and `<!-- b -->`.\n\n<!-- a -->\nnew\n"
+                             "table\n<!-- b -->\nend\n")
+    g = tmp_path / "G.md"
+    g.write_text("no markers\n")
+    with pytest.raises(SystemExit):                     # checked before anything is written
+        run.replace_sections({f: [("<!-- a -->", "<!-- b -->", "x")],
+                              g: [("<!-- a -->", "<!-- b -->", "x")]})
+    assert "new\ntable" in f.read_text()
+
+
+def test_reports_from_an_old_result_without_pictures_or_audit(run, tmp_path, monkeypatch):
+    readme, bench = tmp_path / "README.md", tmp_path / "bench" / "README.md"
+    bench.parent.mkdir()
+    readme.write_text("# R\n<!-- picture:start -->\n<!-- picture:end -->\n"
+                      "<!-- results:start -->\n<!-- results:end -->\n")
+    bench.write_text("## Latest results\n<!-- bench:start -->\n<!-- bench:end -->\n")
+    monkeypatch.setattr(run, "README", readme)
+    monkeypatch.setattr(run, "BENCH_README", bench)
+    records = [run.record("s", "cycles", spp=256, seconds_total=40.0, rrmse=0.04,
+                          rrmse_4x4=0.02, p99=0.5),
+               run.record("s", "radiosity", method="F", rays=16, spp=4, seconds_global=10.0,
+                          seconds_local=2.0, seconds_total=12.0, shadow_rays_per_pixel=14.0,
+                          rrmse=0.06, rrmse_4x4=0.03, p99=0.5, allocation="contribution")]
+    result = {"records": records, "machine": {}, "date": "2026-01-01T00:00:00+00:00",
+              "wall_seconds": 60.0, "budget_seconds": 600.0, "command": "python bench/run.py",
+              "global_pass": [{"scene": "s", "status": "ok"}], "scaling": []}
+    result["speedup"] = run.speedups(result)
+    out = tmp_path / "results"
+    out.mkdir()
+    run.write_reports(result, out, update_readme=True)
+    text = readme.read_text()
+    assert "| s | F16 | 3.00 % |" in text and "made by `make bench`" in text
+    assert "Speed-up at equal error" in bench.read_text()
+    assert (out / "latest.md").exists()
