@@ -1490,12 +1490,12 @@ def readme_results(result):
         else:
             md.append(f"| {s['scene']} | – | {_pct(s.get('min_rrmse_4x4'))} | – | – |")
     md.append("")
-    commit = ((result.get("source") or {}).get("commit") or "?")[:12]
+    # (the commit measured is named in bench/README.md's report: the README names none)
     md.append(f"Setting: method and rays per point, `u` for *Ray Allocation: Uncertainty*. "
               f"Cycles' seconds at the product's error e: t · (e_ref / e)² from its "
               f"{'/'.join(map(str, spp)) or '?'}-sample render (time t, error e_ref) in the same "
-              f"run, on commit {commit}, {m.get('cpu', '?')} ({m.get('cpu_count', '?')} cores), "
-              f"Cycles from bpy {m.get('bpy', '?')}. Full report: "
+              f"run, on {m.get('cpu', '?')} ({m.get('cpu_count', '?')} cores), "
+              f"Cycles from bpy {m.get('bpy', '?')}. Full report, with the code measured: "
               f"[bench/README.md]({os.path.relpath(BENCH_README, README.parent)}).")
     return "\n".join(md)
 

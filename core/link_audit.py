@@ -30,6 +30,7 @@ import numpy as np
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, LAMP, SKY, _ranges
 from .sampling import cosine_directions, points_on_polygons_grid, shuffled, stratified_2d
+from .sky import cell_of_directions
 
 #: Link kinds the audit reports, in its tables' order.
 KINDS = ("element-element", "cluster-element", "cluster-cluster", "lamp", "sky")
@@ -257,26 +258,3 @@ class LeafGather:
         out["uncovered"] = float(self.uncovered.mean())
         out["doubly_covered"] = float(self.doubly.mean())
         return out
-
-
-def cell_of_directions(corners: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Index (N,) of the sky cell (of :func:`core.sky.cells`, corners (6 n^2, 4, 3)) that each
-    unit direction d (N, 3) lies in."""
-    from .sky import _FACES, _face_frames
-    n = int(round(np.sqrt(len(corners) / 6)))
-    axis = np.argmax(np.abs(d), axis=1)
-    sign = np.sign(d[np.arange(len(d)), axis])
-    face = np.zeros(len(d), np.int64)
-    frames = _face_frames()
-    ia = np.zeros(len(d), np.int64)
-    ib = np.zeros(len(d), np.int64)
-    for f, (ax, sg) in enumerate(_FACES):
-        m = (axis == ax) & (sign == sg)
-        if not m.any():
-            continue
-        nrm, u, v = frames[f]
-        dm = d[m] / np.abs(d[m] @ nrm)[:, None]
-        face[m] = f
-        ia[m] = np.clip(((dm @ u + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
-        ib[m] = np.clip(((dm @ v + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
-    return face * n * n + ia * n + ib

@@ -60,6 +60,28 @@ def _quad_solid_angle(q):
     return triangle_solid_angle(q[:, 0], q[:, 1], q[:, 2]) + triangle_solid_angle(q[:, 0], q[:, 2], q[:, 3])
 
 
+def cell_of_directions(corners: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Index (N,) of the cell (of :func:`cells`, corners (6 n^2, 4, 3)) that each unit
+    direction d (N, 3) lies in."""
+    n = int(round(np.sqrt(len(corners) / 6)))
+    axis = np.argmax(np.abs(d), axis=1)
+    sign = np.sign(d[np.arange(len(d)), axis])
+    face = np.zeros(len(d), np.int64)
+    frames = _face_frames()
+    ia = np.zeros(len(d), np.int64)
+    ib = np.zeros(len(d), np.int64)
+    for f, (ax, sg) in enumerate(_FACES):
+        m = (axis == ax) & (sign == sg)
+        if not m.any():
+            continue
+        nrm, u, v = frames[f]
+        dm = d[m] / np.abs(d[m] @ nrm)[:, None]
+        face[m] = f
+        ia[m] = np.clip(((dm @ u + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
+        ib[m] = np.clip(((dm @ v + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
+    return face * n * n + ia * n + ib
+
+
 def sample_cell_directions(corners: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Directions inside cells (N,) at bilinear parameters (u, v) on the cube face, normalised."""
     c = corners

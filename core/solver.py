@@ -15,10 +15,10 @@
    passes weigh every error by the receiver's view importance (:mod:`core.importance`,
    :func:`_set_view_importance`).
 
-Convergence: the a-posteriori bound ``|B - B_k| <= rho/(1 - rho) |B_k - B_{k-1}|`` is reported
-as ``stats['error_bound']``. If a receiver's form-factor row sum exceeds 1 (quadrature error near
-contact), the rows are scaled back to 1 and a warning is recorded: with rho near 1 such rows would
-make the iteration diverge.
+Convergence: the a-posteriori bound ``|B - B_k| <= q/(1 - q) |B_k - B_{k-1}|`` is reported
+as ``stats['error_bound']``. Where rho times a leaf's form-factor row would reach 1 (quadrature
+error near contact), the row is scaled down to ``MAX_CONTRACTION / rho`` and a warning is
+recorded: with rho near 1 such rows would make the iteration diverge.
 """
 from __future__ import annotations
 
@@ -373,9 +373,8 @@ MAX_AMBIENT = 0.3
 
 def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,), and
-    ``dark``: None, or where the scene has black polygons (reflectance 0) the shares of the
-    hemisphere covered by sides that never radiate (black, not emitting) and by sides that absorb
-    everything (black), (n_nodes,) each.
+    ``dark``: None, or where the scene has black polygons (reflectance 0) the share of the
+    hemisphere covered by sides that never radiate (black, not emitting), (n_nodes,).
 
     Cast ``rays_per_leaf`` stratified cosine-distributed rays from stratified points of every leaf
     element. A ray that leaves the scene, or meets the back of a one-sided polygon (the inside of
@@ -413,12 +412,10 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     if not black.any():
         return out, None
     q = np.maximum(poly, 0)
-    hit_black = covered & black[q]
-    hit_silent = hit_black & (sc.poly_emission[q].max(axis=1) <= 0)
-    silent_share, black_share = np.zeros(n), np.zeros(n)
+    hit_silent = covered & black[q] & (sc.poly_emission[q].max(axis=1) <= 0)
+    silent_share = np.zeros(n)
     silent_share[leaf] = hit_silent.reshape(-1, R).mean(axis=1)
-    black_share[leaf] = hit_black.reshape(-1, R).mean(axis=1)
-    return out, (silent_share, black_share)
+    return out, silent_share
 
 
 def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=None):
@@ -426,8 +423,8 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
 
     Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
     plus its ancestors') approximate the share of its hemisphere covered by surfaces, which is
-    known independently (``1 - escape``, by rays). Where the whole side is closed, the row is
-    normalised to it: scaled down when above (without it a row sum of 1.2 in a closed box with
+    known independently (``1 - escape``, by rays). With ``settings.row_normalisation``, where
+    the whole side is closed, the row is normalised to it: scaled down when above (without it a row sum of 1.2 in a closed box with
     rho = 0.99 diverges) and up when below, by at most :data:`MAX_AMBIENT` of the hemisphere
     (the missing share sees what the leaf's links see on average). Elsewhere rows are only
     limited so that rho * row stays below :data:`MAX_CONTRACTION`. Lamps and sky are never
@@ -469,7 +466,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     target = 1.0 - escape
     black = None
     if dark is not None:
-        black = _BlackSurfaces(dark, rho, nd.emission[:n], rs, ss, ws, target,
+        black = _BlackSurfaces(dark, rho, nd.emission[:n], ss, target,
                                side=nd.side[:n], area=area, leaf=leaf)
     # Leaves whose whole hemisphere is covered (every ray met a radiating side) get their row
     # normalised: that is what makes a closed furnace exact at rho = 0.99. Elsewhere the ray
@@ -480,15 +477,9 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     side = nd.side[:n]
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
-    rows = _RowScales(plan, leaf, inner, closed, rho, transport, ss, ws, target, from_cl,
-                      projected, black=black)
-    row, scale = rows()
-    need = scale
-    if not settings.row_normalisation:
-        # measured, not applied: rows are only kept below MAX_CONTRACTION
-        rows = _RowScales(plan, leaf, inner, np.zeros(n, bool), rho, transport, ss, ws,
-                          target, from_cl, projected)
-        row, scale = rows()
+    # off, the normalisation is measured, not applied: rows are only kept below MAX_CONTRACTION
+    row, need, capped = _row_scales(transport, closed, rho, target, black)
+    scale = need if settings.row_normalisation else capped
     off = np.abs(need - 1)
     row_correction = {"share_over_5pct": float(np.mean(off[leaf] > 0.05)) if leaf.any() else 0.0,
                       "max": float(off[leaf].max(initial=0.0)),
@@ -767,8 +758,7 @@ class _BlackSurfaces:
     cover the rest of the hemisphere. Scenes without a black polygon never build this.
     """
 
-    def __init__(self, dark, rho, emission, rs, ss, ws, target, side, area, leaf):
-        silent_share, black_share = dark
+    def __init__(self, silent_share, rho, emission, ss, target, side, area, leaf):
         # per leaf: its polygon side and its area weight in the side's sums
         self._side = np.maximum(side, 0)
         self._weight = np.where(leaf & (side >= 0), area, 0.0)
@@ -800,46 +790,36 @@ class _BlackSurfaces:
         return np.where(seen, lim, np.inf)
 
 
-class _RowScales:
-    """``rows()``: the leaves' form-factor row sums and the row scales the iteration applies to them: on closed leaves the row is normalised to
-    ``target`` (the covered share of the hemisphere), down, or up by at most MAX_AMBIENT of the
-    hemisphere -- the completion is local (the leaf's own links, scaled), not an ambient term
-    shared by all closed leaves (Cohen et al. 1988's scene mean), which lit a closed dark room
-    next to a lit one with 5 % of the lit room's light (two-rooms test); elsewhere rows are
-    only capped so that rho * row < MAX_CONTRACTION (convergence needs nothing more, and
-    capping rows at 1 would remove energy systematically: the hierarchy's row errors are
-    two-sided). Every scale is at least 0.5. With black surfaces (``black``,
-    :class:`_BlackSurfaces`) black leaves are not normalised (they reflect nothing) and a
-    scale-up is limited as that class says."""
+def _row_scales(transport, closed, rho, target, black=None):
+    """The leaves' form-factor row sums ``row`` (n,) and two sets of row scales for them,
+    ``(row, normalised, capped)``.
 
-    def __init__(self, plan, leaf, inner, closed, rho, transport, ss, ws, target, from_cl=None,
-                 projected=None, black=None):
-        self.plan, self.leaf, self.inner, self.closed = plan, leaf, inner, closed
-        self.rho_max = rho.max(axis=1)
-        self.transport = transport
-        self.rs, self.ss, self.ws, self.target = transport.recv, ss, ws, target
-        self.from_cl = np.zeros(0, np.int64) if from_cl is None else from_cl
-        self.projected = projected
-        self.black = black
-        self.row_closed = closed if black is None else closed & ~black.black_node
+    ``normalised``: on ``closed`` leaves the row is scaled to ``target`` (the covered share of
+    the hemisphere), down, or up by at most MAX_AMBIENT of the hemisphere -- the completion is
+    local (the leaf's own links, scaled), not an ambient term shared by all closed leaves (Cohen
+    et al. 1988's scene mean), which lights a closed dark room next to a lit one with 5 % of the
+    lit room's light (two-rooms test); with black surfaces (``black``, :class:`_BlackSurfaces`)
+    black leaves are not normalised (they reflect nothing) and a scale-up is limited as that
+    class says. Elsewhere, and everywhere in ``capped``, rows are only capped so that
+    rho * row < MAX_CONTRACTION (convergence needs nothing more, and capping rows at 1 would
+    remove energy systematically: the hierarchy's row errors are two-sided). Every scale is at
+    least 0.5."""
+    def row_of(factor):
+        return transport.deliver(factor[:, None])[:, 0]
 
-    def _row(self, factor):
-        """Row sums (n,) of the links times a per-link ``factor`` (M,)."""
-        return self.transport.deliver(factor[:, None])[:, 0]
-
-    def __call__(self):
-        row = self._row(np.ones(len(self.ws)))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pos = row > 0
-            safe = np.where(pos, row, 1.0)
-            xc = np.where(pos, np.clip(self.target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
-            if self.black is not None:
-                lit = self._row(self.black.lit)
-                xc = np.minimum(xc, self.black.raise_limit(self.black.lit_side, lit,
-                                                           self.black.silent_seen))
-            rr = self.rho_max * row
-            cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
-        return row, np.where(self.row_closed, xc, np.maximum(cap, 0.5))
+    row = row_of(np.ones(len(transport.recv)))
+    row_closed = closed if black is None else closed & ~black.black_node
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pos = row > 0
+        safe = np.where(pos, row, 1.0)
+        xc = np.where(pos, np.clip(target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
+        if black is not None:
+            xc = np.minimum(xc, black.raise_limit(black.lit_side, row_of(black.lit),
+                                                  black.silent_seen))
+        rr = rho.max(axis=1) * row
+        cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
+    capped = np.maximum(cap, 0.5)
+    return row, np.where(row_closed, xc, capped), capped
 
 
 def _extend(B0, n):

@@ -161,7 +161,8 @@ def test_readme_table_takes_the_most_accurate_setting_and_cycles_time_at_its_err
     md = run.readme_results(result)
     # F32u (2.5 %, 13 s) is the most accurate that ran; Cycles reaches 2.5 % in 40 (2/2.5)^2 s
     assert "| s | F32u | 2.50 % | 13.0 | 25.6 |" in md
-    assert "0123456789ab" in md and "bench/README.md" in md
+    # the README names no commit (history lives in git); bench/README.md's report does
+    assert "0123456789ab" not in md and "bench/README.md" in md
 
 
 def test_generated_sections_are_found_only_on_lines_of_their_own(run, tmp_path):
