@@ -46,10 +46,9 @@ SHARED = REPO.parent / "shared"
 OUT = REPO / "out" / "bench-local-pass"
 sys.path.insert(0, str(REPO))
 
-from core import local_pass as lpm  # noqa: E402
 from core import render, scenes, solver  # noqa: E402
 from core.scene import Scene  # noqa: E402
-from core.settings import LocalPassSettings, SolverSettings  # noqa: E402
+from core.settings import LocalPassSettings, SolverSettings, worker_threads  # noqa: E402
 
 SCENES = ("cornell_box", "cornell_sphere", "roomfront")
 
@@ -129,7 +128,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     score = load_score()
     results = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "load_average": os.getloadavg(),
-               "threads": lpm.THREADS, "scenes": {}}
+               "threads": worker_threads(LocalPassSettings().threads), "scenes": {}}
     for name in a.scenes:
         sc = load_scene(name, a.regather)
         ref = load_reference(name)

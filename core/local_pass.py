@@ -134,15 +134,16 @@ Sampling sequence
 The random offsets -- phi, and each ray's target on its source (C, D, E, F alike) -- are not
 independent from point to point. Each point has an index in a sampling sequence
 (``shade(sequence=...)``; the renderer and the lightmap baker number pixels and texels in Z
-order) and a chunk's points are taken in that order. Offsets are ``frac(origin + k * step)``
+order) and the points are taken in that order. Offsets are ``frac(origin + k * step)``
 (:func:`core.sampling.sequence_offsets`; one random origin per render) with k counted along
 what the offset serves (:func:`core.sampling.rank_among_equal`):
 
-* phi: k = the point's rank among the chunk's points of its leaf, whose CDF they share, so that
+* phi: k = the point's rank among the points of its leaf, whose CDF they share, so that
   neighbouring points draw complementary links;
-* targets: k = the ray's rank among the chunk's rays to the same source (C, D: the (point,
-  link) pair's, its R rays stratified within it), so that the rays of neighbouring points to
-  one source are spread over it together, however few of the points draw that source.
+* targets: k = the ray's rank among its sampling group's rays to the same source (C, D: the
+  (point, link) pair's, its R rays stratified within it), so that the rays of neighbouring
+  points to one source are spread over it together, however few of the points draw that
+  source; each group (see Performance) adds an offset of its own, uniform random.
 
 Each offset is uniform because the origin is, so every point's estimate is unbiased as above;
 but neighbouring points' errors partly cancel in any block of them. Noise of 4 x 4-pixel means,
@@ -154,13 +155,27 @@ box C1 0.27 %, roomfront C1 0.19 %.)
 
 Performance
 -----------
-Points are sorted by leaf and cut into chunks of consecutive points of about equal (point, link)
-pairs, at most ``settings.chunk_pairs`` each (C and D: pairs x rays), their number a multiple of
-:data:`THREADS` (7 chunks on 2 threads left one thread idle for the last); chunks run on the
-threads (numpy and Embree release the GIL). Every random number comes from the render's one
-sequence origin (``default_rng([seed, 0, 1])``) and the points' sequence indices, so results
-are reproducible whatever the thread timing (though not whatever the chunks: ranks are counted
-within one).
+The points, in the order of the sampling sequence, are cut into *sampling groups* of about
+:data:`GROUP_PAIRS` (point, link) pairs (plus E's and F's draws; C and D: pairs x rays), where
+the running count crosses a multiple of it: a function of the points and the solution alone.
+What several points share, the points of one group share: each (group, leaf) has its own CDF,
+its own means of the exact form factors and its own use of the fits, and each group numbers its
+rays to a source from 0, with its offset drawn by :func:`core.sampling.keyed_uniform` from the
+seed and the group's number. Chunks of whole groups, about equal in pairs, at most
+``settings.chunk_pairs`` each (but at least one group) and as many as that needs rounded up to a
+multiple of the thread count (``settings.threads``; 7 chunks on 2 threads would leave one
+thread idle for the last; no more chunks than groups), run on the threads (numpy and Embree
+release the GIL). A CDF is summed over its own entries alone (:func:`_segment_cumsum`; a running
+sum through the chunk would carry the rounding of every entry before it), so every number a
+point gets, from the sequence origin (``default_rng([seed, 0, 1])``), its sequence index and its
+group, is the same whatever the chunks, the threads and their timing: an image is the same bits
+for any ``threads`` and ``chunk_pairs`` (tests/core/test_threads.py). It does depend on the set
+of points shaded: other points make other groups and other ranks.
+
+A group's edge cuts the rays' numbering at one point of the Z order (at most one 4 x 4 block);
+the noise of 4 x 4 means on the Cornell box (128 x 128, C1, the standard deviation over 30
+seeds, rms over the blocks, % of the mean) is 0.267 with the image in 1 group, 0.269 in 4 and
+0.254 in 15: the same within the measurement's own spread.
 """
 from __future__ import annotations
 
@@ -173,19 +188,26 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .geometry import shading_normals
-from .sampling import R2_SEQUENCE, rank_among_equal, sequence_offsets
+from .sampling import R2_SEQUENCE, keyed_uniform, rank_among_equal, sequence_offsets
 from .clusters import ProjectedRadiosity, directions as cluster_directions
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
 from .scene import SceneError
 from .settings import (LocalPassSettings, SolverSettings, check_cancel, in_order, report,
-                       validate_local)
+                       validate_local, worker_threads)
 
-#: Worker threads for the shading chunks.
-THREADS = 2
 #: Pairs per vectorised block inside a chunk (keeps temporaries in cache).
 BLOCK = 1 << 14
 #: Largest chunk in pairs regardless of ``settings.chunk_pairs`` (several chunks feed the threads).
 MAX_CHUNK_PAIRS = 1 << 20
+#: Sampling groups: the points, in the order of the sampling sequence, are cut into runs of
+#: about this many (point, link) pairs (plus E's and F's draws; C's and D's pairs x rays), a
+#: function of the points and the solution only. What a leaf's points share (its CDF, its
+#: exact form factors' means, its use of the fits) and the rays' numbering along a source are
+#: a group's, and a chunk holds whole groups: so the results depend neither on the chunks nor
+#: on the threads (see the module docstring).
+GROUP_PAIRS = 1 << 19
+#: The stream of :func:`core.sampling.keyed_uniform` that gives each group its offset.
+GROUP_STREAM = 0x6C6F63
 #: Source opening: a link's source is replaced by its children when
 #: ``F V Delta_src > OPEN_TOLERANCE * Hbar_recv`` (see the module docstring). None disables it.
 OPEN_TOLERANCE = 2e-3
@@ -197,6 +219,8 @@ OPEN_FLOOR = 1e-2
 #: Fewest points below a node (with no children to share it) worth a fit: a fit costs 13
 #: evaluations, the points below take exact values otherwise.
 FIT_MIN_POINTS = 13
+#: Fewest missing fits worth a part of their own on a thread (:meth:`LocalPass._stored_fits`).
+FIT_PART = 4096
 INTERP_TOLERANCE = 1e-3
 #: ... or within this fraction of the receiver's irradiance scale (over the source's radiosity).
 INTERP_ABS = 1e-4
@@ -627,8 +651,10 @@ class LocalPass:
         delta[cl] = lum[cl]
         return delta
 
-    def prepare(self, leaves, cancel=None, counts=None):
-        """Form-factor fits for every virtual link reaching ``leaves`` (unique leaf ids).
+    def prepare(self, leaves, cancel=None, counts=None, threads=1):
+        """Form-factor fits for every virtual link reaching ``leaves`` (unique leaf ids), the
+        missing ones computed on up to ``threads`` threads (each fit is its link's and node's
+        alone, whichever thread computes it).
 
         A link is fitted over its receiver; where the fit fails (near field) or the receiver is
         a cluster, the link is pushed down to the receiver's children on the way to the leaves
@@ -667,7 +693,7 @@ class LocalPass:
             el = (self.kind[fa] == ELEMENT) & ~few
             ok = np.zeros(len(fv), bool)
             if el.any() and INTERP_TOLERANCE is not None:
-                ok[el] = self._stored_fits(fv[el], fa[el])
+                ok[el] = self._stored_fits(fv[el], fa[el], threads)
             leafn = nd.child_start[fa] < 0
             done = ok | leafn | few | ~((self.kind[fa] == ELEMENT) | (self.kind[fa] == CLUSTER))
             out_v.append(fv[done]); out_a.append(fa[done]); out_f.append(ok[done])
@@ -688,9 +714,9 @@ class LocalPass:
                       "start": np.searchsorted(wa, np.arange(n + 1))}
         return self._walk
 
-    def _stored_fits(self, v, a):
+    def _stored_fits(self, v, a, threads=1):
         """Accepted (bool per pair) fits of virtual links v over element nodes a; computes and
-        stores the missing ones."""
+        stores the missing ones (in parts on up to ``threads`` threads)."""
         n = self.h.nodes.n
         key = v * np.int64(n) + a
         keys = self._fit_keys
@@ -704,8 +730,9 @@ class LocalPass:
             coef = np.zeros((len(uk), 6)); okk = np.zeros(len(uk), bool)
             ua, lo = np.unique(ma, return_inverse=True)
             vl = self.virtual_links()
-            # Two halves on two threads (numpy releases the GIL in the heavy parts).
-            parts = np.array_split(np.arange(len(uk)), max(1, min(THREADS, len(uk) // 4096)))
+            # Parts on the threads (numpy releases the GIL in the heavy parts).
+            parts = np.array_split(np.arange(len(uk)),
+                                   max(1, min(int(threads), len(uk) // FIT_PART)))
 
             def fit(i):
                 ix = parts[i]
@@ -788,23 +815,27 @@ class LocalPass:
             if method == "A_SMOOTH":
                 H[ok] = self._smooth_irradiance(points[ok], side[ok], leaf[ok])
         else:
+            seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
+            if len(seq) != N:
+                raise ValueError(f"sequence has {len(seq)} indices for {N} points")
+            threads = worker_threads(settings.threads)
+            # the located points in the order of the sampling sequence (ties: in the order given)
             idx = np.nonzero(ok)[0]
-            idx = idx[np.argsort(leaf[idx], kind="stable")]
+            idx = idx[np.argsort(seq[idx], kind="stable")]
             # Points whose normal is the one the fits assume there (the leaf's, or on smooth
             # sides the shading field's) can use them; the others take exact form factors.
             on_fit = np.zeros(N, bool)
             on_fit[idx] = _same_normal(normals[idx], self.field_normals(side[idx], points[idx]))
             t = time.perf_counter()
-            ulv, ucnt = np.unique(leaf[idx], return_counts=True)
-            self.prepare(ulv, cancel, counts=ucnt)
+            ulv, upos, ucnt = np.unique(leaf[idx], return_inverse=True, return_counts=True)
+            upos = upos.reshape(-1)
+            self.prepare(ulv, cancel, counts=ucnt, threads=threads)
             phase["prepare_fits"] = time.perf_counter() - t
-            budget = min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS)
-            if method in ("C", "D"):
-                # C and D hold rays x pairs: bound those.
-                budget = max(budget // max(int(settings.rays), 1), 1)
             # the entries reaching each leaf: a point's (point, link) pairs
             chain = self.chain_walk(ulv)
-            cost = np.repeat(np.bincount(chain[0], minlength=len(ulv)), ucnt)
+            cost = np.bincount(chain[0], minlength=len(ulv)).astype(np.int64)[upos]
+            if method in ("C", "D"):
+                cost = cost * max(int(settings.rays), 1)      # C and D hold rays x pairs
             draws = np.zeros(N, np.int64)
             if method in ("E", "F"):
                 wts = None if weights is None else weights[idx]
@@ -812,24 +843,29 @@ class LocalPass:
                 stats["draws_per_point_max"] = int(draws.max()) if N else 0
                 # E and F hold draws besides pairs (up to MAX_DRAW_SHARE x rays for a point)
                 cost = cost + draws[idx]
-            chunks = self._chunks(cost, budget)
+            # E's and F's CDF offsets are numbered along the points of each leaf, all of them
+            leaf_rank = rank_among_equal(upos, len(ulv))
+            group, gstart, gcost = _sampling_groups(cost, GROUP_PAIRS)
+            budget = max(min(int(settings.chunk_pairs), MAX_CHUNK_PAIRS), 1)
+            chunks = [(int(gstart[g0]), int(gstart[g1])) for g0, g1
+                      in self._chunks(gcost, budget, threads)]
             stats["chunks"] = len(chunks)
-            seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
-            if len(seq) != N:
-                raise ValueError(f"sequence has {len(seq)} indices for {N} points")
-            # one origin per render for the sampling sequence (see sequence_offsets)
+            stats["sampling_groups"] = len(gcost)
+            # one origin per render for the sampling sequence (see sequence_offsets), and one
+            # offset per sampling group for the rays' targets
             origin = np.random.default_rng([int(settings.seed), 0, 1]).random(3)
+            gshift = keyed_uniform(int(settings.seed), GROUP_STREAM,
+                                   np.arange(2 * len(gcost))).reshape(-1, 2)
 
             def work(ci):
                 check_cancel(cancel)
                 a, b = chunks[ci]
-                # in sequence order: the rays to each source are numbered in it
                 sel = idx[a:b]
-                sel = sel[np.argsort(seq[sel], kind="stable")]
                 return sel, self._shade_chunk(points[sel], normals[sel], leaf[sel], on_fit[sel],
-                                              method, settings, seq[sel], origin, draws[sel])
+                                              method, settings, origin, draws[sel], group[a:b],
+                                              leaf_rank[a:b], gshift)
 
-            for ci, (sel, res) in enumerate(in_order(work, len(chunks), THREADS)):
+            for ci, (sel, res) in enumerate(in_order(work, len(chunks), threads)):
                 self._collect(H, stats, phase, sel, res)
                 report(progress, "shade", (ci + 1) / len(chunks))
                 check_cancel(cancel)
@@ -940,31 +976,41 @@ class LocalPass:
             phase[k] += v
 
     @staticmethod
-    def _chunks(cost, budget):
-        """[start, end) ranges of the leaf-sorted points, about equal in ``cost`` (n,) per point
-        (its (point, link) pairs, plus E's and F's draws), as many as ``budget`` per chunk needs
-        rounded up to a multiple of :data:`THREADS` (the last round keeps every thread busy); a
-        chunk exceeds ``budget`` by less than one point's cost."""
+    def _chunks(cost, budget, threads=1):
+        """[start, end) ranges of consecutive sampling groups (:func:`_sampling_groups`), about
+        equal in ``cost`` (n,) per group (their (point, link) pairs, plus E's and F's draws), as
+        many as ``budget`` per chunk needs rounded up to a multiple of ``threads`` (every thread
+        has work, and the last round keeps them all busy), at most one per group; a chunk
+        exceeds ``budget`` by less than one group's cost."""
         n = len(cost)
         if n == 0:
             return []
-        cum = np.cumsum(cost)
+        cum = np.cumsum(np.asarray(cost, np.int64))
         total = int(cum[-1])
+        t = max(int(threads), 1)
         k = max(-(-total // max(int(budget), 1)), 1)
-        if k == 1:
+        k = min(-(-k // t) * t, n)
+        if k <= 1:
             return [(0, n)]
-        k = -(-k // THREADS) * THREADS
-        # chunk i ends at the first point where the running count reaches (i + 1) / k of it
+        # chunk i ends at the first group where the running count reaches (i + 1) / k of it
         reach = -(-total * np.arange(1, k + 1, dtype=np.int64) // k)
         ends = np.unique(np.minimum(np.searchsorted(cum, reach, side="left") + 1, n))
         ends[-1] = n
         starts = np.concatenate([[0], ends[:-1]])
         return [(int(s), int(e)) for s, e in zip(starts, ends)]
 
-    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, seq, origin, draws):
-        """Irradiance (n, 3) at a chunk's points; see the module docstring for the estimators.
-        ``on_fit`` (n,): the points whose normal is the one the fits were made with; ``draws``
-        (n,): E's and F's draws per point (:meth:`point_draws`).
+    def _shade_chunk(self, x, nrm, leaves, on_fit, method, settings, origin, draws, group,
+                     leaf_rank, gshift):
+        """Irradiance (n, 3) at a chunk's points, in the order of the sampling sequence; see the
+        module docstring for the estimators. ``on_fit`` (n,): the points whose normal is the one
+        the fits were made with; ``draws`` (n,): E's and F's draws per point
+        (:meth:`point_draws`); ``group`` (n,): each point's sampling group (whole groups,
+        non-decreasing); ``leaf_rank`` (n,): each point's rank among the call's points of its
+        leaf; ``gshift`` (G, 2): the groups' offsets of the rays' targets.
+
+        What several points share is shared by the points of one (group, leaf), a *key* here:
+        a CDF, the fits' use, the exact form factors' mean. So a point's value depends on its
+        group's points alone, never on the other groups in the chunk.
 
         Work per point: the fitted entries of its leaf enter through the leaf's summed
         polynomial (18 multiply-adds whatever their number); the other entries are evaluated
@@ -975,7 +1021,11 @@ class LocalPass:
         times = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
         t = time.perf_counter()
         n = len(x)
-        ul, inv = np.unique(leaves, return_inverse=True)
+        g0 = int(group[0]) if n else 0
+        ukey, inv = np.unique((group - g0) * np.int64(nd.n) + leaves, return_inverse=True)
+        inv = inv.reshape(-1)
+        ul = ukey % nd.n                                 # each key's leaf (repeated by groups)
+        pshift = gshift[group]                           # each point's targets' offset
         vl = self.virtual_links()
         wk = self._walk
         lo, wi = self.chain_walk(ul)
@@ -1109,10 +1159,13 @@ class LocalPass:
             f = ff_at(rp, re)
             live = f > 0
             rp, re, f = rp[live], re[live], f[live]
-            # the pairs of one source numbered in the points' sequence order (see the module
-            # docstring): the neighbours' rays to a source are stratified against one another
-            shift = sequence_offsets(origin[1:], rank_among_equal(slabel[re], len(sid)),
-                                     esrc[re])
+            # the pairs of one source numbered in the points' sequence order within their
+            # sampling group (see the module docstring): the neighbours' rays to a source are
+            # stratified against one another
+            shift = sequence_offsets(origin[1:], rank_among_equal(slabel[re], len(sid),
+                                                                  group[rp]), esrc[re])
+            shift += pshift[rp]
+            shift -= np.floor(shift)
             u1, u2 = stratified_pairs(None, len(re), R, shift)
             if method == "D":
                 keep = (efl[re] & PRIMARY) > 0
@@ -1149,21 +1202,21 @@ class LocalPass:
                                 0.0)
             pts = np.nonzero(nS[inv] > 0)[0]
             if len(pts):
-                cdf = np.cumsum(prob)
-                before = np.where(estart[:-1] > 0, cdf[np.maximum(estart[:-1] - 1, 0)], 0.0)
-                total = np.where(ecount > 0, cdf[np.maximum(estart[1:] - 1, 0)] - before, 0.0)
+                # each key's CDF on its own (the same bits whatever else the chunk holds)
+                cdf = _segment_cumsum(prob, estart[:-1], ecount)
+                total = np.where(ecount > 0, cdf[np.maximum(estart[1:] - 1, 0)], 0.0)
                 Np = draws[pts]                            # each drawing point's draws
                 pr = np.repeat(pts, Np)
-                lp = inv[pts]                              # each drawing point's leaf
+                lp = inv[pts]                              # each drawing point's key
                 ds = np.concatenate([[0], np.cumsum(Np)])
                 j = np.arange(ds[-1]) - np.repeat(ds[:-1], Np)
-                # systematic: one offset per point, consecutive along the points of each leaf in the
-                # sequence order (the leaf's CDF is theirs): neighbours draw complementary links
-                phi = sequence_offsets(origin[:1], rank_among_equal(inv[pts], len(ul)))[:, 0]
-                r = np.repeat(before[lp], Np) + (j + np.repeat(phi, Np)) / np.repeat(Np, Np) \
-                    * np.repeat(total[lp], Np)
-                k = np.searchsorted(cdf, r, side="right")
+                # systematic: one offset per point, consecutive along the points of each leaf in
+                # the sequence order (the leaf's CDF is theirs): neighbours draw complementary
+                # links
+                phi = sequence_offsets(origin[:1], leaf_rank[pts])[:, 0]
+                r = (j + np.repeat(phi, Np)) / np.repeat(Np, Np) * np.repeat(total[lp], Np)
                 k_lo, k_hi = np.repeat(estart[lp], Np), np.repeat(estart[lp + 1], Np)
+                k = _segment_search(cdf, k_lo, k_hi, r)
                 np.clip(k, k_lo, k_hi - 1, out=k)
                 bad = prob[k] <= 0
                 if bad.any():
@@ -1190,12 +1243,15 @@ class LocalPass:
                     at = np.cumsum(castg) - 1            # group -> position among the cast ones
                     gc = gp[cg]
                     # Each ray's target on its source: the rays to one source numbered in the
-                    # points' sequence order (a point's own draws consecutively), so that
-                    # neighbouring points' rays to it are spread over it together (see the
-                    # module docstring); each target uniform, so unbiased.
+                    # points' sequence order within their sampling group (a point's own draws
+                    # consecutively), so that neighbouring points' rays to it are spread over it
+                    # together (see the module docstring); each target uniform, so unbiased.
                     kc = k[ci]
-                    uv = sequence_offsets(origin[1:], rank_among_equal(slabel[kc], len(sid)),
-                                          esrc[kc])
+                    rg = pr[ci]                           # each ray's point
+                    uv = sequence_offsets(origin[1:], rank_among_equal(slabel[kc], len(sid),
+                                                                       group[rg]), esrc[kc])
+                    uv += pshift[rg]
+                    uv -= np.floor(uv)
                     blocked, valid, wr = self.shadow_rays(x[gc], nrm[gc], esrc[ge[cg]],
                                                           uv[:, 0], uv[:, 1], inward[gc],
                                                           rows=at[gi[ci]])
@@ -1780,6 +1836,65 @@ def texture_reflectance(scene, polygons, uv):
         out[sel] = np.clip(tex[yi, xi, :3], 0, 1)
         has[sel] = True
     return out, has
+
+
+def _sampling_groups(cost, size):
+    """Sampling groups of points in the order of the sampling sequence (see
+    :data:`GROUP_PAIRS`): each point's group (n,) (0, 1, ..., non-decreasing), the groups'
+    first points (G + 1,) (the last entry n) and their costs (G,). A group starts at the point
+    before which the running ``cost`` (n,) crosses a multiple of ``size``, so it holds about
+    ``size`` and exceeds it by less than one point's cost; the groups depend on the costs alone."""
+    cost = np.asarray(cost, np.int64)
+    n = len(cost)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)
+    raw = (np.cumsum(cost) - cost) // max(int(size), 1)
+    brk = np.ones(n, bool)
+    brk[1:] = raw[1:] != raw[:-1]
+    group = np.cumsum(brk) - 1
+    first = np.flatnonzero(brk)
+    return group, np.append(first, n), np.add.reduceat(cost, first)
+
+
+def _segment_cumsum(values, start, count):
+    """Cumulative sums of ``values`` (M,) restarting at each segment ``[start, start + count)``
+    (segments cover ``values`` in order): each segment's sums are those of its values alone,
+    the same bits wherever it lies and whatever other segments there are (a cumulative sum
+    through all of them would carry the rounding of every segment before). Segments are summed
+    as rows of 2D blocks, one per power-of-two class of length: at most twice the memory."""
+    out = np.zeros(len(values))
+    count = np.asarray(count, np.int64)
+    live = np.nonzero(count > 0)[0]
+    if not len(live):
+        return out
+    cls = np.ceil(np.log2(count[live])).astype(np.int64)
+    for c in np.unique(cls):
+        rows = live[cls == c]
+        width = int(count[rows].max())
+        col = np.arange(width)
+        at = start[rows][:, None] + col[None]
+        inside = col[None] < count[rows][:, None]
+        block = np.where(inside, values[np.where(inside, at, 0)], 0.0)
+        np.cumsum(block, axis=1, out=block)
+        out[at[inside]] = block[inside]
+    return out
+
+
+def _segment_search(cdf, lo, hi, r):
+    """For each query, the first index i in [lo, hi) with ``cdf[i] > r`` (hi if none): the
+    ``searchsorted(side='right')`` of each query within its own segment of ``cdf`` (sorted
+    within each segment), by bisection over all queries at once."""
+    lo = np.array(lo, np.int64)
+    hi = np.array(hi, np.int64)
+    last = max(len(cdf) - 1, 0)
+    while True:
+        act = lo < hi
+        if not act.any():
+            return lo
+        mid = (lo + hi) >> 1
+        go = act & (cdf[np.minimum(mid, last)] <= r)
+        lo = np.where(go, mid + 1, lo)
+        hi = np.where(act & ~go, mid, hi)
 
 
 def shading_normals_key(scene):

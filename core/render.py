@@ -47,8 +47,8 @@ from . import sky as sky_mod
 from .geometry import polygon_point, shading_normals
 from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
                          texture_reflectance)
-from .sampling import z_order_ranks
-from .settings import LocalPassSettings, check_cancel, in_order, report
+from .sampling import keyed_uniform, z_order_ranks
+from .settings import LocalPassSettings, check_cancel, in_order, report, worker_threads
 from .hierarchy import _ranges
 from .visibility import RayCaster
 
@@ -75,8 +75,9 @@ EXACT_MARGIN = 1e-3
 
 #: Camera samples traced per batch (bounds memory: ~100 bytes per sample).
 SAMPLE_BATCH = 1 << 20
-#: Threads for the edge pixels' exact coverage.
-EDGE_THREADS = 2
+#: Streams of :func:`core.sampling.keyed_uniform` for the camera samples: the coverage pass,
+#: the edge pixels' samples and the mixed pixels' denser ones.
+COVERAGE_STREAM, EDGE_STREAM, MIXED_STREAM = 0x636F76, 0x656467, 0x6D6978
 
 
 # ------------------------------------------------------------------------------ camera geometry
@@ -129,20 +130,24 @@ def project(camera, points):
     return u * camera.width, v * camera.height, front
 
 
-def pixel_samples(width, height, spp, rng, pixels=None):
+def pixel_samples(width, height, spp, key, pixels=None):
     """Stratified film samples: u, v (P*spp,) and the pixel index of each sample.
 
     ``pixels`` restricts sampling to those pixel indices (default: all). Samples are a jittered
     k x k grid (k = ceil(sqrt(spp))), of which the first spp strata are used. Samples of a pixel
-    are contiguous.
+    are contiguous. ``key`` (seed, stream): the jitter of sample j of pixel p is
+    :func:`core.sampling.keyed_uniform` of (p, j, coordinate), so a pixel's samples are the same
+    whichever pixels are sampled with it.
     """
     k = int(np.ceil(np.sqrt(spp)))
     if pixels is None:
         pixels = np.arange(width * height)
-    pix = np.repeat(pixels, spp)
+    pix = np.repeat(np.asarray(pixels, np.int64), spp)
     j = np.tile(np.arange(spp), len(pixels))
-    sx = (j % k + rng.random(len(j))) / k
-    sy = (j // k % k + rng.random(len(j))) / k
+    jit = keyed_uniform(key[0], key[1], 2 * (pix * spp + j)[:, None] + np.arange(2)[None])
+    jit = jit.reshape(-1, 2)
+    sx = (j % k + jit[:, 0]) / k
+    sy = (j // k % k + jit[:, 1]) / k
     px = pix % width
     py = pix // width
     return (px + sx) / width, (py + sy) / height, pix
@@ -170,8 +175,9 @@ class _Tracer:
         self.textured = (sc.poly_uv is not None
                          and any(t is not None for t in sc.material_texture))
 
-    def trace(self, u, v):
-        """Keys (N,), directions (N, 3), and texture reflectance (N, 3) or None for film samples."""
+    def trace(self, u, v, texture=True):
+        """Keys (N,), directions (N, 3), and texture reflectance (N, 3) or None for film samples
+        (None too unless ``texture``)."""
         o, d = camera_rays(self.camera, u, v)
         _, poly, tri, b1, b2 = self.caster.intersect(o, d)
         hit = poly >= 0
@@ -179,7 +185,7 @@ class _Tracer:
         back[hit] = np.einsum("ij,ij->i", self.normal[poly[hit]], d[hit]) > 0
         key = np.where(hit, 2 * poly + back, -1)
         rho = None
-        if self.textured:
+        if self.textured and texture:
             rho = np.zeros((len(u), 3))
             sc = self.scene
             p = poly[hit]
@@ -455,6 +461,8 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     """
     settings = settings or LocalPassSettings()
     camera.validate()                   # a camera passed in directly is checked like a scene's
+    threads = worker_threads(settings.threads)
+    seed = int(settings.seed) + 7919
     t0 = time.perf_counter()
     W, H = int(camera.width), int(camera.height)
     npx = W * H
@@ -469,17 +477,17 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     found_pix, found_key = [], []
     sky_sum = np.zeros((npx, 3)) if not sc.sky.is_black else None
     rho_sum = np.zeros((npx, 3)) if tr.textured else None
-    # Blocks of pixels, at least one per thread (numpy and Embree release the GIL), each with
-    # its own random stream; blocks write disjoint slices of the per-pixel arrays.
-    step = max(min(SAMPLE_BATCH // spp, -(-npx // EDGE_THREADS)), 1)
+    # Blocks of pixels, at least one per thread (numpy and Embree release the GIL); samples are
+    # keyed by pixel, so the blocks do not change them; blocks write disjoint slices of the
+    # per-pixel arrays.
+    step = max(min(SAMPLE_BATCH // spp, -(-npx // threads)), 1)
     cstarts = list(range(0, npx, step))
 
     def cover(bi):
         check_cancel(cancel)
         s = cstarts[bi]
         block = np.arange(s, min(s + step, npx))
-        brng = np.random.default_rng([int(settings.seed) + 7919, 0, bi])
-        u, v, pix = pixel_samples(W, H, spp, brng, block)
+        u, v, pix = pixel_samples(W, H, spp, (seed, COVERAGE_STREAM), block)
         key, d, rho = tr.trace(u, v)
         k2 = key.reshape(-1, spp)
         kmin[block] = k2.min(axis=1); kmax[block] = k2.max(axis=1)
@@ -508,7 +516,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
         return fp, fk
 
     res_cov = []
-    for i, res in enumerate(in_order(cover, len(cstarts), EDGE_THREADS)):
+    for i, res in enumerate(in_order(cover, len(cstarts), threads)):
         res_cov.append(res)
         report(progress, "camera rays", (i + 1) / len(cstarts))
     for fp, fk in res_cov:
@@ -560,22 +568,36 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     n_mixed = 0
     if len(edge):
         es = EDGE_SAMPLES if EDGE_SAMPLES > spp else spp
-        # Batches of edge pixels, at least one per thread (numpy and Embree release the GIL),
-        # each with its own random stream: the image does not depend on the thread timing.
-        estep = max(min(SAMPLE_BATCH // es, -(-len(edge) // EDGE_THREADS)), 1)
+        # Batches of edge pixels, at least one per thread (numpy and Embree release the GIL).
+        # Samples are keyed by pixel, and a pixel's candidate keys come from every edge pixel
+        # around it (the keys their samples see, traced first), never from the batch alone:
+        # the image depends neither on the batches nor on the threads.
+        estep = max(min(SAMPLE_BATCH // es, -(-len(edge) // threads)), 1)
         starts = list(range(0, len(edge), estep))
+
+        def edge_keys(bi):
+            check_cancel(cancel)
+            px_ = edge[starts[bi]:starts[bi] + estep]
+            u, v, pix = pixel_samples(W, H, es, (seed, EDGE_STREAM), px_)
+            key, _, _ = tr.trace(u, v, texture=False)
+            base = np.int64(2 * sc.n_polygons + 2)
+            gk = np.unique(pix * base + (key + 1))
+            return gk // base, gk % base - 1
+
+        seen = list(in_order(edge_keys, len(starts), threads))
+        seen = (np.concatenate([a for a, _ in seen]), np.concatenate([b for _, b in seen]))
+        lists = [found, seen]
 
         def batch(bi):
             check_cancel(cancel)
-            brng = np.random.default_rng([int(settings.seed) + 7919, 1 + bi])
-            res = _edge_groups(tr, edge[starts[bi]:starts[bi] + estep], es, brng, W, H,
-                               kmin, kmax, found)
+            res = _edge_groups(tr, edge[starts[bi]:starts[bi] + estep], es,
+                               (seed, EDGE_STREAM), W, H, kmin, kmax, lists)
             results = [res]
             mixed = 0
             if len(res["mixed"]) and MIXED_SAMPLES > es:
                 # Resample the pixels whose shares rest on samples alone, more densely.
-                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, brng, W, H, kmin, kmax,
-                                    found)
+                res2 = _edge_groups(tr, res["mixed"], MIXED_SAMPLES, (seed, MIXED_STREAM), W,
+                                    H, kmin, kmax, lists)
                 drop = np.isin(res["pix"], res["mixed"])
                 for k_ in ("pix", "key", "w", "film", "sky", "rho"):
                     if res[k_] is not None:
@@ -585,7 +607,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
             return results, mixed
 
         done = []
-        for i, res in enumerate(in_order(batch, len(starts), EDGE_THREADS)):
+        for i, res in enumerate(in_order(batch, len(starts), threads)):
             done.append(res)
             report(progress, "edges", (i + 1) / len(starts))
         for results, mixed in done:
@@ -648,27 +670,26 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
     return img.reshape(H, W, 3).astype(np.float32), stats
 
 
-def _edge_groups(tr, pixels, es, rng, W, H, kmin, kmax, found=None):
+def _edge_groups(tr, pixels, es, samples_key, W, H, kmin, kmax, found=()):
     """Groups (pixel, key) of edge pixels with their shares, film centroids, sky and texture.
 
-    The candidate keys of a pixel are those its samples hit plus those the coverage pass found in
-    it and its 8 neighbours: a sliver of a polygon too thin for any sample still gets its exact
-    area when nothing occludes it, and the rest of a pixel no sample saw goes to the others (by
-    their projected area; the world counts as behind everything). ``found``: (pixels, keys)
-    sorted by pixel, every key of the coverage samples of pixels that saw more than one (kmin
-    and kmax alone lose the middle ones: a bright emitter's sliver between two other polygons
-    went missing from its neighbour's candidates, and that pixel came out dark)."""
+    ``samples_key`` (seed, stream) keys the pixels' ``es`` samples (:func:`pixel_samples`). The
+    candidate keys of a pixel are those its samples hit plus those found in it and its 8
+    neighbours: a sliver of a polygon too thin for any sample still gets its exact area when
+    nothing occludes it, and the rest of a pixel no sample saw goes to the others (by their
+    projected area; the world counts as behind everything). ``found``: lists of (pixels, keys)
+    sorted by pixel, here every key of the coverage samples of pixels that saw more than one
+    (kmin and kmax alone lose the middle ones: a bright emitter's sliver between two other
+    polygons went missing from its neighbour's candidates, and that pixel came out dark) and
+    every key the edge pixels' own samples saw: what a pixel's candidates are does not depend
+    on which pixels share its batch."""
     sc = tr.scene
-    u, v, pix = pixel_samples(W, H, es, rng, pixels)
+    u, v, pix = pixel_samples(W, H, es, samples_key, pixels)
     key, d, rho = tr.trace(u, v)
     base = np.int64(2 * sc.n_polygons + 2)
     gk = pix * base + (key + 1)
-    # Neighbour keys as extra candidates: what the coverage pass saw there, and what this
-    # batch's own samples saw in the neighbours that are edge pixels of the batch.
-    own = np.unique(gk)
-    lists = [(own // base, own % base - 1)]
-    if found is not None and len(found[0]):
-        lists.append(found)
+    # Neighbour keys as extra candidates: what the coverage pass and the edge samples saw there.
+    lists = [f for f in found if f is not None and len(f[0])]
     py, px = pixels // W, pixels % W
     extra = []
     for dy in (-1, 0, 1):

@@ -192,22 +192,66 @@ def sequence_offsets(origin, sequence, entries=None):
     return out.T
 
 
-def rank_among_equal(keys, n_keys):
+def rank_among_equal(keys, n_keys, groups=None):
     """Each entry's rank (m,) among the entries of ``keys`` (m,) equal to its own, in the
     order given: ``[2, 0, 2, 2, 0] -> [0, 0, 1, 2, 1]``. ``keys`` are labels in
     ``[0, n_keys)``; below 2^16 labels the sort is numpy's radix sort (linear). The local pass
     numbers the rays to one source this way, in the order of the points' sampling sequence, so
     that the rays of neighbouring points to that source take consecutive indices of
-    :func:`sequence_offsets`."""
+    :func:`sequence_offsets`.
+
+    ``groups`` (m,), non-decreasing: the rank counts only the entries of the entry's own group
+    (the count restarts at 0 in each), ``groups=[0, 0, 0, 1, 1]`` above giving
+    ``[0, 0, 1, 0, 0]``."""
     keys = np.asarray(keys)
     if n_keys <= 1 << 16:
         keys = keys.astype(np.uint16)
+    m = len(keys)
     order = np.argsort(keys, kind="stable")
-    count = np.bincount(keys, minlength=n_keys)
-    first = np.cumsum(count) - count                 # where each label's run starts in order
-    rank = np.empty(len(keys), np.int64)
-    rank[order] = np.arange(len(keys)) - first[keys[order]]
+    ks = keys[order]
+    # runs of equal labels in sorted order (each in the order given), split where the group
+    # changes: a rank is the position in its run
+    start = np.ones(m, bool)
+    if m > 1:
+        start[1:] = ks[1:] != ks[:-1]
+        if groups is not None:
+            gs = np.asarray(groups)[order]
+            start[1:] |= gs[1:] != gs[:-1]
+    pos = np.arange(m)
+    first = np.maximum.accumulate(np.where(start, pos, 0)) if m else pos
+    rank = np.empty(m, np.int64)
+    rank[order] = pos - first
     return rank
+
+
+#: Multipliers of :func:`keyed_uniform` (splitmix64's increment and finaliser).
+_MIX_STEP = np.uint64(0x9E3779B97F4A7C15)
+_MIX_A = np.uint64(0xBF58476D1CE4E5B9)
+_MIX_B = np.uint64(0x94D049BB133111EB)
+
+
+def _mix64(z):
+    """splitmix64's finaliser on uint64 arrays (wrapping arithmetic): a bijection whose outputs
+    for consecutive inputs are statistically independent."""
+    z = (z ^ (z >> np.uint64(30))) * _MIX_A
+    z = (z ^ (z >> np.uint64(27))) * _MIX_B
+    return z ^ (z >> np.uint64(31))
+
+
+def keyed_uniform(seed, stream, index):
+    """Uniform numbers in [0, 1) (float64, 53 bits) that are a function of (``seed``,
+    ``stream``, ``index``) alone: ``index`` (m,) non-negative integers, ``seed`` and ``stream``
+    integers. Unlike a generator's stream, the number of an index does not depend on which
+    other indices are asked for, or in what batches: the renderer keys its camera samples by
+    (pixel, sample, coordinate) this way, so an image does not depend on how its pixels are
+    cut into blocks or spread over threads. (splitmix64 over the index, started from a hash
+    of seed and stream.)"""
+    base = _mix64(np.array([(int(seed) & 0xFFFFFFFF) << 32 | (int(stream) & 0xFFFFFFFF)],
+                           np.uint64))
+    idx = np.atleast_1d(np.asarray(index)).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        z = _mix64(base + (idx + np.uint64(1)) * _MIX_STEP)
+    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
 def z_order(x, y):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass
 
 
@@ -49,6 +50,8 @@ class SolverSettings:
         link's error by its receiver's view importance against ``refine_tolerance`` times the
         image's mean reflected radiosity. A solution refined for one camera is valid for any
         view but accurate for that one.
+    threads : worker threads (0: one per core, :func:`worker_threads`). The solution does not
+        depend on it, so :meth:`to_json` (the solution cache's key) leaves it out.
     """
 
     refine_tolerance: float = 2e-4
@@ -62,9 +65,13 @@ class SolverSettings:
     sky_resolution: int = 4
     seed: int = 1
     importance: str = "scene"
+    threads: int = 0
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """The settings the solution depends on, as JSON: every field but ``threads``."""
+        d = dataclasses.asdict(self)
+        d.pop("threads", None)
+        return json.dumps(d, sort_keys=True)
 
     @property
     def visibility_grid(self) -> int:
@@ -107,7 +114,12 @@ class LocalPassSettings:
         vertices) share its budget too: ``rays`` per point on average over the points with
         something to sample, more where a leaf's summed spread is larger, at least 1.
     seed : random seed (results are reproducible).
-    chunk_pairs : bound on (point, link) pairs held in memory at once.
+    chunk_pairs : bound on (point, link) pairs held in memory at once (per thread; a chunk holds
+        at least one sampling group, ``core.local_pass.GROUP_PAIRS``).
+    threads : worker threads (0: one per core, :func:`worker_threads`).
+
+    Results depend on neither ``threads`` nor ``chunk_pairs`` (see the Performance section of
+    :mod:`core.local_pass`).
     """
 
     method: str = "F"
@@ -117,6 +129,17 @@ class LocalPassSettings:
     ray_allocation: str = "contribution"
     seed: int = 1
     chunk_pairs: int = 4_000_000
+    threads: int = 0
+
+
+def worker_threads(threads: int) -> int:
+    """The number of worker threads a ``threads`` setting asks for: itself when positive, one
+    per core (``os.cpu_count()``, at least 1) for 0. ValueError, naming the setting, when
+    negative."""
+    n = int(threads)
+    if n < 0:
+        raise ValueError(f"threads must be 0 (one per core) or more, got {threads}")
+    return n if n > 0 else max(os.cpu_count() or 1, 1)
 
 
 def validate_local(settings: "LocalPassSettings") -> None:
@@ -136,6 +159,8 @@ def validate_local(settings: "LocalPassSettings") -> None:
                         + ", ".join(RAY_ALLOCATIONS))
     if not (0.0 <= float(settings.uniform_share) <= 1.0):
         problems.append("the uniform share must be between 0 and 1")
+    if int(settings.threads) < 0:
+        problems.append(f"threads must be 0 (one per core) or more, got {settings.threads}")
     if problems:
         raise SceneError("; ".join(problems))
 

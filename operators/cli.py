@@ -29,6 +29,17 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(f"{self.prog}: error: {message}")
 
 
+def _thread_count(text) -> int:
+    """``--threads``: an integer, 0 (one per core) or more."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 (one per core) or more, got {n}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="blender -b FILE.blend -c radiosity",
                 description="Hierarchical radiosity: solve, render, or bake a .blend headless.",
@@ -41,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "'Radiosity' on the meshes; bake-lightmaps: lightmaps of the enabled "
                         "objects")
     p.add_argument("--scene", help="scene name (default: the file's active scene)")
+    p.add_argument("--threads", type=_thread_count, metavar="N",
+                   help="worker threads of both passes, 0 for one per core (default: the "
+                        "scene's Render > Performance > Threads)")
     g = p.add_argument_group("local pass")
     g.add_argument("--method", choices=["A", "A_SMOOTH", "B", "C", "D", "E", "F"])
     g.add_argument("--rays", type=int, help="rays per point (E, F) or per link (C, D)")
@@ -82,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(a) -> dict:
     ov = {}
-    for k in ("method", "rays", "ray_allocation", "samples_per_pixel", "seed",
+    for k in ("method", "rays", "ray_allocation", "samples_per_pixel", "seed", "threads",
               "refine_tolerance", "min_element_area", "visibility_rays", "iteration_tolerance",
               "memory_budget_mb", "lightmap_resolution", "importance"):
         v = getattr(a, k)

@@ -479,6 +479,7 @@ def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
 # ---------------------------------------------------------------------------------- apply
 def summarize(prep: Prepared, res: Result) -> dict:
     """The json-able statistics of a run (what the panel's "Last Run" shows)."""
+    from ..core.settings import worker_threads
     st = dict(getattr(res.solution, "stats", {}) or {})
     solved_from = set(getattr(getattr(res.solution, "scene", None), "warnings", None) or [])
     links = st.get("links")
@@ -489,6 +490,7 @@ def summarize(prep: Prepared, res: Result) -> dict:
            "method": prep.local.method, "rays_per_point": prep.local.rays,
            "ray_allocation": prep.local.ray_allocation,
            "samples_per_pixel": prep.local.samples_per_pixel,
+           "threads": worker_threads(getattr(prep.local, "threads", 0)),
            "polygons": prep.core_scene.n_polygons,
            "elements": st.get("elements"), "links": links, "rays": st.get("rays"),
            "iterations": st.get("iterations"), "residual": st.get("residual"),

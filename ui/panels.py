@@ -45,6 +45,13 @@ def draw_settings(layout, settings):
         sub.prop(settings, "ray_allocation")
     sub.prop(settings, "samples_per_pixel")
     col.prop(settings, "seed")
+    render = getattr(settings.id_data, "render", None)
+    if render is not None:
+        # read-only: the thread count is Blender's own (Render > Performance > Threads)
+        n = f"Auto ({render.threads})" if render.threads_mode == 'AUTO' else str(render.threads)
+        row = col.row()
+        row.active = False
+        row.label(text=f"Threads: {n}, from Render > Performance")
 
 
 def draw_stats(layout, stats: dict):

@@ -2,7 +2,8 @@
 run-time job state ``WindowManager.radiosity_job`` (not saved, drawn as the progress bar).
 
 The scene settings map one to one onto :class:`core.settings.SolverSettings` and
-:class:`core.settings.LocalPassSettings` (``to_solver_settings`` / ``to_local_settings``).
+:class:`core.settings.LocalPassSettings` (``to_solver_settings`` / ``to_local_settings``); their
+``threads`` come from Blender's own *Render > Performance > Threads* (:func:`performance_threads`).
 """
 from __future__ import annotations
 
@@ -24,6 +25,13 @@ def _f(x) -> float:
     return float(str(np.float32(x)))
 
 _LOCAL_DEFAULTS = LocalPassSettings()
+
+
+def performance_threads(scene) -> int:
+    """The core's ``threads`` for ``scene``: Blender's *Render > Performance > Threads*, the fixed
+    count, or in Auto-Detect the count Blender itself would render with (the machine's cores,
+    or ``blender -t N``'s N: Blender reports it in ``render.threads``)."""
+    return max(int(scene.render.threads), 1)
 
 METHOD_ITEMS = (
     ('A', "A: Leaf Radiosity",
@@ -187,13 +195,15 @@ class RadiositySettings(bpy.types.PropertyGroup):
             row_normalisation=bool(self.row_normalisation),
             memory_budget_mb=_f(self.memory_budget_mb),
             seed=int(self.seed),
-            importance="camera" if self.refine_for == 'CAMERA' else "scene")
+            importance="camera" if self.refine_for == 'CAMERA' else "scene",
+            threads=performance_threads(self.id_data))
 
     def to_local_settings(self) -> LocalPassSettings:
         return LocalPassSettings(method=str(self.method), rays=int(self.rays),
                                  samples_per_pixel=int(self.samples_per_pixel),
                                  ray_allocation=str(self.ray_allocation).lower(),
-                                 seed=int(self.seed))
+                                 seed=int(self.seed),
+                                 threads=performance_threads(self.id_data))
 
 
 class RadiosityLightmapSettings(bpy.types.PropertyGroup):

@@ -187,6 +187,12 @@ def test_panels_draw_real_properties_and_operators(ext, empty_scene):
             "uv_map"} <= props
     labels = [x for k, x in log if k == "label"]
     assert "40" in labels and "a warning" in labels          # the last run's statistics
+    # the thread count, read-only: Blender's own Performance setting
+    assert f"Threads: Auto ({empty_scene.render.threads}), from Render > Performance" in labels
+    empty_scene.render.threads_mode, empty_scene.render.threads = 'FIXED', 3
+    log.clear()
+    panels.RADIOSITY_PT_render.draw(p, Ctx)
+    assert ("label", "Threads: 3, from Render > Performance") in log
     # while a job runs the panel shows its progress bar
     wm = bpy.context.window_manager
     wm.radiosity_job.running, wm.radiosity_job.status = True, "solve: refine 40%"

@@ -203,31 +203,41 @@ def test_inverse_parametric_inverts_the_polygon_map():
         assert np.abs(s2 - s).max() < 1e-9 and np.abs(t2 - t).max() < 1e-9, twist
 
 
-def test_chunks_are_balanced_over_the_threads(lit_room):
-    """The points split into a multiple of THREADS chunks of about equal (point, link) pairs,
-    covering every point once in order, none over the budget by more than one point's pairs."""
+def test_sampling_groups_and_chunks_are_balanced_over_the_threads(lit_room):
+    """The points (in sequence order) fall into sampling groups of about GROUP_PAIRS pairs each
+    that depend on the costs alone; chunks of whole groups cover every group once in order,
+    as many as the budget needs rounded up to a multiple of the threads (at most one per
+    group), none over the budget by more than one group's pairs."""
     sc, sol = lit_room
     x, n, p = points_on(sc, floor_polys(sc), np.random.default_rng(15), 40)
     lp = LocalPass(sol)
     _, leaf = lp.locate(x, n, p)
-    leaf = np.sort(leaf[leaf >= 0])
+    leaf = leaf[leaf >= 0]
     ul, inv = np.unique(leaf, return_inverse=True)
     lp.prepare(ul)
     lo, _ = lp.chain_walk(ul)
     per_point = np.bincount(lo, minlength=len(ul))[inv]
     total = int(per_point.sum())
-    for budget in (total // 7, total // 3, 500, total, 10 * total):
-        ch = lp._chunks(per_point, budget)
-        assert ch[0][0] == 0 and ch[-1][1] == len(leaf)
-        assert all(a < b for a, b in ch) and all(ch[i][1] == ch[i + 1][0]
-                                                 for i in range(len(ch) - 1))
-        pairs = np.array([per_point[a:b].sum() for a, b in ch])
-        if budget >= total:
-            assert len(ch) == 1
-            continue
-        assert len(ch) % lpm.THREADS == 0 and len(ch) >= total / budget
-        assert pairs.max() <= total / len(ch) + per_point.max()
-        assert pairs.max() <= budget + per_point.max()
+    size = max(total // 40, 1)
+    group, gstart, gcost = lpm._sampling_groups(per_point, size)
+    assert gstart[0] == 0 and gstart[-1] == len(leaf) and np.all(np.diff(gstart) > 0)
+    assert np.array_equal(np.diff(group[np.r_[0, gstart[1:-1]]]), np.ones(len(gcost) - 1))
+    assert gcost.sum() == total and gcost.max() <= size + per_point.max()
+    assert len(gcost) >= total // size
+    # a group's points do not depend on the points after it
+    g2, s2, _ = lpm._sampling_groups(per_point[:gstart[5] + 3], size)
+    assert np.array_equal(s2[:6], gstart[:6])
+    for threads in (1, 2, 3):
+        for budget in (total // 7, total // 3, 500, total, 10 * total):
+            ch = lp._chunks(gcost, budget, threads)
+            assert ch[0][0] == 0 and ch[-1][1] == len(gcost)
+            assert all(a < b for a, b in ch) and all(ch[i][1] == ch[i + 1][0]
+                                                     for i in range(len(ch) - 1))
+            pairs = np.array([gcost[a:b].sum() for a, b in ch])
+            want = -(-max(-(-total // budget), 1) // threads) * threads
+            assert len(ch) == min(want, len(gcost))
+            assert pairs.max() <= total / len(ch) + gcost.max()
+            assert pairs.max() <= max(budget, total / len(ch)) + gcost.max()
 
 
 def test_rays_to_an_element_touching_the_horizon_are_not_clipped(monkeypatch):
@@ -546,6 +556,15 @@ def test_rank_among_equal_counts_along_each_label():
     for lab in (0, 17, 49):
         assert list(r[k == lab]) == list(range(int((k == lab).sum())))
     assert len(rank_among_equal(np.zeros(0, np.int64), 0)) == 0
+    # counted within groups (non-decreasing): the count restarts in each
+    g = np.array([0, 0, 0, 1, 1, 1])
+    assert list(rank_among_equal(keys, 3, g)) == [0, 0, 1, 0, 0, 0]
+    assert list(rank_among_equal(keys * 40_000, 80_001, g)) == [0, 0, 1, 0, 0, 0]
+    gk = np.repeat(np.arange(5), 40)
+    rg = rank_among_equal(k[:200], 50, gk)
+    for grp in range(5):
+        m = gk == grp
+        assert np.array_equal(rg[m], rank_among_equal(k[:200][m], 50))
 
 
 def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
@@ -825,16 +844,18 @@ def test_statistics_errors_and_cancel(lit_room):
     ev = threading.Event(); ev.set()
     with pytest.raises(Cancelled):
         shade_points(sol, x, n, p, LocalPassSettings(method="C"), cancel=ev)
-    # chunking and threads do not change the answer
-    small = shade(sol, x, n, p, "F", chunk_pairs=50)
-    assert small.stats["chunks"] > 1
-    np.testing.assert_allclose(small.irradiance[:, 0] > 0, r.irradiance[:, 0] > 0)
-    old = lpm.THREADS
+    with pytest.raises(SceneError, match="threads must be 0"):
+        shade(sol, x, n, p, "F", threads=-1)
+    # chunking and threads do not change the answer (tests/core/test_threads.py: every method)
+    old = lpm.GROUP_PAIRS
     try:
-        lpm.THREADS = 1
-        one = shade(sol, x, n, p, "F", chunk_pairs=50)
+        lpm.GROUP_PAIRS = 2000
+        small = shade(sol, x, n, p, "F", chunk_pairs=50, threads=2)
+        assert small.stats["chunks"] > 1 and small.stats["sampling_groups"] > 1
+        one = shade(sol, x, n, p, "F", threads=1)
+        assert one.stats["chunks"] == 1
     finally:
-        lpm.THREADS = old
+        lpm.GROUP_PAIRS = old
     np.testing.assert_array_equal(one.irradiance, small.irradiance)
 
 
