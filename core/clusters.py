@@ -203,6 +203,9 @@ class ClusterReception:
         order = h.side_order
         self._side_nodes = h.side_root[order]                 # side roots in cluster order
         self._moments = normal_moments(sd.normal[order])       # (S, 10)
+        # term-major copies for the per-iteration sums: contiguous passes over links and sides
+        self._coef_t = np.ascontiguousarray(self.coef[self.order].T)       # (10, k), by cluster
+        self._moments_t = np.ascontiguousarray(self._moments.T)           # (10, S)
         self._start = nd.side_start[self.clusters]
         self._end = nd.side_end[self.clusters]
 
@@ -218,19 +221,19 @@ class ClusterReception:
         out = np.zeros((n_nodes, C))
         if not len(self.recv):
             return out
-        prod = (self.coef[self.order][:, :, None] * value[self.order][:, None, :]).reshape(-1, 10 * C)
-        G = np.add.reduceat(prod, self.first, axis=0)                        # (U, 10 C)
-        # each side takes the sum over the clusters whose side range holds it: entered at the
-        # start of each range and taken out at its end, summed along the side order
-        D = np.empty((S + 1, 10 * C))
-        for j in range(10 * C):
-            D[:, j] = np.bincount(self._start, weights=G[:, j], minlength=S + 1) \
-                - np.bincount(self._end, weights=G[:, j], minlength=S + 1)
-        per_side = np.cumsum(D[:-1], axis=0).reshape(S, 10, C)
-        Hs = np.einsum("sj,sjc->sc", self._moments, per_side)
         ok = self._side_nodes >= 0
         for c in range(C):
-            out[:, c] = np.bincount(self._side_nodes[ok], weights=Hs[ok, c], minlength=n_nodes)
+            v = np.ascontiguousarray(value[self.order, c])
+            Hs = np.zeros(S)
+            for j in range(10):
+                # per cluster: the sum over its links of coefficient j times the value; each
+                # side takes the sum over the clusters whose side range holds it (entered at
+                # the start of each range, taken out at its end, summed along the side order)
+                G = np.add.reduceat(self._coef_t[j] * v, self.first)                # (U,)
+                D = np.bincount(self._start, weights=G, minlength=S + 1) \
+                    - np.bincount(self._end, weights=G, minlength=S + 1)
+                Hs += self._moments_t[j] * np.cumsum(D[:-1])
+            out[:, c] = np.bincount(self._side_nodes[ok], weights=Hs[ok], minlength=n_nodes)
         return out
 
     def gathered(self, u: np.ndarray) -> np.ndarray:

@@ -316,6 +316,8 @@ def _check_settings(s: SolverSettings):
         problems.append(f"the seed must be 0 or more, got {s.seed}")
     if s.importance not in ("scene", "camera"):
         problems.append(f"importance must be 'scene' or 'camera', not {s.importance!r}")
+    if int(getattr(s, "threads", 0)) < 0:
+        problems.append(f"threads must be 0 (one per core) or more, got {s.threads}")
     if problems:
         raise SceneError("; ".join(problems))
 
@@ -610,6 +612,9 @@ class _Transport:
             sl = np.asarray(source_slope, np.float64)
             self._ss_links = np.nonzero(np.abs(sl).sum(axis=1) > 0)[0]
             self._ss = sl[self._ss_links]
+            self._ss_src = src[self._ss_links]
+            # source_slope . c_s per link: M1_s's centroid term, constant
+            self._ss_c = np.einsum("mk,mk->m", self._ss, nd.centroid[self._ss_src])
         self.weight = weight
         self.plan = plan
         self.to_cluster = np.nonzero(nd.kind[recv] == CLUSTER)[0]
@@ -619,8 +624,12 @@ class _Transport:
         moving = np.abs(sl).sum(axis=1) > 0
         self._slope_links = self.to_element[moving]
         self._slope = sl[moving]
+        self._slope_recv = recv[self._slope_links]
+        self._slope_c = np.einsum("mk,mk->m", self._slope, nd.centroid[self._slope_recv])
+        self._recv_element = recv[self.to_element]
         self._centroid = nd.centroid[:n]
         self._leaf = (nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0)
+        self._leaf_centroid = np.where(self._leaf[:, None], self._centroid, 0.0)
         self._inner = ~self._leaf & ((nd.kind[:n] == ELEMENT) | (nd.kind[:n] == CLUSTER))
         self._area = nd.area[:n]
 
@@ -633,15 +642,12 @@ class _Transport:
         if not len(self._ss_links):
             return out
         C = B.shape[1]
-        Bc = np.empty((self.n, 3 * C))
-        for c in range(C):
-            Bc[:, 3 * c:3 * c + 3] = np.where(self._leaf[:, None],
-                                              B[:self.n, c, None] * self._centroid, 0.0)
+        n = self.n
+        Bc = (B[:n, :, None] * self._leaf_centroid[:, None, :]).reshape(n, 3 * C)
         P = self.plan.pull(Bc, self._inner)
-        s = self.src[self._ss_links]
-        for c in range(C):
-            M1 = P[s, 3 * c:3 * c + 3] - B[s, c, None] * self._centroid[s]
-            out[self._ss_links, c] = np.einsum("mk,mk->m", self._ss, M1)
+        s = self._ss_src
+        Ps = P[s].reshape(len(s), C, 3)
+        out[self._ss_links] = np.einsum("mck,mk->mc", Ps, self._ss) - B[s] * self._ss_c[:, None]
         return out
 
     def gather(self, factor, extra=None):
@@ -652,7 +658,7 @@ class _Transport:
             values = values + extra
         C = values.shape[1]
         H = np.empty((self.n, C))
-        r = self.recv[self.to_element]
+        r = self._recv_element
         v = values[self.to_element]
         for c in range(C):
             H[:, c] = np.bincount(r, weights=v[:, c], minlength=self.n)
@@ -669,17 +675,16 @@ class _Transport:
         H = self.plan.push(self.gather(factor, extra) if gathered is None else gathered)
         if len(self._slope_links):
             C = factor.shape[1]
-            r = self.recv[self._slope_links]
+            r = self._slope_recv
             f = factor[self._slope_links]
             # per node: G = sum of slope x factor (3 C) and G . c_r (C), summed down the
             # hierarchy; a leaf at c takes G . c - sum (G . c_r)
             acc = np.empty((self.n, 4 * C))
-            cr = self._centroid[r]
             for c in range(C):
-                g = self._slope * f[:, c, None]
                 for k in range(3):
-                    acc[:, 4 * c + k] = np.bincount(r, weights=g[:, k], minlength=self.n)
-                acc[:, 4 * c + 3] = np.bincount(r, weights=np.einsum("mk,mk->m", g, cr),
+                    acc[:, 4 * c + k] = np.bincount(r, weights=self._slope[:, k] * f[:, c],
+                                                    minlength=self.n)
+                acc[:, 4 * c + 3] = np.bincount(r, weights=self._slope_c * f[:, c],
                                                 minlength=self.n)
             acc = self.plan.push(acc)
             lf = self._leaf
@@ -802,8 +807,9 @@ def _row_scales(transport, closed, rho, target, black=None):
     black leaves are not normalised (they reflect nothing) and a scale-up is limited as that
     class says. Elsewhere, and everywhere in ``capped``, rows are only capped so that
     rho * row < MAX_CONTRACTION (convergence needs nothing more, and capping rows at 1 would
-    remove energy systematically: the hierarchy's row errors are two-sided). Every scale is at
-    least 0.5."""
+    remove energy systematically: the hierarchy's row errors are two-sided). No scale has a
+    floor: a row covering its hemisphere 4.7 times (the classroom) keeps a gain of 2.3 under a
+    floor of 0.5, and the iteration diverges."""
     def row_of(factor):
         return transport.deliver(factor[:, None])[:, 0]
 
@@ -812,14 +818,13 @@ def _row_scales(transport, closed, rho, target, black=None):
     with np.errstate(divide="ignore", invalid="ignore"):
         pos = row > 0
         safe = np.where(pos, row, 1.0)
-        xc = np.where(pos, np.clip(target / safe, 0.5, (row + MAX_AMBIENT) / safe), 1.0)
+        xc = np.where(pos, np.minimum(target / safe, (row + MAX_AMBIENT) / safe), 1.0)
         if black is not None:
             xc = np.minimum(xc, black.raise_limit(black.lit_side, row_of(black.lit),
                                                   black.silent_seen))
         rr = rho.max(axis=1) * row
         cap = np.where(rr > MAX_CONTRACTION, MAX_CONTRACTION / np.where(rr > 0, rr, 1), 1.0)
-    capped = np.maximum(cap, 0.5)
-    return row, np.where(row_closed, xc, capped), capped
+    return row, np.where(row_closed, xc, cap), cap
 
 
 def _extend(B0, n):

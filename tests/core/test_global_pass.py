@@ -715,3 +715,32 @@ def test_a_cluster_that_emits_everywhere_still_sends_as_a_cluster():
     leaf = (nd.kind[:nd.n] == ELEMENT) & (nd.child_start[:nd.n] < 0)
     walls = leaf & (poly_of_side[nd.side[:nd.n]] >= len(sph))
     assert (sol.B[walls] > 0).all()
+
+
+def test_row_caps_keep_every_leaf_contracting():
+    """Rows far above 1 (a leaf whose hierarchy covers its hemisphere several times over: the
+    classroom's pass for the camera had rows up to 4.7 at rho 0.999) are capped so that
+    rho * row * scale stays at MAX_CONTRACTION: the iteration's max-norm then contracts, where
+    any floor under the scale (0.5 let such a row keep a gain of 2.3) makes it diverge. Rows
+    below the bound are left as they are."""
+    class Rows:
+        def __init__(self, rows):
+            self.rows = np.asarray(rows, float)
+            self.recv = np.zeros(3, np.int64)
+
+        def deliver(self, factor):
+            return self.rows[:, None] * factor[0]
+
+    rows = [0.5, 0.9, 1.2, 2.5, 4.7]
+    rho = np.array([[0.9] * 3, [0.999] * 3, [0.5] * 3, [0.999] * 3, [0.999] * 3])
+    row, normalised, capped = solver._row_scales(
+        Rows(rows), np.zeros(5, bool), rho, np.ones(5))
+    np.testing.assert_allclose(row, rows)
+    gain = rho.max(axis=1) * row * capped
+    assert gain.max() <= solver.MAX_CONTRACTION * (1 + 1e-12)
+    np.testing.assert_allclose(capped[:3], 1.0)
+    np.testing.assert_allclose(gain[3:], solver.MAX_CONTRACTION)
+    np.testing.assert_allclose(normalised, capped)
+    # closed (every ray of the side met a radiating surface): normalised to the hemisphere
+    _, normalised, _ = solver._row_scales(Rows(rows), np.ones(5, bool), rho, np.ones(5))
+    np.testing.assert_allclose(row * normalised, [0.8, 1.0, 1.0, 1.0, 1.0])
