@@ -134,7 +134,7 @@ WEIGHTS = {"cornell_box": 0.8, "cornell_sphere": 1.2, "roomfront": 1.2, "classro
            "scaling": 0.8}
 RECORD_KEYS = ("scene", "renderer", "method", "rays", "spp", "width", "height", "seconds_global",
                "seconds_local", "seconds_total", "shadow_rays_per_pixel", "rrmse", "rrmse_4x4",
-               "p99", "status", "allocation", "noise_4x4", "seconds_local_repeat")
+               "p99", "status", "allocation", "noise_4x4", "seconds_local_repeat", "threads")
 
 
 # ================================================================================ helpers
@@ -172,7 +172,8 @@ class Out:
 
 def record(scene, renderer, **kw):
     r = {k: None for k in RECORD_KEYS}
-    r.update(scene=scene, renderer=renderer, status="ok")
+    # every renderer runs on all the machine's cores (Cycles' Auto-Detect, the core's threads=0)
+    r.update(scene=scene, renderer=renderer, status="ok", threads=os.cpu_count())
     r.update(kw)
     return r
 
@@ -310,7 +311,9 @@ def worker_radiosity(a, out):
     solve_end = t_start + a.solve_share * (a.deadline - t_start)
     # Refined for the camera, as Solve and Render does (the operator's Automatic setting).
     settings = SolverSettings(importance="camera")
-    base = dict(polygons=int(scene.n_polygons), settings=json.loads(settings.to_json()))
+    from core.settings import worker_threads
+    base = dict(polygons=int(scene.n_polygons), settings=json.loads(settings.to_json()),
+                threads=worker_threads(settings.threads))
     t = time.perf_counter()
     try:
         sol = solve(scene, settings, cancel=Deadline(solve_end))
