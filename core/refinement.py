@@ -554,15 +554,6 @@ class Refiner:
             from_cluster = self.is_primary[src] & ~self.all_emit[src] \
                 & (nd.kind[src] == CLUSTER) & (err > PRIMARY_CLUSTER_SHARE * threshold) & may_split
             split |= from_cluster
-            # A pair with a cluster end whose bounding spheres overlap has no estimate worth the
-            # name, whatever power it carries: the box centres' distance and direction say
-            # nothing of how the contents see each other. Accepted, such pairs covered leaves'
-            # hemispheres up to 4.7 times over (a receiving cluster handing a coincident wall's
-            # light to the side facing away from it; a ceiling rose's F = 1 on the whole ceiling
-            # element beside it), and the rows' gain stalled the iteration. They are opened
-            # until the ends are apart or both are elements (core.form_factors.cluster_form_factor's
-            # bound is 1 there for the same reason).
-            split |= self.ends_overlap(recv, src) & (can_r | can_s) & may_split
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
@@ -629,16 +620,6 @@ class Refiner:
             ff_ = np.concatenate([fvi[~split_src][orr], fvi[split_src][os_]])
             recv, src, inherited_fv = rr, ss, ff_
         return rounds
-
-    def ends_overlap(self, recv, src):
-        """Pairs (M,) with a cluster end whose bounding spheres overlap (box centres, half
-        diagonals: the spheres :meth:`estimate`'s cluster bound uses)."""
-        nd = self.h.nodes
-        cl = (nd.kind[recv] == CLUSTER) | (nd.kind[src] == CLUSTER)
-        d = np.linalg.norm((nd.lo[src] + nd.hi[src]) - (nd.lo[recv] + nd.hi[recv]), axis=1)
-        reach = np.linalg.norm(nd.hi[src] - nd.lo[src], axis=1) \
-            + np.linalg.norm(nd.hi[recv] - nd.lo[recv], axis=1)
-        return cl & (d <= reach)
 
     def transfer_scale(self, recv, src):
         """What a link's form-factor error is multiplied by in the oracle (M,): the power it

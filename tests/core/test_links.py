@@ -200,35 +200,3 @@ def test_chain_links_are_the_leaf_and_its_ancestors_links():
             x = nd.parent[x]
         want = np.sort(np.nonzero(np.isin(sol.links.recv, anc))[0])
         np.testing.assert_array_equal(np.sort(link[owner == i]), want)
-
-
-def _box_with_touching_clusters():
-    """The Cornell box with a thin ceiling rose glued to the ceiling and two shelf boards
-    against the back wall: clusters that touch the surfaces around them."""
-    sc = scenes.cornell_box()
-    v = sc.poly_vertices.reshape(-1, 3)
-    lo, hi = v.min(0), v.max(0)
-    size = hi - lo
-    c = lo + size * [0.3, 0.6, 1.0]
-    w, t = 0.06 * size[0], 0.01 * size[2]
-    rose = scenes.box_faces(c - [w, w, t], c + [w, w, 0], inward=False)
-    b0 = scenes.box_faces(lo + size * [0.55, 0.9, 0.5], lo + size * [0.85, 1.0, 0.51], inward=False)
-    b1 = scenes.box_faces(lo + size * [0.55, 0.9, 0.56], lo + size * [0.85, 1.0, 0.57], inward=False)
-    return Scene.concat([sc, Scene.from_polygons(np.concatenate([rose, b0, b1]), reflectance=0.7)])
-
-
-def test_touching_clusters_are_opened_whatever_power_they_carry():
-    """A pair with a cluster end whose bounding spheres overlap the other end's is never a link:
-    at a coarse tolerance (1e-2, where the oracle accepts such pairs for their small power)
-    they handed the side of the rose facing away from the ceiling the ceiling's light, and a
-    leaf's row needed a correction of 8.5 (its hemisphere covered 9.5 times). Opened, the
-    largest correction is below 1 (the rose's narrow sides keep 0.52 of their hemisphere: the
-    room below reaches them through their cluster's orientation shares, which see a large
-    source from one direction)."""
-    import types
-    from core.refinement import Refiner
-    sol = solver.solve(_box_with_touching_clusters(), SolverSettings(refine_tolerance=1e-2))
-    links = sol.links
-    overlap = Refiner.ends_overlap(types.SimpleNamespace(h=sol.hierarchy), links.recv, links.src)
-    assert not overlap.any()
-    assert sol.stats["row_correction"]["max"] < 1.0, sol.stats["row_correction"]
