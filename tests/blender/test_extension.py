@@ -65,10 +65,14 @@ def test_settings_defaults_match_core(ext, empty_scene):
     settings_mod = ext_module("core.settings")
     s = empty_scene.radiosity
     assert s.method == "F"
-    assert s.to_solver_settings() == settings_mod.SolverSettings()
+    # the thread count is Blender's (Render > Performance), not a default of the core's
+    threads = empty_scene.render.threads
+    assert s.to_solver_settings() == dataclasses.replace(settings_mod.SolverSettings(),
+                                                         threads=threads)
     # the panel's one deliberate difference: the uncertainty allocation (ui/properties.py)
     assert s.to_local_settings() == dataclasses.replace(settings_mod.LocalPassSettings(),
-                                                        ray_allocation="uncertainty")
+                                                        ray_allocation="uncertainty",
+                                                        threads=threads)
     ob = bpy.data.objects.new("Empty", None)
     assert ob.radiosity_lightmap.enabled is False
     assert ob.radiosity_lightmap.resolution == 128
