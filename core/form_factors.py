@@ -762,17 +762,27 @@ def _e2e_chunk(rv, rn_, sv, sn_, nr, ns, q, one_sided):
         if q == GRADED:
             share, side = shared_edge(rv[i], rn_[i], sv[i], sn_[i])
             side = np.where(share, side, touching_side(rv[i], rn_[i], sv[i]))
-            pts, w = graded_receiver_quadrature(rv[i], rn_[i], side, src_verts=sv[i])
+            # One rule shape per group: a pair's sums then run over its own points, the same
+            # bits whichever pairs share its call (padded to a batch's largest rule, the
+            # pairwise sums would group its points differently).
+            lv, asp = _graded_shape(rv[i], side, sv[i])
+            shape = lv * 16 + asp
+            groups = []
+            for sh in np.unique(shape):
+                j = np.nonzero(shape == sh)[0]
+                groups.append((i[j], *graded_receiver_quadrature(rv[i[j]], rn_[i[j]], side[j],
+                                                                 src_verts=sv[i[j]])))
         else:
-            pts, w = receiver_quadrature(_collapse_towards(rv[i], rn_[i], sv[i]), rn_[i], q)
-        ff = _ff_at(pts, nr[i], sv[i], sn_[i], ns[i], one_sided[i])
-        wsum = w.sum(axis=1)
-        ok = wsum > 0
-        Fi = np.where(ok, (ff * w).sum(axis=1) / np.where(ok, wsum, 1.0), 0.0)
-        F[i] = Fi
-        # (a graded rule's padding points weigh 0 and are no part of the spread)
-        dF[i] = np.where(ok, np.where(w > 0, np.abs(ff - Fi[:, None]), 0.0).max(axis=1), 0.0)
-        G[i] = _linear_fit(pts, w, ff, Fi, nr[i], rv[i])
+            groups = [(i, *receiver_quadrature(_collapse_towards(rv[i], rn_[i], sv[i]), rn_[i], q))]
+        for i, pts, w in groups:
+            ff = _ff_at(pts, nr[i], sv[i], sn_[i], ns[i], one_sided[i])
+            wsum = w.sum(axis=1)
+            ok = wsum > 0
+            Fi = np.where(ok, (ff * w).sum(axis=1) / np.where(ok, wsum, 1.0), 0.0)
+            F[i] = Fi
+            # (a graded rule's zero weights are no part of the spread)
+            dF[i] = np.where(ok, np.where(w > 0, np.abs(ff - Fi[:, None]), 0.0).max(axis=1), 0.0)
+            G[i] = _linear_fit(pts, w, ff, Fi, nr[i], rv[i])
     if straddle.any():
         # The receiver crosses the source's plane: the value has a kink there (and is 0 behind a
         # one-sided source), so each side is integrated on its own, clipped to that side.

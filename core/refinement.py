@@ -26,14 +26,17 @@ candidate as it is and records a warning.
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .sampling import (pick_by_area, points_on_polygons, points_on_polygons_grid,
-                       polygon_solid_angle_samples, shuffled, stratified_2d)
-from .settings import check_cancel, report
+from .sampling import (keyed_rows, pair_keys, pick_by_area_at, points_on_polygons,
+                       points_on_polygons_grid, polygon_solid_angle_samples, row_uniforms,
+                       shuffle_rows, stratify_2d)
+from .settings import check_cancel, in_order, report, worker_threads
 from .shafts import cull
 
 
@@ -63,6 +66,16 @@ MAX_FRONTIER_UNBLOCKED = 32
 #: Visibility rays per chunk (each ray holds ~0.3 kB of temporaries).
 VISIBILITY_CHUNK = 1 << 20
 
+#: Candidate pairs per chunk of a round's estimates, visibility and stored form factors: the
+#: unit of work of the refiner's threads (:meth:`Refiner._chunked`). No result depends on it.
+REFINE_CHUNK = 1 << 13
+
+#: The stream of :func:`core.sampling.keyed_rows` that visibility rays draw from, keyed by
+#: (pass, round) and the pair: a pair's rays do not depend on the chunks or threads that
+#: measure it. Each ray's numbers: receiver jitter u, v, source jitter u, v, the source
+#: strata's shuffle, the side of a receiving cluster, the side of a source cluster.
+VISIBILITY_STREAM = 0x766973
+
 #: Receiver quadrature order of element-to-element estimates during refinement.
 REFINE_ORDER = 2
 #: Largest receiver quadrature order for near element pairs during refinement.
@@ -72,12 +85,17 @@ REFINE_ORDER_NEAR = 5
 class Refiner:
     """Holds what refinement needs between rounds: hierarchy, links, ray caster, budget."""
 
-    def __init__(self, hierarchy, links, caster, settings, *, rng, progress=None, cancel=None):
+    def __init__(self, hierarchy, links, caster, settings, *, progress=None, cancel=None):
         self.h = hierarchy
         self.links = links
         self.caster = caster
         self.settings = settings
-        self.rng = rng
+        self.seed = int(settings.seed)
+        self.threads = worker_threads(getattr(settings, "threads", 0))
+        # The pass and round the random streams are keyed by (the solver sets the pass).
+        self.pass_index = 0
+        self.round = 0
+        self._count_lock = threading.Lock()
         self.progress = progress
         self.cancel = cancel
         nd = hierarchy.nodes
@@ -318,7 +336,8 @@ class Refiner:
                      max_frontier=limit, a_plane=(nd.normal[rr], nd.verts[rr, 0]),
                      b_plane=b_plane, a_poly=(nd.verts[rr], np.ones(len(rr), bool)),
                      b_poly=(nd.verts[ss], se[:, 0]), all_axes=all_axes)
-        self.shaft_tests += len(rr)
+        with self._count_lock:
+            self.shaft_tests += len(rr)
         return empty
 
     def _source_boxes(self, recv, src):
@@ -351,15 +370,15 @@ class Refiner:
             hi[m] = rh + c.max(axis=1)
         return lo, hi
 
-    def _source_polygons(self, nodes, u, v):
-        """The polygon each visibility ray aims at, for source nodes (M,) and their rays'
-        uniform numbers u, v (M, R): the element itself, or a side of a cluster chosen by area
-        (``u`` is reused for the choice, ``v`` untouched). Returns verts (M, R, 4, 3), nverts
-        (M, R), normals (M, R, 3), the inverse of each polygon's probability (M, R) and the
-        scene polygon it belongs to (M, R)."""
+    def _source_polygons(self, nodes, rows, first, R):
+        """The polygon each of R visibility rays aims at, for source nodes (M,): the element
+        itself, or a side of a cluster chosen by area with numbers ``first`` to ``first + R``
+        of the pairs' keyed rows ``rows`` (M,) (:func:`core.sampling.row_uniforms`). Returns
+        verts (M, R, 4, 3), nverts (M, R), normals (M, R, 3), the inverse of each polygon's
+        probability (M, R) and the scene polygon it belongs to (M, R)."""
         h = self.h
         nd = h.nodes
-        M, R = u.shape
+        M = len(nodes)
         verts = np.repeat(nd.verts[nodes][:, None], R, axis=1)
         nverts = np.repeat(nd.nverts[nodes][:, None], R, axis=1)
         normals = np.repeat(nd.normal[nodes][:, None], R, axis=1)
@@ -369,8 +388,8 @@ class Refiner:
         cl = nd.kind[nodes] == CLUSTER
         if cl.any():
             c = nodes[cl]
-            sides_idx = pick_by_area(self.rng, self.cum_side_area, nd.side_start[c],
-                                     nd.side_end[c], R)
+            sides_idx = pick_by_area_at(row_uniforms(rows[cl], first, R), self.cum_side_area,
+                                        nd.side_start[c], nd.side_end[c])
             side = h.side_order[sides_idx]
             poly[cl] = sd.polygon[side]
             verts[cl] = sd.verts[side]
@@ -379,11 +398,12 @@ class Refiner:
             inv_p[cl] = nd.area[c][:, None] / np.maximum(sd.area[side], 1e-300)
         return verts, nverts, normals, inv_p, poly
 
-    def _end_points(self, nodes, u, v, partner_center):
+    def _end_points(self, nodes, u, v, rows, first):
         """Sample points (M, R, 3) and their normals on link ends for stratified (u, v) (M, R).
 
-        Elements: points on the element. Clusters: points on the cluster's sides, chosen by area.
-        Lamps and sky cells are handled by the caller.
+        Elements: points on the element. Clusters: points on the cluster's sides, chosen by area
+        with numbers ``first`` to ``first + R`` of the pairs' keyed rows ``rows`` (M,). Lamps
+        and sky cells are handled by the caller.
         """
         h = self.h
         nd = h.nodes
@@ -397,7 +417,8 @@ class Refiner:
         cl = nd.kind[nodes] == CLUSTER
         if cl.any():
             c = nodes[cl]
-            sides_idx = pick_by_area(self.rng, self.cum_side_area, nd.side_start[c], nd.side_end[c], R)
+            sides_idx = pick_by_area_at(row_uniforms(rows[cl], first, R), self.cum_side_area,
+                                        nd.side_start[c], nd.side_end[c])
             side = h.side_order[sides_idx].ravel()
             sd = h.sides
             p = points_on_polygons(sd.verts[side], sd.nverts[side], u[cl].ravel(), v[cl].ravel())
@@ -423,9 +444,14 @@ class Refiner:
         nd = h.nodes
         M = len(recv)
         R = k * k
-        u, v = stratified_2d(self.rng, M, k)
-        ps, pt = shuffled(self.rng, *stratified_2d(self.rng, M, k))
-        o, on = self._end_points(recv, u, v, None)
+        # Every number a pair's rays use is keyed by (seed, pass, round, pair, number).
+        rows = keyed_rows(self.seed, (VISIBILITY_STREAM, self.pass_index, self.round),
+                          pair_keys(recv, src))
+        u, v = stratify_2d(row_uniforms(rows, 0, R), row_uniforms(rows, R, R), k)
+        ps, pt = shuffle_rows(row_uniforms(rows, 4 * R, R),
+                              *stratify_2d(row_uniforms(rows, 2 * R, R),
+                                           row_uniforms(rows, 3 * R, R), k))
+        o, on = self._end_points(recv, u, v, rows, 5 * R)
         eps = self.caster.epsilon
         origin = o + on * eps
         ks = nd.kind[src]
@@ -447,7 +473,7 @@ class Refiner:
             # cos cos / r^2 diverges, so near pairs need no clamp (clamping it biased V low
             # wherever short, open paths meet long, blocked ones). A receiving point behind a
             # one-sided source, or a source below its horizon, weighs 0.
-            sv, snv, sn, inv_p, spoly = self._source_polygons(src[surf], ps[surf], pt[surf])
+            sv, snv, sn, inv_p, spoly = self._source_polygons(src[surf], rows[surf], 6 * R, R)
             m = int(surf.sum())
             y, w = polygon_solid_angle_samples(
                 o[surf].reshape(-1, 3), on[surf].reshape(-1, 3), sv.reshape(-1, 4, 3),
@@ -472,7 +498,8 @@ class Refiner:
             p = origin[sk].reshape(-1, 3)
             valid[sk] = (np.einsum("ik,ik->i", on[sk].reshape(-1, 3), d) > 0).reshape(-1, R)
             blocked[sk] = self.caster.ray_blocked(p, d, np.full(len(p), 8 * h.size)).reshape(-1, R)
-        self.rays += M * R
+        with self._count_lock:
+            self.rays += M * R
         weight = np.where(valid, weight, 0.0)
         w_all = weight.sum(axis=1)
         w_open = np.where(blocked, 0.0, weight).sum(axis=1)
@@ -501,9 +528,11 @@ class Refiner:
         nd = h.nodes
         links = self.links
         rounds = 0
+        h.projection                    # built once here, not raced for by the threads
         while len(recv):
             check_cancel(self.cancel)
             rounds += 1
+            self.round = rounds
             report(self.progress, "refine", min(0.95, 0.1 * rounds))
             # Cluster self-links open into all pairs of children.
             selfl = recv == src
@@ -523,7 +552,7 @@ class Refiner:
                 src = np.concatenate([src[~selfl], new_s])
                 inherited_fv = np.concatenate([inherited_fv[~selfl], np.zeros(len(new_r), bool)])
                 continue
-            F, dF, G = self.estimate(recv, src)
+            F, dF, G = self._chunked(self.estimate, recv, src)
             # A zero estimate with a positive bound (a cluster whose centre is behind the other
             # end) may still exchange light: keep it so that it is opened.
             live = (F > 0) | (dF > 0)
@@ -557,7 +586,8 @@ class Refiner:
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
-            V, fv, n_eff, F_rays, F_se = self.link_visibility(recv[ai], src[ai], inherited_fv[ai])
+            V, fv, n_eff, F_rays, F_se = self._chunked(self.link_visibility, recv[ai], src[ai],
+                                                       inherited_fv[ai])
             # An element receiving from a cluster keeps the rays' estimate of its form factor:
             # unbiased, where the clusters' closed form is not (it sees a near cluster through
             # its box centre and misses what lies above the receiver's horizon beside it), at
@@ -586,11 +616,11 @@ class Refiner:
             ok = ~partial & (V > 0) & (F[ai] > 0)
             acc = ai[ok]
             Fa, Ga = F[acc], G[acc]
-            self.accurate_form_factors(recv[acc], src[acc], Fa, Ga)
+            self._chunked(self.accurate_form_factors, recv[acc], src[acc], Fa, Ga)
             F[acc], G[acc] = Fa, Ga
             flags = np.where(fv[ok], FULLY_VISIBLE, 0) | np.where(self.is_primary[src[acc]], PRIMARY, 0)
-            links.extend(recv[acc], src[acc], F[acc], V[ok], flags, G[acc],
-                         self.source_slopes(recv[acc], src[acc]))
+            slopes, = self._chunked(lambda r, s: (self.source_slopes(r, s),), recv[acc], src[acc])
+            links.extend(recv[acc], src[acc], F[acc], V[ok], flags, G[acc], slopes)
             self.link_dF = np.concatenate([self.link_dF, dF[acc]])
             self.link_neff = np.concatenate([self.link_neff, n_eff[ok]])
             # Split: the larger splittable end.
@@ -620,6 +650,29 @@ class Refiner:
             ff_ = np.concatenate([fvi[~split_src][orr], fvi[split_src][os_]])
             recv, src, inherited_fv = rr, ss, ff_
         return rounds
+
+    def _chunked(self, work, *arrays):
+        """``work(*arrays)`` on consecutive chunks of :data:`REFINE_CHUNK` pairs (rows of every
+        array), on :attr:`threads` threads, and its outputs (a tuple of arrays per chunk, or
+        None for work done in place on the arrays' views) joined in order.
+
+        Every step it is given works pair by pair (a pair's numbers, random ones included,
+        depend on that pair alone), so the result is the same bits for any chunk size and
+        thread count. The heavy parts (numpy on arrays of thousands of pairs, Embree) release
+        the GIL; a chunk that size also stays in cache better than a whole round."""
+        n = len(arrays[0])
+        if n <= REFINE_CHUNK:
+            return work(*arrays)
+        starts = range(0, n, REFINE_CHUNK)
+
+        def part(i):
+            s = starts[i]
+            return work(*(a[s:s + REFINE_CHUNK] for a in arrays))
+
+        parts = list(in_order(part, len(starts), self.threads))
+        if parts[0] is None:
+            return None
+        return tuple(np.concatenate(p) for p in zip(*parts))
 
     def transfer_scale(self, recv, src):
         """What a link's form-factor error is multiplied by in the oracle (M,): the power it

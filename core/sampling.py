@@ -9,15 +9,26 @@ from .geometry import polygon_point, polygon_point_grid, triangle_solid_angle
 
 def stratified_2d(rng, n_sets: int, k: int):
     """k*k jittered grid samples in [0,1)^2 for each of n_sets: (n_sets, k*k) u and v."""
+    ju = rng.random((n_sets, k * k))
+    return stratify_2d(ju, rng.random((n_sets, k * k)), k)
+
+
+def stratify_2d(ju, jv, k: int):
+    """The k*k jittered grid samples of :func:`stratified_2d` from given uniform jitters ju, jv
+    (n_sets, k*k): cell g of each row is ``((g % k + ju) / k, (g // k + jv) / k)``."""
     g = np.arange(k * k)
-    u = (g % k + rng.random((n_sets, k * k))) / k
-    v = (g // k + rng.random((n_sets, k * k))) / k
-    return u, v
+    return (g % k + ju) / k, (g // k + jv) / k
 
 
 def shuffled(rng, u, v):
     """The same strata in an independent random order per row (pairs receiver and source strata)."""
-    perm = np.argsort(rng.random(u.shape), axis=1)
+    return shuffle_rows(rng.random(u.shape), u, v)
+
+
+def shuffle_rows(keys, u, v):
+    """u, v (n, m) with each row reordered by the order of its uniform ``keys`` (n, m): the
+    permutation of :func:`shuffled`, from given numbers."""
+    perm = np.argsort(keys, axis=1)
     return np.take_along_axis(u, perm, 1), np.take_along_axis(v, perm, 1)
 
 
@@ -146,9 +157,15 @@ def polygon_solid_angle_samples(x, normals, verts, nverts, poly_normals, u, v):
 def pick_by_area(rng, cum_area, starts, ends, count):
     """For each range [starts[i], ends[i]) of a cumulative-area array, ``count`` random indices
     chosen with probability proportional to area. Returns (len(starts), count) int64."""
+    return pick_by_area_at(rng.random((len(starts), count)), cum_area, starts, ends)
+
+
+def pick_by_area_at(x, cum_area, starts, ends):
+    """The indices of :func:`pick_by_area` for given uniform numbers x (len(starts), count):
+    the entry of range i whose share of the range's cumulative area holds x[i, j]."""
     base = np.where(starts > 0, cum_area[np.maximum(starts - 1, 0)], 0.0)
     top = cum_area[ends - 1]
-    x = base[:, None] + rng.random((len(starts), count)) * (top - base)[:, None]
+    x = base[:, None] + x * (top - base)[:, None]
     idx = np.searchsorted(cum_area, x, side="right")
     return np.clip(idx, starts[:, None], (ends - 1)[:, None])
 
@@ -252,6 +269,46 @@ def keyed_uniform(seed, stream, index):
     with np.errstate(over="ignore"):
         z = _mix64(base + (idx + np.uint64(1)) * _MIX_STEP)
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def _stream_state(seed, stream):
+    """The uint64 state (1,) a keyed stream starts from: :func:`keyed_uniform`'s hash of seed
+    and stream, with each further part of a tuple ``stream`` mixed in after the first."""
+    parts = tuple(stream) if isinstance(stream, (tuple, list)) else (stream,)
+    z = _mix64(np.array([(int(seed) & 0xFFFFFFFF) << 32 | (int(parts[0]) & 0xFFFFFFFF)],
+                        np.uint64))
+    with np.errstate(over="ignore"):
+        for p in parts[1:]:
+            z = _mix64(z + np.uint64((int(p) + 1) & 0xFFFFFFFFFFFFFFFF) * _MIX_STEP)
+    return z
+
+
+def keyed_rows(seed, stream, keys):
+    """Row states (m,) uint64, one per key: a hash of (``seed``, ``stream``, ``keys[i]``),
+    ``keys`` (m,) non-negative integers below 2^64, ``stream`` an integer or a tuple of
+    integers (e.g. what is sampled, the pass and the round). :func:`row_uniforms` draws a
+    row's numbers from its state, so each row's numbers are a function of its key alone,
+    whichever rows are drawn together, in whatever batches or threads."""
+    base = _stream_state(seed, stream)
+    k = np.atleast_1d(np.asarray(keys)).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        return _mix64(base + (k + np.uint64(1)) * _MIX_STEP)
+
+
+def row_uniforms(rows, first, count):
+    """Uniform numbers (m, count) in [0, 1) (float64, 53 bits): entry (i, j) is number
+    ``first + j`` of the row whose state is ``rows[i]`` (:func:`keyed_rows`). Callers give
+    each use of a row (a jitter, a shuffle, a choice) its own range of numbers."""
+    j = np.arange(int(first), int(first) + int(count), dtype=np.uint64) + np.uint64(1)
+    with np.errstate(over="ignore"):
+        z = _mix64(np.asarray(rows, np.uint64)[:, None] + j[None, :] * _MIX_STEP)
+    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def pair_keys(recv, src):
+    """One integer key (m,) uint64 per pair of node indices (both below 2^32): ``recv``'s in
+    the high half, ``src``'s in the low."""
+    return (np.asarray(recv).astype(np.uint64) << np.uint64(32)) | np.asarray(src).astype(np.uint64)
 
 
 def z_order(x, y):

@@ -32,7 +32,7 @@ from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hie
                         Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
 from .scene import Scene, SceneError
-from .settings import SolverSettings, check_cancel, report
+from .settings import SolverSettings, check_cancel, in_order, report, worker_threads
 from .visibility import RayCaster
 from .importance import ViewImportance
 from .process_memory import peak_resident_mb
@@ -71,8 +71,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     fixed_B[lamp_nodes] = lamps.intensity
     fixed_B[sky_nodes] = np.pi * L_cells[lit]
     links = Links()
-    rng = np.random.default_rng(settings.seed)
-    ref = Refiner(h, links, caster, settings, rng=rng, progress=progress, cancel=cancel)
+    ref = Refiner(h, links, caster, settings, progress=progress, cancel=cancel)
     ref.lamp_index, ref.sky_index = lamp_index, sky_index
     ref.sky_corners, ref.sky_solid = corners, solid
     ref.cum_side_area = np.cumsum(sides.area[h.side_order])
@@ -93,7 +92,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             warnings.append("refinement for the camera's view was asked for but the scene has no "
                             "camera: refined for the whole scene")
         else:
-            view = ViewImportance(h, scene.camera, caster, rng)
+            view = ViewImportance(h, scene.camera, caster, np.random.default_rng(settings.seed))
             if view.hit_share == 0:
                 warnings.append("the camera sees no surface: refined for the whole scene")
                 view = None
@@ -123,6 +122,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     ref.image_radiosity = 0.0
     for p in range(passes):
         t = time.perf_counter()
+        ref.pass_index = p
         if p > 0:
             # Re-refine existing links against the current radiosity.
             ref.bmax = _node_bmax(h, B)
@@ -160,7 +160,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         last = p == passes - 1
         dark = None
         if last:
-            escape, dark = _escape_fraction(h, caster, rng, settings)
+            escape, dark = _escape_fraction(h, caster, settings)
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         else:
             escape = np.ones(nd.n)
@@ -373,7 +373,13 @@ MAX_CONTRACTION = 0.995
 MAX_AMBIENT = 0.3
 
 
-def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
+#: Leaves per chunk of :func:`_escape_fraction` (16 rays each), and the stream of
+#: :func:`core.sampling.keyed_rows` their numbers come from.
+ESCAPE_CHUNK = 1 << 14
+ESCAPE_STREAM = 0x657363
+
+
+def _escape_fraction(h, caster, settings, rays_per_leaf=16):
     """Share of each leaf's cosine-weighted hemisphere that sees no surface: (n_nodes,), and
     ``dark``: None, or where the scene has black polygons (reflectance 0) the share of the
     hemisphere covered by sides that never radiate (black, not emitting), (n_nodes,).
@@ -381,8 +387,13 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     Cast ``rays_per_leaf`` stratified cosine-distributed rays from stratified points of every leaf
     element. A ray that leaves the scene, or meets the back of a one-sided polygon (the inside of
     a closed mesh), sees no radiating surface. In a closed scene this is exactly 0.
+
+    A leaf's numbers are keyed by (seed, leaf) (:func:`core.sampling.keyed_rows`), and the
+    leaves are traced in chunks of :data:`ESCAPE_CHUNK` on ``settings.threads`` threads: the
+    result depends on neither.
     """
-    from .sampling import cosine_directions, points_on_polygons_grid, stratified_2d, shuffled
+    from .sampling import (cosine_directions, keyed_rows, points_on_polygons_grid,
+                           row_uniforms, shuffle_rows, stratify_2d)
     nd = h.nodes
     n = nd.n
     leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
@@ -391,13 +402,24 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
         return out, None
     k = int(np.sqrt(rays_per_leaf))
     R = k * k
-    u, v = stratified_2d(rng, len(leaf), k)
-    a, b = shuffled(rng, *stratified_2d(rng, len(leaf), k))
-    rep = np.repeat(leaf, R)
-    p = points_on_polygons_grid(nd.verts[leaf], nd.nverts[leaf], u, v).reshape(-1, 3)
-    nrm = nd.normal[rep]
-    d = cosine_directions(nrm, a.ravel(), b.ravel())
-    t, poly, _, _, _ = caster.intersect(p + nrm * caster.epsilon, d)
+
+    def trace(i):
+        lf = leaf[i * ESCAPE_CHUNK:(i + 1) * ESCAPE_CHUNK]
+        rows = keyed_rows(settings.seed, ESCAPE_STREAM, lf)
+        u, v = stratify_2d(row_uniforms(rows, 0, R), row_uniforms(rows, R, R), k)
+        a, b = shuffle_rows(row_uniforms(rows, 4 * R, R),
+                            *stratify_2d(row_uniforms(rows, 2 * R, R),
+                                         row_uniforms(rows, 3 * R, R), k))
+        rep = np.repeat(lf, R)
+        p = points_on_polygons_grid(nd.verts[lf], nd.nverts[lf], u, v).reshape(-1, 3)
+        nrm = nd.normal[rep]
+        d = cosine_directions(nrm, a.ravel(), b.ravel())
+        _, poly, _, _, _ = caster.intersect(p + nrm * caster.epsilon, d)
+        return d, poly
+
+    parts = list(in_order(trace, -(-len(leaf) // ESCAPE_CHUNK), worker_threads(settings.threads)))
+    d = np.concatenate([q[0] for q in parts])
+    poly = np.concatenate([q[1] for q in parts])
     # A hit covers the direction only if it sees a side that radiates towards the leaf: the
     # front of a polygon, or the back of a two-sided one. The inside of a closed mesh does not.
     sc = h.scene
@@ -408,7 +430,7 @@ def _escape_fraction(h, caster, rng, settings, rays_per_leaf=16):
     hit = poly >= 0
     front = np.einsum("ij,ij->i", pn[np.maximum(poly, 0)], d) < 0
     covered = hit & (front | sc.poly_two_sided[np.maximum(poly, 0)])
-    caster._last_escape_rays = len(p)
+    caster._last_escape_rays = len(poly)
     out[leaf] = 1.0 - covered.reshape(-1, R).mean(axis=1)
     black = sc.poly_reflectance.max(axis=1) <= 0
     if not black.any():

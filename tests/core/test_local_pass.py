@@ -571,8 +571,9 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
     """A 16 x 16 grid of floor points beside the block, where the emitter is partly hidden,
     shaded with 48 seeds numbered in Z order and numbered at random: the points' own spread is
     the same (within 10 %), but the means of 4 x 4 blocks spread less in Z order: at least
-    10 % for C1 (measured 20 %), 20 % for F4 (measured 26 %; 20 % when its rays' targets were
-    numbered by the point's index rather than along the rays to each source)."""
+    10 % for C1 (measured 28 %), 8 % for F4 (measured 18 %). F4's gain depends on the solution
+    its rays are spread over: over solver seeds 1-6 it is 10-23 % (C1's 25-28 %), so the
+    bound sits below the least of them."""
     sc, sol = lit_room
     x, n, p = penumbra_grid(sc)
     ix, iy = np.tile(np.arange(16), 16), np.repeat(np.arange(16), 16)
@@ -589,7 +590,7 @@ def test_neighbours_in_the_sampling_sequence_cancel_errors(lit_room):
             spread[name] = (runs.std(axis=0).mean(), blocks.std(axis=0).mean())
         assert spread["z"][0] > 0
         assert 0.9 < spread["z"][0] / spread["scrambled"][0] < 1.1, (method, spread)
-        assert spread["z"][1] < {"F": 0.8, "C": 0.9}[method] * spread["scrambled"][1], \
+        assert spread["z"][1] < {"F": 0.92, "C": 0.9}[method] * spread["scrambled"][1], \
             (method, spread)
 
 
