@@ -33,9 +33,8 @@ import numpy as np
 from . import form_factors as ff
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
-from .sampling import (keyed_rows, pair_keys, pick_by_area_at, points_on_polygons,
-                       points_on_polygons_grid, polygon_solid_angle_samples, row_uniforms,
-                       shuffle_rows, stratify_2d)
+from .sampling import (keyed_rows, keyed_strata, pair_keys, pick_by_area_at, points_on_polygons,
+                       points_on_polygons_grid, polygon_solid_angle_samples, row_uniforms)
 from .settings import check_cancel, in_order, report, worker_threads
 from .shafts import cull
 
@@ -91,7 +90,7 @@ class Refiner:
         self.caster = caster
         self.settings = settings
         self.seed = int(settings.seed)
-        self.threads = worker_threads(getattr(settings, "threads", 0))
+        self.threads = worker_threads(settings.threads)
         # The pass and round the random streams are keyed by (the solver sets the pass).
         self.pass_index = 0
         self.round = 0
@@ -447,10 +446,7 @@ class Refiner:
         # Every number a pair's rays use is keyed by (seed, pass, round, pair, number).
         rows = keyed_rows(self.seed, (VISIBILITY_STREAM, self.pass_index, self.round),
                           pair_keys(recv, src))
-        u, v = stratify_2d(row_uniforms(rows, 0, R), row_uniforms(rows, R, R), k)
-        ps, pt = shuffle_rows(row_uniforms(rows, 4 * R, R),
-                              *stratify_2d(row_uniforms(rows, 2 * R, R),
-                                           row_uniforms(rows, 3 * R, R), k))
+        u, v, ps, pt = keyed_strata(rows, k)
         o, on = self._end_points(recv, u, v, rows, 5 * R)
         eps = self.caster.epsilon
         origin = o + on * eps

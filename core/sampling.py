@@ -257,17 +257,17 @@ def _mix64(z):
 
 def keyed_uniform(seed, stream, index):
     """Uniform numbers in [0, 1) (float64, 53 bits) that are a function of (``seed``,
-    ``stream``, ``index``) alone: ``index`` (m,) non-negative integers, ``seed`` and ``stream``
-    integers. Unlike a generator's stream, the number of an index does not depend on which
-    other indices are asked for, or in what batches: the renderer keys its camera samples by
-    (pixel, sample, coordinate) this way, so an image does not depend on how its pixels are
-    cut into blocks or spread over threads. (splitmix64 over the index, started from a hash
-    of seed and stream.)"""
-    base = _mix64(np.array([(int(seed) & 0xFFFFFFFF) << 32 | (int(stream) & 0xFFFFFFFF)],
-                           np.uint64))
-    idx = np.atleast_1d(np.asarray(index)).astype(np.uint64)
-    with np.errstate(over="ignore"):
-        z = _mix64(base + (idx + np.uint64(1)) * _MIX_STEP)
+    ``stream``, ``index``) alone: ``index`` (any shape) non-negative integers, ``seed`` and
+    ``stream`` integers. Unlike a generator's stream, the number of an index does not depend
+    on which other indices are asked for, or in what batches: the renderer keys its camera
+    samples by (pixel, sample, coordinate) this way, so an image does not depend on how its
+    pixels are cut into blocks or spread over threads. (The unit number of
+    :func:`keyed_rows`' state for the index.)"""
+    return _unit_float(keyed_rows(seed, stream, index))
+
+
+def _unit_float(z):
+    """uint64 states to uniform float64 in [0, 1): their top 53 bits."""
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
@@ -302,7 +302,20 @@ def row_uniforms(rows, first, count):
     j = np.arange(int(first), int(first) + int(count), dtype=np.uint64) + np.uint64(1)
     with np.errstate(over="ignore"):
         z = _mix64(np.asarray(rows, np.uint64)[:, None] + j[None, :] * _MIX_STEP)
-    return (z >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+    return _unit_float(z)
+
+
+def keyed_strata(rows, k: int):
+    """The visibility rays' numbers of keyed rows (m,) (:func:`keyed_rows`), k*k rays a row:
+    jittered grid samples (u, v) for one end, and the other end's jittered grid in an
+    independent order per row (a, b), each (m, k*k): numbers 0 to 5 k^2 of each row, as
+    :func:`stratified_2d` and :func:`shuffled` draw them from a generator."""
+    R = k * k
+    u, v = stratify_2d(row_uniforms(rows, 0, R), row_uniforms(rows, R, R), k)
+    a, b = shuffle_rows(row_uniforms(rows, 4 * R, R),
+                        *stratify_2d(row_uniforms(rows, 2 * R, R), row_uniforms(rows, 3 * R, R),
+                                     k))
+    return u, v, a, b
 
 
 def pair_keys(recv, src):

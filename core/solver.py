@@ -316,7 +316,7 @@ def _check_settings(s: SolverSettings):
         problems.append(f"the seed must be 0 or more, got {s.seed}")
     if s.importance not in ("scene", "camera"):
         problems.append(f"importance must be 'scene' or 'camera', not {s.importance!r}")
-    if int(getattr(s, "threads", 0)) < 0:
+    if int(s.threads) < 0:
         problems.append(f"threads must be 0 (one per core) or more, got {s.threads}")
     if problems:
         raise SceneError("; ".join(problems))
@@ -392,8 +392,7 @@ def _escape_fraction(h, caster, settings, rays_per_leaf=16):
     leaves are traced in chunks of :data:`ESCAPE_CHUNK` on ``settings.threads`` threads: the
     result depends on neither.
     """
-    from .sampling import (cosine_directions, keyed_rows, points_on_polygons_grid,
-                           row_uniforms, shuffle_rows, stratify_2d)
+    from .sampling import cosine_directions, keyed_rows, keyed_strata, points_on_polygons_grid
     nd = h.nodes
     n = nd.n
     leaf = np.nonzero((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0))[0]
@@ -406,10 +405,7 @@ def _escape_fraction(h, caster, settings, rays_per_leaf=16):
     def trace(i):
         lf = leaf[i * ESCAPE_CHUNK:(i + 1) * ESCAPE_CHUNK]
         rows = keyed_rows(settings.seed, ESCAPE_STREAM, lf)
-        u, v = stratify_2d(row_uniforms(rows, 0, R), row_uniforms(rows, R, R), k)
-        a, b = shuffle_rows(row_uniforms(rows, 4 * R, R),
-                            *stratify_2d(row_uniforms(rows, 2 * R, R),
-                                         row_uniforms(rows, 3 * R, R), k))
+        u, v, a, b = keyed_strata(rows, k)
         rep = np.repeat(lf, R)
         p = points_on_polygons_grid(nd.verts[lf], nd.nverts[lf], u, v).reshape(-1, 3)
         nrm = nd.normal[rep]
@@ -448,8 +444,9 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
     plus its ancestors') approximate the share of its hemisphere covered by surfaces, which is
     known independently (``1 - escape``, by rays). With ``settings.row_normalisation``, where
-    the whole side is closed, the row is normalised to it: scaled down when above (without it a row sum of 1.2 in a closed box with
-    rho = 0.99 diverges) and up when below, by at most :data:`MAX_AMBIENT` of the hemisphere
+    the whole side is closed, the row is normalised to it: scaled down when above (without it
+    a row sum of 1.2 in a closed box with rho = 0.99 diverges) and up when below, by at most
+    :data:`MAX_AMBIENT` of the hemisphere
     (the missing share sees what the leaf's links see on average). Elsewhere rows are only
     limited so that rho * row stays below :data:`MAX_CONTRACTION`. Lamps and sky are never
     scaled.
