@@ -16,8 +16,11 @@ each round takes the whole array of candidate pairs (receiver, source) and
    a link whose visibility is uncertain and could carry more than the threshold in error is
    split too (that is what refines shadow boundaries): rays that disagree (0 < V < 1) make the
    whole transfer uncertain, rays that all agree (V = 0 or 1) but prove nothing leave one ray's
-   share of it (:meth:`Refiner.visibility_uncertainty`); a link whose rays were all blocked is
-   dropped, and kept aside for the next pass to revisit (:meth:`Refiner.revisit_dropped`);
+   share of it (:meth:`Refiner.visibility_uncertainty`); a pair whose rays all agreed, where a
+   disagreement would have split it, keeps the V of a second, independent set of rays (so that
+   what is kept does not depend on the verdict that kept it); a link whose rays were all
+   blocked is dropped, and kept aside for the next pass to revisit
+   (:meth:`Refiner.revisit_dropped`);
 5. appends accepted links and loops with the children pairs of the split ones.
 
 Pairs that cannot exchange light (each behind the other's plane, one-sided) get F = 0 and are
@@ -116,6 +119,7 @@ class Refiner:
         self.dropped_r = np.zeros(0, np.int64)
         self.dropped_s = np.zeros(0, np.int64)
         self.dropped_F = np.zeros(0)
+        self.dropped_dF = np.zeros(0)
         self.dropped_neff = np.zeros(0)
         self.link_neff = np.zeros(0)
         self.weight = None
@@ -425,26 +429,30 @@ class Refiner:
             nrm[cl] = sd.normal[side].reshape(-1, R, 3)
         return pts, nrm
 
-    def _ray_visibility(self, recv, src, k=None):
+    def _ray_visibility(self, recv, src, k=None, draw=0):
         """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
-        memory, a cancel check per chunk); ``k`` x ``k`` rays per pair (default the settings')."""
+        memory, a cancel check per chunk); ``k`` x ``k`` rays per pair (default the settings').
+        ``draw`` numbers independent sets of rays for the same pair and round."""
         k = self.settings.visibility_grid if k is None else k
         per = max(VISIBILITY_CHUNK // (k * k), 1)
         if len(recv) <= per:
-            return self._ray_visibility_chunk(recv, src, k)
+            return self._ray_visibility_chunk(recv, src, k, draw)
         out = np.empty((4, len(recv)))
         for s in range(0, len(recv), per):
             check_cancel(self.cancel)
-            out[:, s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per], k)
+            out[:, s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per], k,
+                                                           draw)
         return out[0], out[1], out[2], out[3]
 
-    def _ray_visibility_chunk(self, recv, src, k):
+    def _ray_visibility_chunk(self, recv, src, k, draw=0):
         h = self.h
         nd = h.nodes
         M = len(recv)
         R = k * k
-        # Every number a pair's rays use is keyed by (seed, pass, round, pair, number).
-        rows = keyed_rows(self.seed, (VISIBILITY_STREAM, self.pass_index, self.round),
+        # Every number a pair's rays use is keyed by (seed, pass, round, pair, number), and a
+        # second draw by the draw's number too.
+        stream = (VISIBILITY_STREAM, self.pass_index, self.round)
+        rows = keyed_rows(self.seed, stream if draw == 0 else stream + (draw,),
                           pair_keys(recv, src))
         u, v, ps, pt = keyed_strata(rows, k)
         o, on = self._end_points(recv, u, v, rows, 5 * R)
@@ -597,8 +605,24 @@ class Refiner:
             F[ai[use]] = np.minimum(F_rays[use], 1.0)
             unsure = use & (scale[ai] * np.nan_to_num(F_se) > threshold)
             unblocked = scale[ai] * F[ai]
+            splittable = (can_r[ai] | can_s[ai]) & may_split
             partial = ((unblocked * self.visibility_uncertainty(V, n_eff) > threshold) | unsure) \
-                & (can_r[ai] | can_s[ai]) & may_split
+                & splittable
+            # Rays that all agree let a pair through that a single disagreeing ray would have
+            # split: kept with those rays' V, a pair that is a tenth visible is kept as 0 (and
+            # dropped) nine times in ten and split, not kept, the tenth, and one that is nine
+            # tenths visible the other way round; in clutter, where most pairs are a little
+            # visible, the accepted links lose light (the link audit's uncovered share). Such
+            # pairs keep the V of a second, independent set of rays instead: its expectation
+            # does not depend on the decision the first set made, so what the accepted links
+            # carry is the true transfer on average.
+            chosen = ~partial & splittable & np.isfinite(n_eff) & ((V <= 0) | (V >= 1)) \
+                & (unblocked > threshold)
+            if chosen.any():
+                c = np.nonzero(chosen)[0]
+                V2, n2, _, _ = self._chunked(
+                    lambda r, s: self._ray_visibility(r, s, draw=1), recv[ai[c]], src[ai[c]])
+                V[c], n_eff[c] = V2, n2
             # Pairs dropped that way are kept aside: a later pass, with solved radiosity or the
             # camera's importance, may find them worth splitting (see :meth:`revisit_dropped`).
             gone = ~partial & (V <= 0) & (can_r[ai] | can_s[ai])
@@ -607,6 +631,7 @@ class Refiner:
                 self.dropped_r = np.concatenate([self.dropped_r, recv[g]])
                 self.dropped_s = np.concatenate([self.dropped_s, src[g]])
                 self.dropped_F = np.concatenate([self.dropped_F, F[g]])
+                self.dropped_dF = np.concatenate([self.dropped_dF, dF[g]])
                 self.dropped_neff = np.concatenate([self.dropped_neff, n_eff[gone]])
             split[ai[partial]] = True
             ok = ~partial & (V > 0) & (F[ai] > 0)
@@ -695,15 +720,18 @@ class Refiner:
         return np.where(proven, 0.0, np.where((V > 0) & (V < 1), 1.0, 1.0 / (ne + 2.0)))
 
     def revisit_dropped(self, threshold):
-        """Pairs an earlier pass dropped because none of their rays got through, whose hidden
-        visibility (:attr:`hidden_share` of the unblocked transfer, with the current radiosity
-        and importance) now exceeds ``threshold``: (recv, src), removed from the dropped list."""
+        """Pairs an earlier pass dropped because none of their rays got through that a kept
+        link with the same numbers would now be split for: with the current radiosity and
+        importance, their form factor's uncertainty dF or their unoccluded transfer exceeds
+        ``threshold``. (recv, src), removed from the dropped list. Bringing back fewer (only
+        those whose hidden share, a fraction of F, exceeds it) makes the verdict of a few rays
+        final for the dark pairs while the lit ones are measured again, and loses light."""
         r, s = self.dropped_r, self.dropped_s
         if not len(r):
             return r, s
-        back = self.transfer_scale(r, s) * self.dropped_F \
-            * self.visibility_uncertainty(np.zeros(len(r)), self.dropped_neff) > threshold
+        back = self.transfer_scale(r, s) * np.maximum(self.dropped_F, self.dropped_dF) > threshold
         self.dropped_r, self.dropped_s, self.dropped_F = r[~back], s[~back], self.dropped_F[~back]
+        self.dropped_dF = self.dropped_dF[~back]
         self.dropped_neff = self.dropped_neff[~back]
         return r[back], s[back]
 
@@ -711,7 +739,7 @@ class Refiner:
         # What is held (node table with its spare capacity, links) plus this round's
         # candidates and their temporaries.
         used = self.h.nodes.nbytes() + self.links.nbytes() + len(self.link_dF) * 8 \
-            + len(self.dropped_r) * 24 + pending * BYTES_PER_LINK * 4
+            + len(self.dropped_r) * 40 + pending * BYTES_PER_LINK * 4
         if used > self.settings.memory_budget_mb * 2 ** 20:
             if not self.budget_hit:
                 self.budget_hit = True

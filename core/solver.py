@@ -135,6 +135,11 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             scale = ref.transfer_scale(links.recv, links.src)
             partial = scale * links.F * ref.visibility_uncertainty(links.V, ref.link_neff) \
                 > threshold
+            # A link whose rays all agreed is kept by its own rays' verdict where one that
+            # disagreed is split: measured again (fresh rays, see Refiner.refine) wherever a
+            # disagreement would now split it, so that what is kept does not depend on it.
+            partial |= (scale * links.F > threshold) & np.isfinite(ref.link_neff) \
+                & ((links.V <= 0) | (links.V >= 1))
             redo = ((scale * ref.link_dF > threshold) | partial) \
                 & (ref.splittable(links.recv) | ref.splittable(links.src))
             back_r, back_s = ref.revisit_dropped(threshold)

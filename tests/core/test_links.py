@@ -200,3 +200,80 @@ def test_chain_links_are_the_leaf_and_its_ancestors_links():
             x = nd.parent[x]
         want = np.sort(np.nonzero(np.isin(sol.links.recv, anc))[0])
         np.testing.assert_array_equal(np.sort(link[owner == i]), want)
+
+
+# ------------------------------------------------------------- what refinement keeps
+def slatted_screen():
+    """A glowing unit square at x = 0 facing a receiving one at x = 1, with a screen of eight
+    horizontal slats (0.1 deep, 0.1 high, 0.025 apart) half way: about a fifth of the
+    transfer gets through, spread thinly over every pair of elements. Only the receiver
+    reflects, so its irradiance is the emitter's transfer alone."""
+    def quad(x, flip):
+        q = np.array([[x, 0, 0], [x, 1, 0], [x, 1, 1], [x, 0, 1]], float)
+        return q[::-1] if flip else q
+    parts = [quad(0.0, False)[None], quad(1.0, True)[None]]
+    for i in range(8):
+        z = i / 8
+        parts.append(scenes.box_faces([0.45, -0.2, z + 0.0125], [0.55, 1.2, z + 0.1125],
+                                      inward=False))
+    verts = np.concatenate(parts)
+    em = np.zeros((len(verts), 3))
+    em[0] = 1.0
+    rho = np.zeros((len(verts), 3))
+    rho[1] = 0.5
+    return Scene.from_polygons(verts, reflectance=rho, emission=em)
+
+
+@pytest.mark.parametrize("tolerance", [1e-3, 3e-4])
+def test_transfer_through_a_slatted_screen_is_unbiased_over_seeds(tolerance):
+    """Issue 29: the receiver's irradiance, averaged over 32 seeds of the visibility rays,
+    within three standard errors (and 5 %) of a brute-force gather of 2M cosine rays.
+
+    A pair whose 16 rays all agree is kept where one whose rays disagree is split; if the
+    kept pair kept those rays' verdict, a pair a tenth visible would be kept dark nine times
+    in ten and split (not kept bright) the tenth. Measured with that: 0.61 (1e-3) and 0.55
+    (3e-4) of the truth; with a second, independent draw for the kept pairs' V: 1.01 and
+    1.00, 0.2 standard errors off."""
+    sc = slatted_screen()
+    caster = RayCaster(sc.poly_vertices, sc.poly_nverts, scene_size=sc.offset_scale)
+    rng = np.random.default_rng(0)
+    N = 2_000_000
+    p = np.stack([np.full(N, 1.0 - 1e-6), rng.random(N), rng.random(N)], axis=1)
+    from core.sampling import cosine_directions
+    d = cosine_directions(np.tile([-1.0, 0.0, 0.0], (N, 1)), rng.random(N), rng.random(N))
+    _, poly, *_ = caster.intersect(p, d)
+    reference = np.mean(poly == 0)
+    H = []
+    for seed in range(32):
+        sol = solver.solve(sc, SolverSettings(seed=seed, refine_tolerance=tolerance,
+                                              refine_passes=1, threads=1))
+        nd = sol.nodes
+        lf = leaves(sol)
+        rec = lf[np.isclose(nd.centroid[lf, 0], 1.0)]
+        H.append(np.sum(sol.H_down[rec, 0] * nd.area[rec]) / nd.area[rec].sum())
+    mean, se = np.mean(H), np.std(H) / np.sqrt(len(H))
+    assert abs(mean - reference) < 3 * se + 1e-3 * reference, (mean, se, reference)
+    assert mean == pytest.approx(reference, rel=0.05)
+
+
+def test_dropped_pairs_come_back_for_every_reason_a_kept_link_would_be_split():
+    """A pair dropped because its rays were all blocked is revisited by a later pass wherever
+    a kept link with the same numbers would be split there: its form factor's own uncertainty
+    dF or its unoccluded transfer F above the threshold. Kept links are split for either
+    reason; dropped pairs that came back only for a fraction of F lost the light of every
+    pair that a few rays had wrongly found dark (the classroom's cluster pairs)."""
+    from types import SimpleNamespace
+    from core.refinement import Refiner
+    ref = Refiner.__new__(Refiner)
+    ref.h = SimpleNamespace(nodes=SimpleNamespace(area=np.ones(4)))
+    ref.rho_max, ref.bmax, ref.weight = np.ones(4), np.ones(4), None
+    ref.dropped_r = np.array([0, 1, 2])
+    ref.dropped_s = np.array([3, 3, 3])
+    ref.dropped_F = np.array([0.5, 2.0, 0.5])
+    ref.dropped_dF = np.array([2.0, 0.5, 0.5])
+    ref.dropped_neff = np.full(3, 16.0)
+    r, s = ref.revisit_dropped(1.0)
+    np.testing.assert_array_equal(r, [0, 1])
+    np.testing.assert_array_equal(s, [3, 3])
+    np.testing.assert_array_equal(ref.dropped_r, [2])
+    assert len(ref.dropped_F) == len(ref.dropped_dF) == len(ref.dropped_neff) == 1
