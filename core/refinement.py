@@ -592,17 +592,23 @@ class Refiner:
             ai = np.nonzero(accept)[0]
             V, fv, n_eff, F_rays, F_se = self._chunked(self.link_visibility, recv[ai], src[ai],
                                                        inherited_fv[ai])
-            # An element receiving from a cluster keeps the rays' estimate of its form factor:
-            # unbiased, where the clusters' closed form is not (it sees a near cluster through
-            # its box centre and misses what lies above the receiver's horizon beside it), at
-            # most 1; and where that estimate's own standard error could carry more than the
+            # A pair with a cluster end keeps the rays' estimate of its form factor, the mean
+            # weight over pi: with V = sum w open / sum w from the same rays, F V is then
+            # sum w open / (pi R), an unbiased estimate of the transfer. The clusters' closed
+            # form is not (it sees a near cluster through its box centre and misses what lies
+            # above the receiver's horizon beside it), and times the ratio V it is biased low
+            # wherever a few heavy rays decide V: between clusters in clutter, whose rays rest
+            # on 2-3 of 16 (Kish), the classroom's pairs took 0.73 of their transfer by 1,024
+            # rays. An element receiver's F is at most 1; a receiving cluster's at most the
+            # closed form's upper bound, which its sides' shares (:mod:`core.clusters`) are
+            # made for. Where that estimate's own standard error could carry more than the
             # threshold (a small side of the cluster close by, drawn by area), the pair is
-            # opened instead. A receiving cluster keeps the closed form, whose projected area
-            # k_r is the one its sides' shares divide by: the share a side takes of it never
-            # exceeds its whole hemisphere, where the rays' estimate, made over all the sides,
-            # would hand a side facing the source more than that.
-            use = (nd.kind[recv[ai]] == ELEMENT) & (nd.kind[src[ai]] == CLUSTER) & np.isfinite(F_rays)
-            F[ai[use]] = np.minimum(F_rays[use], 1.0)
+            # opened instead.
+            kr_ai = nd.kind[recv[ai]]
+            use = (((kr_ai == ELEMENT) & (nd.kind[src[ai]] == CLUSTER)) | (kr_ai == CLUSTER)) \
+                & np.isfinite(F_rays)
+            cap = np.where(kr_ai == CLUSTER, F[ai] + dF[ai], 1.0)
+            F[ai[use]] = np.minimum(F_rays[use], cap[use])
             unsure = use & (scale[ai] * np.nan_to_num(F_se) > threshold)
             unblocked = scale[ai] * F[ai]
             splittable = (can_r[ai] | can_s[ai]) & may_split
@@ -620,9 +626,12 @@ class Refiner:
                 & (unblocked > threshold)
             if chosen.any():
                 c = np.nonzero(chosen)[0]
-                V2, n2, _, _ = self._chunked(
+                V2, n2, F2, _ = self._chunked(
                     lambda r, s: self._ray_visibility(r, s, draw=1), recv[ai[c]], src[ai[c]])
                 V[c], n_eff[c] = V2, n2
+                # (F V from the same draw, where F is the rays' estimate: see above)
+                u2 = use[c] & np.isfinite(F2)
+                F[ai[c[u2]]] = np.minimum(F2[u2], cap[c[u2]])
             # Pairs dropped that way are kept aside: a later pass, with solved radiosity or the
             # camera's importance, may find them worth splitting (see :meth:`revisit_dropped`).
             gone = ~partial & (V <= 0) & (can_r[ai] | can_s[ai])
