@@ -277,3 +277,74 @@ def test_dropped_pairs_come_back_for_every_reason_a_kept_link_would_be_split():
     np.testing.assert_array_equal(s, [3, 3])
     np.testing.assert_array_equal(ref.dropped_r, [2])
     assert len(ref.dropped_F) == len(ref.dropped_dF) == len(ref.dropped_neff) == 1
+
+
+def cubes_behind_a_screen():
+    """The slatted screen with, in place of the receiving square, 27 small cubes (6 cm, a
+    3 x 3 x 3 grid) that only the glowing square lights: at a coarse tolerance they receive
+    as a cluster. Returns the scene and the index of the cubes' first polygon."""
+    q = np.array([[0, 0, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1]], float)
+    parts = [q[None]]
+    for i in range(8):
+        z = i / 8
+        parts.append(scenes.box_faces([0.45, -0.2, z + 0.0125], [0.55, 1.2, z + 0.1125],
+                                      inward=False))
+    first = sum(len(p) for p in parts)
+    for a in range(3):
+        for b in range(3):
+            for c in range(3):
+                o = np.array([0.9 + 0.1 * a, 0.3 + 0.15 * b, 0.3 + 0.15 * c])
+                parts.append(scenes.box_faces(o, o + 0.06, inward=False))
+    verts = np.concatenate(parts)
+    em = np.zeros((len(verts), 3))
+    em[0] = 1.0
+    rho = np.zeros((len(verts), 3))
+    rho[first:] = 0.5
+    return Scene.from_polygons(verts, reflectance=rho, emission=em), first
+
+
+def test_direct_transfer_to_a_cluster_behind_a_screen_is_unbiased_over_seeds():
+    """Issue 29: the power the cubes take directly from the glowing square (their links'
+    F V times the emitter's share of each source's radiosity, summed over their leaves),
+    averaged over 16 seeds, within three standard errors (and 5 %) of a brute-force gather
+    of 100k cosine rays from every cube face. At tolerance 1e-2 most of it arrives through
+    links received by clusters. Measured with the closed-form cluster F times the rays'
+    V = sum w open / sum w: 1.18 of the truth (19 standard errors); with F from the same
+    rays (F V = sum w open / (pi R)): 1.007 +- 0.010."""
+    from core.solver import _PullPlan, leaf_transfer
+    from core.sampling import cosine_directions
+    sc, first = cubes_behind_a_screen()
+    caster = RayCaster(sc.poly_vertices, sc.poly_nverts, scene_size=sc.offset_scale)
+    normals, areas = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
+    rng = np.random.default_rng(0)
+    N = 100_000
+    reference = 0.0
+    for i in range(first, sc.n_polygons):
+        v = sc.poly_vertices[i]
+        u1, u2 = rng.random(N), rng.random(N)
+        x = v[0] + u1[:, None] * (v[1] - v[0]) + u2[:, None] * (v[3] - v[0])
+        nn = np.tile(normals[i], (N, 1))
+        d = cosine_directions(nn, rng.random(N), rng.random(N))
+        _, poly, *_ = caster.intersect(x + nn * 1e-6, d)
+        reference += areas[i] * np.mean(poly == 0)
+    P = []
+    for seed in range(16):
+        sol = solver.solve(sc, SolverSettings(seed=seed, refine_tolerance=1e-2, refine_passes=1,
+                                              threads=1))
+        nd = sol.nodes
+        n = nd.n
+        lf = leaves(sol)
+        cubes = lf[sol.hierarchy.sides.polygon[nd.side[lf]] >= first]
+        # the emitter's radiosity alone, pulled up the hierarchy as the solver pulls B
+        inner = ((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] >= 0)) | (nd.kind[:n] == CLUSTER)
+        B = np.zeros((n, 3))
+        B[lf] = nd.emission[lf]
+        B = _PullPlan(sol.hierarchy.ancestors_levels(), nd.parent[:n], nd.area[:n]).pull(B, inner)
+        owner, link = chain_links(sol, cubes)
+        fv = leaf_transfer(sol, cubes[owner], link)
+        H = np.bincount(owner, weights=fv * B[sol.links.src[link], 0], minlength=len(cubes))
+        P.append(np.sum(H * nd.area[cubes]))
+    mean, se = np.mean(P), np.std(P) / np.sqrt(len(P))
+    assert sol.stats["links_by_kind"]["cluster-surface"] > 500
+    assert abs(mean - reference) < 3 * se + 1e-3 * reference, (mean / reference, se / reference)
+    assert mean == pytest.approx(reference, rel=0.05)
