@@ -120,7 +120,6 @@ class Refiner:
         self.dropped_s = np.zeros(0, np.int64)
         self.dropped_F = np.zeros(0)
         self.dropped_dF = np.zeros(0)
-        self.dropped_neff = np.zeros(0)
         self.link_neff = np.zeros(0)
         self.weight = None
         self.gathered = None
@@ -641,7 +640,6 @@ class Refiner:
                 self.dropped_s = np.concatenate([self.dropped_s, src[g]])
                 self.dropped_F = np.concatenate([self.dropped_F, F[g]])
                 self.dropped_dF = np.concatenate([self.dropped_dF, dF[g]])
-                self.dropped_neff = np.concatenate([self.dropped_neff, n_eff[gone]])
             split[ai[partial]] = True
             ok = ~partial & (V > 0) & (F[ai] > 0)
             acc = ai[ok]
@@ -741,14 +739,13 @@ class Refiner:
         back = self.transfer_scale(r, s) * np.maximum(self.dropped_F, self.dropped_dF) > threshold
         self.dropped_r, self.dropped_s, self.dropped_F = r[~back], s[~back], self.dropped_F[~back]
         self.dropped_dF = self.dropped_dF[~back]
-        self.dropped_neff = self.dropped_neff[~back]
         return r[back], s[back]
 
     def _over_budget(self, pending):
         # What is held (node table with its spare capacity, links) plus this round's
         # candidates and their temporaries.
         used = self.h.nodes.nbytes() + self.links.nbytes() + len(self.link_dF) * 8 \
-            + len(self.dropped_r) * 40 + pending * BYTES_PER_LINK * 4
+            + len(self.dropped_r) * 32 + pending * BYTES_PER_LINK * 4
         if used > self.settings.memory_budget_mb * 2 ** 20:
             if not self.budget_hit:
                 self.budget_hit = True

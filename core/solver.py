@@ -10,8 +10,8 @@
    ``iteration_tolerance`` area-weighted and below ``MAX_NORM_FACTOR`` times it at every leaf;
 4. repeat 2-3 ``refine_passes`` times (Hanrahan et al. 1991: refine against the current B).
    Each later pass re-examines every link for both reasons to split (form-factor uncertainty,
-   uncertain visibility: :meth:`core.refinement.Refiner.visibility_uncertainty`) and the pairs
-   an earlier pass dropped because no ray got through. With ``importance="camera"`` the later
+   visibility measured by rays but not proven) and the pairs an earlier pass dropped because
+   no ray got through. With ``importance="camera"`` the later
    passes weigh every error by the receiver's view importance (:mod:`core.importance`,
    :func:`_set_view_importance`).
 
@@ -129,17 +129,14 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             if view is not None:
                 threshold = _set_view_importance(ref, h, links, view, B, settings)
             # The two reasons refinement splits a pair, re-evaluated with the solved radiosity
-            # (and importance): form-factor uncertainty, and partial visibility of a link that
-            # could carry more than the threshold (a sun link accepted on a large floor element
-            # in pass 1 must be split once the camera says the floor matters).
+            # (and importance): form-factor uncertainty, and visibility that rays measured
+            # but did not prove, on a link whose unoccluded transfer exceeds the threshold (a
+            # sun link accepted on a large floor element in pass 1 must be split once the
+            # camera says the floor matters). Rays that disagreed would split such a link, so
+            # one whose rays agreed is measured again too (fresh rays, see Refiner.refine):
+            # what is kept does not depend on its own rays' verdict.
             scale = ref.transfer_scale(links.recv, links.src)
-            partial = scale * links.F * ref.visibility_uncertainty(links.V, ref.link_neff) \
-                > threshold
-            # A link whose rays all agreed is kept by its own rays' verdict where one that
-            # disagreed is split: measured again (fresh rays, see Refiner.refine) wherever a
-            # disagreement would now split it, so that what is kept does not depend on it.
-            partial |= (scale * links.F > threshold) & np.isfinite(ref.link_neff) \
-                & ((links.V <= 0) | (links.V >= 1))
+            partial = (scale * links.F > threshold) & np.isfinite(ref.link_neff)
             redo = ((scale * ref.link_dF > threshold) | partial) \
                 & (ref.splittable(links.recv) | ref.splittable(links.src))
             back_r, back_s = ref.revisit_dropped(threshold)

@@ -271,12 +271,11 @@ def test_dropped_pairs_come_back_for_every_reason_a_kept_link_would_be_split():
     ref.dropped_s = np.array([3, 3, 3])
     ref.dropped_F = np.array([0.5, 2.0, 0.5])
     ref.dropped_dF = np.array([2.0, 0.5, 0.5])
-    ref.dropped_neff = np.full(3, 16.0)
     r, s = ref.revisit_dropped(1.0)
     np.testing.assert_array_equal(r, [0, 1])
     np.testing.assert_array_equal(s, [3, 3])
     np.testing.assert_array_equal(ref.dropped_r, [2])
-    assert len(ref.dropped_F) == len(ref.dropped_dF) == len(ref.dropped_neff) == 1
+    assert len(ref.dropped_F) == len(ref.dropped_dF) == 1
 
 
 def cubes_behind_a_screen():
