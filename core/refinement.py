@@ -532,11 +532,17 @@ class Refiner:
         links = self.links
         rounds = 0
         h.projection                    # built once here, not raced for by the threads
+        examined = 0
+        growth = 1.0
         while len(recv):
             check_cancel(self.cancel)
             rounds += 1
             self.round = rounds
-            report(self.progress, "refine", min(0.95, 0.1 * rounds))
+            # Work done: pairs examined against those examined plus what the pending ones are
+            # expected to spawn, at the last round's rate of growth (at most 0.8: 5 pairs
+            # each), so the fraction moves with the work, not with the rounds.
+            expected = len(recv) / (1.0 - min(growth, 0.8))
+            report(self.progress, "refine", examined / (examined + expected))
             # Cluster self-links open into all pairs of children.
             selfl = recv == src
             if selfl.any():
@@ -556,6 +562,7 @@ class Refiner:
                 inherited_fv = np.concatenate([inherited_fv[~selfl], np.zeros(len(new_r), bool)])
                 continue
             F, dF, G = self._chunked(self.estimate, recv, src)
+            examined += len(recv)
             # A zero estimate with a positive bound (a cluster whose centre is behind the other
             # end) may still exchange light: keep it so that it is opened.
             live = (F > 0) | (dF > 0)
@@ -676,6 +683,7 @@ class Refiner:
             rr = np.concatenate([kr, r[split_src][os_]])
             ss = np.concatenate([s[~split_src][orr], ks_])
             ff_ = np.concatenate([fvi[~split_src][orr], fvi[split_src][os_]])
+            growth = len(rr) / max(len(recv), 1)
             recv, src, inherited_fv = rr, ss, ff_
         return rounds
 

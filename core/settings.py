@@ -171,6 +171,42 @@ def report(progress, phase: str, fraction: float) -> None:
         progress(phase, float(min(max(fraction, 0.0), 1.0)))
 
 
+class StagedProgress:
+    """One fraction over a job's stages that never goes back, for a ``progress(phase,
+    fraction)`` callback.
+
+    ``weights`` lists (stage, weight) in the order the stages run, each weight a rough share
+    of the job's time. :meth:`stage` gives the callback one stage reports its own 0..1 to; that
+    is mapped into the stage's share of the whole, and ``progress`` receives the stage's label
+    (with the sub-step a stage names, when it is not the stage itself) and the job's fraction
+    so far, which is never less than before (a stage's own estimate may be revised down).
+    """
+
+    def __init__(self, progress, weights, labels=None):
+        self.progress = progress
+        total = float(sum(w for _, w in weights)) or 1.0
+        self.start, self.share, acc = {}, {}, 0.0
+        for name, w in weights:
+            self.start[name], self.share[name] = acc / total, w / total
+            acc += w
+        self.labels = dict(labels or {})
+        self.done = 0.0
+
+    def stage(self, name):
+        label = self.labels.get(name, name)
+
+        def callback(sub, fraction):
+            f = self.start[name] + self.share[name] * min(max(float(fraction), 0.0), 1.0)
+            self.done = max(self.done, f)
+            text = label if not sub or label.startswith(sub) else f"{label} {sub}"
+            report(self.progress, text, self.done)
+        return callback
+
+    def finish(self, label):
+        self.done = 1.0
+        report(self.progress, label, 1.0)
+
+
 def check_cancel(cancel) -> None:
     """Raise :class:`Cancelled` if ``cancel`` (anything with ``is_set()``) is set."""
     if cancel is not None and cancel.is_set():

@@ -32,7 +32,7 @@ from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hie
                         Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
 from .scene import Scene, SceneError
-from .settings import SolverSettings, check_cancel, in_order, report, worker_threads
+from .settings import SolverSettings, StagedProgress, check_cancel, in_order, report, worker_threads
 from .visibility import RayCaster
 from .importance import ViewImportance
 from .process_memory import peak_resident_mb
@@ -99,6 +99,10 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     if view is not None:
         # The first pass only has to find where the light goes; the camera's passes refine.
         threshold *= CAMERA_FIRST_PASS_COARSENING
+    # Refining for the camera needs a solved pass to weigh by: at least two passes.
+    passes = max(settings.refine_passes, 2 if view is not None else 1)
+    staged = _global_pass_progress(progress, passes)
+    staged.stage("hierarchy")("", 1.0)
     # First pass: non-emitting sources have no radiosity yet, so links between them would all
     # be accepted at the coarsest level. Guess their radiosity as reflected ambient light
     # (Cohen et al. 1988): the scene's power spread over its area, reflected 1/(1 - rho) times.
@@ -117,8 +121,6 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     seconds["refine"] = 0.0
     seconds["solve"] = 0.0
     coverage_rays = 0
-    # Refining for the camera needs a solved pass to weigh by: at least two passes.
-    passes = max(settings.refine_passes, 2 if view is not None else 1)
     ref.image_radiosity = 0.0
     for p in range(passes):
         t = time.perf_counter()
@@ -150,6 +152,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             ref.link_neff = ref.link_neff[keep]
         else:
             cand_fv = np.zeros(len(cand_r), bool)
+        ref.progress = staged.stage(f"refine {p}")
         if len(cand_r):
             ref.refine(cand_r, cand_s, cand_fv, threshold)
         seconds["refine"] += time.perf_counter() - t
@@ -161,14 +164,17 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         # rows at 1 (escape = 1 means "unknown, never scale up").
         last = p == passes - 1
         dark = None
+        iterate_progress = staged.stage(f"iterate {p}")
         if last:
+            iterate_progress("coverage", 0.0)
             escape, dark = _escape_fraction(h, caster, settings)
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         else:
             escape = np.ones(nd.n)
         B, H, H_down, iterations_p, residual, row_warn, row_correction = _iterate(
-            h, links, fixed, settings, progress, cancel, B, escape, dark)
+            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark)
         iterations += iterations_p
+        check_cancel(cancel)
         last_row_warnings = row_warn
         seconds["solve"] += time.perf_counter() - t
         peak["solve"] = peak_resident_mb()
@@ -184,8 +190,33 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         "min_element_area": float(ref.min_area)}
     sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),
                    _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners)
-    report(progress, "solve", 1.0)
+    staged.finish("done")
     return sol
+
+
+def _global_pass_progress(progress, passes):
+    """The global pass's stages on one bar (:class:`core.settings.StagedProgress`): the
+    hierarchy, then per pass its refinement and iteration. The weights are rough shares of the
+    time (the later passes refine for the camera and hold most links; the last pass measures
+    hemisphere coverage too)."""
+    weights, labels = [("hierarchy", 0.02)], {"hierarchy": "hierarchy"}
+    for p in range(passes):
+        of = f" (pass {p + 1} of {passes})" if passes > 1 else ""
+        weights += [(f"refine {p}", 1.0 if p == 0 else 2.0),
+                    (f"iterate {p}", 0.35 if p == passes - 1 else 0.15)]
+        labels[f"refine {p}"] = "refine" + of
+        labels[f"iterate {p}"] = "iterate" + of
+    return StagedProgress(progress, weights, labels)
+
+
+def _iteration_progress(it, residual, first, tolerance, max_iterations):
+    """An iteration's progress: how far the remaining-error bound has come down from its first
+    finite value towards the tolerance, in logarithms (it falls geometrically), or the share of
+    Max Iterations used, whichever is further."""
+    f = it / max(max_iterations, 1)
+    if np.isfinite(residual) and np.isfinite(first) and first > tolerance > 0 and residual > 0:
+        f = max(f, np.log(first / residual) / np.log(first / tolerance))
+    return min(f, 0.99)
 
 
 def leaf_transfer(solution, leaves, links):
@@ -510,9 +541,10 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     far = leaf & (np.abs(scale - 1) > 0.05)
     if far.any():
         warnings.append(
-            f"the links of {int(far.sum())} of {int(leaf.sum())} surface elements cover their "
-            f"view of the scene {np.abs(scale[far] - 1).max():.0%} off at worst, and their "
-            f"light was scaled to fit: a smaller Refinement Tolerance makes the links finer")
+            f"the links of {int(far.sum()):,} of {int(leaf.sum()):,} surface elements cover "
+            f"their view of the scene {np.abs(scale[far] - 1).max():.0%} off at worst, and "
+            f"their light was scaled to fit (their indirect light may be off by as much): a "
+            f"smaller Refinement Tolerance makes the links finer")
     # Irradiance from lamps and the sky is constant over the iterations.
     H_prim = transport_p.gather(fixed_B[sp])
     H_prim_down = transport_p.deliver(fixed_B[sp])
@@ -531,17 +563,18 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     aw = area[leaf]
     # The iteration operator is non-negative, so its max-norm is its largest row sum times that
     # leaf's own reflectance (not the scene's largest reflectance times the largest row: open
-    # rows above 1 are allowed where rho * row stays below MAX_CONTRACTION, and that product
-    # falsely warned "may not converge" on every shared scene).
+    # rows above 1 are allowed where rho * row stays below MAX_CONTRACTION).
     contraction = float(np.max(rho[leaf].max(axis=1) * scale[leaf] * row[leaf], initial=0.0))
-    residual = np.inf
+    residual = first_residual = np.inf
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
     rates, last_change = [], None
     for it in range(1, settings.max_iterations + 1):
         if it % 8 == 0:
             check_cancel(cancel)
-            report(progress, "solve", min(0.99, it / max(settings.max_iterations, 1)))
+            report(progress, "", _iteration_progress(it, residual, first_residual,
+                                                     settings.iteration_tolerance,
+                                                     settings.max_iterations))
         Bs = B
         Bl = Bs[ss]
         if len(from_cl):
@@ -585,11 +618,18 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
                        (change_max * q_max / (1 - q_max) if q_max > 0 else change_max)
                        / MAX_NORM_FACTOR)
         prev = cur.copy()
+        if not np.isfinite(first_residual) and np.isfinite(residual):
+            first_residual = residual
         if residual < settings.iteration_tolerance:
             break
-    if contraction >= 1:
-        warnings.append("the iteration may not converge: a reflectance times a form-factor row "
-                        "sum reaches 1")
+    if residual >= settings.iteration_tolerance:
+        # (where the row bound proves nothing, the observed decay stands for it: a pass that
+        # met the tolerance by that bound converged, and says nothing)
+        warnings.append(
+            f"the iteration stopped at Max Iterations ({settings.max_iterations:,}) with its "
+            f"remaining error estimated at {residual:.1e} of the mean radiosity, above the "
+            f"Iteration Tolerance ({settings.iteration_tolerance:.0e}): light of many bounces "
+            f"may be missing; raise Max Iterations")
     return B, H + H_prim, H_down, it, float(residual), warnings, row_correction
 
 

@@ -8,6 +8,7 @@ cancelled). Progress goes to stdout, errors to stderr. It calls the same service
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import bpy
@@ -40,6 +41,37 @@ def _thread_count(text) -> int:
     return n
 
 
+def _at_least(low, kind=int, what=""):
+    """An argparse type: a number of ``kind`` >= ``low``; the error names the bound (argparse
+    puts the option's name in front)."""
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"invalid {kind.__name__} value: {text!r}") from None
+        if not v >= low or v != v:
+            raise argparse.ArgumentTypeError(f"must be {what or low} or more, got {text}")
+        return v
+    parse.__name__ = kind.__name__          # argparse's "invalid <type> value" wording
+    return parse
+
+
+def _positive(text):
+    """A float above 0 (tolerances, areas, budgets)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid float value: {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a number above 0, got {text}")
+    return v
+
+
+#: Image suffixes ``--output`` may end in: then it names the file, not the folder.
+_IMAGE_SUFFIXES = {".exr": "write_exr", ".png": "write_png"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="blender -b FILE.blend -c radiosity",
                 description="Hierarchical radiosity: solve, render, or bake a .blend headless.",
@@ -57,26 +89,28 @@ def build_parser() -> argparse.ArgumentParser:
                         "scene's Render > Performance > Threads)")
     g = p.add_argument_group("local pass")
     g.add_argument("--method", choices=["A", "A_SMOOTH", "B", "C", "D", "E", "F"])
-    g.add_argument("--rays", type=int, help="rays per point (E, F) or per link (C, D)")
+    g.add_argument("--rays", type=_at_least(1), help="rays per point (E, F) or per link (C, D)")
     g.add_argument("--ray-allocation", choices=("contribution", "uncertainty"),
                    help="how E and F share their rays among the links: by contribution (the "
                    "paper) or by contribution times the visibility's uncertainty, which also "
                    "shares them over the points (--rays is then their mean)")
-    g.add_argument("--spp", type=int, dest="samples_per_pixel", help="samples per pixel")
-    g.add_argument("--seed", type=int)
+    g.add_argument("--spp", type=_at_least(1), dest="samples_per_pixel",
+                   help="samples per pixel")
+    g.add_argument("--seed", type=_at_least(0))
     g = p.add_argument_group("global pass")
-    g.add_argument("--refine-tolerance", type=float)
-    g.add_argument("--min-element-area", type=float)
+    g.add_argument("--refine-tolerance", type=_positive)
+    g.add_argument("--min-element-area", type=_positive)
     g.add_argument("--refine-for", dest="importance", choices=("camera", "scene"),
                    help="refine for the camera's view or the whole scene (default: the "
                    "scene's setting; Automatic is the camera for renders, the scene for bakes)")
-    g.add_argument("--visibility-rays", type=int)
-    g.add_argument("--iteration-tolerance", type=float)
-    g.add_argument("--memory-budget-mb", type=float)
+    g.add_argument("--visibility-rays", type=_at_least(1))
+    g.add_argument("--iteration-tolerance", type=_positive)
+    g.add_argument("--memory-budget-mb", type=_positive)
     g.add_argument("--no-cache", action="store_true", help="do not read or write the solution "
                    "cache file (memory only)")
     g = p.add_argument_group("output")
-    g.add_argument("--output", help="output folder (default: the scene's Output Folder)")
+    g.add_argument("--output", help="output folder (default: the scene's Output Folder), or "
+                   "an image file ending in .exr or .png: then only that file is written")
     g.add_argument("--name", help="rendered image file name without extension")
     g.add_argument("--png", action="store_true", help="also write a PNG (view transform)")
     g.add_argument("--no-exr", action="store_true", help="do not write the EXR")
@@ -84,7 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--objects", nargs="+", metavar="NAME",
                    help="objects to bake (default: vertex: every rendered mesh; lightmaps: the "
                         "objects with Bake Lightmap enabled)")
-    g.add_argument("--lightmap-resolution", type=int, help="override every lightmap's size")
+    g.add_argument("--lightmap-resolution", type=_at_least(1),
+                   help="override every lightmap's size")
     g.add_argument("--create-uv", action="store_true", help="create a 'Lightmap' UV map with "
                    "Lightmap Pack on objects that have none")
     g.add_argument("--lightmap-hdr", action="store_true", help="also save lightmaps as .hdr")
@@ -110,6 +145,14 @@ def _overrides(a) -> dict:
         ov["write_png"] = True
     if a.no_exr:
         ov["write_exr"] = False
+    suffix = os.path.splitext(a.output or "")[1].lower()
+    if suffix in _IMAGE_SUFFIXES and a.command == "render":
+        # `--output out/frame.png` names the file: its folder, its name, and only that format
+        folder, file = os.path.split(a.output)
+        ov["output_dir"] = folder or "."
+        ov["output_name"] = os.path.splitext(file)[0]
+        ov["write_exr"] = ov["write_png"] = False
+        ov[_IMAGE_SUFFIXES[suffix]] = True
     if a.no_cache:
         ov["cache_to_file"] = False
     if a.lightmap_hdr:
@@ -137,6 +180,11 @@ def main(argv) -> int:
         return 2
     except SystemExit as e:            # --help inside a sub-command
         return int(e.code or 0)
+    if a.output and a.command != "render" \
+            and os.path.splitext(a.output)[1].lower() in _IMAGE_SUFFIXES:
+        print(f"radiosity: error: --output {a.output} names an image file, but {a.command} "
+              f"writes several files: give --output a folder", file=sys.stderr)
+        return 2
     scene = bpy.data.scenes.get(a.scene) if a.scene else bpy.context.scene
     if scene is None:
         print(f"radiosity: error: no scene named {a.scene!r}", file=sys.stderr)

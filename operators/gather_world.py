@@ -15,9 +15,11 @@ Each pixel is the box-filtered mean radiance over its (u, v) cell.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import shutil
+import sys
 import tempfile
 
 import numpy as np
@@ -90,6 +92,29 @@ def _read_exr(path):
             bpy.data.images.remove(img)
 
 
+@contextlib.contextmanager
+def _renderer_log_silenced():
+    """Send what Blender's renderer prints to file descriptor 1 ('Fra:1 Mem:...' per update,
+    'Saved: ...', 'Time: ...') to the null device while it runs. A world capture is a step of
+    gathering, not a render the user asked for, and its 40-odd log lines would bury the
+    extension's own progress in the console. Errors still reach the user: a failed render
+    raises in Python. Where descriptor 1 cannot be redirected, nothing is silenced."""
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):
+        yield
+        return
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
 def render_world_map(world, resolution=64, samples=WORLD_SAMPLES) -> np.ndarray:
     """Render ``world`` into an (resolution//2, resolution, 3) equirectangular radiance map."""
     import bpy
@@ -147,7 +172,8 @@ def render_world_map(world, resolution=64, samples=WORLD_SAMPLES) -> np.ndarray:
         # The user's last render is safe: Render Result shows the render of the scene it is
         # looked at from (each scene keeps its own), and no render slot is touched (measured:
         # ``test_world_render_keeps_the_users_render_result``).
-        bpy.ops.render.render(write_still=True, scene=scene.name)
+        with _renderer_log_silenced():
+            bpy.ops.render.render(write_still=True, scene=scene.name)
         img = _read_exr(r.filepath)
     finally:
         if not had_render_result and "Render Result" in bpy.data.images:

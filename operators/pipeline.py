@@ -187,6 +187,20 @@ def bake_skip_reason(ob, gathered: set, writes_mesh: bool) -> Optional[str]:
     return None
 
 
+def check_output_files(folder: str, name: str, suffixes) -> None:
+    """SceneError if an image the run would write is a folder or a read-only file, checked
+    before any work, like the folder itself."""
+    from ..core.scene import SceneError
+    for suffix in suffixes:
+        path = os.path.join(folder, name + suffix)
+        if os.path.isdir(path):
+            raise SceneError(f"cannot write the image {path}: a folder has that name (change "
+                             f"Output > Image Name, or remove the folder)")
+        if os.path.exists(path) and not os.access(path, os.W_OK):
+            raise SceneError(f"cannot overwrite the image {path}: it is read-only (change "
+                             f"Output > Image Name, or make the file writable)")
+
+
 def check_output_folder(path: str) -> None:
     """SceneError unless the folder ``path`` exists and is writable or can be made, checked
     before any work (a run must not end in a failed write). A folder made for the check is
@@ -279,6 +293,10 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     if writes:                          # only runs that write files resolve (and warn about) it
         prep.output_dir = os.path.abspath(out) if out else output_folder(props, warnings)
         check_output_folder(prep.output_dir)
+        if prep.renders:
+            check_output_files(prep.output_dir, prep.output_name,
+                               [x for x, on in ((".exr", prep.write_exr), (".png", prep.write_png))
+                                if on])
 
     if prep.renders:
         if core_scene.camera is None:
@@ -492,7 +510,8 @@ def summarize(prep: Prepared, res: Result) -> dict:
            "samples_per_pixel": prep.local.samples_per_pixel,
            "threads": worker_threads(getattr(prep.local, "threads", 0)),
            "polygons": prep.core_scene.n_polygons,
-           "elements": st.get("elements"), "links": links, "rays": st.get("rays"),
+           "elements": st.get("elements"), "leaf_elements": st.get("leaf_elements"),
+           "links": links, "rays": st.get("rays"),
            "iterations": st.get("iterations"), "residual": st.get("residual"),
            "converged": st.get("converged"),
            "solver_seconds": st.get("seconds"),
@@ -600,14 +619,19 @@ def run(context, scene, operation: str, *, objects=None, overrides=None, progres
     return apply(context, prep, res)
 
 
+_SOLUTION_WORDS = {"solved": "solved now", "memory": "solution reused from memory",
+                   "file": "solution read from the cache file"}
+
+
 def format_summary(stats: dict) -> str:
     """One line for reports and the console."""
     parts = [stats.get("operation", "").replace("_", " ")]
-    if stats.get("elements") is not None:
-        parts.append(f"{stats['elements']:,} elements")
+    # Surface elements are the leaves, as the solver's warnings count them.
+    if stats.get("leaf_elements") is not None:
+        parts.append(f"{stats['leaf_elements']:,} surface elements")
     if stats.get("links") is not None:
         parts.append(f"{stats['links']:,} links")
-    parts.append(f"solution {stats.get('solution')}")
+    parts.append(_SOLUTION_WORDS.get(stats.get("solution"), f"solution {stats.get('solution')}"))
     if stats.get("rays_per_pixel") is not None:
         parts.append(f"{stats['rays_per_pixel']:.1f} rays/pixel")
     if stats.get("points") is not None:

@@ -309,12 +309,12 @@ def test_absurd_overrides_are_clear_errors(ext, room, tmp_path, override, expect
 
 
 @pytest.mark.parametrize("args, expect", [
-    (["render", "--rays", "0"], "at least 1 ray"),
-    (["render", "--visibility-rays", "-1"], "visibility rays"),
-    (["render", "--min-element-area", "-0.5"], "minimum element"),
-    (["render", "--spp", "0"], "samples per pixel"),
-    (["bake-lightmaps", "--lightmap-resolution", "0"], "resolution"),
-    (["bake-lightmaps", "--lightmap-resolution", "-8"], "resolution"),
+    (["render", "--rays", "0"], "argument --rays: must be 1 or more"),
+    (["render", "--visibility-rays", "-1"], "argument --visibility-rays: must be 1 or more"),
+    (["render", "--min-element-area", "-0.5"], "argument --min-element-area: must be a number"),
+    (["render", "--spp", "0"], "argument --spp: must be 1 or more"),
+    (["bake-lightmaps", "--lightmap-resolution", "0"], "argument --lightmap-resolution"),
+    (["bake-lightmaps", "--lightmap-resolution", "-8"], "argument --lightmap-resolution"),
 ])
 def test_absurd_cli_options_exit_1_with_a_message(ext, room, tmp_path, capsys, args, expect):
     needs_module(ext, "operators.gather", "core.solver", "core.render", "core.bake")
@@ -323,7 +323,7 @@ def test_absurd_cli_options_exit_1_with_a_message(ext, room, tmp_path, capsys, a
     code = cli.main(args + ["--output", str(tmp_path / "cli")])
     captured = capsys.readouterr()
     assert code in (1, 2), (code, captured.err)
-    assert expect in captured.err.lower(), captured.err
+    assert expect in captured.err, captured.err
     assert "Traceback" not in captured.out + captured.err, captured.err
     assert blend_state() == before
     assert files_in(tmp_path / "cli") == []

@@ -70,9 +70,40 @@ def test_bad_input_exits_1_with_message(cli, ext, empty_scene, capsys):
 
 def test_negative_seed_exits_1_with_message(cli, ext, saved_room, capsys):
     needs_module(ext, "operators.gather", "core.solver")
-    assert cli(["render", "--seed", "-1"]) == 1
+    assert cli(["render", "--seed", "-1"]) == 2
     err = capsys.readouterr().err
-    assert "seed must be 0 or more" in err and "Traceback" not in err
+    assert "argument --seed: must be 0 or more, got -1" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--rays", "-5"], "argument --rays: must be 1 or more, got -5"),
+    (["--spp", "0"], "argument --spp: must be 1 or more, got 0"),
+    (["--visibility-rays", "0"], "argument --visibility-rays: must be 1 or more, got 0"),
+    (["--refine-tolerance", "0"], "argument --refine-tolerance: must be a number above 0, got 0"),
+    (["--memory-budget-mb", "nan"], "argument --memory-budget-mb: must be a number above 0"),
+    (["--lightmap-resolution", "x"], "argument --lightmap-resolution: invalid int value: 'x'"),
+])
+def test_a_bad_number_is_answered_with_the_option_that_takes_it(cli, args, said, capsys):
+    assert cli(["render", *args]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err
+
+
+def test_output_may_name_the_image_file(cli):
+    mod = ext_module("operators.cli")
+    ov = mod._overrides(mod.build_parser().parse_args(["render", "--output", "out/shot.png"]))
+    assert (ov["output_dir"], ov["output_name"]) == ("out", "shot")
+    assert ov["write_png"] and not ov["write_exr"]
+    ov = mod._overrides(mod.build_parser().parse_args(["render", "--output", "shot.EXR"]))
+    assert (ov["output_dir"], ov["output_name"], ov["write_exr"], ov["write_png"]) == \
+        (".", "shot", True, False)
+    ov = mod._overrides(mod.build_parser().parse_args(["render", "--output", "out/frames"]))
+    assert ov["output_dir"] == "out/frames" and "output_name" not in ov
+
+
+def test_a_bake_given_an_image_file_as_output_asks_for_a_folder(cli, capsys):
+    assert cli(["bake-lightmaps", "--output", "maps.png"]) == 2
+    assert "give --output a folder" in capsys.readouterr().err
 
 
 def test_solve(cli, ext, saved_room, capsys):
@@ -80,11 +111,11 @@ def test_solve(cli, ext, saved_room, capsys):
     cache = ext_module("operators.cache")
     assert cli(["solve", "--visibility-rays", "2"]) == 0
     out = capsys.readouterr().out
-    assert "solution solved" in out and "elements" in out
+    assert "solved now" in out and "surface elements" in out
     assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 1
     # --refine-for reaches the solver: the whole scene is another solution than the camera's
     assert cli(["solve", "--visibility-rays", "2", "--refine-for", "scene"]) == 0
-    assert "solution solved" in capsys.readouterr().out
+    assert "solved now" in capsys.readouterr().out
     assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 2
     assert cli(["solve", "--refine-for", "view"]) == 2
     assert "invalid choice: 'view'" in capsys.readouterr().err
@@ -142,3 +173,12 @@ def test_bake_lightmaps_writes_exr(cli, ext, saved_room, tmp_path, capsys):
     assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8",
                 "--create-uv"]) == 0
     assert (out_dir / "lightmaps" / "Light.exr").is_file()
+
+
+def test_an_image_path_that_is_a_folder_is_refused_before_any_work(cli, saved_room, tmp_path,
+                                                                    capsys):
+    (tmp_path / "shot.png").mkdir()
+    assert cli(["render", "--output", str(tmp_path / "shot.png")]) == 1
+    captured = capsys.readouterr()
+    assert "a folder has that name" in captured.err and "Traceback" not in captured.err
+    assert "refine" not in captured.out                    # refused before the solve

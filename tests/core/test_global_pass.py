@@ -103,8 +103,18 @@ def test_stopping_rule_bounds_the_error_at_every_leaf(monkeypatch, mirror):
     assert mean_err < 2 * tol
     assert worst < 2 * solver.MAX_NORM_FACTOR * tol, worst
     assert sol.stats["converged"]
-    warned = any("may not converge" in w for w in sol.stats["warnings"])
-    assert warned == mirror, sol.stats["warnings"]
+    # converged by either bound: nothing to warn about
+    assert not any("iteration" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
+
+
+def test_an_iteration_stopped_by_its_limit_says_so_and_what_to_raise():
+    """Two iterations cannot meet a 1e-6 tolerance on the Cornell box: the solution says it
+    did not converge, and the warning names the setting that would let it."""
+    sol = solver.solve(scenes.cornell_box(), SolverSettings(refine_tolerance=3e-2, max_iterations=2,
+                                                            iteration_tolerance=1e-6))
+    assert not sol.stats["converged"]
+    said = [w for w in sol.stats["warnings"] if "iteration" in w]
+    assert len(said) == 1 and "raise Max Iterations" in said[0], sol.stats["warnings"]
 
 
 def test_stopping_rule_sees_an_error_confined_to_a_small_area(monkeypatch):
@@ -744,3 +754,21 @@ def test_row_caps_keep_every_leaf_contracting():
     # closed (every ray of the side met a radiating surface): normalised to the hemisphere
     _, normalised, _ = solver._row_scales(Rows(rows), np.ones(5, bool), rho, np.ones(5))
     np.testing.assert_allclose(row * normalised, [0.8, 1.0, 1.0, 1.0, 1.0])
+
+
+def test_progress_of_a_camera_solve_moves_one_way_and_names_each_pass():
+    """The global pass reports one fraction that never goes back, over both passes of a
+    camera solve, and each report says which stage and pass it is in."""
+    seen = []
+    solver.solve(scenes.cornell_box(), SolverSettings(importance="camera"),
+                 progress=lambda phase, f: seen.append((phase, f)))
+    fractions = [f for _, f in seen]
+    assert all(b >= a for a, b in zip(fractions, fractions[1:])), seen
+    assert fractions[-1] == 1.0 and fractions[0] == 0.0
+    stages = list(dict.fromkeys(p for p, _ in seen))
+    assert stages.index("refine (pass 1 of 2)") < stages.index("iterate (pass 1 of 2)") \
+        < stages.index("refine (pass 2 of 2)") < stages.index("iterate (pass 2 of 2) coverage"), \
+        stages
+    # refinement's own reports advance with its work within the pass, not in fixed steps
+    first = [f for p, f in seen if p == "refine (pass 1 of 2)"]
+    assert len(set(first)) >= 4, first
