@@ -76,6 +76,57 @@ def _unit(v):
     return v / np.where(n > 0, n, 1.0)[..., None]
 
 
+# Component-major helpers: vectors as (3, N) arrays whose rows x, y, z are contiguous, so that
+# every product is one pass over contiguous memory (an einsum or np.cross over (N, 3) rows
+# costs 2-10x more; these run for every visibility ray of the global pass).
+def _dot_c(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross_c(a, b):
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
+def _unit_c(v):
+    n = np.sqrt(_dot_c(v, v))
+    return v / np.where(n > 0, n, 1.0)
+
+
+def _triangle_solid_angle_c(a, b, c):
+    """:func:`core.geometry.triangle_solid_angle` of component-major corners (3, N)."""
+    la, lb, lc = np.sqrt(_dot_c(a, a)), np.sqrt(_dot_c(b, b)), np.sqrt(_dot_c(c, c))
+    num = np.abs(_dot_c(a, _cross_c(b, c)))
+    den = la * lb * lc + _dot_c(a, b) * lc + _dot_c(a, c) * lb + _dot_c(b, c) * la
+    return 2.0 * np.arctan2(num, den)
+
+
+def _spherical_triangle_c(a, b, c, u, v):
+    """:func:`spherical_triangle_directions` on component-major unit corners (3, N)."""
+    cb, cc = _dot_c(a, c), _dot_c(a, b)
+
+    def corner(p, q, r):
+        # the angle at p between the great circles through q and through r
+        return np.arccos(np.clip(_dot_c(_unit_c(q - _dot_c(q, p) * p),
+                                        _unit_c(r - _dot_c(r, p) * p)), -1.0, 1.0))
+    alpha, beta, gamma = corner(a, b, c), corner(b, c, a), corner(c, a, b)
+    area = np.maximum(alpha + beta + gamma - np.pi, 0.0)
+    part = u * area
+    s, t = np.sin(part - alpha), np.cos(part - alpha)
+    sin_a, cos_a = np.sin(alpha), np.cos(alpha)
+    uu = t - cos_a
+    vv = s + sin_a * cc
+    den = (vv * s + uu * t) * sin_a
+    ok = np.abs(den) > 0
+    q = np.where(ok, ((vv * t - uu * s) * cos_a - vv) / np.where(ok, den, 1.0), 1.0)
+    q = np.clip(q, -1.0, 1.0)
+    c_hat = q * a + np.sqrt(np.maximum(1 - q * q, 0.0)) * _unit_c(c - cb * a)
+    cos_b = _dot_c(c_hat, b)
+    z = np.clip(1.0 - v * (1.0 - cos_b), -1.0, 1.0)
+    d = z * b + np.sqrt(np.maximum(1 - z * z, 0.0)) * _unit_c(c_hat - cos_b * b)
+    return _unit_c(d)
+
+
 def spherical_triangle_directions(a, b, c, u, v):
     """Unit directions (..., 3) distributed uniformly in solid angle over the spherical triangles
     with unit corners a, b, c (..., 3), from uniform numbers u, v (...) in [0, 1) (Arvo,
@@ -86,25 +137,11 @@ def spherical_triangle_directions(a, b, c, u, v):
     weighted by the receiving cosine has a bounded weight however close the two are, where a
     point uniform on the polygon's area has the unbounded kernel cos cos / r^2. Triangles must be
     proper (solid angle > 0, each side < pi); callers give the tiny ones area samples."""
-    ca, cb, cc = (np.einsum("...k,...k->...", x, y) for x, y in ((b, c), (a, c), (a, b)))
-    # the angles at the corners, between the great circles through them
-    def corner(p, q, r):
-        return np.arccos(np.clip(np.einsum("...k,...k->...", _unit(q - np.einsum("...k,...k->...", q, p)[..., None] * p),
-                                           _unit(r - np.einsum("...k,...k->...", r, p)[..., None] * p)), -1.0, 1.0))
-    alpha, beta, gamma = corner(a, b, c), corner(b, c, a), corner(c, a, b)
-    area = np.maximum(alpha + beta + gamma - np.pi, 0.0)
-    part = u * area
-    s, t = np.sin(part - alpha), np.cos(part - alpha)
-    uu = t - np.cos(alpha)
-    vv = s + np.sin(alpha) * cc
-    den = (vv * s + uu * t) * np.sin(alpha)
-    q = np.where(np.abs(den) > 0, ((vv * t - uu * s) * np.cos(alpha) - vv) / np.where(np.abs(den) > 0, den, 1.0), 1.0)
-    q = np.clip(q, -1.0, 1.0)
-    c_hat = q[..., None] * a + np.sqrt(np.maximum(1 - q * q, 0.0))[..., None] * _unit(c - cb[..., None] * a)
-    z = np.clip(1.0 - v * (1.0 - np.einsum("...k,...k->...", c_hat, b)), -1.0, 1.0)
-    d = z[..., None] * b + np.sqrt(np.maximum(1 - z * z, 0.0))[..., None] * _unit(
-        c_hat - np.einsum("...k,...k->...", c_hat, b)[..., None] * b)
-    return _unit(d)
+    shape = np.shape(u)
+    a, b, c = (np.ascontiguousarray(np.moveaxis(np.asarray(x, np.float64), -1, 0)).reshape(3, -1)
+               for x in (a, b, c))
+    d = _spherical_triangle_c(a, b, c, np.ravel(u), np.ravel(v))
+    return np.moveaxis(d.reshape((3,) + shape), 0, -1)
 
 
 #: Below this solid angle (sr) a polygon is sampled by area: its directions are then uniform in
@@ -131,27 +168,31 @@ def polygon_solid_angle_samples(x, normals, verts, nverts, poly_normals, u, v):
         mean of ``w / pi`` over directions uniform in the solid angle omega is the point's form
         factor to the polygon, and ``sum w V / sum w`` the share of it that the rays find open.
     """
-    r = verts - x[:, None, :]
+    xc = np.ascontiguousarray(np.asarray(x, np.float64).T)                 # (3, N)
+    r = np.asarray(verts, np.float64).transpose(1, 2, 0) - xc[None]        # (4, 3, N)
     quad = np.asarray(nverts) == 4
-    om1 = triangle_solid_angle(r[:, 0], r[:, 1], r[:, 2])
-    om2 = np.where(quad, triangle_solid_angle(r[:, 0], r[:, 2], r[:, 3]), 0.0)
+    om1 = _triangle_solid_angle_c(r[0], r[1], r[2])
+    om2 = np.where(quad, _triangle_solid_angle_c(r[0], r[2], r[3]), 0.0)
     om = om1 + om2
     first = u * np.where(om > 0, om, 1.0) < om1
     uu = np.where(first, u * om / np.where(om1 > 0, om1, 1.0),
                   (u * om - om1) / np.where(om2 > 0, om2, 1.0))
     uu = np.clip(uu, 0.0, 1.0 - 1e-12)
-    b = np.where(first[:, None], r[:, 1], r[:, 2])
-    c = np.where(first[:, None], r[:, 2], r[:, 3])
-    d = spherical_triangle_directions(_unit(r[:, 0]), _unit(b), _unit(c), uu, v)
-    height = -np.einsum("ij,ij->i", r[:, 0], poly_normals)           # x in front of the plane
-    along = -np.einsum("ij,ij->i", d, poly_normals)
-    y = x + d * (height / np.where(along > 0, along, 1.0))[:, None]
+    b = np.where(first, r[1], r[2])
+    c = np.where(first, r[2], r[3])
+    d = _spherical_triangle_c(_unit_c(r[0]), _unit_c(b), _unit_c(c), uu, np.asarray(v))
+    pn = np.ascontiguousarray(np.asarray(poly_normals, np.float64).T)
+    height = -_dot_c(r[0], pn)                                            # x in front of the plane
+    along = -_dot_c(d, pn)
+    y = xc + d * (height / np.where(along > 0, along, 1.0))
     small = om < SMALL_SOLID_ANGLE
     if small.any():
-        y[small] = points_on_polygons(verts[small], np.asarray(nverts)[small], u[small], v[small])
-        d[small] = _unit(y[small] - x[small])
-    w = om * np.maximum(np.einsum("ij,ij->i", normals, d), 0.0)
-    return y, np.where(((height > 0) & (along > 0)) | (small & (height > 0)), w, 0.0)
+        ys = points_on_polygons(verts[small], np.asarray(nverts)[small], u[small], v[small]).T
+        y[:, small] = ys
+        d[:, small] = _unit_c(ys - xc[:, small])
+    w = om * np.maximum(_dot_c(np.ascontiguousarray(np.asarray(normals, np.float64).T), d), 0.0)
+    return (np.ascontiguousarray(y.T),
+            np.where(((height > 0) & (along > 0)) | (small & (height > 0)), w, 0.0))
 
 
 def pick_by_area(rng, cum_area, starts, ends, count):
