@@ -50,8 +50,8 @@ BYTES_PER_LINK = 64
 PRIMARY_CLUSTER_SHARE = 1e-3
 
 #: Shaft-culling search budgets (nodes overlapping a shaft at one step) for links from primary
-#: sources and for the others. The others had 4: on cornell_sphere that proved none of the
-#: 16k links between surfaces empty (8: 50 %, 16: 65 %), and every link left unproven takes
+#: sources and for the others. A budget of 4 proves none of cornell_sphere's 16k links
+#: between surfaces empty (8: 50 %, 16: 65 %), and every link left unproven takes
 #: rays of E and F's budget away from the partly visible ones (F32's noise in 4 x 4 blocks
 #: 0.46 % of the mean with 4, 0.40 % with 8 or 16). The search is paid in the global pass:
 #: the benchmark's 1k-polygon procedural room solved in 26 s with 4, 34 s with 8, 56 s with 16.

@@ -13,9 +13,9 @@ Coverage and shading are decoupled
    saw something else* (an edge that runs close to a pixel border is missed by the pixel's own
    samples but not by its neighbours'). Keys that differ only across a *smooth seam* (two
    facets of one smooth-shaded surface, or two coplanar flat polygons of one surface,
-   :func:`smooth_seams`) do not make an edge: the shading is continuous there (a smooth sphere's
-   facets cost the edge pass 40 % of its pixels before; on roomfront the coplanar seams were
-   25 % of its edge pixels), and a pixel whose samples saw three keys or more always is one.
+   :func:`smooth_seams`) do not make an edge: the shading is continuous there (counted as
+   edges, a smooth sphere's facets would be 40 % of its edge pixels, roomfront's coplanar seams
+   25 %), and a pixel whose samples saw three keys or more always is one.
    A pixel across a seam is shaded at its centre, on the polygon its centre's ray hits. Edge
    pixels are resampled with :data:`EDGE_SAMPLES` rays.
    Each (pixel, key) pair is a *group*. Its share of the pixel is, where possible, **exact**: the

@@ -79,7 +79,7 @@ class RadiositySettings(bpy.types.PropertyGroup):
                 "is then their mean): fewer rays to links every global-pass ray passed and to "
                 "pixels in the open, more in penumbrae. Less noise for the same rays")),
         # The panel's default is not the core's (LocalPassSettings keeps the paper's eq. 5,
-        # E and F as the paper defines them): at equal rays it had 0.4-0.6x the paper's 4x4
+        # E and F as the paper defines them): at equal rays it has 0.4-0.6x the paper's 4x4
         # noise on every shared scene (bench/README.md), in about the same time, both unbiased.
         default='UNCERTAINTY',
         description="How methods E and F share their ray budget among the links")
