@@ -604,6 +604,10 @@ def apply(context, prep: Prepared, res: Result) -> dict:
     stats["files"] = files
     if res.cache_file:
         stats["cache_file"] = res.cache_file
+        try:
+            stats["cache_file_mb"] = round(os.path.getsize(res.cache_file) / 2 ** 20, 1)
+        except OSError:
+            pass
     scene.radiosity.last_stats = json.dumps(stats)
     return stats
 
@@ -631,7 +635,10 @@ def format_summary(stats: dict) -> str:
         parts.append(f"{stats['leaf_elements']:,} surface elements")
     if stats.get("links") is not None:
         parts.append(f"{stats['links']:,} links")
-    parts.append(_SOLUTION_WORDS.get(stats.get("solution"), f"solution {stats.get('solution')}"))
+    said = _SOLUTION_WORDS.get(stats.get("solution"), f"solution {stats.get('solution')}")
+    if stats.get("cache_file_mb") is not None:
+        said += f" (cached: {stats['cache_file_mb']:,.1f} MB)"
+    parts.append(said)
     if stats.get("rays_per_pixel") is not None:
         parts.append(f"{stats['rays_per_pixel']:.1f} rays/pixel")
     if stats.get("points") is not None:

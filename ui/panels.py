@@ -68,7 +68,10 @@ def draw_stats(layout, stats: dict):
     line("Operation", stats.get("operation", "?"))
     if "solution" in stats:
         line("Solution", stats["solution"])
-    for key, label in (("elements", "Elements"), ("links", "Links"), ("rays", "Global Rays"),
+    if stats.get("cache_file_mb") is not None:
+        line("Cache File", f"{stats['cache_file_mb']:,.1f} MB")
+    for key, label in (("leaf_elements", "Surface Elements"), ("links", "Links"),
+                       ("rays", "Global Rays"),
                        ("rays_per_pixel", "Rays per Pixel"), ("shadow_rays", "Shadow Rays"),
                        ("points", "Points Shaded"), ("residual", "Residual"),
                        ("error_estimate", "Error Estimate")):

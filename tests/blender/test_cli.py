@@ -111,7 +111,7 @@ def test_solve(cli, ext, saved_room, capsys):
     cache = ext_module("operators.cache")
     assert cli(["solve", "--visibility-rays", "2"]) == 0
     out = capsys.readouterr().out
-    assert "solved now" in out and "surface elements" in out
+    assert "solved now" in out and "surface elements" in out and " MB)" in out
     assert len([f for f in os.listdir(cache.cache_dir()) if f.startswith("solution_")]) == 1
     # --refine-for reaches the solver: the whole scene is another solution than the camera's
     assert cli(["solve", "--visibility-rays", "2", "--refine-for", "scene"]) == 0

@@ -628,7 +628,15 @@ def test_solution_save_load_round_trip(tmp_path):
     back = Solution.load(p, sc)
     np.testing.assert_array_equal(back.B, sol.B)
     np.testing.assert_array_equal(back.links.recv, sol.links.recv)
+    for k in ("F", "V", "grad", "sgrad"):                   # every bit, as in memory
+        np.testing.assert_array_equal(getattr(back.links, k), getattr(sol.links, k))
     assert back.stats["links"] == sol.stats["links"]
+    # stored deflated: the file is well below the arrays' size in memory
+    import zipfile
+    with zipfile.ZipFile(p) as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+        raw = sum(i.file_size for i in z.infolist())
+    assert p.stat().st_size < 0.6 * raw, (p.stat().st_size, raw)
     other = scenes.cornell_box()
     other.poly_reflectance[0] = 0.1
     with pytest.raises(SceneError, match="different scene"):
