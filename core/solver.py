@@ -598,19 +598,23 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
         # radiosity). The mean alone is blind to small elements: on the classroom, refined for
         # the camera, it stopped 4 iterations into a pass with 1 % of the leaves more than
         # 10x off (measured against 400 iterations) while its bound read 7.6e-5.
-        # Where the largest row bound reaches 1 it proves nothing (and q = 1 - 1e-6 asked
-        # for changes below 1e-10: the classroom iterated 55 to 270 times); there q is the
-        # observed rate of decay of each norm's changes, the largest of the last
+        # q is the observed rate of decay of each norm's changes, the largest of the last
         # OBSERVED_RATES ratios (the estimate the bound tends to as the slowest mode takes
-        # over); while that rate is not below 1 the bound stays as large as before.
+        # over), and never more than the largest row bound where that is below 1. The row
+        # bound alone is set by the one leaf whose row is capped at MAX_CONTRACTION: with
+        # q = 0.995 the bound is 199 changes, and the iteration ran on until its error was
+        # a hundredth of the tolerance (roomfront, cornell_sphere, the Cornell box: mean
+        # error 3e-7 to 1e-6 at tolerance 1e-4, against 5000 iterations); with the observed
+        # rate they stop at 1.5e-5 to 1.1e-4 (worst leaf 1e-3 to 1e-2 of the mean, within
+        # MAX_NORM_FACTOR times the tolerance) in 40 % fewer iterations. While the rate is
+        # not below 1 the bound stays as large as before.
+        if last_change is not None and last_change[0] > 0 and last_change[1] > 0:
+            rates.append((change / last_change[0], change_max / last_change[1]))
+        recent = rates[-OBSERVED_RATES:]
+        q = max(r[0] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
+        q_max = max(r[1] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
         if contraction < 1:
-            q = q_max = contraction
-        else:
-            if last_change is not None and last_change[0] > 0 and last_change[1] > 0:
-                rates.append((change / last_change[0], change_max / last_change[1]))
-            recent = rates[-OBSERVED_RATES:]
-            q = max(r[0] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
-            q_max = max(r[1] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
+            q, q_max = min(q, contraction), min(q_max, contraction)
         last_change = (change, change_max)
         q = min(q, 0.999999)
         q_max = min(q_max, 0.999999)
