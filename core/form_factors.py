@@ -999,7 +999,7 @@ def clamped_cosine_series(w):
                            2 * q * w[:, [1]] * w[:, [2]]], axis=1)
 
 
-def _cluster_cosine(mean_normal, w, moments=None):
+def cluster_cosine(mean_normal, w, moments=None):
     """A cluster's projected area per unit area towards unit directions ``w`` (N, 3), clipped to
     [0, 1]: to second order when its normal ``moments`` (N, 10) are given
     (:func:`clamped_cosine_series`), else to first order in spherical harmonics,
@@ -1104,8 +1104,8 @@ def cluster_form_factor(recv_center, recv_normal, recv_area, recv_is_cluster,
     c_s = -np.einsum("ij,ij->i", ns, u)
     c_s = np.where(np.broadcast_to(np.asarray(one_sided, bool), c_s.shape), c_s, np.abs(c_s))
     # Each end faces the other along +u (receiver) or -u (source).
-    k_r = np.where(rc, _cluster_cosine(recv_mean_normal, u, recv_moments), np.maximum(c_r, 0.0))
-    k_s = np.where(sc, _cluster_cosine(src_mean_normal, -u, src_moments), np.maximum(c_s, 0.0))
+    k_r = np.where(rc, cluster_cosine(recv_mean_normal, u, recv_moments), np.maximum(c_r, 0.0))
+    k_s = np.where(sc, cluster_cosine(src_mean_normal, -u, src_moments), np.maximum(c_s, 0.0))
     F = _disc(As, k_r, k_s, d * d)
 
     sep = d > rr + rs

@@ -182,7 +182,7 @@ class Hierarchy:
             ids, starts, ends = ids[split], starts[split], ends[split]
             # Longest axis of each cluster's centroid bounds.
             seg = np.repeat(np.arange(len(ids)), ends - starts)
-            members = order[_ranges(starts, ends)]
+            members = order[index_ranges(starts, ends)]
             lo = np.full((len(ids), 3), np.inf); hi = np.full((len(ids), 3), -np.inf)
             np.minimum.at(lo, seg, cen[members]); np.maximum.at(hi, seg, cen[members])
             # Extents and keys are quantised relative to the scene size so that ties (a cube
@@ -193,7 +193,7 @@ class Hierarchy:
             axis = np.argmax(ext, axis=1)
             key = np.round((cen[members, axis[seg]] - self.center[axis[seg]]) / q)
             perm = np.lexsort((members, key, seg))
-            order[_ranges(starts, ends)] = members[perm]
+            order[index_ranges(starts, ends)] = members[perm]
             mid = (starts + ends) // 2
             kids = nd.append(2 * len(ids))
             left, right = kids[0::2], kids[1::2]
@@ -215,7 +215,7 @@ class Hierarchy:
         nd.side[elems] = side_of_elem
         self.side_root[side_of_elem] = elems
         owner = np.empty(S, np.int64)
-        owner[_ranges(leaf_s, leaf_e)] = np.repeat(leaf_ids, leaf_e - leaf_s)
+        owner[index_ranges(leaf_s, leaf_e)] = np.repeat(leaf_ids, leaf_e - leaf_s)
         nd.parent[elems] = owner
         nd.level[elems] = nd.level[owner] + 1
         nd.child_start[leaf_ids] = elems[0] + leaf_s
@@ -253,7 +253,7 @@ class Hierarchy:
             par = cl[lv[cl] == L]
             if not len(par):
                 continue
-            ch = _ranges(nd.child_start[par], nd.child_start[par] + nd.child_count[par])
+            ch = index_ranges(nd.child_start[par], nd.child_start[par] + nd.child_count[par])
             owner = np.repeat(par, nd.child_count[par])
             a = nd.area[ch]
             np.add.at(nd.area, owner, a)
@@ -344,7 +344,7 @@ class Hierarchy:
         """All children of ``nodes``: (child indices, owning position in ``nodes``)."""
         nd = self.nodes
         cnt = np.where(nd.child_start[nodes] >= 0, nd.child_count[nodes], 0)
-        return _ranges(nd.child_start[nodes], nd.child_start[nodes] + cnt), \
+        return index_ranges(nd.child_start[nodes], nd.child_start[nodes] + cnt), \
             np.repeat(np.arange(len(nodes)), cnt)
 
     # ------------------------------------------------------------------ point location
@@ -442,7 +442,7 @@ class Links:
         return order, start
 
 
-def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+def index_ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Concatenation of ``arange(s, e)`` for each pair, vectorised."""
     starts = np.asarray(starts, np.int64)
     lens = np.maximum(np.asarray(ends, np.int64) - starts, 0)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import lamps as lamp_mod
-from .hierarchy import CLUSTER, ELEMENT, LAMP, SKY, _ranges
+from .hierarchy import CLUSTER, ELEMENT, LAMP, SKY, index_ranges
 from .sampling import cosine_directions, points_on_polygons_grid, shuffled, stratified_2d
 from .sky import cell_of_directions
 
@@ -60,7 +60,7 @@ def chain_links(solution, leaves: np.ndarray):
     pos = np.arange(len(node))
     while len(node):
         cnt = start[node + 1] - start[node]
-        link.append(order[_ranges(start[node], start[node + 1])])
+        link.append(order[index_ranges(start[node], start[node + 1])])
         owner.append(np.repeat(pos, cnt))
         up = nd.parent[node]
         keep = up >= 0
@@ -165,7 +165,7 @@ class LeafGather:
             matches[live] += c
             m = c > 0
             if m.any():
-                hits += np.bincount(entry[_ranges(lo[m], hi[m])], minlength=K)
+                hits += np.bincount(entry[index_ranges(lo[m], hi[m])], minlength=K)
             up = nd.parent[node[live]]
             node[live] = up
             live = live[up >= 0]

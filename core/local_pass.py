@@ -190,7 +190,7 @@ from . import lamps as lamp_mod
 from .geometry import shading_normals
 from .sampling import R2_SEQUENCE, keyed_uniform, rank_among_equal, sequence_offsets
 from .clusters import ProjectedRadiosity, directions as cluster_directions
-from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
+from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, index_ranges
 from .scene import SceneError
 from .settings import (LocalPassSettings, SolverSettings, check_cancel, in_order, report,
                        validate_local, worker_threads)
@@ -345,7 +345,7 @@ def _ancestor_entries(parent, start, leaves):
     while len(cur):
         a, b = start[cur], start[cur + 1]
         owners.append(np.repeat(pos, b - a))
-        ids.append(_ranges(a, b))
+        ids.append(index_ranges(a, b))
         par = parent[cur]
         keep = par >= 0
         cur, pos = par[keep], pos[keep]
@@ -682,7 +682,7 @@ class LocalPass:
             below[:] = np.inf
         st = vl["start"]
         recv = np.nonzero(need[:n] & (st[1:n + 1] > st[:n]))[0]
-        fv = _ranges(st[recv], st[recv + 1])                      # virtual links
+        fv = index_ranges(st[recv], st[recv + 1])                      # virtual links
         fa = vl["recv"][fv]                                       # at their receivers
         out_v, out_a, out_f = [], [], []
         while len(fv):
@@ -1063,7 +1063,7 @@ class LocalPass:
         cnt = nx[inv]
         pstart = np.concatenate([[0], np.cumsum(cnt)])           # first exact pair of a point
         pp = np.repeat(np.arange(n), cnt)
-        pe = xe[_ranges(xs[inv], xs[inv] + cnt)]
+        pe = xe[index_ranges(xs[inv], xs[inv] + cnt)]
         nudge = nd.centroid[leaves] - x
         FFx, nfast = self.point_form_factors(x, nrm, pp, esrc[pe], nudge)
         counts["pairs_fast_ff"] = int(nfast)
@@ -1155,7 +1155,7 @@ class LocalPass:
             # same numbers as C and keeps the primary pairs' share, so the two agree exactly
             # where only primary sources carry light.
             rp = np.repeat(np.arange(n), ecount[inv])
-            re = _ranges(estart[inv], estart[inv] + ecount[inv])
+            re = index_ranges(estart[inv], estart[inv] + ecount[inv])
             f = ff_at(rp, re)
             live = f > 0
             rp, re, f = rp[live], re[live], f[live]

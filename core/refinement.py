@@ -35,7 +35,7 @@ import numpy as np
 
 from . import form_factors as ff
 from . import lamps as lamp_mod
-from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, _ranges
+from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY
 from .sampling import (keyed_rows, keyed_strata, pair_keys, pick_by_area_at, points_on_polygons,
                        points_on_polygons_grid, polygon_solid_angle_samples, row_uniforms)
 from .settings import check_cancel, in_order, report, worker_threads

@@ -49,7 +49,7 @@ from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
                          texture_reflectance)
 from .sampling import keyed_uniform, z_order_ranks
 from .settings import LocalPassSettings, check_cancel, in_order, report, worker_threads
-from .hierarchy import _ranges
+from .hierarchy import index_ranges
 from .visibility import RayCaster
 
 #: Camera samples per edge pixel (a 4 x 4 jittered grid): they find the polygons and decide
@@ -706,7 +706,7 @@ def _edge_groups(tr, pixels, es, samples_key, W, H, kmin, kmax, found=()):
                 b = np.where(inside, np.searchsorted(fp, q, side="right"), a)
                 n_ = b - a
                 if n_.any():
-                    idx = _ranges(a, b)
+                    idx = index_ranges(a, b)
                     extra.append(np.repeat(pixels, n_) * base + (fk[idx] + 1))
     ug = np.unique(np.concatenate([gk] + extra))
     inv = np.searchsorted(ug, gk)

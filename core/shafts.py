@@ -28,7 +28,7 @@ import numpy as np
 
 from typing import NamedTuple
 
-from .hierarchy import CLUSTER, ELEMENT, _ranges
+from .hierarchy import CLUSTER, ELEMENT, index_ranges
 
 #: Tolerance of the plane tests, as a fraction of the scene size: a polygon touching a shaft
 #: face (a wall meeting the floor element the shaft starts from) is outside, not an occluder.

@@ -146,7 +146,7 @@ def _resolve(context_or_depsgraph, scene=None):
     return dg, scene
 
 
-def _render_visible_collections(view_layer) -> set:
+def render_visible_collections(view_layer) -> set:
     """Pointers of the collections whose objects render (not excluded, not hidden in renders)."""
     out = set()
 
@@ -161,7 +161,7 @@ def _render_visible_collections(view_layer) -> set:
     return out
 
 
-def _renders(inst, visible_cols) -> bool:
+def renders_in_cycles(inst, visible_cols) -> bool:
     """Whether Cycles renders this depsgraph instance (a viewport depsgraph also lists objects
     that are disabled for rendering).
 
@@ -500,11 +500,11 @@ def _light_factor(light, log) -> np.ndarray:
         col = col * np.array(light.temperature_color[:3], np.float64)
     tree = getattr(light, "node_tree", None)
     if tree is not None and (bpy.app.version >= (5, 0, 0) or getattr(light, "use_nodes", False)):
-        from .gather_materials import Unsupported, _ShaderReader
+        from .gather_materials import Unsupported, ShaderReader
         out = tree.get_output_node("CYCLES")
         if out is not None:
             try:
-                shade = _ShaderReader([]).shader(out.inputs["Surface"])
+                shade = ShaderReader([]).shader(out.inputs["Surface"])
                 col = col * shade.emit_front
             except Unsupported as e:
                 log.warn(f"light '{light.name}': its node tree ({e}) is ignored")
@@ -646,7 +646,7 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
     """
     log = _Log(report)
     dg, sc = _resolve(context_or_depsgraph, scene)
-    vis_cols = _render_visible_collections(dg.view_layer)
+    vis_cols = render_visible_collections(dg.view_layer)
 
     # ---- pass 1: cheap inventory (types, visibility, materials, lamps) before any heavy work
     unsupported = defaultdict(int)
@@ -671,12 +671,12 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
         ob = inst.object
         t = ob.type
         if t not in MESH_TYPES and t != "LIGHT":
-            if t in UNSUPPORTED_TYPES and _renders(inst, vis_cols):
+            if t in UNSUPPORTED_TYPES and renders_in_cycles(inst, vis_cols):
                 unsupported[UNSUPPORTED_TYPES[t]] += 1
             continue
         if t != "LIGHT" and not isinstance(ob.data, bpy.types.Mesh):
             continue        # a curve, text, surface or metaball: its mesh comes as an instance
-        if not _renders(inst, vis_cols):
+        if not renders_in_cycles(inst, vis_cols):
             hidden += 1
             continue
         if t == "LIGHT":
@@ -759,7 +759,7 @@ def gather_scene(context_or_depsgraph, scene=None, *, report=None, world_resolut
     for inst in dg.object_instances:
         ob = inst.object
         t = ob.type
-        if (t not in MESH_TYPES and t != "LIGHT") or not _renders(inst, vis_cols):
+        if (t not in MESH_TYPES and t != "LIGHT") or not renders_in_cycles(inst, vis_cols):
             continue
         if t != "LIGHT" and not isinstance(ob.data, bpy.types.Mesh):
             continue

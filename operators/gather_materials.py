@@ -119,7 +119,7 @@ def image_linear_rgb(image, notes: list) -> Optional[np.ndarray]:
 
 
 # ---------------------------------------------------------------------------------- evaluator
-def _follow(link):
+def follow_link(link):
     """The (node, output socket) a link comes from, through reroutes and muted nodes."""
     node, sock = link.from_node, link.from_socket
     for _ in range(256):
@@ -157,7 +157,7 @@ def _as_float(v) -> float:
     return float(v)
 
 
-def _socket_default(sock):
+def socket_default(sock):
     if not hasattr(sock, "default_value"):
         return 0.0
     v = sock.default_value
@@ -226,22 +226,22 @@ class _Evaluator:
             if fallback is not None:
                 v, what = fallback, "the viewport colour"
             else:
-                v, what = _socket_default(sock), "its own value"
+                v, what = socket_default(sock), "its own value"
             shown = ", ".join(f"{x:.3g}" for x in np.atleast_1d(np.asarray(v, float)))
             self.notes.append(f"{e} is not supported: {sock.name} uses {what} ({shown})")
         return _as_color(v) if want == "color" else _as_float(v)
 
     def _raw(self, sock):
         if not sock.is_linked:
-            return _socket_default(sock)
+            return socket_default(sock)
         link = sock.links[0]
         if link.is_muted or not link.is_valid:
-            return _socket_default(sock)
-        node, out = _follow(link)
+            return socket_default(sock)
+        node, out = follow_link(link)
         if node is None:
             return 0.0
         if out is None:                # followed to an unlinked input socket
-            return _socket_default(node)
+            return socket_default(node)
         return self.output(node, out)
 
     def _in(self, node, key):
@@ -258,7 +258,7 @@ class _Evaluator:
     def output(self, node, out):
         t = node.type
         if t in ("VALUE", "RGB"):
-            return _socket_default(out)
+            return socket_default(out)
         if t == "NEW_GEOMETRY":
             if out.identifier == "Backfacing":
                 return self.bf
@@ -362,7 +362,7 @@ def _direct_image_node(sock):
     lk = sock.links[0]
     if lk.is_muted or not lk.is_valid:
         return None
-    node, out = _follow(lk)
+    node, out = follow_link(lk)
     if node is not None and out is not None and node.type == "TEX_IMAGE" and out.identifier == "Color":
         return node
     return None
@@ -373,7 +373,7 @@ def _image_uv_layer(img_node):
     vec = img_node.inputs["Vector"]
     if not vec.is_linked:
         return True, None
-    node, out = _follow(vec.links[0])
+    node, out = follow_link(vec.links[0])
     if node is None:
         return True, None
     if node.type == "UVMAP":
@@ -396,7 +396,7 @@ def _zero():
     return _Shade(np.zeros(3), np.zeros(3), np.zeros(3))
 
 
-class _ShaderReader:
+class ShaderReader:
     def __init__(self, notes, viewport=None):
         self.notes = notes
         self.viewport = viewport            # (3,) the material's viewport colour, or None
@@ -415,7 +415,7 @@ class _ShaderReader:
         lk = sock.links[0]
         if lk.is_muted or not lk.is_valid:
             return _zero()
-        node, out = _follow(lk)
+        node, out = follow_link(lk)
         if node is None or out is None:
             return _zero()
         t = node.type
@@ -509,7 +509,7 @@ def read_material(mat) -> MaterialProps:
         col = np.array(mat.diffuse_color[:3], np.float64)
         return _finish(MaterialProps(name, col, np.zeros(3), True), [])
     notes: list = []
-    reader = _ShaderReader(notes, np.array(mat.diffuse_color[:3], np.float64))
+    reader = ShaderReader(notes, np.array(mat.diffuse_color[:3], np.float64))
     nt = mat.node_tree
     out = nt.get_output_node("CYCLES")
     try:
@@ -561,7 +561,7 @@ def _viewport_or_guess(mat, nt) -> np.ndarray:
     try:
         out = nt.get_output_node("CYCLES")
         if out is not None and out.inputs["Surface"].is_linked:
-            node, _ = _follow(out.inputs["Surface"].links[0])
+            node, _ = follow_link(out.inputs["Surface"].links[0])
             if node is not None:
                 for key in ("Base Color", "Color"):
                     s = node.inputs.get(key)

@@ -29,7 +29,7 @@ WORLD_SAMPLES = 128
 
 
 def _follow(sock):
-    from .gather_materials import _follow as f
+    from .gather_materials import follow_link as f
     if not sock.is_linked:
         return None, None
     lk = sock.links[0]
@@ -44,7 +44,7 @@ def constant_world_radiance(world):
     Also returns zeros for a world whose output has nothing linked (Cycles renders it black).
     """
     import bpy
-    from .gather_materials import _socket_default
+    from .gather_materials import socket_default
     if world is None:
         return np.zeros(3)
     uses_nodes = world.node_tree is not None and (bpy.app.version >= (5, 0, 0) or world.use_nodes)
@@ -61,7 +61,7 @@ def constant_world_radiance(world):
     if node.type in ("BACKGROUND", "EMISSION"):
         c, s = node.inputs["Color"], node.inputs["Strength"]
         if not c.is_linked and not s.is_linked:
-            return np.asarray(_socket_default(c), np.float64)[:3] * float(s.default_value)
+            return np.asarray(socket_default(c), np.float64)[:3] * float(s.default_value)
     return None
 
 

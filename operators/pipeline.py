@@ -159,11 +159,11 @@ def vertex_objects(scene, names=None) -> list:
 
 def rendered_object_names(depsgraph) -> set:
     """Names of the objects whose own faces a gather of the depsgraph takes (what the render
-    sees; :func:`operators.gather._renders`, the gather's own test)."""
-    from .gather import _render_visible_collections, _renders
-    cols = _render_visible_collections(depsgraph.view_layer)
+    sees; :func:`operators.gather.renders_in_cycles`, the gather's own test)."""
+    from .gather import render_visible_collections, renders_in_cycles
+    cols = render_visible_collections(depsgraph.view_layer)
     return {(inst.object.original or inst.object).name for inst in depsgraph.object_instances
-            if not inst.is_instance and _renders(inst, cols)}
+            if not inst.is_instance and renders_in_cycles(inst, cols)}
 
 
 def lightmap_objects_to_bake(context, scene, names=None) -> list:

@@ -5,7 +5,7 @@ import pytest
 
 from core import solver
 from core.clusters import ProjectedRadiosity, normal_moments
-from core.form_factors import _cluster_cosine, clamped_cosine_series
+from core.form_factors import cluster_cosine, clamped_cosine_series
 from core.hierarchy import CLUSTER, ELEMENT, LAMP, Hierarchy, Sides
 from core.local_pass import LocalPass
 from core.scene import Lamps, Scene
@@ -54,14 +54,14 @@ def test_second_order_projected_area_is_closer_than_the_first(name, normals, fir
     N = np.asarray(normals, float)
     exact = np.maximum(w @ N.T, 0.0).mean(axis=1)
     M = np.tile(normal_moments(N).mean(axis=0), (len(w), 1))
-    e1 = np.sqrt(np.mean((_cluster_cosine(M[:, 1:4], w) - exact) ** 2))
-    e2 = np.sqrt(np.mean((_cluster_cosine(None, w, M) - exact) ** 2))
+    e1 = np.sqrt(np.mean((cluster_cosine(M[:, 1:4], w) - exact) ** 2))
+    e2 = np.sqrt(np.mean((cluster_cosine(None, w, M) - exact) ** 2))
     assert e2 * first_over_second < e1, (name, e1, e2)
     assert e2 < 0.05, (name, e2)
     if name.startswith("two-sided"):
         z = np.array([[0.0, 0.0, 1.0]])
-        np.testing.assert_allclose(_cluster_cosine(None, z, M[:1]), 0.5, atol=1e-12)
-        np.testing.assert_allclose(_cluster_cosine(M[:1, 1:4], z), 0.25, atol=1e-12)
+        np.testing.assert_allclose(cluster_cosine(None, z, M[:1]), 0.5, atol=1e-12)
+        np.testing.assert_allclose(cluster_cosine(M[:1, 1:4], z), 0.25, atol=1e-12)
 
 
 def test_projected_radiosity_of_a_sheet_lit_on_one_side():
