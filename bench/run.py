@@ -455,7 +455,7 @@ def polygon_agreement(sol, cam, img_a, img_f):
     Returns the worst relative difference, the polygon (and object) it is on, the count, and
     the share of those polygons within 2 %."""
     import numpy as np
-    from core.render import camera_rays
+    from core.camera import camera_rays
     from core.visibility import RayCaster
     sc = sol.scene
     W, H = int(cam.width), int(cam.height)

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .camera import camera_frame, camera_rays
 from .local_pass import inverse_parametric
-from .render import _camera_frame, camera_rays
 
 #: Film samples traced to measure the direct importance (a jittered grid with the film's aspect).
 IMPORTANCE_SAMPLES = 1 << 16
@@ -65,7 +65,7 @@ class ViewImportance:
         if camera.kind == "ORTHO":
             foot = cell / cos_s
         else:
-            R, _ = _camera_frame(camera)
+            R, _ = camera_frame(camera)
             cos_a = np.abs(d[hit] @ R[:, 2])
             foot = t[hit] ** 2 * cell * cos_a ** 3 / cos_s
         foot = foot[np.isfinite(foot) & (foot > 0)]

@@ -47,7 +47,8 @@ from . import sky as sky_mod
 from .geometry import polygon_point, shading_normals
 from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
                          texture_reflectance)
-from .sampling import keyed_uniform, z_order_ranks
+from .camera import camera_rays, pixel_samples, project
+from .sampling import z_order_ranks
 from .settings import LocalPassSettings, check_cancel, in_order, report, worker_threads
 from .hierarchy import index_ranges
 from .visibility import RayCaster
@@ -78,79 +79,6 @@ SAMPLE_BATCH = 1 << 20
 #: Streams of :func:`core.sampling.keyed_uniform` for the camera samples: the coverage pass,
 #: the edge pixels' samples and the mixed pixels' denser ones.
 COVERAGE_STREAM, EDGE_STREAM, MIXED_STREAM = 0x636F76, 0x656467, 0x6D6978
-
-
-# ------------------------------------------------------------------------------ camera geometry
-def _camera_frame(camera):
-    M = np.asarray(camera.matrix_world, np.float64)
-    R = M[:3, :3]
-    R = R / np.linalg.norm(R, axis=0, keepdims=True)
-    return R, M[:3, 3].copy()
-
-
-def camera_rays(camera, u, v):
-    """World-space rays for film positions u, v in [0, 1] (u right, v down from the top row).
-
-    Returns origins (N, 3) and unit directions (N, 3).
-    """
-    x = (2 * u - 1) * camera.half_width + camera.shift_x
-    y = (1 - 2 * v) * camera.half_height + camera.shift_y
-    R, eye = _camera_frame(camera)
-    if camera.kind == "ORTHO":
-        local_o = np.stack([x, y, np.zeros_like(x)], axis=1)
-        o = local_o @ R.T + eye
-        d = np.broadcast_to(-R[:, 2], o.shape).copy()
-        o = o + d * camera.clip_start
-    else:
-        local_d = np.stack([x, y, -np.ones_like(x)], axis=1)
-        d = local_d @ R.T
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        o = np.broadcast_to(eye, d.shape).copy()
-    return o, d
-
-
-def project(camera, points):
-    """Film positions of world points: (U, V) in pixels (U right, V down) and ``in_front`` (bool).
-
-    The inverse of :func:`camera_rays` (times the image size). ``in_front`` is False for points
-    behind a perspective camera's near plane, whose projection is meaningless.
-    """
-    R, eye = _camera_frame(camera)
-    pc = (np.asarray(points, np.float64) - eye) @ R
-    if camera.kind == "ORTHO":
-        x, y = pc[..., 0], pc[..., 1]
-        front = np.ones(pc.shape[:-1], bool)
-    else:
-        depth = -pc[..., 2]
-        front = depth > max(float(camera.clip_start), 0.0) * 0.5
-        dd = np.where(front, depth, 1.0)
-        x, y = pc[..., 0] / dd, pc[..., 1] / dd
-    u = ((x - camera.shift_x) / camera.half_width + 1) * 0.5
-    v = (1 - (y - camera.shift_y) / camera.half_height) * 0.5
-    return u * camera.width, v * camera.height, front
-
-
-def pixel_samples(width, height, spp, key, pixels=None):
-    """Stratified film samples: u, v (P*spp,) and the pixel index of each sample.
-
-    ``pixels`` restricts sampling to those pixel indices (default: all). Samples are a jittered
-    k x k grid (k = ceil(sqrt(spp))), of which the first spp strata are used. Samples of a pixel
-    are contiguous. ``key`` (seed, stream): the jitter of sample j of pixel p is
-    :func:`core.sampling.keyed_uniform` of (p, j, coordinate), so a pixel's samples are the same
-    whichever pixels are sampled with it.
-    """
-    k = int(np.ceil(np.sqrt(spp)))
-    if pixels is None:
-        pixels = np.arange(width * height)
-    pix = np.repeat(np.asarray(pixels, np.int64), spp)
-    j = np.tile(np.arange(spp), len(pixels))
-    jit = keyed_uniform(key[0], key[1], 2 * (pix * spp + j)[:, None] + np.arange(2)[None])
-    jit = jit.reshape(-1, 2)
-    sx = (j % k + jit[:, 0]) / k
-    sy = (j // k % k + jit[:, 1]) / k
-    px = pix % width
-    py = pix // width
-    return (px + sx) / width, (py + sy) / height, pix
 
 
 # ------------------------------------------------------------------------------ coverage
@@ -673,7 +601,7 @@ def render_image(solution, camera, settings: LocalPassSettings | None = None, *,
 def _edge_groups(tr, pixels, es, samples_key, W, H, kmin, kmax, found=()):
     """Groups (pixel, key) of edge pixels with their shares, film centroids, sky and texture.
 
-    ``samples_key`` (seed, stream) keys the pixels' ``es`` samples (:func:`pixel_samples`). The
+    ``samples_key`` (seed, stream) keys the pixels' ``es`` samples (:func:`core.camera.pixel_samples`). The
     candidate keys of a pixel are those its samples hit plus those found in it and its 8
     neighbours: a sliver of a polygon too thin for any sample still gets its exact area when
     nothing occludes it, and the rest of a pixel no sample saw goes to the others (by their

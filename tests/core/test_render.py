@@ -3,7 +3,7 @@ seams, pixel subsets and statistics. Small images; tolerances are stated where t
 import numpy as np
 import pytest
 
-from core import render, scenes, solver
+from core import camera, render, scenes, solver
 from core.scene import LAMP_POINT, Camera, Lamps, Scene, Sky
 from core.settings import LocalPassSettings, SolverSettings
 
@@ -92,10 +92,10 @@ def test_project_inverts_camera_rays(kind):
                  shift_y=-0.02)
     rng = np.random.default_rng(0)
     u, v = rng.random(50), rng.random(50)
-    o, d = render.camera_rays(cam, u, v)
+    o, d = camera.camera_rays(cam, u, v)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
     p = o + d * rng.uniform(0.5, 4.0, 50)[:, None]
-    U, V, front = render.project(cam, p)
+    U, V, front = camera.project(cam, p)
     assert front.all()
     np.testing.assert_allclose(U, u * cam.width, atol=1e-9)
     np.testing.assert_allclose(V, v * cam.height, atol=1e-9)

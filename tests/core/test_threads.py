@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import bake, render, scenes, solver
+from core import bake, camera, render, scenes, solver
 from core import local_pass as lpm
 from core.geometry import polygon_normals_areas
 from core.local_pass import shade_points
@@ -96,9 +96,9 @@ def test_methods_without_rays_render_the_same_at_any_threads(box, method):
 
 def test_camera_samples_are_keyed_by_pixel():
     """A pixel's camera samples are the same whichever pixels are sampled with it."""
-    u, v, pix = render.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM))
+    u, v, pix = camera.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM))
     sub = np.array([5, 17, 40])
-    u2, v2, pix2 = render.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM), sub)
+    u2, v2, pix2 = camera.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM), sub)
     at = (sub[:, None] * 4 + np.arange(4)).ravel()
     np.testing.assert_array_equal(u2, u[at])
     np.testing.assert_array_equal(v2, v[at])
@@ -108,7 +108,7 @@ def test_camera_samples_are_keyed_by_pixel():
     assert np.all((fx >= 0) & (fx < 1) & (fy >= 0) & (fy < 1))
     cell = (fx * 2).astype(int) + 2 * (fy * 2).astype(int)
     assert np.array_equal(np.sort(cell.reshape(-1, 4), axis=1), np.tile(np.arange(4), (48, 1)))
-    u3, _, _ = render.pixel_samples(8, 6, 4, (4, render.EDGE_STREAM))
+    u3, _, _ = camera.pixel_samples(8, 6, 4, (4, render.EDGE_STREAM))
     assert not np.array_equal(u3, u)
 
 
