@@ -26,7 +26,7 @@ channel. Per unit area these give
 Both are what a link whose source is a cluster carries: its form factor has the projected area
 in it (:func:`core.form_factors.cluster_form_factor` with ``src_moments``), and the solver and
 the local pass multiply it by the projected radiosity towards the receiver instead of the
-cluster's mean (``solver._iterate``, ``local_pass.LocalPass._source_radiosity``).
+cluster's mean (``solver._iterate``, ``local_pass.LocalPass.source_radiosity``).
 
 The quadratic ``q`` is chosen exact face-on and behind and mean-preserving rather than the
 truncated Legendre series (see :func:`core.form_factors.clamped_cosine_series`). A receiving

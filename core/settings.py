@@ -115,11 +115,11 @@ class LocalPassSettings:
         something to sample, more where a leaf's summed spread is larger, at least 1.
     seed : random seed (results are reproducible).
     chunk_pairs : bound on (point, link) pairs held in memory at once (per thread; a chunk holds
-        at least one sampling group, ``core.local_pass.GROUP_PAIRS``).
+        at least one sampling group, ``core.local_pass.shading.GROUP_PAIRS``).
     threads : worker threads (0: one per core, :func:`worker_threads`).
 
-    Results depend on neither ``threads`` nor ``chunk_pairs`` (see the Performance section of
-    :mod:`core.local_pass`).
+    Results depend on neither ``threads`` nor ``chunk_pairs`` (see
+    :mod:`core.local_pass.shading`).
     """
 
     method: str = "F"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from core import form_factors as ff
-from core import local_pass as lpm
+from core.local_pass import allocation, fits, interpolation, point_form_factors, shading, shadows
 from core import scenes, solver
 from core.geometry import polygon_normals_areas
 from core.hierarchy import ELEMENT, FULLY_VISIBLE
@@ -128,25 +128,25 @@ def test_form_factor_kernels_agree_with_the_general_routine():
     cut = ~above & (d > 0).any(axis=0)
     assert above.sum() > 3000 and cut.sum() > 3000 and (snap & cut).sum() > 500
     got = np.zeros(m)
-    got[above] = lpm.lambert_unclipped(R[:, :, above], n.T[:, above])
-    got[cut] = lpm.lambert_horizon_clipped(R[:, :, cut], n.T[:, cut], d[:, cut])
+    got[above] = point_form_factors.lambert_unclipped(R[:, :, above], n.T[:, above])
+    got[cut] = point_form_factors.lambert_horizon_clipped(R[:, :, cut], n.T[:, cut], d[:, cut])
     err = np.abs(got - ref)
     assert np.all(err <= 1e-12 + 1e-9 * ref), (err.max(), np.argmax(err))
     # Padded triangles through the three-edge sum: the same values, bit for bit (the skipped
     # edge 2 -> 3 has length 0, and edge 3 -> 0 is edge 2 -> 0).
     t = above & tri
     assert t.sum() > 1500
-    three = lpm.lambert_unclipped(R[:, :, t], n.T[:, t], triangles=True)
+    three = point_form_factors.lambert_unclipped(R[:, :, t], n.T[:, t], triangles=True)
     assert np.array_equal(three, got[t])
     # ... and the target points of shadow rays: the same points, inside the triangle.
     VT = np.ascontiguousarray(V.transpose(2, 1, 0))
-    fan0 = lpm._fan_share(np.stack([
+    fan0 = shadows.fan_share(np.stack([
         0.5 * np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1),
         0.5 * np.linalg.norm(np.cross(V[:, 2] - V[:, 0], V[:, 3] - V[:, 0]), axis=1)], 1))
     idx = np.nonzero(tri)[0]
     u1, u2 = rng.random(len(idx)), rng.random(len(idx))
-    general = lpm._fan_points(VT, fan0, idx, u1, u2)
-    fast = lpm._fan_points(VT, fan0, idx, u1, u2, triangles=True)
+    general = shadows.fan_points(VT, fan0, idx, u1, u2)
+    fast = shadows.fan_points(VT, fan0, idx, u1, u2, triangles=True)
     assert np.allclose(fast, general, rtol=0, atol=1e-12)
     bary = np.linalg.lstsq(np.stack([V[idx[0], 1] - V[idx[0], 0], V[idx[0], 2] - V[idx[0], 0]], 1),
                            fast[0] - V[idx[0], 0], rcond=None)[0]
@@ -154,7 +154,7 @@ def test_form_factor_kernels_agree_with_the_general_routine():
     # Quads: the same points as sample_convex (which finds the fan shares itself).
     q = np.nonzero(~tri)[0]
     u1, u2 = rng.random(len(q)), rng.random(len(q))
-    assert np.allclose(lpm._fan_points(VT, fan0, q, u1, u2), lpm.sample_convex(V[q], u1, u2)[0],
+    assert np.allclose(shadows.fan_points(VT, fan0, q, u1, u2), shadows.sample_convex(V[q], u1, u2)[0],
                        rtol=0, atol=1e-12)
 
 
@@ -167,7 +167,7 @@ def test_least_squares_operator_is_the_pseudo_inverse():
         A = rng.normal(size=(500, K, 6))
         A[7, :, 5] = A[7, :, 4]
         A[11] = 0.0
-        X = lpm._least_squares_operator(A)
+        X = fits.least_squares_operator(A)
         P = np.linalg.pinv(A)
         assert X.shape == (500, 6, K)
         scale = np.abs(P).max(axis=(1, 2))
@@ -199,7 +199,7 @@ def test_inverse_parametric_inverts_the_polygon_map():
         tri = nv == 3
         s[tri], t[tri] = 0.5 * s[tri], 0.5 * t[tri]              # inside the triangle
         p = polygon_point(verts, nv, s, t)
-        s2, t2 = lpm.inverse_parametric(verts, nv, p)
+        s2, t2 = interpolation.inverse_parametric(verts, nv, p)
         assert np.abs(s2 - s).max() < 1e-9 and np.abs(t2 - t).max() < 1e-9, twist
 
 
@@ -219,17 +219,17 @@ def test_sampling_groups_and_chunks_are_balanced_over_the_threads(lit_room):
     per_point = np.bincount(lo, minlength=len(ul))[inv]
     total = int(per_point.sum())
     size = max(total // 40, 1)
-    group, gstart, gcost = lpm._sampling_groups(per_point, size)
+    group, gstart, gcost = shading.sampling_groups(per_point, size)
     assert gstart[0] == 0 and gstart[-1] == len(leaf) and np.all(np.diff(gstart) > 0)
     assert np.array_equal(np.diff(group[np.r_[0, gstart[1:-1]]]), np.ones(len(gcost) - 1))
     assert gcost.sum() == total and gcost.max() <= size + per_point.max()
     assert len(gcost) >= total // size
     # a group's points do not depend on the points after it
-    g2, s2, _ = lpm._sampling_groups(per_point[:gstart[5] + 3], size)
+    g2, s2, _ = shading.sampling_groups(per_point[:gstart[5] + 3], size)
     assert np.array_equal(s2[:6], gstart[:6])
     for threads in (1, 2, 3):
         for budget in (total // 7, total // 3, 500, total, 10 * total):
-            ch = lp._chunks(gcost, budget, threads)
+            ch = shading.chunk_ranges(gcost, budget, threads)
             assert ch[0][0] == 0 and ch[-1][1] == len(gcost)
             assert all(a < b for a, b in ch) and all(ch[i][1] == ch[i + 1][0]
                                                      for i in range(len(ch) - 1))
@@ -256,14 +256,14 @@ def test_rays_to_an_element_touching_the_horizon_are_not_clipped(monkeypatch):
               & (np.abs(nd.verts[el, :, 2].min(axis=1)) < 1e-12)]
     assert len(wall) >= 1
     calls = []
-    real = lpm.clip_polygons
-    monkeypatch.setattr(lpm, "clip_polygons", lambda Q, d: calls.append(len(Q)) or real(Q, d))
+    real = shadows.clip_polygons
+    monkeypatch.setattr(shadows, "clip_polygons", lambda Q, d: calls.append(len(Q)) or real(Q, d))
     G = 64
     x = np.column_stack([np.full(G, 0.02), np.linspace(0.1, 0.9, G), np.zeros(G)])
     n = np.tile([0.0, 0.0, 1.0], (G, 1))
     src = np.resize(wall, G)
     R = 16
-    u1, u2 = lpm.stratified_pairs(np.random.default_rng(0), G, R)
+    u1, u2 = allocation.stratified_pairs(np.random.default_rng(0), G, R)
     blocked, valid, w = lp.shadow_rays(x, n, src, u1, u2, rows=np.repeat(np.arange(G), R))
     assert valid.all() and not blocked.any() and np.all(w == 1.0)
     assert sum(calls) == 0
@@ -335,7 +335,7 @@ def test_smooth_shaded_points_use_form_factor_fits_over_the_normal_field(monkeyp
     # a fresh solution object per run, so no fit is reused across the runs below
     fitted = shade(sol, x, n, p, "B")
     assert fitted.stats["pairs_interpolated"] > 0.2 * fitted.stats["pairs"], fitted.stats
-    monkeypatch.setattr(lpm, "INTERP_TOLERANCE", None)
+    monkeypatch.setattr(fits, "INTERP_TOLERANCE", None)
     exact = shade(solver.solve(sc, FAST), x, n, p, "B")
     assert exact.stats["pairs_interpolated"] == 0
     H, He = fitted.irradiance.mean(1), exact.irradiance.mean(1)
@@ -848,15 +848,15 @@ def test_statistics_errors_and_cancel(lit_room):
     with pytest.raises(SceneError, match="threads must be 0"):
         shade(sol, x, n, p, "F", threads=-1)
     # chunking and threads do not change the answer (tests/core/test_threads.py: every method)
-    old = lpm.GROUP_PAIRS
+    old = shading.GROUP_PAIRS
     try:
-        lpm.GROUP_PAIRS = 2000
+        shading.GROUP_PAIRS = 2000
         small = shade(sol, x, n, p, "F", chunk_pairs=50, threads=2)
         assert small.stats["chunks"] > 1 and small.stats["sampling_groups"] > 1
         one = shade(sol, x, n, p, "F", threads=1)
         assert one.stats["chunks"] == 1
     finally:
-        lpm.GROUP_PAIRS = old
+        shading.GROUP_PAIRS = old
     np.testing.assert_array_equal(one.irradiance, small.irradiance)
 
 

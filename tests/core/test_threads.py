@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from core import bake, camera, render, scenes, solver
-from core import local_pass as lpm
+from core.local_pass import allocation, fits, shading
 from core.geometry import polygon_normals_areas
 from core.local_pass import shade_points
 from core.settings import LocalPassSettings, SolverSettings, validate_local, worker_threads
@@ -31,8 +31,8 @@ def box():
 @pytest.fixture
 def small_groups(monkeypatch):
     """Small sampling groups, and the form-factor fits in parts of 64 (on as many threads)."""
-    monkeypatch.setattr(lpm, "GROUP_PAIRS", GROUP)
-    monkeypatch.setattr(lpm, "FIT_PART", 64)
+    monkeypatch.setattr(shading, "GROUP_PAIRS", GROUP)
+    monkeypatch.setattr(fits, "FIT_PART", 64)
 
 
 def fresh(sol):
@@ -192,7 +192,7 @@ def test_a_cdf_is_summed_over_its_own_entries_alone():
     count[::37] = 300
     start = np.concatenate([[0], np.cumsum(count)[:-1]])
     prob = rng.random(int(count.sum())) ** 3
-    cdf = lpm._segment_cumsum(prob, start, count)
+    cdf = allocation.segment_cumsum(prob, start, count)
     naive = np.cumsum(prob) - np.repeat(np.cumsum(prob)[start - 1] * (start > 0), count)
     assert not np.array_equal(naive, cdf)
     for s, c in zip(start, count):
@@ -200,7 +200,7 @@ def test_a_cdf_is_summed_over_its_own_entries_alone():
     seg = rng.integers(0, len(count), 5000)
     seg = seg[count[seg] > 0]
     r = rng.random(len(seg)) * cdf[start[seg] + count[seg] - 1] * 1.1
-    k = lpm._segment_search(cdf, start[seg], start[seg] + count[seg], r)
+    k = allocation.segment_search(cdf, start[seg], start[seg] + count[seg], r)
     want = [s + np.searchsorted(cdf[s:s + c], x, side="right")
             for s, c, x in zip(start[seg], count[seg], r)]
     np.testing.assert_array_equal(k, want)
