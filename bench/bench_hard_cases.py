@@ -119,7 +119,7 @@ def million_scene(triangles: int, seed: int = 1):
     boxes of random size (5 outward quads each, no bottom). Quads count 2 triangles."""
     import numpy as np
     from core.scene import Scene
-    from core.scenes import box_faces
+    from tools.scenes import box_faces
     rng = np.random.default_rng(seed)
     k = max(1, (triangles // 2 - 7) // 5)
     g = int(np.ceil(np.sqrt(k)))
@@ -156,7 +156,7 @@ def million_scene(triangles: int, seed: int = 1):
     em = np.zeros((n, 3))
     em[6] = 20.0
     from core.scene import Camera
-    from core.scenes import look_at
+    from tools.scenes import look_at
     cam = Camera(kind="PERSP", matrix_world=look_at([0.3, 0.3, 2.5], [c, c, 0.5]),
                  width=64, height=64, half_width=0.6, half_height=0.6)
     return Scene.from_polygons(verts, reflectance=rho, emission=em, camera=cam)

@@ -7,7 +7,7 @@
 
 For each scene (``cornell_box``, ``cornell_sphere``, ``roomfront`` of ``../shared/scenes``):
 
-1. the scene: ``cornell_box`` is built in code (:func:`core.scenes.cornell_box`, the shared
+1. the scene: ``cornell_box`` is built in code (:func:`tools.scenes.cornell_box`, the shared
    scene's numbers and camera); the others are gathered from their ``.blend`` with
    ``operators/gather.py: gather_scene`` in a subprocess that imports bpy (cached as
    ``out/bench-local-pass/<scene>.npz``; ``--regather`` redoes it);
@@ -46,9 +46,10 @@ SHARED = REPO.parent / "shared"
 OUT = REPO / "out" / "bench-local-pass"
 sys.path.insert(0, str(REPO))
 
-from core import render, scenes, solver  # noqa: E402
+from core import render, solver  # noqa: E402
 from core.scene import Scene  # noqa: E402
 from core.settings import LocalPassSettings, SolverSettings, worker_threads  # noqa: E402
+from tools import scenes  # noqa: E402
 
 SCENES = ("cornell_box", "cornell_sphere", "roomfront")
 

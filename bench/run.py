@@ -596,7 +596,7 @@ def procedural_room(n_polygons: int, seed: int = 1):
     size and height (5 outward quads each, no bottom): ``7 + 5 k`` polygons, k boxes."""
     import numpy as np
     from core.scene import Scene
-    from core.scenes import box_faces
+    from tools.scenes import box_faces
     rng = np.random.default_rng(seed)
     k = max(1, (n_polygons - 7) // 5)
     room = box_faces([0, 0, 0], [12, 12, 3], inward=True)

@@ -1,7 +1,7 @@
 """The core scene: everything the solver needs, as numpy arrays.
 
 The Blender side (``operators/gather.py``) fills a :class:`Scene` from a depsgraph; tests and
-benchmarks build one directly (``core.scenes`` has builders). Nothing here knows about Blender.
+benchmarks build one directly (``tools/scenes.py`` has builders). Nothing here knows about Blender.
 
 Units and conventions
 ---------------------

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-#: Blender object name and material of each group of ``core.scenes.cornell_box()``.
+#: Blender object name and material of each group of ``tools.scenes.cornell_box()``.
 OBJECTS = {"floor": ("Floor", "White"), "ceiling": ("Ceiling", "White"),
            "back": ("BackWall", "White"), "green": ("RightWall_Green", "Green"),
            "red": ("LeftWall_Red", "Red"), "short": ("ShortBlock", "White"),
@@ -34,8 +34,8 @@ def _principled(bpy, name, color):
 def build(bpy, scenes):
     """Replace the current file's content with the Cornell box; returns the scene.
 
-    ``scenes`` is the extension's ``core.scenes`` module: the geometry, colours and light are
-    its numbers (one source of truth for the box built in code).
+    ``scenes`` is the :mod:`tools.scenes` module: the geometry, colours and light are its
+    numbers (one source of truth for the box built in code).
     """
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene

@@ -75,9 +75,9 @@ def main() -> int:
         bpy.ops.wm.open_mainfile(filepath=str(BLEND))
         print(f"opened {BLEND}")
     else:
-        sys.path.insert(0, str(REPO / "tools"))
-        import cornell_box
-        cornell_box.build(bpy, importlib.import_module(PACKAGE + ".core.scenes"))
+        sys.path.insert(0, str(REPO))
+        from tools import cornell_box, scenes
+        cornell_box.build(bpy, scenes)
         print(f"{BLEND} not found: built the Cornell box in code")
     scene = bpy.context.scene
     s = scene.radiosity

@@ -109,9 +109,9 @@ def scene_fingerprint(scene):
 
 def cornell_reference():
     """(per-side mean radiosity (S, 3), sides) of the stored reference; raises if it was made
-    from another scene or other parameters than ``core.scenes.cornell_box()`` and
+    from another scene or other parameters than ``tools.scenes.cornell_box()`` and
     :data:`CORNELL_PARAMS` now give."""
-    from core import scenes
+    from tools import scenes
     sc = scenes.cornell_box()
     with np.load(CORNELL_REFERENCE) as z:
         B, fp, params = z["B"], str(z["fingerprint"]), str(z["params"])
@@ -123,7 +123,7 @@ def cornell_reference():
 
 def _write_cornell_reference():
     import time
-    from core import scenes
+    from tools import scenes
     sc = scenes.cornell_box()
     t = time.perf_counter()
     B, _ = solve_brute_force(sc, **CORNELL_PARAMS)

@@ -8,9 +8,10 @@ import threading
 import numpy as np
 import pytest
 
-from core import bake, scenes, solver
+from core import bake, solver
 from core.scene import Lamps, Scene, SceneError
 from core.settings import Cancelled, LocalPassSettings, SolverSettings
+from tools import scenes
 
 LAMP = np.array([0.2, 0.1, 1.0])
 INTENSITY = 5.0

@@ -3,10 +3,11 @@ shaft culling, two-sided surfaces, persistence. Scenes are small; tolerances are
 import numpy as np
 import pytest
 
-from core import scenes, solver
+from core import solver
 from core.hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, Solution
 from core.scene import Lamps, Scene, SceneError
 from core.settings import SolverSettings
+from tools import scenes
 
 
 def leaves(sol):

@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import refinement, scenes, solver
+from core import refinement, solver
 from core.sampling import keyed_rows, pair_keys, row_uniforms, shuffle_rows, stratify_2d
 from core.scene import Scene
 from core.settings import SolverSettings
+from tools import scenes
 
 
 def _box_with_clusters():

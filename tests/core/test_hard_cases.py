@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from core import form_factors as ff
-from core import scenes, solver
+from core import solver
 from core.geometry import polygon_normals_areas
 from core.hierarchy import ELEMENT
 from core.lamps import spot_mask
@@ -20,9 +20,10 @@ from core.local_pass import shade_points
 from core.render import render_image
 from core.sampling import points_on_polygons, shuffled, stratified_2d
 from core.scene import LAMP_SPOT, LAMP_SUN, Camera, Lamps, Scene, Sky
-from core.scenes import look_at
 from core.settings import LocalPassSettings, SolverSettings
 from core.visibility import RayCaster
+from tools import scenes
+from tools.scenes import look_at
 
 #: Coarse but not sloppy: what a quick interactive solve uses.
 COARSE = dict(refine_tolerance=1e-3, visibility_rays=4)

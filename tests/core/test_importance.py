@@ -9,14 +9,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import scenes, solver
+from core import solver
 from core.hierarchy import ELEMENT, Hierarchy, Sides
 from core.importance import ViewImportance
 from core.local_pass import shade_points
 from core.scene import LAMP_SUN, Camera, Lamps, Scene
-from core.scenes import box_faces, look_at
 from core.settings import LocalPassSettings, SolverSettings
 from core.visibility import RayCaster
+from tools import scenes
+from tools.scenes import box_faces, look_at
 
 SUN = np.array([-1.0, 0.3, -1.0]) / np.linalg.norm([-1.0, 0.3, -1.0])   # direction of travel
 

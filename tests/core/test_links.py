@@ -4,7 +4,7 @@ cluttered room, all before any row is rescaled."""
 import numpy as np
 import pytest
 
-from core import scenes, solver
+from core import solver
 from core.clusters import ClusterReception
 from core.form_factors import point_to_polygon
 from core.geometry import polygon_normals_areas, triangle_solid_angle
@@ -14,6 +14,7 @@ from core.sampling import polygon_solid_angle_samples, spherical_triangle_direct
 from core.scene import Scene
 from core.settings import SolverSettings
 from core.visibility import RayCaster
+from tools import scenes
 
 
 def leaves(sol):

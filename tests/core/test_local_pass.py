@@ -7,13 +7,14 @@ import pytest
 
 from core import form_factors as ff
 from core.local_pass import allocation, fits, interpolation, point_form_factors, shading, shadows
-from core import scenes, solver
+from core import solver
 from core.geometry import polygon_normals_areas
 from core.hierarchy import ELEMENT, FULLY_VISIBLE
 from core.local_pass import LocalPass, shade_points
 from core.sampling import points_on_polygons, rank_among_equal, sequence_offsets, z_order_ranks
 from core.scene import LAMP_POINT, Lamps, Scene, SceneError, Sky
 from core.settings import Cancelled, LocalPassSettings, SolverSettings
+from tools import scenes
 
 FAST = SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3, visibility_rays=16)
 

@@ -23,8 +23,9 @@ class Blocker:
 sys.modules.pop("resource", None)
 sys.meta_path.insert(0, Blocker())
 sys.path.insert(0, sys.argv[1])
-from core import scenes, solver
+from core import solver
 from core.settings import SolverSettings
+from tools import scenes
 sol = solver.solve(scenes.cornell_box(), SolverSettings(refine_tolerance=1e-2))
 print(json.dumps({"converged": sol.stats["converged"], "peak": sol.stats["peak_memory_mb"],
                   "resource": "resource" in sys.modules}))

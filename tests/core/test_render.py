@@ -3,9 +3,10 @@ seams, pixel subsets and statistics. Small images; tolerances are stated where t
 import numpy as np
 import pytest
 
-from core import camera, render, scenes, solver
+from core import camera, render, solver
 from core.scene import LAMP_POINT, Camera, Lamps, Scene, Sky
 from core.settings import LocalPassSettings, SolverSettings
+from tools import scenes
 
 FAST = SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3)
 

@@ -9,12 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import bake, camera, render, scenes, solver
+from core import bake, camera, render, solver
 from core.local_pass import allocation, fits, shading
 from core.geometry import polygon_normals_areas
 from core.local_pass import shade_points
 from core.settings import LocalPassSettings, SolverSettings, validate_local, worker_threads
 from core.scene import SceneError
+from tools import scenes
 
 FAST = SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3)
 #: (threads, chunk_pairs) of the runs compared: 1, 2 and 3 threads, two chunk sizes.

@@ -11,10 +11,11 @@ import copy
 import numpy as np
 import pytest
 
-from core import scenes, solver
+from core import solver
 from core.local_pass import shade_points
 from core.scene import LAMP_POINT, LAMP_SPOT, LAMP_SUN, Lamps, Scene, SceneError, Sky
 from core.settings import LocalPassSettings, SolverSettings
+from tools import scenes
 
 LOOSE = SolverSettings(refine_tolerance=1e-2, min_element_area=1e-3, visibility_rays=4,
                        refine_passes=1, iteration_tolerance=1e-6)

@@ -1,12 +1,14 @@
 """Scenes built in code: boxes, rooms, the Cornell box from its published numbers.
 
-Used by tests, benchmarks and the demo when the shared ``.blend`` files are absent.
+Used by the tests, the benchmarks and the demo (when the shared ``.blend`` files are absent);
+not part of the extension's zip. Import it as ``tools.scenes`` with the repository root on
+``sys.path``.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .scene import Camera, Lamps, Scene, Sky
+from core.scene import Camera, Lamps, Scene, Sky
 
 
 def box_faces(lo, hi, inward=True, subdivide=1):
