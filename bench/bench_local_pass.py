@@ -57,8 +57,7 @@ _GATHER = r"""
 import sys, types, importlib
 sys.path.insert(0, sys.argv[1])
 import bpy
-if hasattr(bpy.utils, "expose_bundled_modules"):
-    bpy.utils.expose_bundled_modules()
+bpy.utils.expose_bundled_modules()
 pkg = types.ModuleType("radiosity_bench_lp"); pkg.__path__ = [sys.argv[1]]
 sys.modules["radiosity_bench_lp"] = pkg
 gather = importlib.import_module("radiosity_bench_lp.operators.gather")
@@ -70,8 +69,7 @@ scene.save(sys.argv[3])
 _READ = r"""
 import sys
 import bpy
-if hasattr(bpy.utils, "expose_bundled_modules"):
-    bpy.utils.expose_bundled_modules()
+bpy.utils.expose_bundled_modules()
 import numpy as np
 import OpenImageIO as oiio
 inp = oiio.ImageInput.open(sys.argv[1])

@@ -212,8 +212,7 @@ def worker_gather(a, out):
     """bpy: gather the .blend into a core Scene (npz), the reference into .npy, the settings."""
     import bpy
     import numpy as np
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     score = load_score()
     gather = extension_package()
     blend = SCENES_DIR / a.scene / f"{a.scene}.blend"
@@ -247,8 +246,7 @@ def worker_gather(a, out):
 def worker_cycles(a, out):
     """bpy: Cycles at each sample count, timed around ``bpy.ops.render.render``; scored."""
     import bpy
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     score = load_score()
     bpy.ops.wm.open_mainfile(filepath=str(SCENES_DIR / a.scene / f"{a.scene}.blend"))
     sc = bpy.context.scene

@@ -19,14 +19,14 @@ from . import jobs, pipeline
 
 def _error_message(e: BaseException) -> str:
     from ..core.scene import SceneError
-    if isinstance(e, (SceneError, pipeline.Unavailable)):
+    if isinstance(e, SceneError):
         return str(e)
     return f"{type(e).__name__}: {e}"
 
 
 def _is_expected(e: BaseException) -> bool:
     from ..core.scene import SceneError
-    return isinstance(e, (SceneError, pipeline.Unavailable))
+    return isinstance(e, SceneError)
 
 
 def tag_redraw_all(context) -> None:

@@ -161,7 +161,7 @@ def main(argv) -> int:
     except Cancelled:
         print("radiosity: cancelled", file=sys.stderr)
         return 130
-    except (SceneError, pipeline.Unavailable, ValueError) as e:
+    except (SceneError, ValueError) as e:
         print(f"radiosity: error: {e}", file=sys.stderr)
         return 1
     except Exception as e:
@@ -184,8 +184,7 @@ def main(argv) -> int:
 
 
 def register():
-    if hasattr(bpy.utils, "register_cli_command"):
-        _handles.append(bpy.utils.register_cli_command(COMMAND, main))
+    _handles.append(bpy.utils.register_cli_command(COMMAND, main))
 
 
 def unregister():

@@ -53,7 +53,7 @@ class RadiosityRenderEngine(bpy.types.RenderEngine):
             res = jobs.run_sync(lambda p, c: pipeline.compute(prep, p, c), progress, cancel)
         except Cancelled:
             return
-        except (SceneError, pipeline.Unavailable) as e:
+        except SceneError as e:
             self.report({'ERROR'}, f"Radiosity: {e}")
             return
         except Exception as e:

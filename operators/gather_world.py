@@ -69,8 +69,7 @@ def _read_exr(path):
     """(H, W, 3) float32, row 0 at the top."""
     import bpy
     try:
-        if hasattr(bpy.utils, "expose_bundled_modules"):
-            bpy.utils.expose_bundled_modules()
+        bpy.utils.expose_bundled_modules()
         import OpenImageIO as oiio
         inp = oiio.ImageInput.open(path)
         if inp is None:

@@ -4,7 +4,7 @@ Each operation runs in three steps:
 
 1. :func:`prepare` (main thread): read the settings, gather the scene (``operators/gather.py``),
    look the solution up in the cache, read the meshes to bake. Raises
-   :class:`core.scene.SceneError` (bad input) or :class:`Unavailable` (a core module missing).
+   :class:`core.scene.SceneError` (bad input).
 2. :func:`compute` (worker thread or inline; no bpy): solve when needed, then the local pass
    (render, vertex points or lightmap texels). Raises :class:`core.settings.Cancelled` when the
    cancel event is set; nothing has been written to the .blend or to the output folder then.
@@ -15,7 +15,6 @@ Each operation runs in three steps:
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import time
@@ -31,39 +30,6 @@ OPERATIONS = ("solve", "render", "solve_and_render", "bake_vertex", "bake_lightm
 RENDER_IMAGE_NAME = "Radiosity Render"
 VERTEX_ATTRIBUTE = "Radiosity"
 LIGHTMAP_UV_DEFAULT = "Lightmap"
-
-#: Core modules each step needs (checked before any work, so the user gets one clear message).
-_NEEDS = {
-    "solve": ("solver",),
-    "render": ("solver", "render"),             # + imageio when an EXR is written
-    "bake_vertex": ("solver", "local_pass"),
-    "bake_lightmaps": ("solver", "bake", "imageio"),
-}
-
-
-class Unavailable(RuntimeError):
-    """A part of the core this operation needs is not in this build."""
-
-
-def missing_core_modules(operation: str) -> list:
-    """Names of the ``core`` modules ``operation`` needs that do not exist."""
-    base = __package__.rsplit(".", 1)[0]
-    needs = _NEEDS["render" if operation == "solve_and_render" else operation]
-    return [f"core.{m}" for m in needs if importlib.util.find_spec(f"{base}.core.{m}") is None]
-
-
-def missing_gatherer() -> bool:
-    return importlib.util.find_spec(f"{__package__}.gather") is None
-
-
-def check_available(operation: str) -> None:
-    missing = missing_core_modules(operation)
-    if missing_gatherer():
-        missing.insert(0, "operators.gather")
-    if missing:
-        raise Unavailable(f"{operation.replace('_', ' ')} needs {', '.join(missing)}, which "
-                          f"this build of the Radiosity extension does not have yet")
-
 
 # ---------------------------------------------------------------------------------- data
 @dataclass
@@ -225,7 +191,6 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     """
     if operation not in OPERATIONS:
         raise ValueError(f"unknown operation {operation!r}")
-    check_available(operation)
     from ..core.scene import SceneError
     from .gather import gather_scene
     from .meshdata import read_mesh
@@ -264,11 +229,6 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
                     solution_source=where or "", use_file_cache=use_file, warnings=warnings)
     prep.output_name = ov.pop("output_name", props.output_name) or "render"
     prep.write_exr = bool(ov.pop("write_exr", props.write_exr))
-    if prep.renders and prep.write_exr:
-        base = __package__.rsplit(".", 1)[0]
-        if importlib.util.find_spec(f"{base}.core.imageio") is None:
-            raise Unavailable("saving the render as EXR needs core.imageio, which this build "
-                              "does not have yet (turn off Output > Save EXR)")
     prep.write_png = bool(ov.pop("write_png", props.write_png))
     prep.lightmap_preview = bool(ov.pop("lightmap_preview", props.lightmap_preview))
     prep.lightmap_hdr = bool(ov.pop("lightmap_hdr", props.lightmap_hdr))

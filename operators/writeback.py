@@ -55,8 +55,7 @@ def unique_filenames(names) -> list:
 def _core_imageio():
     # core.imageio imports OpenImageIO lazily; in the bpy module it must be exposed first, and
     # the core never imports bpy, so the Blender side does it here
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     from ..core import imageio
     return imageio
 
@@ -216,8 +215,7 @@ def preview_in_materials(ob, img, uv_name: str) -> None:
 
 
 def _oiio():
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     import OpenImageIO
     return OpenImageIO
 

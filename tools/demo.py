@@ -64,8 +64,7 @@ def main() -> int:
     t_start = time.perf_counter()
     os.environ.setdefault("RADIOSITY_CACHE_DIR", str(OUT / "cache"))
     import bpy
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     print(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}")
     mod = enable_extension()
     print(f"extension enabled as {mod.__name__}")

@@ -53,14 +53,6 @@ def ext_module(name: str):
     return importlib.import_module(f"{PACKAGE}.{name}")
 
 
-def needs_module(ext, *names):
-    """Skip unless the extension has these submodules (e.g. 'operators.gather', 'core.render');
-    the skip reason names what is missing, so it disappears as the code lands."""
-    missing = [n for n in names if importlib.util.find_spec(f"{PACKAGE}.{n}") is None]
-    if missing:
-        pytest.skip(f"needs {', '.join(missing)} (not in the tree yet)")
-
-
 @pytest.fixture
 def empty_scene(ext):
     """A fresh empty file (the add-on stays enabled), solution cache cleared."""

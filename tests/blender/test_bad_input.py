@@ -20,7 +20,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from blender_conftest import (build_room, ext_module, fast_settings,  # noqa: E402
-                              image_pixels, needs_module)
+                              image_pixels)
 
 SIZE = 16
 OPERATORS = ("solve", "render", "solve_and_render", "bake_vertex", "bake_lightmaps")
@@ -153,7 +153,6 @@ def assert_clean_failure(name, expect, before, capsys, out_dir=None):
 
 # ------------------------------------------------------------------------------ no light, empty
 def test_no_light_is_reported_by_every_operator(ext, room, tmp_path, capsys):
-    needs_module(ext, "operators.gather", "core.solver")
     bsdf = bpy.data.materials["Light"].node_tree.nodes["Principled BSDF"]
     bsdf.inputs["Emission Strength"].default_value = 0.0
     before = blend_state()
@@ -162,7 +161,6 @@ def test_no_light_is_reported_by_every_operator(ext, room, tmp_path, capsys):
 
 
 def test_empty_scene_is_reported_by_every_operator(ext, empty_scene, tmp_path, capsys):
-    needs_module(ext, "operators.gather", "core.solver")
     empty_scene.radiosity.output_dir = str(tmp_path / "out") + os.sep
     before = blend_state()
     for name in OPERATORS:
@@ -177,7 +175,6 @@ def test_empty_scene_is_reported_by_every_operator(ext, empty_scene, tmp_path, c
 
 def test_only_empty_meshes_is_reported(ext, empty_scene, capsys):
     """A sun and a mesh object without faces: nothing to light."""
-    needs_module(ext, "operators.gather", "core.solver")
     me = bpy.data.meshes.new("Nothing")
     bpy.context.scene.collection.objects.link(bpy.data.objects.new("Nothing", me))
     sun = bpy.data.lights.new("Sun", 'SUN')
@@ -189,7 +186,6 @@ def test_only_empty_meshes_is_reported(ext, empty_scene, capsys):
 # ------------------------------------------------------------------------------ bad geometry
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
 def test_nan_or_infinite_coordinates_name_the_object(ext, room, tmp_path, capsys, value):
-    needs_module(ext, "operators.gather", "core.solver")
     me = bpy.data.objects["Block"].data
     co = np.empty(len(me.vertices) * 3, np.float32)
     me.vertices.foreach_get("co", co)
@@ -214,7 +210,6 @@ def test_nan_or_infinite_coordinates_name_the_object(ext, room, tmp_path, capsys
 def test_object_scaled_to_zero_is_dropped_and_reported(ext, room):
     """A block scaled to (0, 0, 0): its faces have no area. The solve still runs (the rest of the
     scene is fine) and says how many faces it ignored; the image has no NaN."""
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     bpy.data.objects["Block"].scale = (0.0, 0.0, 0.0)
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
     st = json.loads(room.radiosity.last_stats)
@@ -224,7 +219,6 @@ def test_object_scaled_to_zero_is_dropped_and_reported(ext, room):
 
 
 def test_everything_scaled_to_zero_is_an_error(ext, room, tmp_path, capsys):
-    needs_module(ext, "operators.gather", "core.solver")
     for ob in bpy.data.objects:
         if ob.type == 'MESH':
             ob.scale = (0.0, 0.0, 0.0)
@@ -239,7 +233,6 @@ def test_everything_scaled_to_zero_is_an_error(ext, room, tmp_path, capsys):
 def test_negative_scale_mirrors_and_still_solves(ext, room):
     """Negative scales are mirrors, not errors: a block mirrored in y and a floor mirrored in z
     solve like the originals (same polygon count, converged, finite residual)."""
-    needs_module(ext, "operators.gather", "core.solver")
     assert bpy.ops.radiosity.solve() == {'FINISHED'}
     ref = json.loads(room.radiosity.last_stats)
     bpy.data.objects["Block"].scale = (1.0, -1.0, 1.0)         # mirror about its origin (y = 0)
@@ -254,7 +247,6 @@ def test_negative_scale_mirrors_and_still_solves(ext, room):
 def test_panel_settings_are_clamped_to_sane_values(ext, room):
     """The panel cannot hold 0 rays or negative sizes: Blender clamps to the properties' minima,
     and the clamped settings solve and render."""
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     s = room.radiosity
     s.rays = 0
     s.visibility_rays = -3
@@ -297,7 +289,6 @@ def test_absurd_overrides_are_clear_errors(ext, room, tmp_path, override, expect
     """Settings given to the service directly (the CLI's options) bypass the panel's limits: each
     absurd value is a SceneError whose message names the setting, raised before anything is
     written, and the .blend is unchanged."""
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     pipeline = ext_module("operators.pipeline")
     SceneError = ext_module("core.scene").SceneError
     before = blend_state()
@@ -317,7 +308,6 @@ def test_absurd_overrides_are_clear_errors(ext, room, tmp_path, override, expect
     (["bake-lightmaps", "--lightmap-resolution", "-8"], "resolution"),
 ])
 def test_absurd_cli_options_exit_1_with_a_message(ext, room, tmp_path, capsys, args, expect):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.bake")
     cli = ext_module("operators.cli")
     before = blend_state()
     code = cli.main(args + ["--output", str(tmp_path / "cli")])
@@ -333,7 +323,6 @@ def test_tiny_memory_budget_stops_cleanly(ext, room):
     """A 1 MB budget (the CLI allows it) with settings that would refine a lot: the refinement
     stops, the user is told (a warning in the run's statistics, which the operator reports), and
     the render still comes out finite."""
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     pipeline = ext_module("operators.pipeline")
     st = pipeline.run(bpy.context, room, "solve_and_render",
                       overrides={"memory_budget_mb": 1.0, "refine_tolerance": 1e-6,
@@ -349,8 +338,6 @@ def test_cancel_at_every_phase_changes_nothing(ext, empty_scene, tmp_path, opera
     rays, edges, shade, bake ...), cancel the moment it starts: Cancelled is raised, the .blend
     is unchanged (mesh hashes, images, datablocks, settings), no file is written, and no
     solution is cached unless the solve had finished before the cancel."""
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.local_pass",
-                 "core.bake", "core.imageio")
     pipeline = ext_module("operators.pipeline")
     cache = ext_module("operators.cache")
     Cancelled = ext_module("core.settings").Cancelled

@@ -9,8 +9,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_conftest import (build_room, ext_module, fast_settings, image_pixels,  # noqa: E402
-                              needs_module)
+from blender_conftest import build_room, ext_module, fast_settings, image_pixels  # noqa: E402
 
 
 @pytest.fixture
@@ -62,21 +61,18 @@ def test_unknown_scene_exits_2(cli, saved_room, capsys):
 
 
 def test_bad_input_exits_1_with_message(cli, ext, empty_scene, capsys):
-    needs_module(ext, "operators.gather", "core.solver")
     assert cli(["solve"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("radiosity: error: ") and "Traceback" not in err
 
 
 def test_negative_seed_exits_1_with_message(cli, ext, saved_room, capsys):
-    needs_module(ext, "operators.gather", "core.solver")
     assert cli(["render", "--seed", "-1"]) == 1
     err = capsys.readouterr().err
     assert "seed must be 0 or more" in err and "Traceback" not in err
 
 
 def test_solve(cli, ext, saved_room, capsys):
-    needs_module(ext, "operators.gather", "core.solver")
     cache = ext_module("operators.cache")
     assert cli(["solve", "--visibility-rays", "2"]) == 0
     out = capsys.readouterr().out
@@ -91,7 +87,6 @@ def test_solve(cli, ext, saved_room, capsys):
 
 
 def test_render_writes_png(cli, ext, saved_room, tmp_path, capsys):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     out_dir = tmp_path / "cli_png"
     assert cli(["render", "--output", str(out_dir), "--no-exr", "--png", "--spp", "2"]) == 0
     out = capsys.readouterr().out
@@ -102,7 +97,6 @@ def test_render_writes_png(cli, ext, saved_room, tmp_path, capsys):
 
 
 def test_render_writes_files(cli, ext, saved_room, tmp_path, capsys):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
     imageio = ext_module("core.imageio")
     out_dir = tmp_path / "cli_out"
     assert cli(["render", "--output", str(out_dir), "--name", "shot", "--png",
@@ -115,7 +109,6 @@ def test_render_writes_files(cli, ext, saved_room, tmp_path, capsys):
 
 
 def test_bake_vertex_saves_attribute(cli, ext, saved_room, capsys):
-    needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
     assert cli(["bake-vertex", "--objects", "Floor", "--save"]) == 0
     bpy.ops.wm.open_mainfile(filepath=str(saved_room))
     floor = bpy.data.objects["Floor"].data
@@ -128,7 +121,6 @@ def test_bake_vertex_saves_attribute(cli, ext, saved_room, capsys):
 
 
 def test_bake_lightmaps_writes_exr(cli, ext, saved_room, tmp_path, capsys):
-    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
     imageio = ext_module("core.imageio")
     out_dir = tmp_path / "lm"
     assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8"]) == 0

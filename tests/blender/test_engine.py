@@ -7,7 +7,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from blender_conftest import (build_room, ext_module, fast_settings, image_pixels,  # noqa: E402
-                              needs_module, read_exr_with_blender)
+                              read_exr_with_blender)
 
 SIZE = 16
 
@@ -25,7 +25,6 @@ def test_engine_is_selectable_and_reports_missing_parts(ext, empty_scene):
 
 @pytest.fixture
 def engine_room(ext, empty_scene, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     scene = build_room(SIZE)
     fast_settings(scene)
     scene.radiosity.output_dir = str(tmp_path / "op") + "/"
@@ -136,8 +135,7 @@ def test_border_render_matches_full_render(ext, engine_room, tmp_path, capfd, cr
 # ----------------------------------------------------------------------------- view layers
 def _read_multilayer(path):
     """{view layer: (H, W, 3) Combined RGB} of a multilayer EXR, read with OpenImageIO."""
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     oiio = pytest.importorskip("OpenImageIO")
     inp = oiio.ImageInput.open(str(path))
     assert inp is not None, oiio.geterror()

@@ -1,7 +1,4 @@
-"""The operators on tiny built scenes: outputs, reuse of the solution, cancel, error reports.
-
-Tests that need a part of the product not in the tree yet skip with a reason naming it.
-"""
+"""The operators on tiny built scenes: outputs, reuse of the solution, cancel, error reports."""
 from __future__ import annotations
 
 import json
@@ -14,7 +11,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from blender_conftest import (build_room, ext_module, fast_settings, floor_pixel,  # noqa: E402
-                              image_pixels, needs_module)
+                              image_pixels)
 
 SIZE = 32
 
@@ -57,7 +54,6 @@ def files_in(folder):
 
 # ------------------------------------------------------------------------------ errors
 def test_empty_scene_is_an_error_report(ext, empty_scene):
-    needs_module(ext, "operators.gather", "core.solver")
     with pytest.raises(RuntimeError) as e:
         bpy.ops.radiosity.solve()
     msg = str(e.value)
@@ -65,7 +61,6 @@ def test_empty_scene_is_an_error_report(ext, empty_scene):
 
 
 def test_render_without_camera_is_an_error_report(ext, room):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     room.camera = None
     bpy.data.objects.remove(bpy.data.objects["Camera"])
     before = snapshot()
@@ -75,18 +70,8 @@ def test_render_without_camera_is_an_error_report(ext, room):
     assert snapshot() == before
 
 
-def test_missing_core_parts_are_named(ext):
-    pipeline = ext_module("operators.pipeline")
-    missing = pipeline.missing_core_modules("solve_and_render")
-    for m in missing:
-        assert m.startswith("core.")
-        with pytest.raises(pipeline.Unavailable, match=m.replace(".", r"\.")):
-            pipeline.check_available("solve_and_render")
-
-
 # ------------------------------------------------------------------------------ solve + cache
 def test_solve_reports_statistics_and_caches(ext, room):
-    needs_module(ext, "operators.gather", "core.solver")
     cache = ext_module("operators.cache")
     assert bpy.ops.radiosity.solve() == {'FINISHED'}
     st = stats(room)
@@ -110,7 +95,6 @@ def test_solve_reports_statistics_and_caches(ext, room):
 
 
 def test_solution_key_follows_the_camera_only_when_refined_for_it(ext, room):
-    needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
     assert room.radiosity.refine_for == 'AUTO'
     prep = pipeline.prepare(bpy.context, room, "solve")
@@ -134,7 +118,6 @@ def test_solution_key_follows_the_camera_only_when_refined_for_it(ext, room):
 
 
 def test_solution_key_ignores_camera_and_follows_materials_and_settings(ext, room):
-    needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
     key = pipeline.prepare(bpy.context, room, "solve").key
     room.camera.location.x += 0.3
@@ -152,7 +135,6 @@ def test_solution_key_ignores_camera_and_follows_materials_and_settings(ext, roo
 
 
 def test_settings_overrides_reach_the_core(ext, room):
-    needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
     prep = pipeline.prepare(bpy.context, room, "solve",
                             overrides={"method": "C", "rays": 7, "seed": 5,
@@ -175,7 +157,6 @@ def test_settings_overrides_reach_the_core(ext, room):
 
 # ------------------------------------------------------------------------------ cancel
 def test_cancel_during_solve_changes_nothing(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver")
     pipeline = ext_module("operators.pipeline")
     jobs = ext_module("operators.jobs")
     cache = ext_module("operators.cache")
@@ -204,7 +185,6 @@ def test_cancel_during_solve_changes_nothing(ext, room, tmp_path):
 
 
 def test_cancel_during_render_changes_nothing(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     pipeline = ext_module("operators.pipeline")
     Cancelled = ext_module("core.settings").Cancelled
     assert bpy.ops.radiosity.solve() == {'FINISHED'}
@@ -224,7 +204,6 @@ def test_cancel_during_render_changes_nothing(ext, room, tmp_path):
 
 # ------------------------------------------------------------------------------ render
 def test_render_image_matches_core(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     render = ext_module("core.render")
     cache = ext_module("operators.cache")
     pipeline = ext_module("operators.pipeline")
@@ -255,7 +234,6 @@ def test_render_image_matches_core(ext, room, tmp_path):
 
 
 def test_render_exr_file_is_linear_with_metadata(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render", "core.imageio")
     imageio = ext_module("core.imageio")
     room.radiosity.write_exr = True
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
@@ -272,7 +250,6 @@ def test_render_exr_file_is_linear_with_metadata(ext, room, tmp_path):
 
 
 def test_render_after_camera_move_reuses_solution(ext, room):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     assert bpy.ops.radiosity.solve_and_render() == {'FINISHED'}
     first = stats(room)
     assert first["solution"] == "solved" and "solve" in first["seconds"]
@@ -291,7 +268,6 @@ def test_render_after_camera_move_reuses_solution(ext, room):
 def test_reused_solution_takes_the_shading_normals_just_gathered(ext, room):
     """Smooth or flat shading does not change the global solution (it is not in the key), so
     toggling it reuses the solution from memory, and the render uses the new normals."""
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     cache = ext_module("operators.cache")
     bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8, radius=0.2,
                                          location=(0.0, 0.0, 0.3))
@@ -311,7 +287,6 @@ def test_reused_solution_takes_the_shading_normals_just_gathered(ext, room):
 
 # ------------------------------------------------------------------------------ vertex bake
 def test_bake_vertex_matches_core(ext, empty_scene, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
     scene = build_room(SIZE, floor_cells=8)
     fast_settings(scene).method = 'D'
     local_pass = ext_module("core.local_pass")
@@ -348,7 +323,6 @@ def test_bake_vertex_matches_core(ext, empty_scene, tmp_path):
 
 
 def test_bake_vertex_skips_topology_modifiers(ext, room):
-    needs_module(ext, "operators.gather", "core.solver", "core.local_pass")
     block = bpy.data.objects["Block"]
     block.modifiers.new("Subdivision", 'SUBSURF')
     assert bpy.ops.radiosity.bake_vertex() == {'FINISHED'}
@@ -359,7 +333,6 @@ def test_bake_vertex_skips_topology_modifiers(ext, room):
 
 # ------------------------------------------------------------------------------ lightmaps
 def test_bake_lightmaps_needs_a_uv_map_or_permission(ext, room):
-    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
     light = bpy.data.objects["Light"]                  # built without UVs
     light.radiosity_lightmap.enabled = True
     before = snapshot()
@@ -374,7 +347,6 @@ def test_bake_lightmaps_needs_a_uv_map_or_permission(ext, room):
 
 
 def test_bake_lightmaps_matches_core(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
     bake = ext_module("core.bake")
     imageio = ext_module("core.imageio")
     meshdata = ext_module("operators.meshdata")
@@ -424,7 +396,6 @@ def test_failed_lightmap_bake_removes_the_uv_maps_it_created(ext, room):
 
 
 def test_bake_lightmaps_extra_formats(ext, room, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.bake", "core.imageio")
     imageio = ext_module("core.imageio")
     floor = bpy.data.objects["Floor"]
     floor.radiosity_lightmap.enabled = True
@@ -442,7 +413,6 @@ def test_bake_lightmaps_extra_formats(ext, room, tmp_path):
 
 # ------------------------------------------------------------------------------ glue pieces
 def test_triangle_to_polygon_map(ext, empty_scene):
-    needs_module(ext, "operators.gather")
     scene = build_room(SIZE, floor_cells=3)
     block = bpy.data.objects["Block"]
     block.location = (0.0, 0.0, 0.0)
@@ -547,7 +517,6 @@ def modal_ops(ext, monkeypatch):
 
 
 def test_modal_solve_runs_in_worker_and_finishes(ext, room, modal_ops):
-    needs_module(ext, "operators.gather", "core.solver")
     jobs = ext_module("operators.jobs")
     wm = bpy.context.window_manager
     assert bpy.ops.radiosity.solve('INVOKE_DEFAULT') == {'RUNNING_MODAL'}
@@ -564,7 +533,6 @@ def test_modal_solve_runs_in_worker_and_finishes(ext, room, modal_ops):
 
 
 def test_modal_esc_cancels_and_changes_nothing(ext, room, modal_ops, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver")
     jobs = ext_module("operators.jobs")
     before = snapshot()
     assert bpy.ops.radiosity.solve('INVOKE_DEFAULT') == {'RUNNING_MODAL'}

@@ -10,14 +10,13 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_conftest import build_room, ext_module, fast_settings, needs_module  # noqa: E402
+from blender_conftest import build_room, ext_module, fast_settings  # noqa: E402
 
 SIZE = 16
 
 
 @pytest.fixture
 def room(ext, empty_scene, tmp_path):
-    needs_module(ext, "operators.gather", "core.solver", "core.render")
     scene = build_room(SIZE)
     s = fast_settings(scene)
     s.output_dir = str(tmp_path / "out") + os.sep

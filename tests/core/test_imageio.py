@@ -21,7 +21,7 @@ def oiio():
         import bpy
     except ImportError:
         bpy = None
-    if bpy is not None and hasattr(bpy.utils, "expose_bundled_modules"):
+    if bpy is not None:
         bpy.utils.expose_bundled_modules()
     return pytest.importorskip("OpenImageIO")
 
