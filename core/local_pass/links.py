@@ -55,15 +55,15 @@ class LinkChains:
         nd = self.h.nodes
         n = nd.n
         leaf = (self.kind == ELEMENT) & (nd.child_start[:n] < 0)
-        Hl = self.sol.H_down[:n].mean(axis=1)
-        acc = np.where(leaf, Hl * nd.area[:n], 0.0)
+        leaf_irradiance = self.sol.H_down[:n].mean(axis=1)
+        acc = np.where(leaf, leaf_irradiance * nd.area[:n], 0.0)
         area = np.where(leaf, nd.area[:n], 0.0)
         for lv in reversed(self.h.ancestors_levels()[1:]):
             lv = lv[nd.parent[lv] >= 0]
             np.add.at(acc, nd.parent[lv], acc[lv])
             np.add.at(area, nd.parent[lv], area[lv])
         scale = np.where(area > 0, acc / np.where(area > 0, area, 1.0), 0.0)
-        floor = OPEN_FLOOR * (float(Hl[leaf].mean()) if leaf.any() else 0.0)
+        floor = OPEN_FLOOR * (float(leaf_irradiance[leaf].mean()) if leaf.any() else 0.0)
         return np.maximum(scale, floor)
 
     def virtual_links(self):

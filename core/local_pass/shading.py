@@ -156,17 +156,17 @@ class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAll
         if reflectance is not None:
             rho = np.where(ok[:, None], np.asarray(reflectance, np.float64).reshape(-1, 3), 0.0)
             textured = ok.copy()
-        E = np.zeros((N, 3))
-        E[ok] = sides.emission[side[ok]]
-        H = np.zeros((N, 3))
+        emission = np.zeros((N, 3))
+        emission[ok] = sides.emission[side[ok]]
+        irradiance = np.zeros((N, 3))
         stats = {"method": method, "points": int(N), "shadow_rays": 0, "pairs": 0,
                  "pairs_interpolated": 0, "pairs_fast_ff": 0, "pairs_clipped_ff": 0, "chunks": 0}
         t_locate = time.perf_counter() - t0
         phase = {"links": 0.0, "form_factors": 0.0, "rays": 0.0, "sum": 0.0}
         if method in ("A", "A_SMOOTH"):
-            H[ok] = sol.H_down[leaf[ok]]
+            irradiance[ok] = sol.H_down[leaf[ok]]           # the stored leaf irradiance
             if method == "A_SMOOTH":
-                H[ok] = self.smooth_irradiance(points[ok], side[ok], leaf[ok])
+                irradiance[ok] = self.smooth_irradiance(points[ok], side[ok], leaf[ok])
         else:
             seq = np.arange(N) if sequence is None else np.asarray(sequence, np.int64).reshape(-1)
             if len(seq) != N:
@@ -219,14 +219,14 @@ class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAll
                                               leaf_rank[a:b], gshift)
 
             for ci, (sel, res) in enumerate(in_order(work, len(chunks), threads)):
-                self._collect(H, stats, phase, sel, res)
+                self._collect(irradiance, stats, phase, sel, res)
                 report(progress, "shade", (ci + 1) / len(chunks))
                 check_cancel(cancel)
         # Untextured points of method A return the stored leaf radiosity exactly.
-        B = E + rho * H
+        radiosity = emission + rho * irradiance
         if method == "A":
             plain = ok & ~textured
-            B[plain] = sol.B[leaf[plain]]
+            radiosity[plain] = sol.B[leaf[plain]]
         stats["seconds"] = time.perf_counter() - t0
         stats["seconds_phases"] = {"locate": t_locate, **phase}
         if self._walk is not None and method not in ("A", "A_SMOOTH"):
@@ -237,12 +237,12 @@ class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAll
         stats["shadow_rays_per_point"] = stats["shadow_rays"] / max(N, 1)
         stats["unlocated_points"] = int((~ok).sum())
         report(progress, "shade", 1.0)
-        return ShadeResult(B, H, stats)
+        return ShadeResult(radiosity, irradiance, stats)
 
     @staticmethod
-    def _collect(H, stats, phase, sel, res):
-        Hc, nrays, npairs, nff, times = res
-        H[sel] = Hc
+    def _collect(irradiance, stats, phase, sel, res):
+        chunk_irradiance, nrays, npairs, nff, times = res
+        irradiance[sel] = chunk_irradiance
         stats["pairs_exact"] = stats.get("pairs_exact", 0) + int(nff.get("pairs_fast_ff", 0)
                                                                  + nff.get("pairs_clipped_ff", 0))
         stats["shadow_rays"] += int(nrays)
@@ -399,10 +399,10 @@ def shade_points(solution, points, normals, polygons, settings: LocalPassSetting
                    uv=rows(uv, 2), reflectance=rows(reflectance, 3), sequence=seq[on],
                    weights=None if weights is None else weights[on],
                    progress=progress, cancel=cancel)
-    B = np.zeros((n_points, 3), np.asarray(res.radiosity).dtype)
-    H = np.zeros((n_points, 3), np.asarray(res.irradiance).dtype)
-    B[on] = res.radiosity
-    H[on] = res.irradiance
+    radiosity = np.zeros((n_points, 3), np.asarray(res.radiosity).dtype)
+    irradiance = np.zeros((n_points, 3), np.asarray(res.irradiance).dtype)
+    radiosity[on] = res.radiosity
+    irradiance[on] = res.irradiance
     stats = dict(res.stats or {})
     stats["points_without_polygon"] = int(none.sum())
-    return ShadeResult(radiosity=B, irradiance=H, stats=stats)
+    return ShadeResult(radiosity=radiosity, irradiance=irradiance, stats=stats)
