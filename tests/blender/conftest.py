@@ -184,6 +184,16 @@ def fast_settings(scene):
     return s
 
 
+def room_writing_to(tmp_path, size):
+    """:func:`build_room` with :func:`fast_settings`, writing its outputs (no EXR) to
+    ``tmp_path / "out"``."""
+    scene = build_room(size)
+    s = fast_settings(scene)
+    s.output_dir = str(tmp_path / "out") + os.sep
+    s.write_exr = False
+    return scene
+
+
 def image_pixels(img):
     """An Image datablock's pixels as (H, W, C) float32, row 0 at the top."""
     w, h = img.size

@@ -11,18 +11,15 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from blender_conftest import (build_room, ext_module, fast_settings, floor_pixel,  # noqa: E402
-                              image_pixels)
+                              image_pixels, room_writing_to)
 
 SIZE = 32
 
 
 @pytest.fixture
 def room(ext, empty_scene, tmp_path):
-    scene = build_room(SIZE)
-    s = fast_settings(scene)
-    s.output_dir = str(tmp_path / "out") + os.sep
-    s.output_name = "frame"
-    s.write_exr = False             # tests that check the EXR turn it on
+    scene = room_writing_to(tmp_path, SIZE)       # tests that check the EXR turn it on
+    scene.radiosity.output_name = "frame"
     return scene
 
 

@@ -4,24 +4,19 @@ pass and the renderer hand their work to."""
 from __future__ import annotations
 
 import json
-import os
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_conftest import build_room, ext_module, fast_settings  # noqa: E402
+from blender_conftest import ext_module, room_writing_to  # noqa: E402
 
 SIZE = 16
 
 
 @pytest.fixture
 def room(ext, empty_scene, tmp_path):
-    scene = build_room(SIZE)
-    s = fast_settings(scene)
-    s.output_dir = str(tmp_path / "out") + os.sep
-    s.write_exr = False
-    return scene
+    return room_writing_to(tmp_path, SIZE)
 
 
 @pytest.fixture
@@ -30,7 +25,8 @@ def handed_out(monkeypatch):
     ``in_order`` calls), as (module, threads) in call order. (The local pass's form-factor
     fits take fewer threads when they are few: at most one part per 4096 fits.)"""
     calls = []
-    for name in ("core.local_pass", "core.render"):
+    # the local pass hands out work in its driver (the chunks) and its fits
+    for name in ("core.local_pass.shading", "core.local_pass.fits", "core.render"):
         mod = ext_module(name)
         real = mod.in_order
 
