@@ -7,7 +7,7 @@
 
 For each scene (``cornell_box``, ``cornell_sphere``, ``roomfront`` of ``../shared/scenes``):
 
-1. the scene: ``cornell_box`` is built in code (:func:`core.scenes.cornell_box`, the shared
+1. the scene: ``cornell_box`` is built in code (:func:`tools.scenes.cornell_box`, the shared
    scene's numbers and camera); the others are gathered from their ``.blend`` with
    ``operators/gather.py: gather_scene`` in a subprocess that imports bpy (cached as
    ``out/bench-local-pass/<scene>.npz``; ``--regather`` redoes it);
@@ -46,9 +46,10 @@ SHARED = REPO.parent / "shared"
 OUT = REPO / "out" / "bench-local-pass"
 sys.path.insert(0, str(REPO))
 
-from core import render, scenes, solver  # noqa: E402
+from core import render, solver  # noqa: E402
 from core.scene import Scene  # noqa: E402
 from core.settings import LocalPassSettings, SolverSettings, worker_threads  # noqa: E402
+from tools import scenes  # noqa: E402
 
 SCENES = ("cornell_box", "cornell_sphere", "roomfront")
 
@@ -56,8 +57,7 @@ _GATHER = r"""
 import sys, types, importlib
 sys.path.insert(0, sys.argv[1])
 import bpy
-if hasattr(bpy.utils, "expose_bundled_modules"):
-    bpy.utils.expose_bundled_modules()
+bpy.utils.expose_bundled_modules()
 pkg = types.ModuleType("radiosity_bench_lp"); pkg.__path__ = [sys.argv[1]]
 sys.modules["radiosity_bench_lp"] = pkg
 gather = importlib.import_module("radiosity_bench_lp.operators.gather")
@@ -69,8 +69,7 @@ scene.save(sys.argv[3])
 _READ = r"""
 import sys
 import bpy
-if hasattr(bpy.utils, "expose_bundled_modules"):
-    bpy.utils.expose_bundled_modules()
+bpy.utils.expose_bundled_modules()
 import numpy as np
 import OpenImageIO as oiio
 inp = oiio.ImageInput.open(sys.argv[1])

@@ -212,8 +212,7 @@ def worker_gather(a, out):
     """bpy: gather the .blend into a core Scene (npz), the reference into .npy, the settings."""
     import bpy
     import numpy as np
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     score = load_score()
     gather = extension_package()
     blend = SCENES_DIR / a.scene / f"{a.scene}.blend"
@@ -247,8 +246,7 @@ def worker_gather(a, out):
 def worker_cycles(a, out):
     """bpy: Cycles at each sample count, timed around ``bpy.ops.render.render``; scored."""
     import bpy
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     score = load_score()
     bpy.ops.wm.open_mainfile(filepath=str(SCENES_DIR / a.scene / f"{a.scene}.blend"))
     sc = bpy.context.scene
@@ -455,7 +453,7 @@ def polygon_agreement(sol, cam, img_a, img_f):
     Returns the worst relative difference, the polygon (and object) it is on, the count, and
     the share of those polygons within 2 %."""
     import numpy as np
-    from core.render import camera_rays
+    from core.camera import camera_rays
     from core.visibility import RayCaster
     sc = sol.scene
     W, H = int(cam.width), int(cam.height)
@@ -596,7 +594,7 @@ def procedural_room(n_polygons: int, seed: int = 1):
     size and height (5 outward quads each, no bottom): ``7 + 5 k`` polygons, k boxes."""
     import numpy as np
     from core.scene import Scene
-    from core.scenes import box_faces
+    from tools.scenes import box_faces
     rng = np.random.default_rng(seed)
     k = max(1, (n_polygons - 7) // 5)
     room = box_faces([0, 0, 0], [12, 12, 3], inward=True)

@@ -64,8 +64,7 @@ def main() -> int:
     t_start = time.perf_counter()
     os.environ.setdefault("RADIOSITY_CACHE_DIR", str(OUT / "cache"))
     import bpy
-    if hasattr(bpy.utils, "expose_bundled_modules"):
-        bpy.utils.expose_bundled_modules()
+    bpy.utils.expose_bundled_modules()
     print(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}")
     mod = enable_extension()
     print(f"extension enabled as {mod.__name__}")
@@ -75,9 +74,9 @@ def main() -> int:
         bpy.ops.wm.open_mainfile(filepath=str(BLEND))
         print(f"opened {BLEND}")
     else:
-        sys.path.insert(0, str(REPO / "tools"))
-        import cornell_box
-        cornell_box.build(bpy, importlib.import_module(PACKAGE + ".core.scenes"))
+        sys.path.insert(0, str(REPO))
+        from tools import cornell_box, scenes
+        cornell_box.build(bpy, scenes)
         print(f"{BLEND} not found: built the Cornell box in code")
     scene = bpy.context.scene
     s = scene.radiosity

@@ -53,14 +53,6 @@ def ext_module(name: str):
     return importlib.import_module(f"{PACKAGE}.{name}")
 
 
-def needs_module(ext, *names):
-    """Skip unless the extension has these submodules (e.g. 'operators.gather', 'core.render');
-    the skip reason names what is missing, so it disappears as the code lands."""
-    missing = [n for n in names if importlib.util.find_spec(f"{PACKAGE}.{n}") is None]
-    if missing:
-        pytest.skip(f"needs {', '.join(missing)} (not in the tree yet)")
-
-
 @pytest.fixture
 def empty_scene(ext):
     """A fresh empty file (the add-on stays enabled), solution cache cleared."""
@@ -190,6 +182,16 @@ def fast_settings(scene):
     s.rays = 4
     s.samples_per_pixel = 1
     return s
+
+
+def room_writing_to(tmp_path, size):
+    """:func:`build_room` with :func:`fast_settings`, writing its outputs (no EXR) to
+    ``tmp_path / "out"``."""
+    scene = build_room(size)
+    s = fast_settings(scene)
+    s.output_dir = str(tmp_path / "out") + os.sep
+    s.write_exr = False
+    return scene
 
 
 def image_pixels(img):

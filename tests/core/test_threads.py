@@ -9,12 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import bake, render, scenes, solver
-from core import local_pass as lpm
+from core import bake, camera, render, solver
+from core.local_pass import allocation, fits, shading
 from core.geometry import polygon_normals_areas
 from core.local_pass import shade_points
 from core.settings import LocalPassSettings, SolverSettings, validate_local, worker_threads
 from core.scene import SceneError
+from tools import scenes
 
 FAST = SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3)
 #: (threads, chunk_pairs) of the runs compared: 1, 2 and 3 threads, two chunk sizes.
@@ -31,8 +32,8 @@ def box():
 @pytest.fixture
 def small_groups(monkeypatch):
     """Small sampling groups, and the form-factor fits in parts of 64 (on as many threads)."""
-    monkeypatch.setattr(lpm, "GROUP_PAIRS", GROUP)
-    monkeypatch.setattr(lpm, "FIT_PART", 64)
+    monkeypatch.setattr(shading, "GROUP_PAIRS", GROUP)
+    monkeypatch.setattr(fits, "FIT_PART", 64)
 
 
 def fresh(sol):
@@ -96,9 +97,9 @@ def test_methods_without_rays_render_the_same_at_any_threads(box, method):
 
 def test_camera_samples_are_keyed_by_pixel():
     """A pixel's camera samples are the same whichever pixels are sampled with it."""
-    u, v, pix = render.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM))
+    u, v, pix = camera.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM))
     sub = np.array([5, 17, 40])
-    u2, v2, pix2 = render.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM), sub)
+    u2, v2, pix2 = camera.pixel_samples(8, 6, 4, (3, render.EDGE_STREAM), sub)
     at = (sub[:, None] * 4 + np.arange(4)).ravel()
     np.testing.assert_array_equal(u2, u[at])
     np.testing.assert_array_equal(v2, v[at])
@@ -108,7 +109,7 @@ def test_camera_samples_are_keyed_by_pixel():
     assert np.all((fx >= 0) & (fx < 1) & (fy >= 0) & (fy < 1))
     cell = (fx * 2).astype(int) + 2 * (fy * 2).astype(int)
     assert np.array_equal(np.sort(cell.reshape(-1, 4), axis=1), np.tile(np.arange(4), (48, 1)))
-    u3, _, _ = render.pixel_samples(8, 6, 4, (4, render.EDGE_STREAM))
+    u3, _, _ = camera.pixel_samples(8, 6, 4, (4, render.EDGE_STREAM))
     assert not np.array_equal(u3, u)
 
 
@@ -192,7 +193,7 @@ def test_a_cdf_is_summed_over_its_own_entries_alone():
     count[::37] = 300
     start = np.concatenate([[0], np.cumsum(count)[:-1]])
     prob = rng.random(int(count.sum())) ** 3
-    cdf = lpm._segment_cumsum(prob, start, count)
+    cdf = allocation.segment_cumsum(prob, start, count)
     naive = np.cumsum(prob) - np.repeat(np.cumsum(prob)[start - 1] * (start > 0), count)
     assert not np.array_equal(naive, cdf)
     for s, c in zip(start, count):
@@ -200,7 +201,7 @@ def test_a_cdf_is_summed_over_its_own_entries_alone():
     seg = rng.integers(0, len(count), 5000)
     seg = seg[count[seg] > 0]
     r = rng.random(len(seg)) * cdf[start[seg] + count[seg] - 1] * 1.1
-    k = lpm._segment_search(cdf, start[seg], start[seg] + count[seg], r)
+    k = allocation.segment_search(cdf, start[seg], start[seg] + count[seg], r)
     want = [s + np.searchsorted(cdf[s:s + c], x, side="right")
             for s, c, x in zip(start[seg], count[seg], r)]
     np.testing.assert_array_equal(k, want)
