@@ -18,10 +18,10 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from core.form_factors import (  # noqa: E402
-    CHEAP_ERR_C, auto_order, cheap_error_estimate, cluster_form_factor,
-    directions_to_polygon_at_infinity, element_to_element, element_to_element_auto,
-    element_to_element_cheap, point_to_polygon,
+    CHEAP_ERR_C, cheap_error_estimate, cluster_form_factor, directions_to_polygon_at_infinity,
+    element_to_element, element_to_element_auto, element_to_element_cheap, point_to_polygon,
 )
+from core.quadrature import auto_order  # noqa: E402
 from core.geometry import polygon_normals_areas  # noqa: E402
 
 

@@ -34,6 +34,7 @@ import threading
 import numpy as np
 
 from . import form_factors as ff
+from . import quadrature
 from . import lamps as lamp_mod
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY
 from .sampling import (keyed_rows, keyed_strata, pair_keys, pick_by_area_at, points_on_polygons,
@@ -171,12 +172,12 @@ class Refiner:
 
     def _refine_order(self, r, s):
         """Receiver quadrature order per element pair: :data:`REFINE_ORDER` for far pairs, more
-        for near ones (:func:`core.form_factors.auto_order`, capped at :data:`REFINE_ORDER_NEAR`).
+        for near ones (:func:`core.quadrature.auto_order`, capped at :data:`REFINE_ORDER_NEAR`).
         At order 2 a near pair's F and its spread dF are both wrong, and the oracle accepts it:
         two nearly parallel planes a few centimetres apart got F = 0.03 instead of 0.11."""
         nd = self.h.nodes
-        o = ff.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
-        return np.clip(np.where(o == ff.GRADED, REFINE_ORDER_NEAR, o), REFINE_ORDER,
+        o = quadrature.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
+        return np.clip(np.where(o == quadrature.GRADED, REFINE_ORDER_NEAR, o), REFINE_ORDER,
                        REFINE_ORDER_NEAR)
 
     def source_slopes(self, recv, src):
@@ -186,7 +187,7 @@ class Refiner:
         point value ``F(y -> r)`` over the source comes from the reverse pair (its spread's
         slope, :func:`core.form_factors.element_to_element`), scaled by ``A_s / A_r``: the
         receiver takes ``F B_s + slope . M1_s`` with M1_s the source's first moment of
-        radiosity about its centroid (:class:`core.solver._Transport`). 0 for other pairs."""
+        radiosity about its centroid (:class:`core.transport.Transport`). 0 for other pairs."""
         nd = self.h.nodes
         out = np.zeros((len(recv), 3))
         m = np.nonzero((nd.kind[recv] == ELEMENT) & (nd.kind[src] == ELEMENT))[0]
@@ -204,16 +205,16 @@ class Refiner:
         """The stored form factor of accepted element pairs (in place in F (M,)): at the
         refinement's orders a pair that touches along an edge is off by up to 1 % (order 5;
         the oracle needs only its spread), so touching pairs take the graded rule
-        (:func:`core.form_factors.graded_receiver_quadrature`) and the others
-        :func:`core.form_factors.auto_order`'s, once, when they become links; their slopes G
+        (:func:`core.quadrature.graded_receiver_quadrature`) and the others
+        :func:`core.quadrature.auto_order`'s, once, when they become links; their slopes G
         (M, 3) with them."""
         nd = self.h.nodes
         m = np.nonzero((nd.kind[recv] == ELEMENT) & (nd.kind[src] == ELEMENT))[0]
         if not len(m):
             return
         r, s = recv[m], src[m]
-        o = ff.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
-        redo = np.nonzero((o == ff.GRADED) | (o > REFINE_ORDER_NEAR))[0]
+        o = quadrature.auto_order(nd.verts[r], nd.nverts[r], nd.verts[s], nd.nverts[s])
+        redo = np.nonzero((o == quadrature.GRADED) | (o > REFINE_ORDER_NEAR))[0]
         if len(redo):
             r, s = r[redo], s[redo]
             F[m[redo]], _, G[m[redo]] = ff.element_to_element(

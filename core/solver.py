@@ -27,11 +27,12 @@ import time
 import numpy as np
 
 from . import sky as sky_mod
-from .clusters import ClusterReception, ProjectedRadiosity, directions as cluster_directions
+from .clusters import ClusterReception
 from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hierarchy, Links,
                         Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
 from .scene import Scene, SceneError
+from .transport import PullPlan, Transport, cluster_sources, link_directions
 from .settings import SolverSettings, StagedProgress, check_cancel, in_order, report, worker_threads
 from .visibility import RayCaster
 from .importance import ViewImportance
@@ -223,7 +224,7 @@ def leaf_transfer(solution, leaves, links):
     """The ``F V`` that link ``links[i]`` delivers to leaf ``leaves[i]`` (both (K,), the link
     received by the leaf or one of its ancestors) in the iteration, before any row scaling:
     an element hands it down by the link's slope, a cluster by orientation (see
-    :class:`_Transport`)."""
+    :class:`Transport`)."""
     lk = solution.links
     h = solution.hierarchy
     nd = h.nodes
@@ -301,10 +302,10 @@ def _gathered_importance(h, links, W):
     area = nd.area[:n]
     leaf = (kind == ELEMENT) & (nd.child_start[:n] < 0)
     inner = ~leaf & ((kind == ELEMENT) | (kind == CLUSTER))
-    plan = _PullPlan(h.ancestors_levels(), nd.parent[:n], area)
+    plan = PullPlan(h.ancestors_levels(), nd.parent[:n], area)
     surf = (kind[links.src] == ELEMENT) | (kind[links.src] == CLUSTER)
     rs, ss, ws = links.recv[surf], links.src[surf], (links.F * links.V)[surf]
-    transport = _Transport(h, rs, link_directions(h, rs, ss, h.lamp_index, h.sky_index,
+    transport = Transport(h, rs, link_directions(h, rs, ss, h.lamp_index, h.sky_index,
                                                   h.sky_corners), ws, np.zeros((len(rs), 3)),
                            plan)
     rho = nd.rho[:n].mean(axis=1)
@@ -497,7 +498,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     leaf = (kind == ELEMENT) & (nd.child_start[:n] < 0)
     levels = h.ancestors_levels()
     push = [lv[parent[lv] >= 0] for lv in levels[1:]]
-    plan = _PullPlan(levels, parent, area)
+    plan = PullPlan(levels, parent, area)
     inner = ~leaf & ((kind == ELEMENT) | (kind == CLUSTER))
     warnings = []
     recv, src = links.recv, links.src
@@ -508,12 +509,12 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     dirs = link_directions(h, recv, src, h.lamp_index, h.sky_index, h.sky_corners)
     slope = links.grad * links.V[:, None]
     source_slope = links.sgrad * links.V[:, None]
-    transport = _Transport(h, rs, dirs[surf], ws, slope[surf], plan, ss, source_slope[surf])
-    transport_p = _Transport(h, rp, dirs[~surf], wp, slope[~surf], plan)
+    transport = Transport(h, rs, dirs[surf], ws, slope[surf], plan, ss, source_slope[surf])
+    transport_p = Transport(h, rp, dirs[~surf], wp, slope[~surf], plan)
     # Cluster sources send their projected radiosity towards each receiver (core.clusters):
     # the clamped-cosine series of the link's direction, fixed, and the cluster's radiosity
     # moments, gathered from the sides every iteration.
-    from_cl, projected = _cluster_sources(h, rs, ss)
+    from_cl, projected = cluster_sources(h, rs, ss)
 
     push_down = plan.push
 
@@ -647,174 +648,6 @@ OBSERVED_RATES = 3
 MAX_NORM_FACTOR = 100.0
 
 
-class _Transport:
-    """What a set of links delivers, and where: the links' ``F V`` (``weight`` (M,)) times a
-    per-link factor (their sources' radiosity, or 1 for a row sum) arrives at the receiving
-    nodes, pushed down to the leaves.
-
-    * An element receiver hands its irradiance to its children by the link's slope
-      (``slope`` (M, 3), ``grad V``: :attr:`core.hierarchy.Links.grad`): a child with centroid
-      c takes ``F + grad . (c - c_r)`` of it, to first order what the child's own form factor
-      would be (a leaf beside the shared edge of two walls takes more of the other wall than
-      one in the middle); the children's shares average to the receiver's by area, so the
-      power delivered is the same.
-    * A cluster receiver hands its irradiance to its sides by orientation
-      (:class:`core.clusters.ClusterReception`).
-
-    :meth:`deliver` is that at every node (n, C), :meth:`transpose` its transpose per link
-    (the camera's importance)."""
-
-    def __init__(self, h, recv, directions, weight, slope, plan, src=None, source_slope=None):
-        nd = h.nodes
-        n = nd.n
-        self.n = n
-        self.recv = recv
-        self.src = src
-        # the links whose source's radiosity varies across it matters (element sources):
-        # they take ``source_slope . M1_s`` besides ``F V B_s``
-        self._ss_links = np.zeros(0, np.int64)
-        if source_slope is not None:
-            sl = np.asarray(source_slope, np.float64)
-            self._ss_links = np.nonzero(np.abs(sl).sum(axis=1) > 0)[0]
-            self._ss = sl[self._ss_links]
-            self._ss_src = src[self._ss_links]
-            # source_slope . c_s per link: M1_s's centroid term, constant
-            self._ss_c = np.einsum("mk,mk->m", self._ss, nd.centroid[self._ss_src])
-        self.weight = weight
-        self.plan = plan
-        self.to_cluster = np.nonzero(nd.kind[recv] == CLUSTER)[0]
-        self.to_element = np.nonzero(nd.kind[recv] != CLUSTER)[0]
-        self.reception = ClusterReception(h, recv[self.to_cluster], directions[self.to_cluster])
-        sl = np.asarray(slope, np.float64)[self.to_element]
-        moving = np.abs(sl).sum(axis=1) > 0
-        self._slope_links = self.to_element[moving]
-        self._slope = sl[moving]
-        self._slope_recv = recv[self._slope_links]
-        self._slope_c = np.einsum("mk,mk->m", self._slope, nd.centroid[self._slope_recv])
-        self._recv_element = recv[self.to_element]
-        self._centroid = nd.centroid[:n]
-        self._leaf = (nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0)
-        self._leaf_centroid = np.where(self._leaf[:, None], self._centroid, 0.0)
-        self._inner = ~self._leaf & ((nd.kind[:n] == ELEMENT) | (nd.kind[:n] == CLUSTER))
-        self._area = nd.area[:n]
-
-    def source_variation(self, B):
-        """Per link (M, C): what the variation of its source's radiosity across the source adds
-        to the link, ``source_slope . M1_s`` (0 but for element sources), from node
-        radiosities B (n, C) (leaves, pulled up): M1_s = sum over the source's leaves of
-        ``(A_l / A_s) B_l (c_l - c_s)``."""
-        out = np.zeros((len(self.recv), B.shape[1]))
-        if not len(self._ss_links):
-            return out
-        C = B.shape[1]
-        n = self.n
-        Bc = (B[:n, :, None] * self._leaf_centroid[:, None, :]).reshape(n, 3 * C)
-        P = self.plan.pull(Bc, self._inner)
-        s = self._ss_src
-        Ps = P[s].reshape(len(s), C, 3)
-        out[self._ss_links] = np.einsum("mck,mk->mc", Ps, self._ss) - B[s] * self._ss_c[:, None]
-        return out
-
-    def gather(self, factor, extra=None):
-        """Irradiance (n, C) gathered at the receiving nodes (before the push) from per-link
-        factors (M, C), plus per-link irradiances ``extra`` (M, C) (:meth:`source_variation`)."""
-        values = self.weight[:, None] * np.asarray(factor, np.float64)
-        if extra is not None:
-            values = values + extra
-        C = values.shape[1]
-        H = np.empty((self.n, C))
-        r = self._recv_element
-        v = values[self.to_element]
-        for c in range(C):
-            H[:, c] = np.bincount(r, weights=v[:, c], minlength=self.n)
-        if len(self.to_cluster):
-            H += self.reception.distribute(values[self.to_cluster], self.n)
-        return H
-
-    def deliver(self, factor, extra=None, gathered=None):
-        """Irradiance (n, C) at every node, its ancestors' pushed down to it, from per-link
-        factors (M, C) (and ``extra``, as :meth:`gather`); at the leaves with the slopes'
-        share (see the class). ``gathered``: :meth:`gather` of the same arguments, when the
-        caller has it already."""
-        factor = np.asarray(factor, np.float64)
-        H = self.plan.push(self.gather(factor, extra) if gathered is None else gathered)
-        if len(self._slope_links):
-            C = factor.shape[1]
-            r = self._slope_recv
-            f = factor[self._slope_links]
-            # per node: G = sum of slope x factor (3 C) and G . c_r (C), summed down the
-            # hierarchy; a leaf at c takes G . c - sum (G . c_r)
-            acc = np.empty((self.n, 4 * C))
-            for c in range(C):
-                for k in range(3):
-                    acc[:, 4 * c + k] = np.bincount(r, weights=self._slope[:, k] * f[:, c],
-                                                    minlength=self.n)
-                acc[:, 4 * c + 3] = np.bincount(r, weights=self._slope_c * f[:, c],
-                                                minlength=self.n)
-            acc = self.plan.push(acc)
-            lf = self._leaf
-            cl = self._centroid[lf]
-            for c in range(C):
-                H[lf, c] += np.einsum("mk,mk->m", acc[lf, 4 * c:4 * c + 3], cl) - acc[lf, 4 * c + 3]
-        # (the orientation's quadratic dips a little below 0 for sides turned away from a
-        # source, and a leaf can take nothing else: no light is less than none)
-        np.maximum(H, 0.0, out=H)
-        return H
-
-    def transpose(self, y):
-        """The transpose of :meth:`deliver` for one channel at the leaves: per link (M,), the
-        sum over the leaves below its receiver of ``y`` (n,; leaves only) times the share of
-        the link's factor that each receives."""
-        y = np.where(self._leaf, np.asarray(y, np.float64), 0.0)
-        u = self.plan.pull_sum(y)
-        out = np.empty(len(self.recv))
-        r = self.recv[self.to_element]
-        out[self.to_element] = self.weight[self.to_element] * u[r]
-        if len(self._slope_links):
-            u1 = np.stack([self.plan.pull_sum(y * self._centroid[:, k]) for k in range(3)], 1)
-            r = self.recv[self._slope_links]
-            out[self._slope_links] += np.einsum("mk,mk->m", self._slope,
-                                                u1[r] - self._centroid[r] * u[r, None])
-        if len(self.to_cluster):
-            out[self.to_cluster] = self.weight[self.to_cluster] * self.reception.gathered(u)
-        return out
-
-
-def link_directions(h, recv, src, lamp_index, sky_index, sky_corners):
-    """Unit directions (M, 3) from each link's receiver (its box centre) towards its source:
-    a surface or cluster source's box centre, a lamp's position (a sun's direction), a sky
-    cell's centre direction."""
-    nd = h.nodes
-    c_r = 0.5 * (nd.lo[recv] + nd.hi[recv])
-    tgt = 0.5 * (nd.lo[src] + nd.hi[src])
-    w = tgt - c_r
-    ks = nd.kind[src]
-    lamps = h.scene.lamps
-    m = np.nonzero(ks == LAMP)[0]
-    if len(m):
-        li = lamp_index[src[m]]
-        sun = lamps.kind[li] == 2
-        w[m] = np.where(sun[:, None], -lamps.direction[li], lamps.position[li] - c_r[m])
-    m = np.nonzero(ks == SKY)[0]
-    if len(m):
-        w[m] = sky_corners[sky_index[src[m]]].sum(axis=1)
-    return cluster_directions(np.zeros_like(w), w)
-
-
-def _cluster_sources(h, rs, ss):
-    """Surface links whose source is a cluster (positions (k,)) and the projected radiosity
-    (:class:`core.clusters.ProjectedRadiosity`) each sends towards its receiver, from box
-    centre to box centre as the form factor was estimated; (empty, None) when there are none."""
-    nd = h.nodes
-    from_cl = np.nonzero(nd.kind[ss] == CLUSTER)[0]
-    if not len(from_cl):
-        return from_cl, None
-    s, r = ss[from_cl], rs[from_cl]
-    c_s = 0.5 * (nd.lo[s] + nd.hi[s])
-    c_r = 0.5 * (nd.lo[r] + nd.hi[r])
-    return from_cl, ProjectedRadiosity(h.projection, s, cluster_directions(c_s, c_r))
-
-
 class _BlackSurfaces:
     """What black polygons (reflectance 0) change in the closed-leaf row normalisation.
 
@@ -896,54 +729,6 @@ def _extend(B0, n):
     B = np.zeros((n, 3))
     B[: len(B0)] = B0
     return B
-
-
-class _PullPlan:
-    """Precomputed level structure for push and pull (built once per solve, reused every
-    iteration): per level, the nodes with a parent, their parents renumbered compactly."""
-
-    def __init__(self, levels, parent, area):
-        self.steps = []
-        for lv in levels[1:]:
-            lv = lv[parent[lv] >= 0]
-            if not len(lv):
-                continue
-            up, inv = np.unique(parent[lv], return_inverse=True)
-            self.steps.append((lv, up, inv, area[lv][:, None],
-                               1.0 / np.where(area[up] > 0, area[up], 1.0)[:, None]))
-
-    def push(self, H):
-        """Add every node's value to its descendants' (top-down)."""
-        Hd = H.copy()
-        for lv, up, inv, _, _ in self.steps:
-            Hd[lv] += Hd[up][inv]
-        return Hd
-
-    def pull_sum(self, X):
-        """(n,) values summed into every inner node from its children (bottom-up); leaves
-        keep theirs. The transpose of :meth:`push`."""
-        X = X.copy()
-        for lv, up, inv, _, _ in reversed(self.steps):
-            X[up] = np.bincount(inv, weights=X[lv], minlength=len(up))
-        return X
-
-    def push_pulled(self, Q):
-        """(n,) ``U = Q + (area / parent area) * U_parent`` top-down: the transpose of
-        :meth:`pull`, i.e. ``U_s = sum over s and its ancestors a of Q_a * (the weight of s in
-        a's pulled value)``."""
-        U = Q.copy()
-        for lv, up, inv, a, inv_area in self.steps:
-            U[lv] += U[up][inv] * a[:, 0] * inv_area[inv, 0]
-        return U
-
-    def pull(self, B, inner=None):
-        """Area-weighted mean of children into every inner node (bottom-up)."""
-        for lv, up, inv, a, inv_area in reversed(self.steps):
-            w = B[lv] * a
-            acc = np.stack([np.bincount(inv, weights=w[:, c], minlength=len(up))
-                            for c in range(B.shape[1])], axis=1)
-            B[up] = acc * inv_area
-        return B
 
 
 def _statistics(h, links, B, H_down, ref, iterations, residual, settings, seconds, peak,

@@ -9,9 +9,9 @@ import pytest
 
 from core.form_factors import (
     CHEAP_ERR_C, cheap_error_estimate, cluster_form_factor, directions_to_polygon_at_infinity,
-    element_to_element, element_to_element_auto, element_to_element_cheap,
-    graded_receiver_quadrature, point_to_polygon, receiver_quadrature, touching_side,
+    element_to_element, element_to_element_auto, element_to_element_cheap, point_to_polygon,
 )
+from core.quadrature import graded_receiver_quadrature, receiver_quadrature, touching_side
 from core.geometry import polygon_centroids, polygon_normals_areas
 
 UP = np.array([0.0, 0.0, 1.0])

@@ -311,7 +311,8 @@ def test_direct_transfer_to_a_cluster_behind_a_screen_is_unbiased_over_seeds():
     links received by clusters. Measured with the closed-form cluster F times the rays'
     V = sum w open / sum w: 1.18 of the truth (19 standard errors); with F from the same
     rays (F V = sum w open / (pi R)): 1.007 +- 0.010."""
-    from core.solver import _PullPlan, leaf_transfer
+    from core.solver import leaf_transfer
+    from core.transport import PullPlan
     from core.sampling import cosine_directions
     sc, first = cubes_behind_a_screen()
     caster = RayCaster(sc.poly_vertices, sc.poly_nverts, scene_size=sc.offset_scale)
@@ -339,7 +340,7 @@ def test_direct_transfer_to_a_cluster_behind_a_screen_is_unbiased_over_seeds():
         inner = ((nd.kind[:n] == ELEMENT) & (nd.child_start[:n] >= 0)) | (nd.kind[:n] == CLUSTER)
         B = np.zeros((n, 3))
         B[lf] = nd.emission[lf]
-        B = _PullPlan(sol.hierarchy.ancestors_levels(), nd.parent[:n], nd.area[:n]).pull(B, inner)
+        B = PullPlan(sol.hierarchy.ancestors_levels(), nd.parent[:n], nd.area[:n]).pull(B, inner)
         owner, link = chain_links(sol, cubes)
         fv = leaf_transfer(sol, cubes[owner], link)
         H = np.bincount(owner, weights=fv * B[sol.links.src[link], 0], minlength=len(cubes))
