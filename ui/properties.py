@@ -146,7 +146,7 @@ class RadiositySettings(bpy.types.PropertyGroup):
     output_dir: StringProperty(
         name="Output Folder", subtype='DIR_PATH', default="//radiosity/",
         description="Where images and lightmaps are written ('//' is the .blend's folder; an "
-                    "unsaved file writes to the temporary folder)")
+                    "unsaved file writes to the extension's user folder)")
     output_name: StringProperty(
         name="Image Name", default="render",
         description="File name (without extension) of the rendered image")
@@ -158,7 +158,7 @@ class RadiositySettings(bpy.types.PropertyGroup):
         description="Also save a PNG through the scene's view transform")
     cache_to_file: BoolProperty(
         name="Cache Solution on Disk", default=True,
-        description="Keep the solution in a file (temporary folder) so that it survives "
+        description="Keep the solution in a file (the extension's user folder) so that it survives "
                     "restarts; it is reused while geometry, materials, lights and solver "
                     "settings are unchanged")
     lightmap_preview: BoolProperty(
