@@ -158,9 +158,9 @@ class RadiositySettings(bpy.types.PropertyGroup):
         description="Also save a PNG through the scene's view transform")
     cache_to_file: BoolProperty(
         name="Cache Solution on Disk", default=True,
-        description="Keep the solution in a file (the extension's user folder) so that it survives "
-                    "restarts; it is reused while geometry, materials, lights and solver "
-                    "settings are unchanged")
+        description="Keep the solution in a file (the extension's user folder) so that it "
+                    "survives restarts; it is reused while geometry, materials, lights and "
+                    "solver settings are unchanged")
     lightmap_preview: BoolProperty(
         name="Preview in Material", default=False,
         description="Add an Image Texture node 'Radiosity Lightmap' (with its UV Map node) "
