@@ -81,7 +81,7 @@ class RadiosityJobOperator:
         return {'CANCELLED'}
 
     def _report_done(self, stats: dict):
-        for w in stats.get("warnings", []):
+        for w in pipeline.warnings_to_report(stats):
             self.report({'WARNING'}, w)
         self.report({'INFO'}, "Radiosity " + pipeline.format_summary(stats))
         return {'FINISHED'}

@@ -217,7 +217,7 @@ def main(argv) -> int:
         traceback.print_exc()
         print(f"radiosity: error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    for w in stats.get("warnings", []):
+    for w in pipeline.warnings_to_report(stats):
         print(f"radiosity: warning: {w}")
     print("radiosity: " + pipeline.format_summary(stats))
     for f in stats.get("files", []):

@@ -542,6 +542,8 @@ def _area_polygons(ob, M: np.ndarray, light):
     nrm, _ = polygon_normals_areas(polys, nverts)
     if float(nrm[0] @ direction) < 0:
         polys = polys[:, ::-1].copy()
+    if not area > 0:            # Size 0 (Blender allows it): no surface to emit from
+        return None
     return polys, nverts, area
 
 

@@ -47,6 +47,7 @@ class Prepared:
     meshes: list = field(default_factory=list)          # MeshArrays to bake
     lightmaps: list = field(default_factory=list)       # (MeshArrays, resolution, margin)
     warnings: list = field(default_factory=list)
+    announced: list = field(default_factory=list)      # warnings gathering printed already
     output_dir: str = ""
     output_name: str = "render"
     write_exr: bool = True
@@ -229,6 +230,7 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     core_scene, warnings = gather_scene(depsgraph if context is None else context, scene,
                                         report=report)
     warnings = list(warnings or [])
+    announced = list(warnings)           # gathering printed and reported each as it found it
     core_scene.validate()
     if auto_importance:
         # Renders (and a Solve, whose solution the next Render reuses) refine for the camera;
@@ -240,7 +242,8 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
     sol, where = cache.lookup(key, core_scene, use_file=use_file)
     prep = Prepared(operation=operation, scene_name=scene.name, core_scene=core_scene,
                     solver=solver, local=local, key=key, solution=sol,
-                    solution_source=where or "", use_file_cache=use_file, warnings=warnings)
+                    solution_source=where or "", use_file_cache=use_file, warnings=warnings,
+                    announced=announced)
     prep.output_name = ov.pop("output_name", props.output_name) or "render"
     prep.write_exr = bool(ov.pop("write_exr", props.write_exr))
     prep.write_png = bool(ov.pop("write_png", props.write_png))
@@ -480,7 +483,8 @@ def summarize(prep: Prepared, res: Result) -> dict:
            # may be stale when the solution is reused.
            "warnings": list(prep.warnings) + [w for w in st.get("warnings", [])
                                               if w not in prep.warnings
-                                              and w not in solved_from] + list(res.warnings)}
+                                              and w not in solved_from] + list(res.warnings),
+           "announced_warnings": list(prep.announced)}
     seconds = dict(prep.seconds)
     seconds.update(res.seconds)
     out["seconds"] = {k: round(float(v), 4) for k, v in seconds.items()}
@@ -581,6 +585,13 @@ def run(context, scene, operation: str, *, objects=None, overrides=None, progres
     progress = Progress(progress_weights(prep), sink=progress_sink)
     res = run_sync(lambda p, c: compute(prep, p, c), progress, cancel)
     return apply(context, prep, res)
+
+
+def warnings_to_report(stats: dict) -> list:
+    """The run's warnings that were not printed and reported while gathering: what the end of a
+    run reports, so that each warning reaches the user once (the Last Run panel lists all)."""
+    said = set(stats.get("announced_warnings") or [])
+    return [w for w in stats.get("warnings", []) if w not in said]
 
 
 _SOLUTION_WORDS = {"solved": "solved now", "memory": "solution reused from memory",

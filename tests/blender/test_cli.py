@@ -174,3 +174,19 @@ def test_an_image_path_that_is_a_folder_is_refused_before_any_work(cli, saved_ro
     captured = capsys.readouterr()
     assert "a folder has that name" in captured.err and "Traceback" not in captured.err
     assert "refine" not in captured.out                    # refused before the solve
+
+
+def test_a_warning_found_while_gathering_is_printed_once(cli, saved_room, capsys):
+    """Gathering prints each warning as it finds it; the end of the run prints only the
+    warnings found after that (the run's statistics keep them all)."""
+    import bpy
+    data = bpy.data.lights.new("Flat", 'AREA')
+    data.size = 0.0
+    ob = bpy.data.objects.new("Flat", data)
+    ob.location = (0.0, 0.0, 1.0)
+    bpy.context.scene.collection.objects.link(ob)
+    assert cli(["solve", "--visibility-rays", "2", "--no-cache"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("area light 'Flat' has zero size: skipped") == 1, out
+    st = bpy.context.scene.radiosity.stats()
+    assert any("zero size" in w for w in st["warnings"])       # the Last Run panel lists it
