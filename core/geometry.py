@@ -43,16 +43,41 @@ def polygon_centroids(verts: np.ndarray, nverts: np.ndarray) -> np.ndarray:
     return np.where((nverts == 3)[:, None], tri, quad)
 
 
+# Component-major vectors: (3, N) arrays whose rows x, y, z are contiguous, so that every
+# product is one pass over contiguous memory (an einsum or np.cross over (N, 3) rows costs 2-10x
+# more); the visibility rays' sampling (:mod:`core.sampling`) runs on these.
+def dot_cm(a, b):
+    """Dot products of component-major vectors (3, ...)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross_cm(a, b):
+    """Cross products of component-major vectors (3, ...)."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
+def unit_cm(v):
+    """Component-major vectors (3, ...) scaled to unit length; zero vectors stay zero."""
+    n = np.sqrt(dot_cm(v, v))
+    return v / np.where(n > 0, n, 1.0)
+
+
+def triangle_solid_angle_cm(a, b, c):
+    """:func:`triangle_solid_angle` of component-major corners (3, ...)."""
+    la, lb, lc = np.sqrt(dot_cm(a, a)), np.sqrt(dot_cm(b, b)), np.sqrt(dot_cm(c, c))
+    num = np.abs(dot_cm(a, cross_cm(b, c)))
+    den = la * lb * lc + dot_cm(a, b) * lc + dot_cm(a, c) * lb + dot_cm(b, c) * la
+    return 2.0 * np.arctan2(num, den)
+
+
 def triangle_solid_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Solid angle (...) of the triangles whose corners are at ``a, b, c`` (..., 3) relative to
     the viewpoint (any lengths): van Oosterom and Strackee's ``tan(omega / 2) = |a . (b x c)| /
     (|a||b||c| + (a . b)|c| + (a . c)|b| + (b . c)|a|)``, with atan2 so that a denominator at or
     below 0 (omega >= pi) is exact too; 0 for a degenerate triangle or one seen edge-on."""
-    la, lb, lc = (np.sqrt(np.einsum("...k,...k->...", x, x)) for x in (a, b, c))
-    num = np.abs(np.einsum("...k,...k->...", a, np.cross(b, c)))
-    den = la * lb * lc + np.einsum("...k,...k->...", a, b) * lc \
-        + np.einsum("...k,...k->...", a, c) * lb + np.einsum("...k,...k->...", b, c) * la
-    return 2.0 * np.arctan2(num, den)
+    return triangle_solid_angle_cm(*(np.moveaxis(np.asarray(x, np.float64), -1, 0)
+                                     for x in (a, b, c)))
 
 
 def polygon_bounds(verts: np.ndarray):

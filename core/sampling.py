@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import polygon_point, polygon_point_grid, triangle_solid_angle
+from .geometry import (dot_cm, polygon_point, polygon_point_grid, triangle_solid_angle_cm,
+                       unit_cm)
 
 
 def stratified_2d(rng, n_sets: int, k: int):
@@ -76,39 +77,14 @@ def _unit(v):
     return v / np.where(n > 0, n, 1.0)[..., None]
 
 
-# Component-major helpers: vectors as (3, N) arrays whose rows x, y, z are contiguous, so that
-# every product is one pass over contiguous memory (an einsum or np.cross over (N, 3) rows
-# costs 2-10x more; these run for every visibility ray of the global pass).
-def _dot_c(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross_c(a, b):
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
-
-
-def _unit_c(v):
-    n = np.sqrt(_dot_c(v, v))
-    return v / np.where(n > 0, n, 1.0)
-
-
-def _triangle_solid_angle_c(a, b, c):
-    """:func:`core.geometry.triangle_solid_angle` of component-major corners (3, N)."""
-    la, lb, lc = np.sqrt(_dot_c(a, a)), np.sqrt(_dot_c(b, b)), np.sqrt(_dot_c(c, c))
-    num = np.abs(_dot_c(a, _cross_c(b, c)))
-    den = la * lb * lc + _dot_c(a, b) * lc + _dot_c(a, c) * lb + _dot_c(b, c) * la
-    return 2.0 * np.arctan2(num, den)
-
-
 def _spherical_triangle_c(a, b, c, u, v):
     """:func:`spherical_triangle_directions` on component-major unit corners (3, N)."""
-    cb, cc = _dot_c(a, c), _dot_c(a, b)
+    cb, cc = dot_cm(a, c), dot_cm(a, b)
 
     def corner(p, q, r):
         # the angle at p between the great circles through q and through r
-        return np.arccos(np.clip(_dot_c(_unit_c(q - _dot_c(q, p) * p),
-                                        _unit_c(r - _dot_c(r, p) * p)), -1.0, 1.0))
+        return np.arccos(np.clip(dot_cm(unit_cm(q - dot_cm(q, p) * p),
+                                        unit_cm(r - dot_cm(r, p) * p)), -1.0, 1.0))
     alpha, beta, gamma = corner(a, b, c), corner(b, c, a), corner(c, a, b)
     area = np.maximum(alpha + beta + gamma - np.pi, 0.0)
     part = u * area
@@ -120,11 +96,11 @@ def _spherical_triangle_c(a, b, c, u, v):
     ok = np.abs(den) > 0
     q = np.where(ok, ((vv * t - uu * s) * cos_a - vv) / np.where(ok, den, 1.0), 1.0)
     q = np.clip(q, -1.0, 1.0)
-    c_hat = q * a + np.sqrt(np.maximum(1 - q * q, 0.0)) * _unit_c(c - cb * a)
-    cos_b = _dot_c(c_hat, b)
+    c_hat = q * a + np.sqrt(np.maximum(1 - q * q, 0.0)) * unit_cm(c - cb * a)
+    cos_b = dot_cm(c_hat, b)
     z = np.clip(1.0 - v * (1.0 - cos_b), -1.0, 1.0)
-    d = z * b + np.sqrt(np.maximum(1 - z * z, 0.0)) * _unit_c(c_hat - cos_b * b)
-    return _unit_c(d)
+    d = z * b + np.sqrt(np.maximum(1 - z * z, 0.0)) * unit_cm(c_hat - cos_b * b)
+    return unit_cm(d)
 
 
 def spherical_triangle_directions(a, b, c, u, v):
@@ -171,8 +147,8 @@ def polygon_solid_angle_samples(x, normals, verts, nverts, poly_normals, u, v):
     xc = np.ascontiguousarray(np.asarray(x, np.float64).T)                 # (3, N)
     r = np.asarray(verts, np.float64).transpose(1, 2, 0) - xc[None]        # (4, 3, N)
     quad = np.asarray(nverts) == 4
-    om1 = _triangle_solid_angle_c(r[0], r[1], r[2])
-    om2 = np.where(quad, _triangle_solid_angle_c(r[0], r[2], r[3]), 0.0)
+    om1 = triangle_solid_angle_cm(r[0], r[1], r[2])
+    om2 = np.where(quad, triangle_solid_angle_cm(r[0], r[2], r[3]), 0.0)
     om = om1 + om2
     first = u * np.where(om > 0, om, 1.0) < om1
     uu = np.where(first, u * om / np.where(om1 > 0, om1, 1.0),
@@ -180,17 +156,17 @@ def polygon_solid_angle_samples(x, normals, verts, nverts, poly_normals, u, v):
     uu = np.clip(uu, 0.0, 1.0 - 1e-12)
     b = np.where(first, r[1], r[2])
     c = np.where(first, r[2], r[3])
-    d = _spherical_triangle_c(_unit_c(r[0]), _unit_c(b), _unit_c(c), uu, np.asarray(v))
+    d = _spherical_triangle_c(unit_cm(r[0]), unit_cm(b), unit_cm(c), uu, np.asarray(v))
     pn = np.ascontiguousarray(np.asarray(poly_normals, np.float64).T)
-    height = -_dot_c(r[0], pn)                                            # x in front of the plane
-    along = -_dot_c(d, pn)
+    height = -dot_cm(r[0], pn)                                            # x in front of the plane
+    along = -dot_cm(d, pn)
     y = xc + d * (height / np.where(along > 0, along, 1.0))
     small = om < SMALL_SOLID_ANGLE
     if small.any():
         ys = points_on_polygons(verts[small], np.asarray(nverts)[small], u[small], v[small]).T
         y[:, small] = ys
-        d[:, small] = _unit_c(ys - xc[:, small])
-    w = om * np.maximum(_dot_c(np.ascontiguousarray(np.asarray(normals, np.float64).T), d), 0.0)
+        d[:, small] = unit_cm(ys - xc[:, small])
+    w = om * np.maximum(dot_cm(np.ascontiguousarray(np.asarray(normals, np.float64).T), d), 0.0)
     return (np.ascontiguousarray(y.T),
             np.where(((height > 0) & (along > 0)) | (small & (height > 0)), w, 0.0))
 

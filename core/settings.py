@@ -171,6 +171,18 @@ def report(progress, phase: str, fraction: float) -> None:
         progress(phase, float(min(max(fraction, 0.0), 1.0)))
 
 
+def stage_spans(weights):
+    """Where each stage of a job starts on a 0..1 bar and how much of it it takes: ``weights``
+    lists (stage, weight) in the order the stages run; returns ({stage: start},
+    {stage: share})."""
+    total = float(sum(w for _, w in weights)) or 1.0
+    start, share, acc = {}, {}, 0.0
+    for name, w in weights:
+        start[name], share[name] = acc / total, w / total
+        acc += w
+    return start, share
+
+
 class StagedProgress:
     """One fraction over a job's stages that never goes back, for a ``progress(phase,
     fraction)`` callback.
@@ -184,11 +196,7 @@ class StagedProgress:
 
     def __init__(self, progress, weights, labels=None):
         self.progress = progress
-        total = float(sum(w for _, w in weights)) or 1.0
-        self.start, self.share, acc = {}, {}, 0.0
-        for name, w in weights:
-            self.start[name], self.share[name] = acc / total, w / total
-            acc += w
+        self.start, self.share = stage_spans(weights)
         self.labels = dict(labels or {})
         self.done = 0.0
 

@@ -602,13 +602,13 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
         # q is the observed rate of decay of each norm's changes, the largest of the last
         # OBSERVED_RATES ratios (the estimate the bound tends to as the slowest mode takes
         # over), and never more than the largest row bound where that is below 1. The row
-        # bound alone is set by the one leaf whose row is capped at MAX_CONTRACTION: with
-        # q = 0.995 the bound is 199 changes, and the iteration ran on until its error was
-        # a hundredth of the tolerance (roomfront, cornell_sphere, the Cornell box: mean
-        # error 3e-7 to 1e-6 at tolerance 1e-4, against 5000 iterations); with the observed
-        # rate they stop at 1.5e-5 to 1.1e-4 (worst leaf 1e-3 to 1e-2 of the mean, within
-        # MAX_NORM_FACTOR times the tolerance) in 40 % fewer iterations. While the rate is
-        # not below 1 the bound stays as large as before.
+        # bound alone is set by the one leaf whose row is capped at MAX_CONTRACTION: at
+        # q = 0.995 it is 199 changes, and iterating to it takes the error to a hundredth of
+        # the tolerance (roomfront, cornell_sphere, the Cornell box: mean error 3e-7 to 1e-6
+        # at tolerance 1e-4, against 5000 iterations); stopping by the observed rate leaves
+        # 1.5e-5 to 1.1e-4 (worst leaf 1e-3 to 1e-2 of the mean, within MAX_NORM_FACTOR times
+        # the tolerance) after 40 % fewer iterations. While the rate is not below 1 the bound
+        # stays as large as it was.
         if last_change is not None and last_change[0] > 0 and last_change[1] > 0:
             rates.append((change / last_change[0], change_max / last_change[1]))
         recent = rates[-OBSERVED_RATES:]

@@ -30,30 +30,17 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(f"{self.prog}: error: {message}")
 
 
-def _thread_count(text) -> int:
-    """``--threads``: an integer, 0 (one per core) or more."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 (one per core) or more, got {n}")
-    return n
-
-
-def _at_least(low, kind=int, what=""):
-    """An argparse type: a number of ``kind`` >= ``low``; the error names the bound (argparse
-    puts the option's name in front)."""
+def _at_least(low, what=""):
+    """An argparse type: an integer >= ``low``; the error names the bound (argparse puts the
+    option's name in front)."""
     def parse(text):
         try:
-            v = kind(text)
+            v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"invalid {kind.__name__} value: {text!r}") from None
-        if not v >= low or v != v:
+            raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+        if v < low:
             raise argparse.ArgumentTypeError(f"must be {what or low} or more, got {text}")
         return v
-    parse.__name__ = kind.__name__          # argparse's "invalid <type> value" wording
     return parse
 
 
@@ -84,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "'Radiosity' on the meshes; bake-lightmaps: lightmaps of the enabled "
                         "objects")
     p.add_argument("--scene", help="scene name (default: the file's active scene)")
-    p.add_argument("--threads", type=_thread_count, metavar="N",
+    p.add_argument("--threads", type=_at_least(0, "0 (one per core)"), metavar="N",
                    help="worker threads of both passes, 0 for one per core (default: the "
                         "scene's Render > Performance > Threads)")
     g = p.add_argument_group("local pass")

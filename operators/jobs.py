@@ -18,6 +18,8 @@ import threading
 import time
 import traceback
 
+from ..core.settings import stage_spans
+
 #: The job currently running in this Blender session (one at a time).
 current = None
 
@@ -31,14 +33,7 @@ class Progress:
     """
 
     def __init__(self, weights, sink=None):
-        total = float(sum(w for _, w in weights)) or 1.0
-        self.start = {}
-        self.share = {}
-        acc = 0.0
-        for name, w in weights:
-            self.start[name] = acc / total
-            self.share[name] = w / total
-            acc += w
+        self.start, self.share = stage_spans(weights)
         self.fraction = 0.0
         self.status = ""
         self.sink = sink
