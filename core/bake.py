@@ -54,7 +54,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .local_pass import inverse_parametric, shade_points
+from .geometry import inverse_parametric
+from .local_pass import shade_points
 from .sampling import z_order_ranks
 from .scene import SceneError
 from .settings import LocalPassSettings, check_cancel, report

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import camera_frame, camera_rays
-from .local_pass import inverse_parametric
+from .geometry import inverse_parametric
 
 #: Film samples traced to measure the direct importance (a jittered grid with the film's aspect).
 IMPORTANCE_SAMPLES = 1 << 16

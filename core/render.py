@@ -44,9 +44,8 @@ import time
 import numpy as np
 
 from . import sky as sky_mod
-from .geometry import polygon_point, shading_normals
-from .local_pass import (inverse_parametric, shade_points, shading_normals_key,
-                         texture_reflectance)
+from .geometry import inverse_parametric, polygon_point, shading_normals
+from .local_pass import shade_points, shading_normals_key, texture_reflectance
 from .camera import camera_rays, pixel_samples, project
 from .sampling import z_order_ranks
 from .settings import LocalPassSettings, check_cancel, in_order, report, worker_threads

@@ -4,61 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import shading_normals
+from ..geometry import inverse_parametric, shading_normals
 from ..hierarchy import ELEMENT
-
-
-def inverse_parametric(verts, nverts, p, clip=True):
-    """Parametric (s, t) of points p (N, 3) on their polygons (N, 4, 3).
-
-    Triangles: barycentric weights of vertices 1 and 2 (least squares in the plane). Quads: the
-    inverse of the bilinear map, by Newton's method from the parallelogram guess (at most 4 steps:
-    planar convex quads converge to round-off; parallelograms take none). Clipped to [0, 1]
-    unless ``clip`` is False.
-    """
-    v0 = verts[:, 0]
-    e1 = verts[:, 1] - v0
-    e2 = verts[:, 2] - v0
-    e3 = verts[:, 3] - v0
-    r = p - v0
-    quad = nverts == 4
-    b = np.where(quad[:, None], e3, e2)
-    a11 = np.einsum("ij,ij->i", e1, e1); a12 = np.einsum("ij,ij->i", e1, b)
-    a22 = np.einsum("ij,ij->i", b, b)
-    r1 = np.einsum("ij,ij->i", r, e1); r2 = np.einsum("ij,ij->i", r, b)
-    det = a11 * a22 - a12 * a12
-    det = np.where(np.abs(det) > 0, det, 1e-300)
-    s = (a22 * r1 - a12 * r2) / det
-    t = (a11 * r2 - a12 * r1) / det
-    if quad.any():
-        # P(s, t) = v0 + s e1 + t e3 + s t w, w the quad's twist (0 for a parallelogram, where
-        # the guess above is already exact: those take no Newton step).
-        w = e2 - e1 - e3
-        tw = np.einsum("ij,ij->i", w, w)
-        q = np.nonzero(quad & (tw > 1e-24 * (a11 + a22)))[0]
-        ss, tt = s[q], t[q]
-        A, Bq, W, rq = (np.ascontiguousarray(a[q].T) for a in (e1, e3, w, r))   # (3, m)
-        for _ in range(4):
-            ds = A + tt * W
-            dt = Bq + ss * W
-            res = rq - ss * A - tt * Bq - (ss * tt) * W
-            g11 = (ds * ds).sum(axis=0); g12 = (ds * dt).sum(axis=0)
-            g22 = (dt * dt).sum(axis=0)
-            h1 = (res * ds).sum(axis=0); h2 = (res * dt).sum(axis=0)
-            dd = g11 * g22 - g12 * g12
-            dd = np.where(np.abs(dd) > 0, dd, 1e-300)
-            step_s = (g22 * h1 - g12 * h2) / dd
-            step_t = (g11 * h2 - g12 * h1) / dd
-            ss = ss + step_s
-            tt = tt + step_t
-            # Newton's error after a step is of the order of the step squared: a step below
-            # 1e-9 everywhere leaves round-off.
-            if np.abs(step_s).max(initial=0.0) + np.abs(step_t).max(initial=0.0) < 1e-9:
-                break
-        s[q], t[q] = ss, tt
-    if not clip:
-        return s, t
-    return np.clip(s, 0, 1), np.clip(t, 0, 1)
 
 
 def _onto_triangle(s, t, tri):
