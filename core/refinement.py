@@ -20,7 +20,9 @@ each round takes the whole array of candidate pairs (receiver, source) and
    disagreement would have split it, keeps the V of a second, independent set of rays (so that
    what is kept does not depend on the verdict that kept it); a link whose rays were all
    blocked is dropped, and kept aside for the next pass to revisit
-   (:meth:`Refiner.revisit_dropped`);
+   (:meth:`Refiner.revisit_dropped`); from the second pass on, each ray towards a surface or
+   cluster weighs by the solved radiosity where it arrives (:attr:`Refiner.radiance`), so V is
+   the share of the source's light that gets through, not of its form factor;
 5. appends accepted links and loops with the children pairs of the split ones.
 
 Pairs that cannot exchange light (each behind the other's plane, one-sided) get F = 0 and are
@@ -36,6 +38,7 @@ import numpy as np
 from . import form_factors as ff
 from . import quadrature
 from . import lamps as lamp_mod
+from .geometry import inverse_parametric
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY
 from .sampling import (keyed_rows, keyed_strata, pair_keys, pick_by_area_at, points_on_polygons,
                        points_on_polygons_grid, polygon_solid_angle_samples, row_uniforms)
@@ -113,6 +116,9 @@ class Refiner:
         # reads the per-node maximum channel through `bmax`.
         self.bmax = np.zeros(nd.n)
         self.rho_max = np.zeros(nd.n)
+        # Per node (n,): the radiosity (mean over channels) that weighs visibility rays towards
+        # surface and cluster sources by what they would see where they arrive (None: unweighted).
+        self.radiance = None
         # View importance (None: refine for the whole scene). ``weight`` (n_nodes,) multiplies
         # every error estimate of a link by its receiver's importance Y = W + gathered
         # (:mod:`core.importance`); new elements take their own W and their parent's gathered.
@@ -378,7 +384,7 @@ class Refiner:
         itself, or a side of a cluster chosen by area with numbers ``first`` to ``first + R``
         of the pairs' keyed rows ``rows`` (M,) (:func:`core.sampling.row_uniforms`). Returns
         verts (M, R, 4, 3), nverts (M, R), normals (M, R, 3), the inverse of each polygon's
-        probability (M, R) and the scene polygon it belongs to (M, R)."""
+        probability (M, R), the scene polygon it belongs to (M, R) and its side (M, R)."""
         h = self.h
         nd = h.nodes
         M = len(nodes)
@@ -387,19 +393,21 @@ class Refiner:
         normals = np.repeat(nd.normal[nodes][:, None], R, axis=1)
         inv_p = np.ones((M, R))
         sd = h.sides
-        poly = np.repeat(sd.polygon[np.maximum(nd.side[nodes], 0)][:, None], R, axis=1)
+        sides = np.repeat(nd.side[nodes][:, None], R, axis=1)
+        poly = sd.polygon[np.maximum(sides, 0)]
         cl = nd.kind[nodes] == CLUSTER
         if cl.any():
             c = nodes[cl]
             sides_idx = pick_by_area_at(row_uniforms(rows[cl], first, R), self.cum_side_area,
                                         nd.side_start[c], nd.side_end[c])
             side = h.side_order[sides_idx]
+            sides[cl] = side
             poly[cl] = sd.polygon[side]
             verts[cl] = sd.verts[side]
             nverts[cl] = sd.nverts[side]
             normals[cl] = sd.normal[side]
             inv_p[cl] = nd.area[c][:, None] / np.maximum(sd.area[side], 1e-300)
-        return verts, nverts, normals, inv_p, poly
+        return verts, nverts, normals, inv_p, poly, sides
 
     def _end_points(self, nodes, u, v, rows, first):
         """Sample points (M, R, 3) and their normals on link ends for stratified (u, v) (M, R).
@@ -465,6 +473,7 @@ class Refiner:
         # rays as blocked would lower V for every link that straddles a horizon.
         valid = np.ones((M, R), bool)
         weight = np.ones((M, R))
+        radiance = np.ones((M, R))
         surf = (ks == ELEMENT) | (ks == CLUSTER)
         if surf.any():
             # Each ray goes from a point on the receiver to a direction uniform in the solid
@@ -477,12 +486,15 @@ class Refiner:
             # cos cos / r^2 diverges, so near pairs need no clamp (clamping it biased V low
             # wherever short, open paths meet long, blocked ones). A receiving point behind a
             # one-sided source, or a source below its horizon, weighs 0.
-            sv, snv, sn, inv_p, spoly = self._source_polygons(src[surf], rows[surf], 6 * R, R)
+            sv, snv, sn, inv_p, spoly, sside = self._source_polygons(src[surf], rows[surf],
+                                                                     6 * R, R)
             m = int(surf.sum())
             y, w = polygon_solid_angle_samples(
                 o[surf].reshape(-1, 3), on[surf].reshape(-1, 3), sv.reshape(-1, 4, 3),
                 snv.ravel(), sn.reshape(-1, 3), ps[surf].ravel(), pt[surf].ravel())
             weight[surf] = (w * inv_p.ravel()).reshape(m, R)
+            if self.radiance is not None:
+                radiance[surf] = self._radiance_at(src[surf], sside, y.reshape(m, R, 3))
             blocked[surf] = ~self.caster.sees(origin[surf].reshape(-1, 3), y,
                                               spoly.ravel()).reshape(-1, R)
         lm = ks == LAMP
@@ -506,19 +518,49 @@ class Refiner:
             self.rays += M * R
         weight = np.where(valid, weight, 0.0)
         w_all = weight.sum(axis=1)
-        w_open = np.where(blocked, 0.0, weight).sum(axis=1)
+        # V weighs each ray by the source's radiosity where it arrives too: what gets through
+        # is then the share of the transfer, not of the unoccluded form factor, and a source
+        # whose lit parts are the ones the receiver sees (a floor lit between desks that also
+        # hide its shadowed parts) sends what it sends. Without a radiosity, or where the rays'
+        # ends are all dark, the share of the form factor.
+        wv = weight * radiance
+        wv_all = wv.sum(axis=1)
+        lit = wv_all > 0
+        wv = np.where(lit[:, None], wv, weight)
+        wv_all = np.where(lit, wv_all, w_all)
+        w_open = np.where(blocked, 0.0, wv).sum(axis=1)
         # How many rays the weighted share rests on: (sum w)^2 / sum w^2, R for equal weights,
         # about 1 when one short path outweighs the rest (Kish's effective sample size).
-        w2 = np.einsum("mr,mr->m", weight, weight)
-        n_eff = np.where(w2 > 0, w_all * w_all / np.where(w2 > 0, w2, 1.0), 0.0)
+        w2 = np.einsum("mr,mr->m", wv, wv)
+        n_eff = np.where(w2 > 0, wv_all * wv_all / np.where(w2 > 0, w2, 1.0), 0.0)
         # No ray above both horizons: fall back to the unweighted share of open rays.
-        V = np.where(w_all > 0, w_open / np.where(w_all > 0, w_all, 1.0),
+        V = np.where(wv_all > 0, w_open / np.where(wv_all > 0, wv_all, 1.0),
                      1.0 - blocked.mean(axis=1))
         # The rays to surface and cluster sources sample the unoccluded transfer too: the mean
         # weight over pi is an unbiased estimate of the area-averaged form factor.
         F_rays = np.where(surf, w_all / (np.pi * R), np.nan)
         F_se = np.where(surf, weight.std(axis=1) / (np.pi * np.sqrt(R)), np.nan)
         return V, np.where(w_all > 0, n_eff, float(R)), F_rays, F_se
+
+    def _radiance_at(self, src, sides, y):
+        """:attr:`radiance` (M, R) where rays towards sources ``src`` (M,) arrive: at points y
+        (M, R, 3) on ``sides`` (M, R), in the leaf that holds them (a leaf source's own)."""
+        nd = self.h.nodes
+        out = np.repeat(self.radiance[src][:, None], y.shape[1], axis=1)
+        inner = np.nonzero(nd.child_start[src] >= 0)[0]
+        if len(inner):
+            sd = self.h.sides
+            sides = sides[inner].ravel()
+            s, t = inverse_parametric(sd.verts[sides], sd.nverts[sides],
+                                      y[inner].reshape(-1, 3))
+            out[inner] = self.radiance[self.h.locate(sides, s, t)].reshape(len(inner), -1)
+        return out
+
+    def reweigh_visibility(self, recv, src):
+        """V (M,) and its effective number of rays (M,) of existing pairs by a fresh set of rays
+        weighted by :attr:`radiance` (a draw of its own)."""
+        V, n_eff, _, _ = self._ray_visibility(recv, src, draw=3)
+        return V, n_eff
 
     # ------------------------------------------------------------------ the loop
     def splittable(self, nodes):
@@ -781,4 +823,5 @@ class Refiner:
             self.gathered = np.concatenate([self.gathered, self.gathered[par]])
             self.weight = np.concatenate(
                 [self.weight, self.view.direct_of_new_leaves(self.h, new) + self.gathered[new]])
-        self.leaf_B = None
+        if self.radiance is not None:
+            self.radiance = np.concatenate([self.radiance, self.radiance[par]])

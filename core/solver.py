@@ -151,6 +151,16 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             links.keep(keep)
             ref.link_dF = ref.link_dF[keep]
             ref.link_neff = ref.link_neff[keep]
+            # From here on a visibility ray weighs by the radiosity where it arrives, and V is
+            # the share of the source's light that gets through (Refiner.radiance). The kept
+            # links that rays found partly hidden are measured again that way.
+            ref.radiance = B.mean(axis=1)
+            ks = nd.kind[links.src]
+            again = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (links.V > 0)
+                               & (links.V < 1) & np.isfinite(ref.link_neff))[0]
+            if len(again):
+                links.V[again], ref.link_neff[again] = ref.reweigh_visibility(
+                    links.recv[again], links.src[again])
         else:
             cand_fv = np.zeros(len(cand_r), bool)
         ref.progress = staged.stage(f"refine {p}")

@@ -98,7 +98,16 @@ class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAll
         self._verts_lifted_cm = self._verts_cm + self.caster.epsilon * self._normal_cm[:, None, :]
         # Padded triangles (vertex 3 repeats vertex 2): Lambert's sum takes three edges.
         self._triangle = (nd.nverts[:n] == 3) & (nd.verts[:n, 3] == nd.verts[:n, 2]).all(axis=1)
-        self.cum_side_area = np.cumsum(h.sides.area[h.side_order])
+        # Element nodes' power, area times the mean channel of their radiosity (a floor of
+        # 1e-9 of the brightest keeps unlit sources sampled by area): shadow rays aim at a
+        # source's leaves by it (:meth:`leaves_by_power`), cluster rays at its sides by their
+        # roots' (the side's area-mean radiosity).
+        lum = np.maximum(self.lum, 0.0)
+        floor = 1e-9 * float(lum.max(initial=0.0)) + 1e-300
+        self.power = nd.area[:n] * (lum + floor)
+        roots = h.side_root[h.side_order]
+        self.cum_side_power = np.cumsum(
+            np.where(roots >= 0, self.power[np.maximum(roots, 0)], 0.0))
         # Areas of the two fan triangles (0, 1, 2) and (0, 2, 3) of every node polygon.
         vv = nd.verts[:n]
         self.tri_area = np.stack([

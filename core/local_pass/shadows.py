@@ -1,9 +1,12 @@
 """Shadow rays from surface points to link sources: V(x, src) by rays.
 
-A shadow ray goes from x to a uniform random point of the *part of the source above x's
-horizon* (the source clipped by x's tangent plane): the form factor already excludes the part
-below, and rays aimed there would hit x's own surface and bias the visibility low. Clusters take
-a point of one of their polygons chosen by area; lamps a point of the lamp's disc; sky cells a
+A shadow ray goes from x to a random point of the source drawn by *power*: a leaf of the source
+with probability area times radiosity over the source's (:meth:`ShadowRays.leaves_by_power`),
+then uniform in it, so that the share of rays that pass is the share of the source's light that
+reaches x. A source that crosses x's horizon is sampled uniformly in the *part above it* (the
+source clipped by x's tangent plane): the form factor already excludes the part below, and rays
+aimed there would hit x's own surface and bias the visibility low. Clusters take one of their
+polygons by power and a leaf of it the same way; lamps a point of the lamp's disc; sky cells a
 direction in the cell above the horizon, each ray weighted by its share of the cell's
 cosine-weighted solid angle (the cells are large). Ray origins step off the surface along the
 normal and into the point's own leaf (a point on the edge it shares with a perpendicular wall
@@ -115,6 +118,36 @@ def fan_points(VT, fan0, idx, u1, u2, triangles=False):
 class ShadowRays:
     """Shadow rays of the local pass (a mixin of :class:`core.local_pass.LocalPass`)."""
 
+    def leaves_by_power(self, nodes, u):
+        """A leaf element under each element node (M,), chosen by uniform u (M,) with
+        probability ``A_leaf B_leaf / (A_node B_node)`` (:attr:`power`: area times the mean
+        channel of the solution's radiosity, pulled up by area), descending one level at a
+        time; returns the leaves (M,) and u rescaled to each leaf's own share (uniform again).
+
+        A ray aimed at a point so drawn and then uniform in its leaf passes with probability
+        the share of the source's *light* that reaches the receiving point: the transfer of a
+        source lit unevenly (a floor between desks, lit where the desks do not hide it) is
+        ``F B V`` with V that share, the visibility the global pass stores
+        (:meth:`core.refinement.Refiner._ray_visibility_chunk`)."""
+        nd = self.h.nodes
+        node = np.array(nodes, np.int64)
+        u = np.array(u, np.float64)
+        live = np.nonzero(nd.child_start[node] >= 0)[0]
+        while len(live):
+            first = nd.child_start[node[live]]
+            p = self.power[first[:, None] + np.arange(4)]             # (L, 4) quadtree children
+            cum = np.cumsum(p, axis=1)
+            x = u[live] * cum[:, 3]
+            j = np.minimum((cum <= x[:, None]).sum(axis=1), 3)
+            r = np.arange(len(live))
+            prev = np.where(j > 0, cum[r, np.maximum(j - 1, 0)], 0.0)
+            pj = p[r, j]
+            u[live] = np.clip(np.where(pj > 0, (x - prev) / np.where(pj > 0, pj, 1.0), 0.5),
+                              0.0, 1.0)
+            node[live] = first + j
+            live = live[nd.child_start[node[live]] >= 0]
+        return node, u
+
     def shadow_rays(self, x, n, src, u1, u2, inward=None, rows=None):
         """Shadow rays from points x (G, 3) (offset along n, and along ``inward`` if given: unit
         tangents into the point's own element) towards sources ``src`` (G,): one ray per sample
@@ -186,9 +219,9 @@ class ShadowRays:
             # the vertex table lifted by eps along each element's normal (above its surface).
             # Computed for every ray (the few clipped ones are overwritten below): cheaper
             # than gathering the unclipped ones' numbers and scattering their targets.
-            tgt = fan_points(self._verts_lifted_cm, self._fan0, s[gr],
-                              u1 if only_elements else u1[m], u2 if only_elements else u2[m],
-                              bool(self._triangle[s].all()))
+            target, uu = self.leaves_by_power(s[gr], u1 if only_elements else u1[m])
+            tgt = fan_points(self._verts_lifted_cm, self._fan0, target, uu,
+                              u2 if only_elements else u2[m], bool(self._triangle[target].all()))
             # Clipped: a fan triangle (0, i+1, i+2) of the clipped polygon by area with u1
             # (rescaled), then uniform inside it; lifted by eps along the element's normal.
             j = np.nonzero(rc)[0]
@@ -229,8 +262,9 @@ class ShadowRays:
         if len(m):
             pm = rows[m]
             s = src[pm]
-            # u1 picks one of the cluster's sides by area, and its remainder the point on it.
-            cum = self.cum_side_area
+            # u1 picks one of the cluster's sides by power (area times radiosity), its
+            # remainder a leaf of that side by power, and what remains the point on it.
+            cum = self.cum_side_power
             a, b = nd.side_start[s], nd.side_end[s]
             base = np.where(a > 0, cum[np.maximum(a - 1, 0)], 0.0)
             xpos = base + u1[m] * (cum[b - 1] - base)
@@ -239,8 +273,8 @@ class ShadowRays:
             wid = cum[pos] - lo_
             uu = np.clip(np.where(wid > 0, (xpos - lo_) / np.where(wid > 0, wid, 1.0), 0.5), 0, 1)
             side = h.side_order[pos]
-            tgt = fan_points(self._side_verts_cm, self._side_fan0, side, uu, u2[m])
-            tgt += h.sides.normal[side] * eps
+            target, uu = self.leaves_by_power(h.side_root[side], uu)
+            tgt = fan_points(self._verts_lifted_cm, self._fan0, target, uu, u2[m])
             blocked[m] = c.segment_blocked(og[pm], tgt)
         m = np.nonzero(kind == LAMP)[0]
         if len(m):

@@ -781,3 +781,81 @@ def test_progress_of_a_camera_solve_moves_one_way_and_names_each_pass():
     # refinement's own reports advance with its work within the pass, not in fixed steps
     first = [f for p, f in seen if p == "refine (pass 1 of 2)"]
     assert len(set(first)) >= 4, first
+
+
+def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
+    """From the second pass on, a visibility ray towards a surface weighs by the radiosity where
+    it arrives (``Refiner.radiance``): V is the share of the source's light that reaches the
+    receiver, not the share of its form factor, so a source lit where the receiver sees it
+    sends what it sends. An element of the right wall at the block's height, towards the left
+    wall (lit unevenly by the ceiling emitter; the block hides its lower middle): 8 independent
+    draws of 32 x 32 rays against a brute force of 200,000 uniform (point, point) pairs weighted by ``cos cos / r^2`` times the wall leaf's
+    radiosity; tolerance 4.5 standard errors of the difference. The unweighted share differs
+    by more than 7 (measured: 0.705 weighted, 0.669 unweighted, standard error 0.0037)."""
+    from core.geometry import inverse_parametric
+    from core.sampling import points_on_polygons
+
+    made = []
+
+    class Keep(solver.Refiner):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            made.append(self)
+
+    monkeypatch.setattr(solver, "Refiner", Keep)
+    parts = [Scene.from_polygons(scenes.box_faces([0, 0, 0], [1, 1, 1], inward=True),
+                                 reflectance=0.5),
+             Scene.from_polygons(scenes.box_faces([0.3, 0.35, 0], [0.6, 0.65, 0.4],
+                                                  inward=False), reflectance=0.5),
+             Scene.from_polygons(np.array([[[0.35, 0.35, 0.99], [0.35, 0.65, 0.99],
+                                            [0.65, 0.65, 0.99], [0.65, 0.35, 0.99]]]),
+                                 reflectance=0.5, emission=30.0)]
+    sc = Scene.concat(parts)
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3,
+                                          refine_passes=2))
+    ref = made[0]
+    assert ref.radiance is not None
+    h = sol.hierarchy
+    nd = h.nodes
+    sd = h.sides
+    n_poly, _ = sc.poly_normals_areas()
+    v = sc.poly_vertices
+    def face(axis, sign, at):
+        return int(np.nonzero((n_poly[:, axis] * sign > 0.99)
+                              & (np.abs(v[:, :, axis] - at).max(axis=1) < 1e-12))[0][0])
+
+    wall, facing = face(0, 1, 0.0), face(0, -1, 1.0)         # the left wall, the right one
+    src = int(h.side_root[sd.front_side[wall]])
+    fs = sd.front_side[facing]
+    s, t = inverse_parametric(sd.verts[[fs]], sd.nverts[[fs]], np.array([[1.0, 0.5, 0.3]]))
+    recv = int(h.locate(np.array([fs]), s, t)[0])
+    ref.radiance = sol.B.mean(axis=1)
+    draws = np.array([ref._ray_visibility(np.array([recv]), np.array([src]), k=32, draw=i)[0][0]
+                      for i in range(8)])
+    V_light = float(draws.mean())
+    se = float(draws.std(ddof=1) / np.sqrt(len(draws)))
+    # brute force: uniform points on both ends, the wall's leaves by locate
+    rng = np.random.default_rng(3)
+    N = 200_000
+    x = points_on_polygons(np.repeat(nd.verts[[recv]], N, axis=0), np.repeat(nd.nverts[[recv]], N),
+                           rng.random(N), rng.random(N))
+    ws = sd.front_side[wall]
+    y = points_on_polygons(np.repeat(sd.verts[[ws]], N, axis=0), np.repeat(sd.nverts[[ws]], N),
+                           rng.random(N), rng.random(N))
+    ys, yt = inverse_parametric(np.repeat(sd.verts[[ws]], N, axis=0),
+                                np.repeat(sd.nverts[[ws]], N), y)
+    b = sol.B[h.locate(np.full(N, ws), ys, yt)].mean(axis=1)
+    d = y - x
+    r2 = np.einsum("ij,ij->i", d, d)
+    K = np.maximum(-d[:, 0], 0.0) * np.maximum(-d[:, 0], 0.0) / (r2 * r2)   # cos x cos / r^2
+    eps = ref.caster.epsilon
+    open_ = ref.caster.sees(x - [eps, 0, 0], y, np.full(N, wall))
+    def share(w):
+        return float((w * open_).sum() / w.sum()), w
+    V_ref, w = share(K * b)
+    # the ratio estimator's standard error (delta method)
+    z = w * (open_ - V_ref)
+    se_ref = float(np.sqrt((z * z).sum()) / w.sum())
+    V_area, _ = share(K)
+    assert abs(V_light - V_ref) < 4.5 * np.hypot(se, se_ref), (V_light, V_ref, V_area, se)
+    assert abs(V_area - V_ref) > 7 * np.hypot(se, se_ref), (V_area, V_ref, se, se_ref)

@@ -224,7 +224,8 @@ def test_sampling_groups_and_chunks_are_balanced_over_the_threads(lit_room):
     assert gstart[0] == 0 and gstart[-1] == len(leaf) and np.all(np.diff(gstart) > 0)
     assert np.array_equal(np.diff(group[np.r_[0, gstart[1:-1]]]), np.ones(len(gcost) - 1))
     assert gcost.sum() == total and gcost.max() <= size + per_point.max()
-    assert len(gcost) >= total // size
+    # (each group holds at most size + one point's pairs, so there are at least this many)
+    assert len(gcost) >= total // (size + per_point.max())
     # a group's points do not depend on the points after it
     g2, s2, _ = shading.sampling_groups(per_point[:gstart[5] + 3], size)
     assert np.array_equal(s2[:6], gstart[:6])
@@ -905,3 +906,59 @@ def test_cornell_box_against_the_cycles_reference(shared_dir, capsys):
             print(f"  {m}: {rr:.4f} {r4:.4f} {rays:.0f}")
     assert out["C"][0] <= 0.02, out
     assert all(np.isfinite(v[0]) for v in out.values())
+
+
+def test_shadow_rays_measure_the_share_of_a_source_s_light_that_arrives(lit_room):
+    """A shadow ray aims at a source's leaves by their power (area times radiosity,
+    ``LocalPass.leaves_by_power``), so the share of rays that pass is the share of the source's
+    *light* that reaches the point, ``sum_l A_l B_l V_l / sum_l A_l B_l``, the visibility the
+    global pass stores too. Here: the left wall (lit unevenly by the ceiling emitter) seen from
+    the floor beside the block, which hides part of it. Reference: every leaf of the wall, 1,024
+    random rays each, weighted by its power; tolerance 4.5 standard errors of the difference
+    (20,000 rays). The share of the wall's *area* that is seen differs by more than 10."""
+    sc, sol = lit_room
+    lp = LocalPass(sol)
+    h = sol.hierarchy
+    nd = h.nodes
+    normal, _ = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
+    wall = int(np.nonzero((normal[:, 0] > 0.99)
+                          & (np.abs(sc.poly_vertices[:, :, 0]).max(axis=1) < 1e-12))[0][0])
+    root = int(h.side_root[h.sides.front_side[wall]])
+    leaves, todo = [], [root]
+    while todo:
+        k = todo.pop()
+        if nd.child_start[k] < 0:
+            leaves.append(k)
+        else:
+            todo.extend(range(nd.child_start[k], nd.child_start[k] + nd.child_count[k]))
+    leaves = np.array(leaves)
+    assert len(leaves) >= 16
+    power = nd.area[leaves] * sol.B[leaves].mean(axis=1)
+    share = power / power.sum()
+    rng = np.random.default_rng(5)
+    # the leaves are drawn by their share of the power, and u stays uniform
+    M = 20000
+    drawn, u = lp.leaves_by_power(np.full(M, root), rng.random(M))
+    freq = np.bincount(drawn, minlength=nd.n)[leaves] / M
+    assert np.all(np.abs(freq - share) < 4.5 * np.sqrt(share * (1 - share) / M) + 1e-12)
+    assert abs(u.mean() - 0.5) < 4.5 * np.sqrt(1 / 12 / M)
+    x = np.array([[0.45, 0.8, 0.0]])
+    nx = np.array([[0.0, 0.0, 1.0]])
+    eps = lp.caster.epsilon
+    k = 1024
+    y = points_on_polygons(np.repeat(nd.verts[leaves], k, axis=0),
+                           np.repeat(nd.nverts[leaves], k), rng.random(k * len(leaves)),
+                           rng.random(k * len(leaves))) \
+        + np.repeat(nd.normal[leaves], k, axis=0) * eps
+    open_ = ~lp.caster.segment_blocked(np.repeat(x + nx * eps, len(y), axis=0), y)
+    v_leaf = open_.reshape(len(leaves), k).mean(axis=1)
+    v_light = float((share * v_leaf).sum())
+    se_ref = float(np.sqrt((share ** 2 * v_leaf * (1 - v_leaf) / k).sum()))
+    v_area = float((nd.area[leaves] * v_leaf).sum() / nd.area[leaves].sum())
+    blocked, valid, weight = lp.shadow_rays(x, nx, np.array([root]), rng.random(M),
+                                            rng.random(M), rows=np.zeros(M, np.int64))
+    assert valid.all()
+    v = float(np.mean(1.0 - weight * blocked))
+    se = np.sqrt(v * (1 - v) / M)
+    assert abs(v - v_light) < 4.5 * np.hypot(se, se_ref), (v, v_light, v_area)
+    assert abs(v_area - v_light) > 10 * np.hypot(se, se_ref), (v_area, v_light)
