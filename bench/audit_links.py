@@ -61,8 +61,9 @@ def table(audits: dict) -> str:
     """Markdown: per scene and stratum, the row and coverage figures, then per link kind."""
     lines = ["| scene | leaves | row / covered: mean (p5-p95) | leaves off > 5 % / > 25 % | "
              "uncovered | doubly covered | " + " | ".join(
-                 f"{k}: stored / rays (spread)" for k in ("element-element", "cluster-element",
-                                                          "cluster-cluster", "lamp", "sky"))
+                 f"{k}: stored / rays (spread){'; light' if i < 3 else ''}"
+                 for i, k in enumerate(("element-element", "cluster-element", "cluster-cluster",
+                                        "lamp", "sky")))
              + " |", "|" + "---|" * 11]
 
     def f(x, fmt="{:.3f}"):
@@ -77,7 +78,10 @@ def table(audits: dict) -> str:
             kinds = []
             for k in ("element-element", "cluster-element", "cluster-cluster", "lamp", "sky"):
                 d = s["kinds"].get(k)
-                kinds.append("–" if not d else f"{f(d['ratio'])} ({f(d['spread'], '{:.2f}')})")
+                light = "" if not d or d.get("light_ratio") is None \
+                    else f"; {f(d['light_ratio'])}"
+                kinds.append("–" if not d else
+                             f"{f(d['ratio'])} ({f(d['spread'], '{:.2f}')}){light}")
             lines.append(
                 f"| {scene} ({stratum[3:]}) | {s['leaves']} | {f(r['ratio_mean'])} "
                 f"({f(r['ratio_p05'], '{:.2f}')}-{f(r['ratio_p95'], '{:.2f}')}) | "

@@ -1265,7 +1265,10 @@ def markdown(result, plot_name="error_vs_time.png", plot_rel=None):
               "find covered; uncovered / doubly covered: shares of the rays whose hit lies in no "
               "/ two or more links' sources; per kind: summed stored F V over the rays' "
               "estimate (the spread: the geometric standard deviation of that ratio over leaves "
-              "with at least 32 hits). Row correction: the share of leaves whose row the "
+              "with at least 32 hits); light: the same with each link's F V times its source's "
+              "radiosity against the radiosity of the leaves the rays hit (V is the share of "
+              "the source's light that gets through, so a source lit unevenly can agree in "
+              "light and not in F V). Row correction: the share of leaves whose row the "
               "solver's normalisation scales by more than 5 % (or would, where it is off), and "
               "the largest factor.")
     md.append("")

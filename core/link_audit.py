@@ -14,7 +14,12 @@ sample of leaves, *before* anything rescales a row:
    its sides). Hits in no link's source are *uncovered*; in two or more, *doubly covered*.
 3. Per link kind (element-element, cluster-element, cluster-cluster, lamp, sky) the stored
    ``F V`` that reaches the leaf is compared with the rays' estimate; per leaf the row sum of
-   the surface and cluster links with the covered share of the hemisphere.
+   the surface and cluster links with the covered share of the hemisphere. For surface and
+   cluster sources the light too (``light_ratio``): the stored ``F V`` times the source node's
+   radiosity (mean channel; a cluster's by area, not the projected radiosity it sends) against
+   the radiosity of the leaves the rays hit. V is the share of the source's *light* that gets
+   through (:mod:`core.refinement`), so where a source is lit unevenly the light agrees when
+   ``F V`` alone need not.
 
 Lamps are gathered by shadow rays to the lamp from the same points (the exact irradiance factor
 times the share of rays that get through); sky cells by the cosine rays that leave the scene in
@@ -28,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import lamps as lamp_mod
+from .geometry import inverse_parametric
 from .hierarchy import CLUSTER, ELEMENT, LAMP, SKY, index_ranges
 from .sampling import cosine_directions, points_on_polygons_grid, shuffled, stratified_2d
 from .sky import cell_of_directions
@@ -140,7 +146,6 @@ class LeafGather:
         ok = side >= 0
         ri, side = ri[ok], side[ok]
         x = o[ri] + t[ri, None] * d[ri]
-        from .local_pass import inverse_parametric
         s_, t_ = inverse_parametric(sides.verts[side], sides.nverts[side], x)
         hit_leaf = h.locate(side, s_, t_)
         # Attribute each hit to the chain entries whose source contains it: the hit leaf and
@@ -154,6 +159,11 @@ class LeafGather:
         matches = np.zeros(len(ri), np.int64)
         K = len(link)
         hits = np.zeros(K)
+        # the radiosity (mean channel) where each hit lands, summed per entry: the light the
+        # rays bring, against the stored F V times the source's radiosity
+        lum = solution.B.mean(axis=1)
+        hit_lum = lum[hit_leaf]
+        light = np.zeros(K)
         node = hit_leaf.copy()
         rl = ray_leaf[ri]
         live = np.arange(len(ri))
@@ -165,12 +175,16 @@ class LeafGather:
             matches[live] += c
             m = c > 0
             if m.any():
-                hits += np.bincount(entry[index_ranges(lo[m], hi[m])], minlength=K)
+                at = entry[index_ranges(lo[m], hi[m])]
+                hits += np.bincount(at, minlength=K)
+                light += np.bincount(at, weights=np.repeat(hit_lum[live[m]], c[m]), minlength=K)
             up = nd.parent[node[live]]
             node[live] = up
             live = live[up >= 0]
         self.hits = hits
         ray_fv = hits / R
+        self.ray_light = light / R
+        self.stored_light = self.stored_fv * lum[lk.src[link]]
         self.uncovered = np.bincount(rl, weights=matches == 0, minlength=L) / R
         self.doubly = np.bincount(rl, weights=matches >= 2, minlength=L) / R
         # Lamps: the exact irradiance factor at the points times the share of shadow rays that
@@ -234,10 +248,14 @@ class LeafGather:
             good = nh >= MIN_HITS
             r = st[good] / np.where(ry[good] > 0, ry[good], np.inf)
             lr = np.log(np.where(r > 0, r, 1e-6))
+            light_st = float(self.stored_light[m].sum())
+            light_ry = float(self.ray_light[m].sum())
             out["kinds"][name] = {
                 "links": int(m.sum()),
                 "stored": float(st.sum() / L), "rays": float(ry.sum() / L),
                 "ratio": float(st.sum() / ry.sum()) if ry.sum() > 0 else None,
+                "light_ratio": light_st / light_ry if name in KINDS[:3] and light_ry > 0
+                else None,
                 "leaves_measured": int(good.sum()),
                 "spread": float(np.exp(np.std(lr))) if good.sum() > 1 else None,
                 "worst": float(r[np.argmax(np.abs(lr))]) if good.any() else None,

@@ -175,7 +175,9 @@ def test_far_wall_rows_match_a_ray_gather_behind_the_chairs(clutter_solution):
 
 def test_cluttered_room_links_agree_with_rays_by_kind(clutter_solution):
     """Per link kind, the summed stored F V of leaves sampled by area over the rays' estimate,
-    within 4 % (element-element) and 10 % (cluster links)."""
+    within 4 % (element-element) and 10 % (cluster links); and the light the element links
+    bring (F V times the source's radiosity) over the radiosity of the leaves the rays hit
+    within 4 % (measured 1.001)."""
     sol = clutter_solution
     caster = RayCaster(sol.scene.poly_vertices, sol.scene.poly_nverts,
                        scene_size=sol.scene.offset_scale)
@@ -184,6 +186,7 @@ def test_cluttered_room_links_agree_with_rays_by_kind(clutter_solution):
     s = g.summary()
     assert s["kinds"]["element-element"]["ratio"] == pytest.approx(1.0, abs=0.04)
     assert s["kinds"]["cluster-element"]["ratio"] == pytest.approx(1.0, abs=0.10)
+    assert s["kinds"]["element-element"]["light_ratio"] == pytest.approx(1.0, abs=0.04)
     assert s["doubly_covered"] == 0.0
     assert sol.stats["row_correction"]["applied"] is False
 
