@@ -102,9 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--png", action="store_true", help="also write a PNG (view transform)")
     g.add_argument("--no-exr", action="store_true", help="do not write the EXR")
     g = p.add_argument_group("baking")
-    g.add_argument("--objects", nargs="+", metavar="NAME",
-                   help="objects to bake (default: vertex: every rendered mesh; lightmaps: the "
-                        "objects with Bake Lightmap enabled)")
+    which = g.add_mutually_exclusive_group()
+    which.add_argument("--objects", nargs="+", metavar="NAME",
+                       help="objects to bake (default: vertex: every rendered mesh; lightmaps: "
+                            "the objects with Bake Lightmap enabled)")
+    which.add_argument("--all", action="store_true",
+                       help="bake every mesh the render sees (lightmaps: whether or not Bake "
+                            "Lightmap is enabled)")
     g.add_argument("--lightmap-resolution", type=_at_least(1),
                    help="override every lightmap's size")
     g.add_argument("--create-uv", action="store_true", help="create a 'Lightmap' UV map with "
@@ -181,25 +185,40 @@ def main(argv) -> int:
         print(f"radiosity: error: --save is for bake-vertex and bake-lightmaps (a {a.command} "
               f"writes its image to the output folder, not into the .blend)", file=sys.stderr)
         return 2
+    if a.all and operation not in ("bake_vertex", "bake_lightmaps"):
+        print(f"radiosity: error: --all is for bake-vertex and bake-lightmaps (a {a.command} "
+              f"takes the whole scene)", file=sys.stderr)
+        return 2
     print(f"radiosity: {a.command} on scene {scene.name!r} of "
           f"{bpy.data.filepath or '(unsaved file)'}", flush=True)
+    created = []                                 # (object, UV map) made by --create-uv
     try:
+        objects = a.objects
+        if a.all:
+            objects = pipeline.rendered_mesh_names(bpy.context, scene)
+            if not objects:
+                raise SceneError(f"--all: the render sees no mesh in scene {scene.name!r}")
+        pipeline.check_bake_targets(scene, operation, objects)
         if a.create_uv and operation == "bake_lightmaps":
             from .bake import create_lightmap_uv
-            names = set(a.objects or [])
-            for ob in pipeline.lightmap_objects_to_bake(bpy.context, scene, a.objects):
-                if pipeline.lightmap_uv_name(ob) is None and (not names or ob.name in names):
+            for ob in pipeline.lightmap_objects_to_bake(bpy.context, scene, objects):
+                if pipeline.lightmap_uv_name(ob) is None:
+                    old_setting = ob.radiosity_lightmap.uv_map
                     uv = create_lightmap_uv(bpy.context, ob)
+                    created.append((ob.name, uv, old_setting))
                     print(f"radiosity: created UV map {uv!r} on {ob.name}")
-        stats = pipeline.run(bpy.context, scene, operation, objects=a.objects,
+        stats = pipeline.run(bpy.context, scene, operation, objects=objects,
                              overrides=_overrides(a), progress_sink=printing_sink("radiosity"))
     except Cancelled:
+        _remove_uv_maps(created)
         print("radiosity: cancelled", file=sys.stderr)
         return 130
     except (SceneError, ValueError) as e:
+        _remove_uv_maps(created)
         print(f"radiosity: error: {e}", file=sys.stderr)
         return 1
     except Exception as e:
+        _remove_uv_maps(created)
         import traceback
         traceback.print_exc()
         print(f"radiosity: error: {type(e).__name__}: {e}", file=sys.stderr)
@@ -215,7 +234,24 @@ def main(argv) -> int:
             return 1
         bpy.ops.wm.save_mainfile()
         print(f"radiosity: saved {bpy.data.filepath}")
+    elif operation == "bake_vertex":
+        print("radiosity: note: the colour attributes live in this Blender session only and "
+              "nothing was written to disk: add --save to keep them in the .blend")
+    elif operation == "bake_lightmaps":
+        print("radiosity: note: the .blend was not saved, so its objects do not reference the "
+              "lightmap files above: add --save to keep them")
     return 0
+
+
+def _remove_uv_maps(created) -> None:
+    """A bake that fails or is cancelled leaves the meshes as they were: the UV maps that
+    --create-uv made are removed again, and each object's lightmap UV setting restored."""
+    for name, uv, old_setting in created:
+        ob = bpy.data.objects.get(name)
+        if ob is not None and ob.data.uv_layers.get(uv) is not None:
+            ob.data.uv_layers.remove(ob.data.uv_layers[uv])
+            ob.radiosity_lightmap.uv_map = old_setting
+        print(f"radiosity: removed UV map {uv!r} from {name} again")
 
 
 def register():

@@ -70,6 +70,7 @@ class Result:
     render_stats: dict = field(default_factory=dict)
     vertex: list = field(default_factory=list)           # (MeshArrays, (L,3) radiance, stats)
     lightmaps: list = field(default_factory=list)        # (MeshArrays, (R,R,3) radiance)
+    lightmap_texels: list = field(default_factory=list)  # per lightmap: texels shaded
     seconds: dict = field(default_factory=dict)
     cache_file: Optional[str] = None
     warnings: list = field(default_factory=list)         # found while computing
@@ -131,6 +132,12 @@ def rendered_object_names(depsgraph) -> set:
     cols = render_visible_collections(depsgraph.view_layer)
     return {(inst.object.original or inst.object).name for inst in depsgraph.object_instances
             if not inst.is_instance and renders_in_cycles(inst, cols)}
+
+
+def rendered_mesh_names(context, scene) -> list:
+    """Names of the mesh objects of ``scene`` the render sees (``--all``), in scene order."""
+    seen = rendered_object_names(_depsgraph_of(context, scene))
+    return [ob.name for ob in scene.objects if ob.type == 'MESH' and ob.name in seen]
 
 
 def lightmap_objects_to_bake(context, scene, names=None) -> list:
@@ -225,6 +232,7 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
             ov.pop(k)
     from ..core.settings import validate_local
     validate_local(local)
+    check_bake_targets(scene, operation, objects)      # before the gather's seconds
     if depsgraph is None:
         depsgraph = _depsgraph_of(context, scene)
     core_scene, warnings = gather_scene(depsgraph if context is None else context, scene,
@@ -269,9 +277,6 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
         prep.camera = core_scene.camera
     elif operation in ("bake_vertex", "bake_lightmaps"):
         vertex = operation == "bake_vertex"
-        if objects is not None and not objects:
-            raise SceneError("no mesh is selected: select the meshes to bake, or turn off "
-                             "Selected Only")
         gathered = rendered_object_names(depsgraph)
         skipped = []
 
@@ -301,9 +306,6 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
                 raise SceneError("no mesh to bake vertex radiosity on" + _reasons(skipped))
         else:
             obs = lightmap_objects(scene, objects)
-            if not obs:
-                raise SceneError("no object has a lightmap enabled (Object Properties > Radiosity "
-                                 "Lightmap > Bake Lightmap)")
             kept = []
             for ob in obs:                 # skipped objects first: they need no UV map
                 why = bake_skip_reason(ob, gathered, writes_mesh=False)
@@ -331,6 +333,34 @@ def prepare(context, scene, operation: str, *, depsgraph=None, objects=None, rep
         raise ValueError(f"unknown settings: {', '.join(sorted(ov))}")
     prep.seconds["gather"] = time.perf_counter() - t0
     return prep
+
+
+#: The error of a lightmap bake with no object to bake, and what to change.
+NO_LIGHTMAP = ("no object has a lightmap enabled: enable Object Properties > Radiosity Lightmap "
+               "> Bake Lightmap on the objects to bake (on the command line: --objects NAME ... "
+               "or --all, every mesh the render sees)")
+
+
+def check_bake_targets(scene, operation: str, objects) -> None:
+    """SceneError, before any gather, when a bake has no object to bake: an empty selection,
+    no object with a lightmap enabled, no mesh, or a named object that is missing or no mesh."""
+    from ..core.scene import SceneError
+    if operation not in ("bake_vertex", "bake_lightmaps"):
+        return
+    if objects is not None and not objects:
+        raise SceneError("no mesh is selected: select the meshes to bake, or turn off "
+                         "Selected Only")
+    if operation == "bake_lightmaps":
+        obs = lightmap_objects(scene, objects)
+        if not obs:
+            if objects is None:
+                raise SceneError(NO_LIGHTMAP)
+            raise SceneError(f"none of {', '.join(objects)} is a mesh: lightmaps are baked on "
+                             f"mesh objects")
+    elif not vertex_objects(scene, objects):
+        raise SceneError("no mesh to bake vertex radiosity on" + (
+            f": none of {', '.join(objects)} is a mesh" if objects else
+            ": the scene has no mesh visible to the render"))
 
 
 def _reasons(skipped: list) -> str:
@@ -452,6 +482,7 @@ def compute(prep: Prepared, progress: Progress, cancel=None) -> Result:
                                     f"lightmap (the UV map is empty, outside [0, 1] or too small "
                                     f"for {resolution} x {resolution})")
             res.lightmaps.append((m, np.asarray(lm.image, np.float32)))
+            res.lightmap_texels.append(int(lm.stats.get("texels_covered", 0)))
         seconds["bake"] = time.perf_counter() - t
     check_cancel(cancel)
     return res
@@ -510,7 +541,9 @@ def summarize(prep: Prepared, res: Result) -> dict:
             out["shadow_rays"] = int(sum(sr))
     if res.lightmaps:
         out["objects"] = [m.object_name for m, _ in res.lightmaps]
-        out["points"] = int(sum(lm.shape[0] * lm.shape[1] for _, lm in res.lightmaps))
+        # the texels shaded (those a face covers), not the gutter that dilation fills
+        out["points"] = int(sum(res.lightmap_texels))
+        out["texels"] = int(sum(lm.shape[0] * lm.shape[1] for _, lm in res.lightmaps))
     return _jsonable(out)
 
 
@@ -613,6 +646,7 @@ def format_summary(stats: dict) -> str:
     if stats.get("rays_per_pixel") is not None:
         parts.append(f"{stats['rays_per_pixel']:.1f} rays/pixel")
     if stats.get("points") is not None:
-        parts.append(f"{stats['points']:,} points")
+        what = "texels shaded" if stats.get("operation") == "bake_lightmaps" else "points"
+        parts.append(f"{stats['points']:,} {what}")
     parts.append(f"{stats.get('total_seconds', 0):.2f} s")
     return ", ".join(parts)

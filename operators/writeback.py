@@ -231,6 +231,17 @@ def write_hdr(path: str, rgb: np.ndarray) -> None:
     out.close()
 
 
+def blend_relative(path: str) -> str:
+    """``path`` relative to the saved .blend (``//...``), so that the file and its lightmaps
+    move together; absolute for an unsaved file or another drive (Windows)."""
+    if not bpy.data.filepath:
+        return path
+    try:
+        return bpy.path.relpath(path)
+    except ValueError:
+        return path
+
+
 def write_lightmaps(results, prep):
     files, warnings = [], []
     folder = os.path.join(prep.output_dir, "lightmaps")
@@ -251,6 +262,7 @@ def write_lightmaps(results, prep):
                                 "radiosity:method": prep.local.method})
         files.append(path)
         img = bpy.data.images.load(path, check_existing=True)
+        img.filepath = blend_relative(path)
         img.reload()
         img.name = f"{ob.name} Radiosity Lightmap"
         set_linear(img)

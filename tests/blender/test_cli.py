@@ -190,3 +190,67 @@ def test_a_warning_found_while_gathering_is_printed_once(cli, saved_room, capsys
     assert out.count("area light 'Flat' has zero size: skipped") == 1, out
     st = bpy.context.scene.radiosity.stats()
     assert any("zero size" in w for w in st["warnings"])       # the Last Run panel lists it
+
+
+def test_a_lightmap_bake_with_nothing_enabled_names_both_options_before_gathering(
+        cli, saved_room, capsys):
+    """The README's command on a scene where no object has Bake Lightmap enabled: the error
+    says what to enable and names --objects and --all, before anything is gathered."""
+    bpy.data.objects["Floor"].radiosity_lightmap.enabled = False
+    assert cli(["bake-lightmaps", "--create-uv", "--save"]) == 1
+    captured = capsys.readouterr()
+    err = captured.err
+    assert "no object has a lightmap enabled" in err and "Bake Lightmap" in err, err
+    assert "--objects NAME" in err and "--all" in err and "Traceback" not in err
+    assert "%" not in captured.out                    # no progress line: nothing gathered
+    assert "created UV map" not in captured.out
+
+
+def test_bake_lightmaps_all_takes_every_rendered_mesh(cli, saved_room, tmp_path, capsys):
+    """--all bakes every mesh the render sees, enabled or not (--create-uv gives the emitter,
+    which has no UV map, one); the statistics count the texels shaded, not the gutter."""
+    bpy.data.objects["Floor"].radiosity_lightmap.enabled = False
+    out_dir = tmp_path / "lm"
+    assert cli(["bake-lightmaps", "--all", "--create-uv", "--output", str(out_dir),
+                "--lightmap-resolution", "16"]) == 0
+    out = capsys.readouterr().out
+    for name in ("Floor", "Block", "Light"):
+        assert (out_dir / "lightmaps" / f"{name}.exr").is_file(), name
+    assert "created UV map 'Lightmap' on Light" in out
+    st = bpy.context.scene.radiosity.stats()
+    assert st["texels"] == 3 * 16 * 16
+    assert 0 < st["points"] < st["texels"], st            # islands, not the gutter between
+    assert f"{st['points']:,} texels shaded" in out
+    assert cli(["bake-lightmaps", "--all", "--objects", "Floor"]) == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+    assert cli(["render", "--all"]) == 2
+    assert "--all is for bake-vertex and bake-lightmaps" in capsys.readouterr().err
+
+
+def test_a_failed_bake_removes_the_uv_maps_it_created(cli, saved_room, tmp_path, capsys):
+    bpy.data.objects["Light"].radiosity_lightmap.enabled = True
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    assert cli(["bake-lightmaps", "--create-uv", "--output", str(blocker / "lm")]) == 1
+    captured = capsys.readouterr()
+    assert "cannot create the output folder" in captured.err, captured.err
+    assert "removed UV map 'Lightmap' from Light again" in captured.out
+    light = bpy.data.objects["Light"]
+    assert len(light.data.uv_layers) == 0
+    assert light.radiosity_lightmap.uv_map == ""
+
+
+def test_bake_vertex_without_save_says_how_to_keep_it(cli, saved_room, capsys):
+    assert cli(["bake-vertex", "--objects", "Floor"]) == 0
+    out = capsys.readouterr().out
+    assert "nothing was written to disk" in out and "add --save" in out
+
+
+def test_saved_lightmaps_are_referenced_relative_to_the_blend(cli, saved_room, capsys):
+    out_dir = saved_room.parent / "baked"
+    assert cli(["bake-lightmaps", "--output", str(out_dir), "--lightmap-resolution", "8",
+                "--save"]) == 0
+    bpy.ops.wm.open_mainfile(filepath=str(saved_room))
+    img = bpy.data.objects["Floor"].radiosity_lightmap.image
+    assert img is not None and img.filepath == "//baked/lightmaps/Floor.exr", img.filepath
+    assert os.path.isfile(bpy.path.abspath(img.filepath))
