@@ -37,7 +37,7 @@ FULLY_VISIBLE = 1     # shaft culling proved nothing lies between the two nodes
 PRIMARY = 2           # the source is a primary light source (emitter, lamp, sky)
 
 LEAF_CLUSTER_SIZE = 4
-SOLUTION_FORMAT_VERSION = 2
+SOLUTION_FORMAT_VERSION = 3
 
 
 class Sides:
@@ -401,15 +401,18 @@ class Links:
     plane (:func:`core.form_factors.element_to_element`'s ``G``; 0 where not measured), so
     that a part of the receiver with centroid c takes ``F + grad . (c - centroid)``; and
     ``sgrad`` (M, 3): the slope over an element source
-    (:meth:`core.refinement.Refiner.source_slopes`)."""
+    (:meth:`core.refinement.Refiner.source_slopes`). ``V`` is the share of the source's light
+    that reaches the receiver; ``Vg`` the share of its unoccluded form factor (its area, as the
+    receiver sees it), which the rows are compared with the hemisphere's covered share by."""
 
-    FIELDS = ("recv", "src", "F", "V", "flags", "grad", "sgrad")
+    FIELDS = ("recv", "src", "F", "V", "Vg", "flags", "grad", "sgrad")
 
     def __init__(self):
         self.recv = np.zeros(0, np.int64)
         self.src = np.zeros(0, np.int64)
         self.F = np.zeros(0)
         self.V = np.zeros(0)
+        self.Vg = np.zeros(0)
         self.flags = np.zeros(0, np.uint8)
         self.grad = np.zeros((0, 3))
         self.sgrad = np.zeros((0, 3))
@@ -417,11 +420,12 @@ class Links:
     def __len__(self):
         return int(self.recv.shape[0])
 
-    def extend(self, recv, src, F, V, flags, grad=None, sgrad=None):
+    def extend(self, recv, src, F, V, flags, grad=None, sgrad=None, Vg=None):
         self.recv = np.concatenate([self.recv, recv])
         self.src = np.concatenate([self.src, src])
         self.F = np.concatenate([self.F, F])
         self.V = np.concatenate([self.V, V])
+        self.Vg = np.concatenate([self.Vg, V if Vg is None else Vg])
         self.flags = np.concatenate([self.flags, flags.astype(np.uint8)])
         self.grad = np.concatenate([self.grad, np.zeros((len(recv), 3)) if grad is None else grad])
         self.sgrad = np.concatenate([self.sgrad,

@@ -100,7 +100,10 @@ class LeafGather:
     leaves : (L,) node indices
     covered : (L,) share of the rays that hit a side radiating towards the leaf
     ray_fv : (K,) per chain entry (``owner``, ``link``) the rays' estimate of ``F V``
-    stored_fv : (K,) the ``F V`` the entry's link delivers to the leaf
+    stored_fv : (K,) the ``F Vg`` the entry's link delivers to the leaf (geometric: the share
+        of the source the leaf's link sees, which the rays' hits estimate)
+    stored_light, ray_light : (K,) the link's delivered ``F V`` times its source's radiosity
+        (mean channel), and the rays' sum of the radiosity of the leaves they hit over R
     kind : (K,) index into :data:`KINDS`
     hits : (K,) number of rays behind ``ray_fv`` (surface links: hits in the source)
     uncovered, doubly : (L,) share of the rays whose hit lies in no link's source / in two or more
@@ -120,7 +123,12 @@ class LeafGather:
         self.owner, self.link = owner, link
         lk = solution.links
         self.kind = link_kinds(nd.kind[lk.recv[link]], nd.kind[lk.src[link]])
-        self.stored_fv = leaf_transfer(solution, leaves[owner], link)
+        # what the iteration delivers (F V, V the share of the source's light), and its
+        # geometric part (F Vg), which the cosine rays' hit counts estimate
+        delivered = leaf_transfer(solution, leaves[owner], link)
+        Vl = lk.V[link]
+        self.stored_fv = delivered * np.where(Vl > 0, lk.Vg[link] / np.where(Vl > 0, Vl, 1.0),
+                                              1.0)
         # Points on the leaves and cosine-distributed directions about their normals.
         u, v = stratified_2d(rng, L, k)
         a, b = shuffled(rng, *stratified_2d(rng, L, k))
@@ -184,7 +192,7 @@ class LeafGather:
         self.hits = hits
         ray_fv = hits / R
         self.ray_light = light / R
-        self.stored_light = self.stored_fv * lum[lk.src[link]]
+        self.stored_light = delivered * lum[lk.src[link]]
         self.uncovered = np.bincount(rl, weights=matches == 0, minlength=L) / R
         self.doubly = np.bincount(rl, weights=matches >= 2, minlength=L) / R
         # Lamps: the exact irradiance factor at the points times the share of shadow rays that

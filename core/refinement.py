@@ -290,19 +290,22 @@ class Refiner:
 
     # ------------------------------------------------------------------ visibility
     def link_visibility(self, recv, src, inherited_fv):
-        """Visibility V (M,) in [0, 1], the fully-visible flag (M,) and the effective number of
-        rays behind V (M,; inf where shaft culling proved it) for accepted pairs."""
+        """Visibility V (M,) in [0, 1], the fully-visible flag (M,), the effective number of
+        rays behind V (M,; inf where shaft culling proved it), the rays' form factor and its
+        standard error (M,; nan where no rays) and the geometric visibility Vg (M,) for
+        accepted pairs (:meth:`_ray_visibility`)."""
         h = self.h
         nd = h.nodes
         M = len(recv)
         V = np.ones(M)
+        Vg = np.ones(M)
         n_eff = np.full(M, np.inf)
         F_rays = np.full(M, np.nan)
         F_se = np.full(M, np.nan)
         fv = inherited_fv.copy()
         todo = np.nonzero(~fv)[0]
         if not len(todo):
-            return V, fv, n_eff, F_rays, F_se
+            return V, fv, n_eff, F_rays, F_se, Vg
         # Shaft culling for links whose ends are surfaces or primary sources.
         kr, ks = nd.kind[recv], nd.kind[src]
         shaftable = (kr == ELEMENT) & ((ks == ELEMENT) | (ks == LAMP) | (ks == SKY))
@@ -315,8 +318,8 @@ class Refiner:
             fv[t[empty]] = True
             todo = np.setdiff1d(todo, t[empty], assume_unique=True)
         if len(todo):
-            V[todo], n_eff[todo], F_rays[todo], F_se[todo] = self._ray_visibility(recv[todo],
-                                                                                   src[todo])
+            V[todo], n_eff[todo], F_rays[todo], F_se[todo], Vg[todo] = self._ray_visibility(
+                recv[todo], src[todo])
             # A second, deeper search where every ray got through, with the exact hull test:
             # the only links that can still be proven, and the ones whose rays in E and F
             # would be spent for nothing. A link with a blocked ray is partly hidden, and is
@@ -328,7 +331,7 @@ class Refiner:
                                           all_axes=True)
                 fv[again[empty]] = True
                 n_eff[again[empty]] = np.inf
-        return V, fv, n_eff, F_rays, F_se
+        return V, fv, n_eff, F_rays, F_se, Vg
 
     def _shaft_empty(self, rr, ss, limit, all_axes=False):
         """Shaft culling (:func:`core.shafts.cull`) of links from receiver elements ``rr`` to
@@ -440,17 +443,21 @@ class Refiner:
     def _ray_visibility(self, recv, src, k=None, draw=0):
         """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
         memory, a cancel check per chunk); ``k`` x ``k`` rays per pair (default the settings').
-        ``draw`` numbers independent sets of rays for the same pair and round."""
+        ``draw`` numbers independent sets of rays for the same pair and round. Returns V, its
+        effective number of rays, the rays' form factor and its standard error, and Vg, the
+        share of the unoccluded form factor that gets through (V weighs by the source's
+        radiosity where the rays arrive, :attr:`radiance`; without it the two are equal), all
+        (M,)."""
         k = self.settings.visibility_grid if k is None else k
         per = max(VISIBILITY_CHUNK // (k * k), 1)
         if len(recv) <= per:
             return self._ray_visibility_chunk(recv, src, k, draw)
-        out = np.empty((4, len(recv)))
+        out = np.empty((5, len(recv)))
         for s in range(0, len(recv), per):
             check_cancel(self.cancel)
             out[:, s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per], k,
                                                            draw)
-        return out[0], out[1], out[2], out[3]
+        return out[0], out[1], out[2], out[3], out[4]
 
     def _ray_visibility_chunk(self, recv, src, k, draw=0):
         h = self.h
@@ -523,6 +530,9 @@ class Refiner:
         # whose lit parts are the ones the receiver sees (a floor lit between desks that also
         # hide its shadowed parts) sends what it sends. Without a radiosity, or where the rays'
         # ends are all dark, the share of the form factor.
+        open_share = 1.0 - blocked.mean(axis=1)
+        Vg = np.where(w_all > 0, np.where(blocked, 0.0, weight).sum(axis=1)
+                      / np.where(w_all > 0, w_all, 1.0), open_share)
         wv = weight * radiance
         wv_all = wv.sum(axis=1)
         lit = wv_all > 0
@@ -534,13 +544,12 @@ class Refiner:
         w2 = np.einsum("mr,mr->m", wv, wv)
         n_eff = np.where(w2 > 0, wv_all * wv_all / np.where(w2 > 0, w2, 1.0), 0.0)
         # No ray above both horizons: fall back to the unweighted share of open rays.
-        V = np.where(wv_all > 0, w_open / np.where(wv_all > 0, wv_all, 1.0),
-                     1.0 - blocked.mean(axis=1))
+        V = np.where(wv_all > 0, w_open / np.where(wv_all > 0, wv_all, 1.0), open_share)
         # The rays to surface and cluster sources sample the unoccluded transfer too: the mean
         # weight over pi is an unbiased estimate of the area-averaged form factor.
         F_rays = np.where(surf, w_all / (np.pi * R), np.nan)
         F_se = np.where(surf, weight.std(axis=1) / (np.pi * np.sqrt(R)), np.nan)
-        return V, np.where(w_all > 0, n_eff, float(R)), F_rays, F_se
+        return V, np.where(w_all > 0, n_eff, float(R)), F_rays, F_se, Vg
 
     def _radiance_at(self, src, sides, y):
         """:attr:`radiance` (M, R) where rays towards sources ``src`` (M,) arrive: at points y
@@ -557,10 +566,10 @@ class Refiner:
         return out
 
     def reweigh_visibility(self, recv, src):
-        """V (M,) and its effective number of rays (M,) of existing pairs by a fresh set of rays
-        weighted by :attr:`radiance` (a draw of its own)."""
-        V, n_eff, _, _ = self._ray_visibility(recv, src, draw=3)
-        return V, n_eff
+        """V (M,), its effective number of rays (M,) and Vg (M,) of existing pairs by a fresh
+        set of rays weighted by :attr:`radiance` (a draw of its own)."""
+        V, n_eff, _, _, Vg = self._ray_visibility(recv, src, draw=3)
+        return V, n_eff, Vg
 
     # ------------------------------------------------------------------ the loop
     def splittable(self, nodes):
@@ -639,8 +648,8 @@ class Refiner:
             accept = ~split
             # Visibility of would-be links; partially visible bright links are split instead.
             ai = np.nonzero(accept)[0]
-            V, fv, n_eff, F_rays, F_se = self._chunked(self.link_visibility, recv[ai], src[ai],
-                                                       inherited_fv[ai])
+            V, fv, n_eff, F_rays, F_se, Vg = self._chunked(self.link_visibility, recv[ai],
+                                                           src[ai], inherited_fv[ai])
             # A pair with a cluster end keeps the rays' estimate of its form factor, the mean
             # weight over pi: with V = sum w open / sum w from the same rays, F V is then
             # sum w open / (pi R), an unbiased estimate of the transfer. The clusters' closed
@@ -675,9 +684,9 @@ class Refiner:
                 & (unblocked > threshold)
             if chosen.any():
                 c = np.nonzero(chosen)[0]
-                V2, n2, F2, _ = self._chunked(
+                V2, n2, F2, _, Vg2 = self._chunked(
                     lambda r, s: self._ray_visibility(r, s, draw=1), recv[ai[c]], src[ai[c]])
-                V[c], n_eff[c] = V2, n2
+                V[c], n_eff[c], Vg[c] = V2, n2, Vg2
                 # (F V from the same draw, where F is the rays' estimate: see above)
                 u2 = use[c] & np.isfinite(F2)
                 F[ai[c[u2]]] = np.minimum(F2[u2], cap[c[u2]])
@@ -698,7 +707,7 @@ class Refiner:
             F[acc], G[acc] = Fa, Ga
             flags = np.where(fv[ok], FULLY_VISIBLE, 0) | np.where(self.is_primary[src[acc]], PRIMARY, 0)
             slopes, = self._chunked(lambda r, s: (self.source_slopes(r, s),), recv[acc], src[acc])
-            links.extend(recv[acc], src[acc], F[acc], V[ok], flags, G[acc], slopes)
+            links.extend(recv[acc], src[acc], F[acc], V[ok], flags, G[acc], slopes, Vg=Vg[ok])
             self.link_dF = np.concatenate([self.link_dF, dF[acc]])
             self.link_neff = np.concatenate([self.link_neff, n_eff[ok]])
             # Split: the larger splittable end.

@@ -159,7 +159,7 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             again = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (links.V > 0)
                                & (links.V < 1) & np.isfinite(ref.link_neff))[0]
             if len(again):
-                links.V[again], ref.link_neff[again] = ref.reweigh_visibility(
+                links.V[again], ref.link_neff[again], links.Vg[again] = ref.reweigh_visibility(
                     links.recv[again], links.src[again])
         else:
             cand_fv = np.zeros(len(cand_r), bool)
@@ -543,7 +543,11 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     esc_side = np.bincount(side[leaf], weights=escape[leaf], minlength=len(h.sides))
     closed = leaf & (esc_side[np.maximum(side, 0)] <= 0)
     # off, the normalisation is measured, not applied: rows are only kept below MAX_CONTRACTION
-    row, need, capped = _row_scales(transport, closed, rho, target, black)
+    # a row is compared with the covered share by its links' geometric visibility (Vg: what
+    # share of each source the leaf sees), not by the share of the source's light (V)
+    Vs = links.V[surf]
+    geometric = np.where(Vs > 0, links.Vg[surf] / np.where(Vs > 0, Vs, 1.0), 1.0)
+    row, need, capped = _row_scales(transport, closed, rho, target, black, geometric)
     scale = need if settings.row_normalisation else capped
     off = np.abs(need - 1)
     row_correction = {"share_over_5pct": float(np.mean(off[leaf] > 0.05)) if leaf.any() else 0.0,
@@ -703,12 +707,13 @@ class _BlackSurfaces:
         return np.where(seen, lim, np.inf)
 
 
-def _row_scales(transport, closed, rho, target, black=None):
+def _row_scales(transport, closed, rho, target, black=None, geometric=None):
     """The leaves' form-factor row sums ``row`` (n,) and two sets of row scales for them,
     ``(row, normalised, capped)``.
 
-    ``normalised``: on ``closed`` leaves the row is scaled to ``target`` (the covered share of
-    the hemisphere), down, or up by at most MAX_AMBIENT of the hemisphere -- the completion is
+    ``normalised``: on ``closed`` leaves the row is scaled so that its geometric sum (each
+    link's F Vg: ``geometric`` (M,) per link is Vg / V; None: 1) meets ``target`` (the covered
+    share of the hemisphere), down, or up by at most MAX_AMBIENT of the hemisphere -- the completion is
     local (the leaf's own links, scaled), not an ambient term shared by all closed leaves (Cohen
     et al. 1988's scene mean), which lights a closed dark room next to a lit one with 5 % of the
     lit room's light (two-rooms test); with black surfaces (``black``, :class:`_BlackSurfaces`)
@@ -722,11 +727,12 @@ def _row_scales(transport, closed, rho, target, black=None):
         return transport.deliver(factor[:, None])[:, 0]
 
     row = row_of(np.ones(len(transport.recv)))
+    row_g = row if geometric is None else row_of(np.asarray(geometric, np.float64))
     row_closed = closed if black is None else closed & ~black.black_node
     with np.errstate(divide="ignore", invalid="ignore"):
-        pos = row > 0
-        safe = np.where(pos, row, 1.0)
-        xc = np.where(pos, np.minimum(target / safe, (row + MAX_AMBIENT) / safe), 1.0)
+        pos = row_g > 0
+        safe = np.where(pos, row_g, 1.0)
+        xc = np.where(pos, np.minimum(target / safe, (row_g + MAX_AMBIENT) / safe), 1.0)
         if black is not None:
             xc = np.minimum(xc, black.raise_limit(black.lit_side, row_of(black.lit),
                                                   black.silent_seen))

@@ -791,7 +791,8 @@ def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
     wall (lit unevenly by the ceiling emitter; the block hides its lower middle): 8 independent
     draws of 32 x 32 rays against a brute force of 200,000 uniform (point, point) pairs weighted by ``cos cos / r^2`` times the wall leaf's
     radiosity; tolerance 4.5 standard errors of the difference. The unweighted share differs
-    by more than 7 (measured: 0.705 weighted, 0.669 unweighted, standard error 0.0037)."""
+    by more than 7 (measured: 0.705 weighted, 0.669 unweighted, standard error 0.0037); the
+    same rays' unweighted share (``Vg``, kept beside V) matches the unweighted brute force."""
     from core.geometry import inverse_parametric
     from core.sampling import points_on_polygons
 
@@ -830,10 +831,13 @@ def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
     s, t = inverse_parametric(sd.verts[[fs]], sd.nverts[[fs]], np.array([[1.0, 0.5, 0.3]]))
     recv = int(h.locate(np.array([fs]), s, t)[0])
     ref.radiance = sol.B.mean(axis=1)
-    draws = np.array([ref._ray_visibility(np.array([recv]), np.array([src]), k=32, draw=i)[0][0]
-                      for i in range(8)])
+    out = [ref._ray_visibility(np.array([recv]), np.array([src]), k=32, draw=i)
+           for i in range(8)]
+    draws = np.array([o[0][0] for o in out])
+    geometric = np.array([o[4][0] for o in out])          # Vg: the same rays, unweighted
     V_light = float(draws.mean())
     se = float(draws.std(ddof=1) / np.sqrt(len(draws)))
+    se_g = float(geometric.std(ddof=1) / np.sqrt(len(geometric)))
     # brute force: uniform points on both ends, the wall's leaves by locate
     rng = np.random.default_rng(3)
     N = 200_000
@@ -859,3 +863,15 @@ def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
     V_area, _ = share(K)
     assert abs(V_light - V_ref) < 4.5 * np.hypot(se, se_ref), (V_light, V_ref, V_area, se)
     assert abs(V_area - V_ref) > 7 * np.hypot(se, se_ref), (V_area, V_ref, se, se_ref)
+    # the geometric share, which rows are compared with the covered hemisphere by
+    z = K * (open_ - V_area)
+    se_area = float(np.sqrt((z * z).sum()) / K.sum())
+    assert abs(geometric.mean() - V_area) < 4.5 * np.hypot(se_g, se_area), \
+        (geometric.mean(), V_area)
+    # and the solution keeps both: the links that rays found partly hidden differ
+    lk = sol.links
+    ks = nd.kind[lk.src]
+    part = ((ks == ELEMENT) | (ks == CLUSTER)) & (lk.V > 0) & (lk.V < 1)
+    assert part.sum() > 100 and np.mean(lk.V[part] != lk.Vg[part]) > 0.5
+    fully = (lk.flags & FULLY_VISIBLE) > 0
+    assert fully.any() and np.all(lk.V[fully] == 1) and np.all(lk.Vg[fully] == 1)
