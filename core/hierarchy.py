@@ -26,7 +26,7 @@ import json
 
 import numpy as np
 
-from .geometry import polygon_centroids, polygon_normals_areas
+from .geometry import inverse_parametric, polygon_centroids, polygon_normals_areas
 from .scene import Scene, SceneError
 
 CLUSTER, ELEMENT, LAMP, SKY = 0, 1, 2, 3
@@ -348,6 +348,14 @@ class Hierarchy:
             np.repeat(np.arange(len(nodes)), cnt)
 
     # ------------------------------------------------------------------ point location
+    def leaves_at(self, sides: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Leaf element (N,) holding each point (N, 3) that lies on side ``sides[i]``: its
+        parametric coordinates on the side (:func:`core.geometry.inverse_parametric`), then
+        :meth:`locate`."""
+        sd = self.sides
+        s, t = inverse_parametric(sd.verts[sides], sd.nverts[sides], points)
+        return self.locate(sides, s, t)
+
     def locate(self, sides: np.ndarray, s: np.ndarray, t: np.ndarray, max_level=None):
         """Leaf element containing parametric (s, t) on each side: (N,) node indices.
 
@@ -430,6 +438,12 @@ class Links:
         self.grad = np.concatenate([self.grad, np.zeros((len(recv), 3)) if grad is None else grad])
         self.sgrad = np.concatenate([self.sgrad,
                                      np.zeros((len(recv), 3)) if sgrad is None else sgrad])
+
+    def geometric_factor(self, idx=slice(None)) -> np.ndarray:
+        """``Vg / V`` of links ``idx`` (1 where V is 0): the factor that turns the light a
+        link delivers (F V) into its geometric share of the receiver's hemisphere (F Vg)."""
+        V = self.V[idx]
+        return np.where(V > 0, self.Vg[idx] / np.where(V > 0, V, 1.0), 1.0)
 
     def keep(self, mask):
         for n in self.FIELDS:

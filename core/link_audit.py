@@ -33,7 +33,6 @@ from __future__ import annotations
 import numpy as np
 
 from . import lamps as lamp_mod
-from .geometry import inverse_parametric
 from .hierarchy import CLUSTER, ELEMENT, LAMP, SKY, index_ranges
 from .sampling import cosine_directions, points_on_polygons_grid, shuffled, stratified_2d
 from .sky import cell_of_directions
@@ -126,9 +125,7 @@ class LeafGather:
         # what the iteration delivers (F V, V the share of the source's light), and its
         # geometric part (F Vg), which the cosine rays' hit counts estimate
         delivered = leaf_transfer(solution, leaves[owner], link)
-        Vl = lk.V[link]
-        self.stored_fv = delivered * np.where(Vl > 0, lk.Vg[link] / np.where(Vl > 0, Vl, 1.0),
-                                              1.0)
+        self.stored_fv = delivered * lk.geometric_factor(link)
         # Points on the leaves and cosine-distributed directions about their normals.
         u, v = stratified_2d(rng, L, k)
         a, b = shuffled(rng, *stratified_2d(rng, L, k))
@@ -154,8 +151,7 @@ class LeafGather:
         ok = side >= 0
         ri, side = ri[ok], side[ok]
         x = o[ri] + t[ri, None] * d[ri]
-        s_, t_ = inverse_parametric(sides.verts[side], sides.nverts[side], x)
-        hit_leaf = h.locate(side, s_, t_)
+        hit_leaf = h.leaves_at(side, x)
         # Attribute each hit to the chain entries whose source contains it: the hit leaf and
         # all its ancestors (elements, then clusters) are looked up among the leaf's sources.
         surf = (self.kind >= 0) & (self.kind <= 2)

@@ -38,7 +38,6 @@ import numpy as np
 from . import form_factors as ff
 from . import quadrature
 from . import lamps as lamp_mod
-from .geometry import inverse_parametric
 from .hierarchy import CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY
 from .sampling import (keyed_rows, keyed_strata, pair_keys, pick_by_area_at, points_on_polygons,
                        points_on_polygons_grid, polygon_solid_angle_samples, row_uniforms)
@@ -558,11 +557,8 @@ class Refiner:
         out = np.repeat(self.radiance[src][:, None], y.shape[1], axis=1)
         inner = np.nonzero(nd.child_start[src] >= 0)[0]
         if len(inner):
-            sd = self.h.sides
-            sides = sides[inner].ravel()
-            s, t = inverse_parametric(sd.verts[sides], sd.nverts[sides],
-                                      y[inner].reshape(-1, 3))
-            out[inner] = self.radiance[self.h.locate(sides, s, t)].reshape(len(inner), -1)
+            leaf = self.h.leaves_at(sides[inner].ravel(), y[inner].reshape(-1, 3))
+            out[inner] = self.radiance[leaf].reshape(len(inner), -1)
         return out
 
     def reweigh_visibility(self, recv, src):

@@ -545,9 +545,8 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     # off, the normalisation is measured, not applied: rows are only kept below MAX_CONTRACTION
     # a row is compared with the covered share by its links' geometric visibility (Vg: what
     # share of each source the leaf sees), not by the share of the source's light (V)
-    Vs = links.V[surf]
-    geometric = np.where(Vs > 0, links.Vg[surf] / np.where(Vs > 0, Vs, 1.0), 1.0)
-    row, need, capped = _row_scales(transport, closed, rho, target, black, geometric)
+    row, need, capped = _row_scales(transport, closed, rho, target, black,
+                                    links.geometric_factor(surf))
     scale = need if settings.row_normalisation else capped
     off = np.abs(need - 1)
     row_correction = {"share_over_5pct": float(np.mean(off[leaf] > 0.05)) if leaf.any() else 0.0,

@@ -72,6 +72,20 @@ def create_lightmap_uv(context, ob, name: str = pipeline.LIGHTMAP_UV_DEFAULT) ->
     return made
 
 
+def remove_created_uv_maps(created) -> list:
+    """Undo :func:`create_lightmap_uv` for ``created`` ((object name, UV map, the object's
+    previous lightmap UV setting), ...): a cancelled or failed bake leaves the meshes as they
+    were. Returns the (object name, UV map) pairs removed."""
+    removed = []
+    for name, uv, old_setting in created:
+        ob = bpy.data.objects.get(name)
+        if ob is not None and ob.data.uv_layers.get(uv) is not None:
+            ob.data.uv_layers.remove(ob.data.uv_layers[uv])
+            ob.radiosity_lightmap.uv_map = old_setting
+            removed.append((name, uv))
+    return removed
+
+
 class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
     """Bake a lightmap for every object with 'Bake Lightmap' enabled: the local pass at the
     texel centres of its UV map, dilated into the gutters, saved as EXR and loaded as an image"""
@@ -126,12 +140,7 @@ class RADIOSITY_OT_bake_lightmaps(RadiosityJobOperator, bpy.types.Operator):
         return True
 
     def revert(self, context) -> None:
-        # a cancelled or failed bake leaves the meshes as they were: drop the new UV maps
-        for name, uv, old_setting in getattr(self, "_created", []):
-            ob = bpy.data.objects.get(name)
-            if ob is not None and ob.data.uv_layers.get(uv) is not None:
-                ob.data.uv_layers.remove(ob.data.uv_layers[uv])
-                ob.radiosity_lightmap.uv_map = old_setting
+        remove_created_uv_maps(getattr(self, "_created", []))
         self._created = []
 
 

@@ -246,11 +246,8 @@ def main(argv) -> int:
 def _remove_uv_maps(created) -> None:
     """A bake that fails or is cancelled leaves the meshes as they were: the UV maps that
     --create-uv made are removed again, and each object's lightmap UV setting restored."""
-    for name, uv, old_setting in created:
-        ob = bpy.data.objects.get(name)
-        if ob is not None and ob.data.uv_layers.get(uv) is not None:
-            ob.data.uv_layers.remove(ob.data.uv_layers[uv])
-            ob.radiosity_lightmap.uv_map = old_setting
+    from .bake import remove_created_uv_maps
+    for name, uv in remove_created_uv_maps(created):
         print(f"radiosity: removed UV map {uv!r} from {name} again")
 
 

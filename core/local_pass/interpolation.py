@@ -63,9 +63,7 @@ class Interpolation:
         ok = side >= 0
         leaf = np.full(len(points), -1, np.int64)
         if ok.any():
-            sd = side[ok]
-            s, t = inverse_parametric(sides.verts[sd], sides.nverts[sd], points[ok])
-            leaf[ok] = h.locate(sd, s, t)
+            leaf[ok] = h.leaves_at(side[ok], points[ok])
         return side, leaf
 
     def smooth_irradiance(self, x, side, leaf):

@@ -114,16 +114,10 @@ class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAll
             0.5 * np.linalg.norm(np.cross(vv[:, 1] - vv[:, 0], vv[:, 2] - vv[:, 0]), axis=1),
             0.5 * np.linalg.norm(np.cross(vv[:, 2] - vv[:, 0], vv[:, 3] - vv[:, 0]), axis=1)], 1)
         # Share of fan triangle (0, 1, 2) in each polygon's area, for sampling points uniformly
-        # (:func:`core.local_pass.shadows.fan_points`): element nodes, and the sides that cluster
-        # rays aim at.
+        # (:func:`core.local_pass.shadows.fan_points`) on element nodes, the leaves that shadow
+        # rays aim at (a cluster's too).
         self._fan0 = fan_share(self.tri_area)
         self._has_area = self.tri_area.sum(axis=1) > 0
-        sd = h.sides
-        sv = np.asarray(sd.verts, np.float64)
-        self._side_verts_cm = np.ascontiguousarray(sv.transpose(2, 1, 0))
-        self._side_fan0 = fan_share(np.stack([
-            0.5 * np.linalg.norm(np.cross(sv[:, 1] - sv[:, 0], sv[:, 2] - sv[:, 0]), axis=1),
-            0.5 * np.linalg.norm(np.cross(sv[:, 2] - sv[:, 0], sv[:, 3] - sv[:, 0]), axis=1)], 1))
         self.variation = self.subtree_variation()
         self.open_scale = self.irradiance_scale()
         self.open_tolerance = OPEN_TOLERANCE
