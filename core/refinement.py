@@ -127,6 +127,9 @@ class Refiner:
         self.dropped_F = np.zeros(0)
         self.dropped_dF = np.zeros(0)
         self.link_neff = np.zeros(0)
+        # Per link (int64): which rays measured its V (:meth:`ray_stream_code`), so that a
+        # later pass can weigh the same rays by radiosity (:meth:`reweigh_visibility`).
+        self.link_stream = np.zeros(0, np.int64)
         self.weight = None
         self.gathered = None
 
@@ -439,7 +442,16 @@ class Refiner:
             nrm[cl] = sd.normal[side].reshape(-1, R, 3)
         return pts, nrm
 
-    def _ray_visibility(self, recv, src, k=None, draw=0):
+    def ray_stream_code(self, draw=0):
+        """The (pass, round, draw) that keys the visibility rays measured now, as one int64."""
+        return (int(self.pass_index) << 32) | (int(self.round) << 8) | int(draw)
+
+    def _stream_of(self, code):
+        p, r, d = int(code) >> 32, (int(code) >> 8) & 0xFFFFFF, int(code) & 0xFF
+        stream = (VISIBILITY_STREAM, p, r)
+        return stream if d == 0 else stream + (d,)
+
+    def _ray_visibility(self, recv, src, k=None, draw=0, stream=None):
         """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
         memory, a cancel check per chunk); ``k`` x ``k`` rays per pair (default the settings').
         ``draw`` numbers independent sets of rays for the same pair and round. Returns V, its
@@ -448,26 +460,26 @@ class Refiner:
         radiosity where the rays arrive, :attr:`radiance`; without it the two are equal), all
         (M,)."""
         k = self.settings.visibility_grid if k is None else k
+        if stream is None:
+            stream = self._stream_of(self.ray_stream_code(draw))
         per = max(VISIBILITY_CHUNK // (k * k), 1)
         if len(recv) <= per:
-            return self._ray_visibility_chunk(recv, src, k, draw)
+            return self._ray_visibility_chunk(recv, src, k, stream)
         out = np.empty((5, len(recv)))
         for s in range(0, len(recv), per):
             check_cancel(self.cancel)
             out[:, s:s + per] = self._ray_visibility_chunk(recv[s:s + per], src[s:s + per], k,
-                                                           draw)
+                                                           stream)
         return out[0], out[1], out[2], out[3], out[4]
 
-    def _ray_visibility_chunk(self, recv, src, k, draw=0):
+    def _ray_visibility_chunk(self, recv, src, k, stream):
         h = self.h
         nd = h.nodes
         M = len(recv)
         R = k * k
         # Every number a pair's rays use is keyed by (seed, pass, round, pair, number), and a
-        # second draw by the draw's number too.
-        stream = (VISIBILITY_STREAM, self.pass_index, self.round)
-        rows = keyed_rows(self.seed, stream if draw == 0 else stream + (draw,),
-                          pair_keys(recv, src))
+        # second draw by the draw's number too (:meth:`_stream_of`).
+        rows = keyed_rows(self.seed, stream, pair_keys(recv, src))
         u, v, ps, pt = keyed_strata(rows, k)
         o, on = self._end_points(recv, u, v, rows, 5 * R)
         eps = self.caster.epsilon
@@ -561,10 +573,29 @@ class Refiner:
             out[inner] = self.radiance[leaf].reshape(len(inner), -1)
         return out
 
-    def reweigh_visibility(self, recv, src):
-        """V (M,), its effective number of rays (M,) and Vg (M,) of existing pairs by a fresh
-        set of rays weighted by :attr:`radiance` (a draw of its own)."""
-        V, n_eff, _, _, Vg = self._ray_visibility(recv, src, draw=3)
+    def reweigh_visibility(self, recv, src, codes):
+        """V (M,), its effective number of rays (M,) and Vg (M,) of existing links, by the
+        same rays that measured them (``codes`` (M,), :attr:`link_stream`), now weighted by
+        :attr:`radiance`.
+
+        The same rays, not fresh ones: a pass dropped the pairs whose rays were all blocked
+        and kept the others with their rays' V, which on average is then above the kept
+        pairs' true visibility by what the dropped ones lose. Fresh rays for the kept pairs
+        alone took that share away and left the dropped pairs' light missing (roomfront:
+        1.5 % of what the camera's leaves receive). Weighing the same rays keeps every
+        pair's estimate a function of the rays that decided its fate."""
+        V = np.empty(len(recv))
+        n_eff = np.empty(len(recv))
+        Vg = np.empty(len(recv))
+        order = np.argsort(codes, kind="stable")
+        bounds = np.flatnonzero(np.diff(codes[order])) + 1
+        for group in np.split(order, bounds):
+            if not len(group):
+                continue
+            stream = self._stream_of(codes[group[0]])
+            out = self._chunked(lambda r, s: self._ray_visibility(r, s, stream=stream),
+                                recv[group], src[group])
+            V[group], n_eff[group], Vg[group] = out[0], out[1], out[4]
         return V, n_eff, Vg
 
     # ------------------------------------------------------------------ the loop
@@ -658,6 +689,7 @@ class Refiner:
             # made for. Where that estimate's own standard error could carry more than the
             # threshold (a small side of the cluster close by, drawn by area), the pair is
             # opened instead.
+            code = np.full(len(ai), self.ray_stream_code(0), np.int64)
             kr_ai = nd.kind[recv[ai]]
             use = (((kr_ai == ELEMENT) & (nd.kind[src[ai]] == CLUSTER)) | (kr_ai == CLUSTER)) \
                 & np.isfinite(F_rays)
@@ -683,6 +715,7 @@ class Refiner:
                 V2, n2, F2, _, Vg2 = self._chunked(
                     lambda r, s: self._ray_visibility(r, s, draw=1), recv[ai[c]], src[ai[c]])
                 V[c], n_eff[c], Vg[c] = V2, n2, Vg2
+                code[c] = self.ray_stream_code(1)
                 # (F V from the same draw, where F is the rays' estimate: see above)
                 u2 = use[c] & np.isfinite(F2)
                 F[ai[c[u2]]] = np.minimum(F2[u2], cap[c[u2]])
@@ -706,6 +739,7 @@ class Refiner:
             links.extend(recv[acc], src[acc], F[acc], V[ok], flags, G[acc], slopes, Vg=Vg[ok])
             self.link_dF = np.concatenate([self.link_dF, dF[acc]])
             self.link_neff = np.concatenate([self.link_neff, n_eff[ok]])
+            self.link_stream = np.concatenate([self.link_stream, code[ok]])
             # Split: the larger splittable end.
             si = np.nonzero(split)[0]
             if not len(si):

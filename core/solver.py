@@ -151,16 +151,17 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             links.keep(keep)
             ref.link_dF = ref.link_dF[keep]
             ref.link_neff = ref.link_neff[keep]
+            ref.link_stream = ref.link_stream[keep]
             # From here on a visibility ray weighs by the radiosity where it arrives, and V is
             # the share of the source's light that gets through (Refiner.radiance). The kept
-            # links that rays found partly hidden are measured again that way.
+            # links that rays found partly hidden weigh their own rays again that way.
             ref.radiance = B.mean(axis=1)
             ks = nd.kind[links.src]
             again = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (links.V > 0)
                                & (links.V < 1) & np.isfinite(ref.link_neff))[0]
             if len(again):
                 links.V[again], ref.link_neff[again], links.Vg[again] = ref.reweigh_visibility(
-                    links.recv[again], links.src[again])
+                    links.recv[again], links.src[again], ref.link_stream[again])
         else:
             cand_fv = np.zeros(len(cand_r), bool)
         ref.progress = staged.stage(f"refine {p}")
@@ -390,6 +391,7 @@ def _init_refine_state(ref, h, fixed_B):
         np.logical_and.at(ref.all_emit, par, ref.all_emit[lv])
     ref.link_dF = np.zeros(0)
     ref.link_neff = np.zeros(0)
+    ref.link_stream = np.zeros(0, np.int64)
 
 
 def _ambient_bmax(ref, h, H_amb):

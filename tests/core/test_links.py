@@ -260,6 +260,41 @@ def test_transfer_through_a_slatted_screen_is_unbiased_over_seeds(tolerance):
     assert mean == pytest.approx(reference, rel=0.05)
 
 
+def test_a_later_pass_weighs_the_rays_that_decided_each_link(monkeypatch):
+    """From the second pass on, a partly hidden link's V weighs its own first-pass rays by the
+    radiosity where they arrive (``Refiner.reweigh_visibility``), not a fresh set: a pass
+    drops the pairs whose rays were all blocked, so the kept pairs' rays are on average above
+    the kept pairs' true visibility by what the dropped ones lose, and fresh rays for the kept
+    pairs alone lose the dropped pairs' light (roomfront's links, against 256 rays per pair:
+    1.5 % of what the camera's leaves receive lost, 0.6 % with the same rays). With an even
+    radiosity the weights are all equal, so the same rays give every link the same bits of V,
+    its effective ray count and Vg, whichever round and draw measured it."""
+    made = []
+
+    class Keep(solver.Refiner):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            made.append(self)
+
+    monkeypatch.setattr(solver, "Refiner", Keep)
+    sol = solver.solve(slatted_screen(), SolverSettings(refine_tolerance=3e-4, refine_passes=1,
+                                                        threads=1))
+    ref = made[0]
+    lk = sol.links
+    ks = sol.nodes.kind[lk.src]
+    part = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (lk.V > 0) & (lk.V < 1)
+                      & np.isfinite(ref.link_neff))[0]
+    codes = ref.link_stream[part]
+    assert len(part) > 100 and len(np.unique(codes)) > 3          # several rounds and draws
+    assert np.any(codes & 0xFF == 1)                              # second draws among them
+    ref.radiance = np.ones(sol.nodes.n)
+    ref.pass_index = 1
+    V, n_eff, Vg = ref.reweigh_visibility(lk.recv[part], lk.src[part], codes)
+    np.testing.assert_array_equal(V, lk.V[part])
+    np.testing.assert_array_equal(Vg, lk.Vg[part])
+    np.testing.assert_array_equal(n_eff, ref.link_neff[part])
+
+
 def test_dropped_pairs_come_back_for_every_reason_a_kept_link_would_be_split():
     """A pair dropped because its rays were all blocked is revisited by a later pass wherever
     a kept link with the same numbers would be split there: its form factor's own uncertainty
