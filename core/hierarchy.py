@@ -37,7 +37,7 @@ FULLY_VISIBLE = 1     # shaft culling proved nothing lies between the two nodes
 PRIMARY = 2           # the source is a primary light source (emitter, lamp, sky)
 
 LEAF_CLUSTER_SIZE = 4
-SOLUTION_FORMAT_VERSION = 3
+SOLUTION_FORMAT_VERSION = 4
 
 
 class Sides:
@@ -471,6 +471,26 @@ def index_ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     return np.arange(total, dtype=np.int64) + offs
 
 
+class HiddenPairs:
+    """Pairs (receiver, source) that refinement dropped because all their visibility rays were
+    blocked, with ``F`` (M,) the larger of their unoccluded form factor's estimate and its
+    uncertainty (what the pair could carry: a cluster pair whose rays all weighed 0 has an
+    estimate of 0 and may still exchange light): not links (the solver's transport never
+    reads them), but what the local pass gathers the rest of the light from
+    (:mod:`core.local_pass.hidden`). Node indices as int32 and F, which only weighs how
+    often a pair is drawn, as float32: a large interior has millions of them."""
+
+    FIELDS = ("recv", "src", "F")
+
+    def __init__(self, recv=(), src=(), F=()):
+        self.recv = np.asarray(recv, np.int32)
+        self.src = np.asarray(src, np.int32)
+        self.F = np.asarray(F, np.float32)
+
+    def __len__(self):
+        return len(self.recv)
+
+
 class Solution:
     """A solved global pass: hierarchy, links and radiosity, reusable for any view.
 
@@ -486,10 +506,11 @@ class Solution:
     settings_json : the :class:`~core.settings.SolverSettings` used, as JSON
     lamp_index, sky_index : (n_nodes,) lamp / sky-cell number of LAMP / SKY nodes, else -1
     sky_corners : (K, 4, 3) corner directions of the sky cells
+    hidden : :class:`HiddenPairs`, the pairs refinement found hidden
     """
 
     def __init__(self, scene, hierarchy, links, B, H, H_down, stats, settings_json,
-                 lamp_index, sky_index, sky_corners):
+                 lamp_index, sky_index, sky_corners, hidden=None):
         self.scene = scene
         self.hierarchy = hierarchy
         self.links = links
@@ -501,6 +522,7 @@ class Solution:
         self.lamp_index = lamp_index
         self.sky_index = sky_index
         self.sky_corners = sky_corners
+        self.hidden = HiddenPairs() if hidden is None else hidden
         self._csr = None
 
     @property
@@ -527,6 +549,8 @@ class Solution:
         arrays = {"node_" + k: nd.view(k) for k in Nodes.FIELDS}
         for k in Links.FIELDS:
             arrays["link_" + k] = getattr(self.links, k)
+        for k in HiddenPairs.FIELDS:
+            arrays["hidden_" + k] = getattr(self.hidden, k)
         arrays.update(B=self.B, H=self.H, H_down=self.H_down, lamp_index=self.lamp_index,
                       sky_index=self.sky_index, sky_corners=self.sky_corners,
                       side_order=self.hierarchy.side_order, side_root=self.hierarchy.side_root)
@@ -569,5 +593,7 @@ class Solution:
             links = Links()
             for k in Links.FIELDS:
                 setattr(links, k, z["link_" + k])
+            hidden = HiddenPairs(*(z["hidden_" + k] for k in HiddenPairs.FIELDS))
             return Solution(scene, h, links, z["B"], z["H"], z["H_down"], meta["stats"],
-                            meta["settings"], z["lamp_index"], z["sky_index"], z["sky_corners"])
+                            meta["settings"], z["lamp_index"], z["sky_index"], z["sky_corners"],
+                            hidden)

@@ -28,8 +28,8 @@ import numpy as np
 
 from . import sky as sky_mod
 from .clusters import ClusterReception
-from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, Hierarchy, Links,
-                        Sides, Solution, KIND_NAMES)
+from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, HiddenPairs,
+                        Hierarchy, Links, Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
 from .scene import Scene, SceneError
 from .transport import PullPlan, Transport, cluster_sources, link_directions
@@ -200,8 +200,13 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         "film_samples": int(view.n_film), "hit_share": float(view.hit_share),
         "effective_area": float(view.effective_area), "image_radiosity": float(ref.image_radiosity),
         "min_element_area": float(ref.min_area)}
+    # The pairs that stayed dropped: the local pass gathers their light at its points
+    # (core.local_pass.hidden).
+    hidden = HiddenPairs(ref.dropped_r, ref.dropped_s,
+                         np.maximum(ref.dropped_F, ref.dropped_dF))
+    stats["hidden_pairs"] = len(hidden)
     sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),
-                   _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners)
+                   _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners, hidden)
     staged.finish("done")
     return sol
 

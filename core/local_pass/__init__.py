@@ -20,6 +20,9 @@ E          a budget of ``rays`` rays per point importance-sampled over the links
 F          as E over the links not flagged fully visible; fully visible links use V = 1
 =========  ================================================================================
 
+C to F also gather, at the point, the light of the pairs that refinement found hidden (all
+their rays blocked), which the solution keeps beside its links (:mod:`.hidden`).
+
 The pass is one class, :class:`LocalPass` (per solution, cached on it by :func:`shade_points`),
 built from one mixin per concept, each in its own module:
 
@@ -35,6 +38,7 @@ module                      concept
 :mod:`.allocation`          E's and F's draws per point (Neyman's allocation over points),
                             stratified samples, per-segment CDF sums and searches
 :mod:`.estimators`          a chunk's irradiance: the estimators of B to F
+:mod:`.hidden`              the light of hidden pairs at points: draws by a CDF per leaf
 :mod:`.interpolation`       parametric coordinates, the shading-normal field, A_SMOOTH
 :mod:`.shading`             the driver: locate, sampling groups, chunks on threads
 ==========================  ========================================================

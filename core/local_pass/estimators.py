@@ -127,7 +127,9 @@ class ChunkEstimators:
                   "draws_without_ray": 0}
         times["links"] += time.perf_counter() - t
         if c.n_entries == 0:
-            return irradiance, 0, 0, counts, times
+            nrays = self._add_hidden(x, normals, leaves, leaf_rank, method, settings,
+                                     irradiance, counts, times)
+            return irradiance, nrays, 0, counts, times
         n_pairs = int(c.key_entries[c.point_key].sum())       # (point, entry) pairs in all
         c.fully_visible = (c.entry_flags & FULLY_VISIBLE) > 0
         # the stored visibility, with F's fully visible links at 1
@@ -151,7 +153,22 @@ class ChunkEstimators:
         times["rays"] += time.perf_counter() - t
         # The correction of a rarely drawn link can dip below 0; irradiance cannot.
         np.maximum(irradiance, 0.0, out=irradiance)
+        nrays += self._add_hidden(x, normals, leaves, leaf_rank, method, settings, irradiance,
+                                  counts, times)
         return irradiance, nrays, n_pairs, counts, times
+
+    def _add_hidden(self, x, normals, leaves, leaf_rank, method, settings, irradiance, counts,
+                    times):
+        """Methods C to F: add the hidden pairs' light (:mod:`core.local_pass.hidden`) to
+        ``irradiance`` in place; the shadow rays it cast."""
+        if method not in ("C", "D", "E", "F"):
+            return 0
+        t = time.perf_counter()
+        H, nrays = self.hidden_irradiance(x, normals, leaves, leaf_rank, method, settings)
+        irradiance += H
+        counts["hidden_rays"] = nrays
+        times["rays"] += time.perf_counter() - t
+        return nrays
 
     def _chunk_entries(self, x, normals, leaves, on_fit, group, group_shift):
         """The chunk's keys (group, leaf) and the walk entries reaching each key's leaf."""

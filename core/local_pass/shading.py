@@ -24,6 +24,7 @@ from ..settings import (LocalPassSettings, SolverSettings, check_cancel, in_orde
 from .allocation import RayAllocation
 from .estimators import ChunkEstimators
 from .fits import FormFactorFits
+from .hidden import HiddenTransfer
 from .interpolation import Interpolation
 from .links import OPEN_TOLERANCE, LinkChains
 from .point_form_factors import PointFormFactors
@@ -57,7 +58,7 @@ def _same_normal(a, b):
 
 
 class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAllocation,
-                Interpolation, ChunkEstimators):
+                Interpolation, ChunkEstimators, HiddenTransfer):
     """Per-solution state of the local pass: the ray caster, the links by receiver, node tables
     for the kernels (component-major vertices, fan-triangle shares, frames), the virtual links
     and the form-factor fits. Each mixin is one concept of the pass; this class holds the state
@@ -127,6 +128,7 @@ class LocalPass(LinkChains, FormFactorFits, PointFormFactors, ShadowRays, RayAll
         self.frames = (nd.centroid[:n].copy(), e1, np.cross(nd.normal[:n], e1),
                        np.maximum(self.size, 1e-300))
         self._virtual = None
+        self._hidden = None
         self._walk = None
         self._fit_keys = np.zeros(0, np.int64)
         self._fit_coef = np.zeros((0, 6))

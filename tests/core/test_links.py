@@ -295,6 +295,51 @@ def test_a_later_pass_weighs_the_rays_that_decided_each_link(monkeypatch):
     np.testing.assert_array_equal(n_eff, ref.link_neff[part])
 
 
+def test_the_local_pass_gathers_the_light_of_hidden_pairs():
+    """The pairs refinement dropped because all their rays were blocked stay in the solution
+    (``Solution.hidden``) and E and F gather their light at the point
+    (:mod:`core.local_pass.hidden`). Behind the slatted screen a quarter of the receiver's
+    light comes through such pairs: F32 at 64 points on the receiver, averaged over 16
+    solution seeds, against 40k cosine rays per point. Measured: 0.975 of the truth (standard
+    error 0.008; the rest is the shadow rays' aim, uniform over a source's area, which F's
+    links share) and 0.69 without the hidden pairs, whose light F's fresh rays for the kept
+    links do not make up for."""
+    from core.hierarchy import HiddenPairs
+    from core.local_pass import shade_points
+    from core.sampling import cosine_directions
+    from core.settings import LocalPassSettings
+    sc = slatted_screen()
+    caster = RayCaster(sc.poly_vertices, sc.poly_nverts, scene_size=sc.offset_scale)
+    g = (np.arange(8) + 0.5) / 8
+    yy, zz = np.meshgrid(g, g)
+    P = np.stack([np.full(64, 1.0), yy.ravel(), zz.ravel()], axis=1)
+    normals = np.tile([-1.0, 0.0, 0.0], (64, 1))
+    poly = np.ones(64, np.int64)
+    rng = np.random.default_rng(0)
+    K = 40_000
+    truth = np.empty(64)
+    for i in range(64):
+        d = cosine_directions(np.tile(normals[i], (K, 1)), rng.random(K), rng.random(K))
+        _, hit, *_ = caster.intersect(np.tile(P[i] - [1e-6, 0.0, 0.0], (K, 1)), d)
+        truth[i] = np.mean(hit == 0)
+    with_hidden, without = [], []
+    for seed in range(16):
+        sol = solver.solve(sc, SolverSettings(seed=seed, refine_tolerance=3e-4, refine_passes=1,
+                                              threads=1))
+        assert len(sol.hidden) > 50 and sol.stats["hidden_pairs"] == len(sol.hidden)
+        ls = LocalPassSettings(method="F", rays=32, seed=seed, threads=1)
+        r = shade_points(sol, P, normals, poly, ls)
+        assert r.stats["hidden_rays"] > 0
+        with_hidden.append(r.irradiance[:, 0].mean())
+        sol.hidden = HiddenPairs()
+        del sol._local_pass
+        without.append(shade_points(sol, P, normals, poly, ls).irradiance[:, 0].mean())
+    ratio = np.mean(with_hidden) / truth.mean()
+    se = np.std(with_hidden) / np.sqrt(len(with_hidden)) / truth.mean()
+    assert abs(ratio - 1.0) < 0.04 and se < 0.02, (ratio, se)
+    assert np.mean(without) / truth.mean() < 0.8, np.mean(without) / truth.mean()
+
+
 def test_dropped_pairs_come_back_for_every_reason_a_kept_link_would_be_split():
     """A pair dropped because its rays were all blocked is revisited by a later pass wherever
     a kept link with the same numbers would be split there: its form factor's own uncertainty

@@ -712,7 +712,7 @@ def test_E_casts_exactly_N_rays_per_point(lit_room):
     """Every point that receives light through some link (all but the block's bottom face,
     which faces the floor it stands on) draws exactly N times; every draw casts a ray except the
     rare draws on a link whose source faces away from that point (its plane crosses the leaf),
-    which need none."""
+    which need none. The hidden pairs' draws (:mod:`core.local_pass.hidden`) come on top."""
     sc, sol = lit_room
     nrm, _ = polygon_normals_areas(sc.poly_vertices, sc.poly_nverts)
     bottom = (nrm[:, 2] < -0.99) & (np.abs(sc.poly_vertices[:, :, 2]).max(axis=1) < 1e-12)
@@ -722,10 +722,11 @@ def test_E_casts_exactly_N_rays_per_point(lit_room):
         res = shade(sol, x, n, p, "E", rays=N)
         st = res.stats
         assert st["draws"] == N * len(x)
-        assert st["shadow_rays"] == st["draws"] - st["draws_without_ray"]
+        hidden = st.get("hidden_rays", 0)
+        assert st["shadow_rays"] == st["draws"] - st["draws_without_ray"] + hidden
         assert st["draws_without_ray"] <= 0.02 * st["draws"]
         f = shade(sol, x, n, p, "F", rays=N)
-        assert 0 < f.stats["shadow_rays"] <= N * len(x)
+        assert 0 < f.stats["shadow_rays"] - f.stats.get("hidden_rays", 0) <= N * len(x)
 
 
 def test_without_occluders_F_casts_no_ray_and_equals_B():

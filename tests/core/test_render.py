@@ -292,8 +292,10 @@ def test_pixel_subset_matches_the_full_image_and_statistics(cornell_small):
               "method", "width", "height", "shadow_rays"):
         assert k in st
     assert st["shadow_rays_per_pixel"] == pytest.approx(st["shadow_rays"] / 48 ** 2)
-    # F casts at most 4 rays per shading point; edge pixels hold several shading points.
-    assert 0 < st["shadow_rays"] <= 4 * st["shading_points"]
+    # F casts at most 4 rays per shading point through its links, the hidden pairs' draws
+    # (core.local_pass.hidden) at most as many; edge pixels hold several shading points.
+    assert 0 < st["shadow_rays"] - st["hidden_rays"] <= 4 * st["shading_points"]
+    assert 0 < st["hidden_rays"] <= 4 * st["shading_points"]
     assert st["shading_points"] > 48 * 48
     assert full.dtype == np.float32 and full.shape == (48, 48, 3)
 

@@ -14,6 +14,7 @@ from core.local_pass import allocation, fits, shading
 from core.geometry import polygon_normals_areas
 from core.local_pass import shade_points
 from core.settings import LocalPassSettings, SolverSettings, validate_local, worker_threads
+from core.hierarchy import ELEMENT
 from core.scene import SceneError
 from tools import scenes
 
@@ -40,6 +41,24 @@ def fresh(sol):
     """Drop the solution's cached local pass (and with it the fits)."""
     if hasattr(sol, "_local_pass"):
         del sol._local_pass
+
+
+def test_the_box_has_hidden_pairs_whose_light_the_runs_gather(box):
+    """The runs below compare the hidden pairs' light too (:mod:`core.local_pass.hidden`)."""
+    sc, sol = box
+    assert len(sol.hidden) > 100
+    fresh(sol)
+    r = shade_points(sol, *hidden_points(sol), LocalPassSettings(method="F", rays=4))
+    assert r.stats["hidden_rays"] > 0
+
+
+def hidden_points(sol):
+    """Points (centroids of the leaves) that hidden pairs reach, with normals and polygons."""
+    nd = sol.nodes
+    h = sol.hierarchy
+    leaf = np.nonzero((nd.kind[: nd.n] == ELEMENT) & (nd.child_start[: nd.n] < 0))[0]
+    pts = nd.centroid[leaf]
+    return pts, nd.normal[leaf], h.sides.polygon[nd.side[leaf]]
 
 
 def same_for_every_run(compute):
