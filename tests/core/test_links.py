@@ -300,10 +300,9 @@ def test_the_local_pass_gathers_the_light_of_hidden_pairs():
     (``Solution.hidden``) and E and F gather their light at the point
     (:mod:`core.local_pass.hidden`). Behind the slatted screen a quarter of the receiver's
     light comes through such pairs: F32 at 64 points on the receiver, averaged over 16
-    solution seeds, against 40k cosine rays per point. Measured: 0.975 of the truth (standard
-    error 0.008; the rest is the shadow rays' aim, uniform over a source's area, which F's
-    links share) and 0.69 without the hidden pairs, whose light F's fresh rays for the kept
-    links do not make up for."""
+    solution seeds, against 40k cosine rays per point. Measured: 1.014 of the truth
+    (standard error 0.016; F64 over 32 seeds: 0.991, 0.008), and 0.75 without the hidden
+    pairs, whose light F's fresh rays for the kept links do not make up for."""
     from core.hierarchy import HiddenPairs
     from core.local_pass import shade_points
     from core.sampling import cosine_directions
