@@ -581,8 +581,9 @@ class Refiner:
         The same rays, not fresh ones: a pass dropped the pairs whose rays were all blocked
         and kept the others with their rays' V, which on average is then above the kept
         pairs' true visibility by what the dropped ones lose. Fresh rays for the kept pairs
-        alone took that share away and left the dropped pairs' light missing (roomfront:
-        1.5 % of what the camera's leaves receive). Weighing the same rays keeps every
+        alone took that share away and left the dropped pairs' light missing (roomfront's
+        links and dropped pairs: 0.987 of their true transfer, 0.994 with the same rays).
+        Weighing the same rays keeps every
         pair's estimate a function of the rays that decided its fate."""
         V = np.empty(len(recv))
         n_eff = np.empty(len(recv))

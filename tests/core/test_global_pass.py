@@ -786,7 +786,7 @@ def test_progress_of_a_camera_solve_moves_one_way_and_names_each_pass():
     assert len(set(first)) >= 4, first
 
 
-def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
+def test_partly_hidden_links_store_the_share_of_the_source_s_light(refiners):
     """From the second pass on, a visibility ray towards a surface weighs by the radiosity where
     it arrives (``Refiner.radiance``): V is the share of the source's light that reaches the
     receiver, not the share of its form factor, so a source lit where the receiver sees it
@@ -799,14 +799,6 @@ def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
     from core.geometry import inverse_parametric
     from core.sampling import points_on_polygons
 
-    made = []
-
-    class Keep(solver.Refiner):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            made.append(self)
-
-    monkeypatch.setattr(solver, "Refiner", Keep)
     parts = [Scene.from_polygons(scenes.box_faces([0, 0, 0], [1, 1, 1], inward=True),
                                  reflectance=0.5),
              Scene.from_polygons(scenes.box_faces([0.3, 0.35, 0], [0.6, 0.65, 0.4],
@@ -817,7 +809,7 @@ def test_partly_hidden_links_store_the_share_of_the_source_s_light(monkeypatch):
     sc = Scene.concat(parts)
     sol = solver.solve(sc, SolverSettings(refine_tolerance=1e-3, min_element_area=1e-3,
                                           refine_passes=2))
-    ref = made[0]
+    ref = refiners[0]
     assert ref.radiance is not None
     h = sol.hierarchy
     nd = h.nodes

@@ -260,26 +260,18 @@ def test_transfer_through_a_slatted_screen_is_unbiased_over_seeds(tolerance):
     assert mean == pytest.approx(reference, rel=0.05)
 
 
-def test_a_later_pass_weighs_the_rays_that_decided_each_link(monkeypatch):
+def test_a_later_pass_weighs_the_rays_that_decided_each_link(refiners):
     """From the second pass on, a partly hidden link's V weighs its own first-pass rays by the
     radiosity where they arrive (``Refiner.reweigh_visibility``), not a fresh set: a pass
     drops the pairs whose rays were all blocked, so the kept pairs' rays are on average above
     the kept pairs' true visibility by what the dropped ones lose, and fresh rays for the kept
-    pairs alone lose the dropped pairs' light (roomfront's links, against 256 rays per pair:
-    1.5 % of what the camera's leaves receive lost, 0.6 % with the same rays). With an even
-    radiosity the weights are all equal, so the same rays give every link the same bits of V,
-    its effective ray count and Vg, whichever round and draw measured it."""
-    made = []
-
-    class Keep(solver.Refiner):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            made.append(self)
-
-    monkeypatch.setattr(solver, "Refiner", Keep)
+    pairs alone lose the dropped pairs' light (roomfront's links and dropped pairs against 256
+    rays each: stored 0.987 of the true transfer with fresh rays, 0.994 with the same). With
+    an even radiosity the weights are all equal, so the same rays give every link the same
+    bits of V, its effective ray count and Vg, whichever round and draw measured it."""
     sol = solver.solve(slatted_screen(), SolverSettings(refine_tolerance=3e-4, refine_passes=1,
                                                         threads=1))
-    ref = made[0]
+    ref = refiners[0]
     lk = sol.links
     ks = sol.nodes.kind[lk.src]
     part = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (lk.V > 0) & (lk.V < 1)
