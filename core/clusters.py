@@ -30,9 +30,9 @@ cluster's mean (``solver._iterate``, ``local_pass.LocalPass.source_radiosity``).
 
 The quadratic ``q`` is chosen exact face-on and behind and mean-preserving rather than the
 truncated Legendre series (see :func:`core.form_factors.clamped_cosine_series`). A receiving
-cluster hands what it gathers to its sides by their orientation towards the source
-(:class:`ClusterReception`), so a two-sided object received as a cluster lights the side that
-faces the light.
+cluster hands what it gathers to its sides where the link's rays found it arriving, or by their
+orientation towards the source where a link has no rays (:class:`ClusterReception`), so a
+two-sided object received as a cluster lights the side that faces the light.
 """
 from __future__ import annotations
 
@@ -166,25 +166,33 @@ class ProjectedRadiosity:
 
 
 class ClusterReception:
-    """How receiving clusters hand what their links gather to their contents: by orientation.
+    """How receiving clusters hand what their links gather to their contents.
 
     A link whose receiver is a cluster carries ``F V B_s``, the irradiance averaged over all the
     cluster's surface (its form factor is the area average over the contents, facing or not).
-    A side of normal ``n`` inside the cluster receives, of that average, the share its
-    orientation gives it, ``q(n . w) / k_r`` with ``w`` the direction from the receiver to the
-    source, ``q`` the clamped cosine's quadratic stand-in and ``k_r`` the cluster's projected
-    area per unit area towards ``w`` (:mod:`core.clusters`): the shares average to 1 over the
-    contents by area, so the cluster receives the same power, but a wall's room side gets it
-    and its outside (a two-sided polygon's back) does not, and a box lit from above gets it
-    on its top. A cluster that shows less than :data:`MIN_PROJECTED` of its area towards the
-    source spreads the irradiance evenly (the ratio is ill-conditioned there).
+
+    * By the link's own rays, where it has them (``samples``,
+      :meth:`core.refinement.Refiner.reception_samples`): each side takes the light of the
+      open rays that started on it, so a side gets what reaches it -- its orientation, its
+      distance from the source and the cluster's own contents in between all count.
+    * Otherwise by orientation: a side of normal ``n`` receives, of that average, the share its
+      orientation gives it, ``q(n . w) / k_r`` with ``w`` the direction from the receiver to the
+      source, ``q`` the clamped cosine's quadratic stand-in and ``k_r`` the cluster's projected
+      area per unit area towards ``w`` (:mod:`core.clusters`): the shares average to 1 over the
+      contents by area, so the cluster receives the same power, but a wall's room side gets it
+      and its outside (a two-sided polygon's back) does not, and a box lit from above gets it
+      on its top. A cluster that shows less than :data:`MIN_PROJECTED` of its area towards the
+      source spreads the irradiance evenly (the ratio is ill-conditioned there). Orientation
+      alone lights every side turned the same way alike: the classroom's seats under the
+      desks as much as the desks' tops, which the camera sees.
 
     ``recv`` (k,) are the links' receiving clusters and ``w`` (k, 3) the unit directions
-    towards their sources. A call :meth:`distribute` turns per-link irradiances into
-    irradiance at the side root elements; :meth:`gathered` is its transpose.
+    towards their sources; ``samples`` (pos (K,) positions in ``recv``, side (K,), share (K,))
+    or None. A call :meth:`distribute` turns per-link irradiances into irradiance at the side
+    root elements; :meth:`gathered` is its transpose.
     """
 
-    def __init__(self, hierarchy, recv: np.ndarray, w: np.ndarray):
+    def __init__(self, hierarchy, recv: np.ndarray, w: np.ndarray, samples=None):
         from .form_factors import clamped_cosine_series
         h = hierarchy
         nd = h.nodes
@@ -197,6 +205,19 @@ class ClusterReception:
         even[:, 0] = 1.0                                  # [1, n, n n^T] -> 1 for every n
         shows = k_r >= MIN_PROJECTED
         self.coef = np.where(shows[:, None], series / np.where(shows, k_r, 1.0)[:, None], even)
+        # Links handed out by their rays take no share by orientation.
+        self.sampled = np.zeros(k, bool)
+        if samples is None:
+            samples = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+        pos, side, share = (np.asarray(a) for a in samples)
+        self.sampled[pos] = True
+        self.coef[self.sampled] = 0.0
+        node = h.side_root[side] if len(side) else np.zeros(0, np.int64)
+        ok = node >= 0
+        self._s_pos = pos[ok].astype(np.int64)
+        self._s_side = side[ok].astype(np.int64)
+        self._s_node = node[ok].astype(np.int64)
+        self._s_share = share[ok].astype(np.float64)
         self.order = np.argsort(self.recv, kind="stable")
         self.clusters, self.first = np.unique(self.recv[self.order], return_index=True)
         sd = h.sides
@@ -208,6 +229,7 @@ class ClusterReception:
         self._moments_t = np.ascontiguousarray(self._moments.T)           # (10, S)
         self._start = nd.side_start[self.clusters]
         self._end = nd.side_end[self.clusters]
+        self._any_model = bool((~self.sampled).any())
 
     def __len__(self):
         return len(self.recv)
@@ -223,6 +245,11 @@ class ClusterReception:
             return out
         ok = self._side_nodes >= 0
         for c in range(C):
+            if len(self._s_pos):
+                out[:, c] = np.bincount(self._s_node, weights=value[self._s_pos, c] * self._s_share,
+                                        minlength=n_nodes)
+            if not self._any_model:
+                continue
             v = np.ascontiguousarray(value[self.order, c])
             Hs = np.zeros(S)
             for j in range(10):
@@ -233,7 +260,7 @@ class ClusterReception:
                 D = np.bincount(self._start, weights=G, minlength=S + 1) \
                     - np.bincount(self._end, weights=G, minlength=S + 1)
                 Hs += self._moments_t[j] * np.cumsum(D[:-1])
-            out[:, c] = np.bincount(self._side_nodes[ok], weights=Hs[ok], minlength=n_nodes)
+            out[:, c] += np.bincount(self._side_nodes[ok], weights=Hs[ok], minlength=n_nodes)
         return out
 
     def gathered(self, u: np.ndarray) -> np.ndarray:
@@ -245,13 +272,28 @@ class ClusterReception:
         cum = np.concatenate([np.zeros((1, 10)), np.cumsum(us[:, None] * self._moments, axis=0)])
         per_cluster = cum[self._end] - cum[self._start]                        # (U, 10)
         inv = np.searchsorted(self.clusters, self.recv)
-        return np.einsum("kj,kj->k", self.coef, per_cluster[inv])
+        out = np.einsum("kj,kj->k", self.coef, per_cluster[inv])
+        if len(self._s_pos):
+            out += np.bincount(self._s_pos, weights=u[self._s_node] * self._s_share,
+                               minlength=len(self.recv))
+        return out
 
     def share(self, links_pos: np.ndarray, sides: np.ndarray) -> np.ndarray:
         """The share (m,) that link ``links_pos`` (positions in ``recv``) hands to a side
         ``sides`` (m,) inside its cluster."""
+        links_pos = np.asarray(links_pos, np.int64)
+        sides = np.asarray(sides, np.int64)
         n = self.h.sides.normal[sides]
-        return np.einsum("mj,mj->m", self.coef[links_pos], normal_moments(n))
+        out = np.einsum("mj,mj->m", self.coef[links_pos], normal_moments(n))
+        if len(self._s_pos):
+            key = self._s_pos << 31 | self._s_side
+            order = np.argsort(key)
+            key = key[order]
+            want = links_pos << 31 | sides
+            at = np.minimum(np.searchsorted(key, want), len(key) - 1)
+            hit = key[at] == want
+            out = out + np.where(hit, self._s_share[order][at], 0.0)
+        return out
 
 
 def directions(from_nodes_centre: np.ndarray, to_centre: np.ndarray) -> np.ndarray:

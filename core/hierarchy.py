@@ -37,7 +37,7 @@ FULLY_VISIBLE = 1     # shaft culling proved nothing lies between the two nodes
 PRIMARY = 2           # the source is a primary light source (emitter, lamp, sky)
 
 LEAF_CLUSTER_SIZE = 4
-SOLUTION_FORMAT_VERSION = 4
+SOLUTION_FORMAT_VERSION = 5
 
 
 class Sides:
@@ -491,6 +491,40 @@ class HiddenPairs:
         return len(self.recv)
 
 
+class ReceptionSamples:
+    """Where the light of the links received by clusters lands, by their own rays
+    (:meth:`core.refinement.Refiner.reception_samples`): entries (link, side, share), one per
+    link and side its open rays started from, sorted by link. The side's irradiance from the
+    link is ``share`` times the cluster's ``F V B_s``. Links without entries hand their light
+    out by orientation (:class:`core.clusters.ClusterReception`). Indices int32 and shares
+    float32: a large interior has tens of millions of entries."""
+
+    FIELDS = ("link", "side", "share")
+
+    def __init__(self, link=(), side=(), share=()):
+        self.link = np.asarray(link, np.int32)
+        self.side = np.asarray(side, np.int32)
+        self.share = np.asarray(share, np.float32)
+
+    def __len__(self):
+        return len(self.link)
+
+    def lookup(self, links: np.ndarray, sides: np.ndarray):
+        """For pairs (link, side) (m,): whether the link has samples (m,) and the share it
+        hands that side (m,; 0 where none of its rays started there)."""
+        links = np.asarray(links, np.int64)
+        sides = np.asarray(sides, np.int64)
+        if not len(self.link):
+            return np.zeros(len(links), bool), np.zeros(len(links))
+        sampled = np.searchsorted(self.link, links, side="right") \
+            > np.searchsorted(self.link, links, side="left")
+        key = self.link.astype(np.int64) << 31 | self.side
+        want = links << 31 | sides
+        at = np.minimum(np.searchsorted(key, want), len(key) - 1)
+        found = sampled & (key[at] == want)
+        return sampled, np.where(found, self.share[at].astype(np.float64), 0.0)
+
+
 class Solution:
     """A solved global pass: hierarchy, links and radiosity, reusable for any view.
 
@@ -507,10 +541,11 @@ class Solution:
     lamp_index, sky_index : (n_nodes,) lamp / sky-cell number of LAMP / SKY nodes, else -1
     sky_corners : (K, 4, 3) corner directions of the sky cells
     hidden : :class:`HiddenPairs`, the pairs refinement found hidden
+    reception : :class:`ReceptionSamples`, where the light of links to clusters lands
     """
 
     def __init__(self, scene, hierarchy, links, B, H, H_down, stats, settings_json,
-                 lamp_index, sky_index, sky_corners, hidden=None):
+                 lamp_index, sky_index, sky_corners, hidden=None, reception=None):
         self.scene = scene
         self.hierarchy = hierarchy
         self.links = links
@@ -523,6 +558,7 @@ class Solution:
         self.sky_index = sky_index
         self.sky_corners = sky_corners
         self.hidden = HiddenPairs() if hidden is None else hidden
+        self.reception = ReceptionSamples() if reception is None else reception
         self._csr = None
 
     @property
@@ -551,6 +587,8 @@ class Solution:
             arrays["link_" + k] = getattr(self.links, k)
         for k in HiddenPairs.FIELDS:
             arrays["hidden_" + k] = getattr(self.hidden, k)
+        for k in ReceptionSamples.FIELDS:
+            arrays["reception_" + k] = getattr(self.reception, k)
         arrays.update(B=self.B, H=self.H, H_down=self.H_down, lamp_index=self.lamp_index,
                       sky_index=self.sky_index, sky_corners=self.sky_corners,
                       side_order=self.hierarchy.side_order, side_root=self.hierarchy.side_root)
@@ -594,6 +632,8 @@ class Solution:
             for k in Links.FIELDS:
                 setattr(links, k, z["link_" + k])
             hidden = HiddenPairs(*(z["hidden_" + k] for k in HiddenPairs.FIELDS))
+            reception = ReceptionSamples(*(z["reception_" + k]
+                                           for k in ReceptionSamples.FIELDS))
             return Solution(scene, h, links, z["B"], z["H"], z["H_down"], meta["stats"],
                             meta["settings"], z["lamp_index"], z["sky_index"], z["sky_corners"],
-                            hidden)
+                            hidden, reception)

@@ -415,7 +415,8 @@ class Refiner:
         return verts, nverts, normals, inv_p, poly, sides
 
     def _end_points(self, nodes, u, v, rows, first):
-        """Sample points (M, R, 3) and their normals on link ends for stratified (u, v) (M, R).
+        """Sample points (M, R, 3), their normals (M, R, 3) and the sides they lie on (M, R;
+        -1 on elements) on link ends for stratified (u, v) (M, R).
 
         Elements: points on the element. Clusters: points on the cluster's sides, chosen by area
         with numbers ``first`` to ``first + R`` of the pairs' keyed rows ``rows`` (M,). Lamps
@@ -425,6 +426,7 @@ class Refiner:
         nd = h.nodes
         M, R = u.shape
         pts = np.zeros((M, R, 3)); nrm = np.zeros((M, R, 3))
+        sides = np.full((M, R), -1, np.int64)
         el = nd.kind[nodes] == ELEMENT
         if el.any():
             e = nodes[el]
@@ -440,7 +442,8 @@ class Refiner:
             p = points_on_polygons(sd.verts[side], sd.nverts[side], u[cl].ravel(), v[cl].ravel())
             pts[cl] = p.reshape(-1, R, 3)
             nrm[cl] = sd.normal[side].reshape(-1, R, 3)
-        return pts, nrm
+            sides[cl] = side.reshape(-1, R)
+        return pts, nrm, sides
 
     def ray_stream_code(self, draw=0):
         """The (pass, round, draw) that keys the visibility rays measured now, as one int64."""
@@ -472,7 +475,13 @@ class Refiner:
                                                            stream)
         return out[0], out[1], out[2], out[3], out[4]
 
-    def _ray_visibility_chunk(self, recv, src, k, stream):
+    def _visibility_rays(self, recv, src, k, stream):
+        """The visibility rays of pairs (M,) from ``stream``, ray by ray (each (M, R)): the
+        side each starts from on a receiving cluster (-1 elsewhere), its weight as a sample
+        of the unoccluded transfer (0 where it carries no light), the source's radiosity
+        where it arrives (:attr:`radiance`; 1 without one), whether it was blocked, and
+        which pairs have a surface or cluster source (M,). :meth:`_ray_visibility_chunk`
+        reduces them to V; :meth:`reception_samples` to where the light lands."""
         h = self.h
         nd = h.nodes
         M = len(recv)
@@ -481,7 +490,7 @@ class Refiner:
         # second draw by the draw's number too (:meth:`_stream_of`).
         rows = keyed_rows(self.seed, stream, pair_keys(recv, src))
         u, v, ps, pt = keyed_strata(rows, k)
-        o, on = self._end_points(recv, u, v, rows, 5 * R)
+        o, on, origin_side = self._end_points(recv, u, v, rows, 5 * R)
         eps = self.caster.epsilon
         origin = o + on * eps
         ks = nd.kind[src]
@@ -535,6 +544,11 @@ class Refiner:
         with self._count_lock:
             self.rays += M * R
         weight = np.where(valid, weight, 0.0)
+        return origin_side, weight, radiance, blocked, surf
+
+    def _ray_visibility_chunk(self, recv, src, k, stream):
+        R = k * k
+        _, weight, radiance, blocked, surf = self._visibility_rays(recv, src, k, stream)
         w_all = weight.sum(axis=1)
         # V weighs each ray by the source's radiosity where it arrives too: what gets through
         # is then the share of the transfer, not of the unoccluded form factor, and a source
@@ -598,6 +612,66 @@ class Refiner:
                                 recv[group], src[group])
             V[group], n_eff[group], Vg[group] = out[0], out[1], out[4]
         return V, n_eff, Vg
+
+    def reception_samples(self, recv, src, codes):
+        """Where the light of links received by clusters lands on the clusters' sides, by
+        the rays that measured each link's V (``codes`` (M,), :attr:`link_stream`), weighted
+        as V weighs them (:attr:`radiance`).
+
+        A link's rays start on its receiving cluster's sides, chosen by area; the open ones
+        carry the light that gets through. Handing each open ray's share of that light to the
+        side it started from, over the side's share of the cluster's area, gives every side
+        the transfer that reaches it, in expectation: its orientation towards the source, its
+        distance from it and how much of the cluster's own contents stands in between (a seat
+        under a desk, the inside of a drawer) all count, where the orientation alone
+        (:class:`core.clusters.ClusterReception`) lit every side turned the same way alike.
+
+        Returns (link (K,) positions in ``recv``, side (K,) side indices, share (K,)): the
+        side's irradiance from the link is ``share`` times the cluster's, ``F V B_s``; per
+        link ``sum(share * A_side) = A_cluster``. Links whose open rays all weigh nothing have
+        no samples (the orientation hands their light out)."""
+        h = self.h
+        nd = h.nodes
+        k = self.settings.visibility_grid
+        R = k * k
+        area = h.sides.area
+        out_link, out_side, out_share = [], [], []
+        order = np.argsort(codes, kind="stable")
+        bounds = np.flatnonzero(np.diff(codes[order])) + 1
+        for group in np.split(order, bounds):
+            if not len(group):
+                continue
+            stream = self._stream_of(codes[group[0]])
+
+            def landed(r, s):
+                side, weight, radiance, blocked, _ = self._visibility_rays(r, s, k, stream)
+                wv = weight * radiance
+                lit = wv.sum(axis=1) > 0
+                wv = np.where(lit[:, None], wv, weight)
+                wv = np.where(blocked | (side < 0), 0.0, wv)
+                total = wv.sum(axis=1, keepdims=True)
+                frac = np.where(total > 0, wv / np.where(total > 0, total, 1.0), 0.0)
+                return side, frac
+
+            per = max(VISIBILITY_CHUNK // R, 1)
+            for a in range(0, len(group), per):
+                check_cancel(self.cancel)
+                g = group[a:a + per]
+                side, frac = self._chunked(landed, recv[g], src[g])
+                link = np.repeat(g, R)
+                side, frac = side.ravel(), frac.ravel()
+                keep = frac > 0
+                out_link.append(link[keep]); out_side.append(side[keep])
+                out_share.append(frac[keep] * nd.area[recv[link[keep]]] / area[side[keep]])
+        if not out_link:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        link = np.concatenate(out_link)
+        side = np.concatenate(out_side)
+        share = np.concatenate(out_share)
+        # one entry per (link, side): several rays of a link often start on the same side
+        key = link * len(area) + side
+        uniq, inv = np.unique(key, return_inverse=True)
+        return uniq // len(area), uniq % len(area), np.bincount(inv, weights=share)
 
     # ------------------------------------------------------------------ the loop
     def splittable(self, nodes):

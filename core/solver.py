@@ -29,7 +29,7 @@ import numpy as np
 from . import sky as sky_mod
 from .clusters import ClusterReception
 from .hierarchy import (CLUSTER, ELEMENT, FULLY_VISIBLE, LAMP, PRIMARY, SKY, HiddenPairs,
-                        Hierarchy, Links, Sides, Solution, KIND_NAMES)
+                        Hierarchy, Links, ReceptionSamples, Sides, Solution, KIND_NAMES)
 from .refinement import Refiner
 from .scene import Scene, SceneError
 from .transport import PullPlan, Transport, cluster_sources, link_directions
@@ -167,6 +167,8 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         ref.progress = staged.stage(f"refine {p}")
         if len(cand_r):
             ref.refine(cand_r, cand_s, cand_fv, threshold)
+        if p == passes - 1:
+            reception = _reception_samples(ref, h, links)
         seconds["refine"] += time.perf_counter() - t
         peak["refine"] = peak_resident_mb()
         check_cancel(cancel)
@@ -184,7 +186,8 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         else:
             escape = np.ones(nd.n)
         B, H, H_down, iterations_p, residual, row_warn, row_correction = _iterate(
-            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark)
+            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark,
+            reception if last else None)
         iterations += iterations_p
         check_cancel(cancel)
         last_row_warnings = row_warn
@@ -205,8 +208,9 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     hidden = HiddenPairs(ref.dropped_r, ref.dropped_s,
                          np.maximum(ref.dropped_F, ref.dropped_dF))
     stats["hidden_pairs"] = len(hidden)
+    stats["reception_samples"] = len(reception)
     sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),
-                   _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners, hidden)
+                   _pad(lamp_index, nd.n), _pad(sky_index, nd.n), corners, hidden, reception)
     staged.finish("done")
     return sol
 
@@ -236,6 +240,22 @@ def _iteration_progress(it, residual, first, tolerance, max_iterations):
     return min(f, 0.99)
 
 
+def _reception_samples(ref, h, links):
+    """Where the light of the final links received by clusters lands, by their own rays
+    (:meth:`core.refinement.Refiner.reception_samples`), as :class:`ReceptionSamples`; links
+    whose V no rays measured (none to clusters: shafts are culled for element receivers only)
+    keep the orientation's shares."""
+    nd = h.nodes
+    ks = nd.kind[links.src]
+    todo = np.nonzero((nd.kind[links.recv] == CLUSTER) & ((ks == ELEMENT) | (ks == CLUSTER))
+                      & np.isfinite(ref.link_neff))[0]
+    if not len(todo):
+        return ReceptionSamples()
+    pos, side, share = ref.reception_samples(links.recv[todo], links.src[todo],
+                                             ref.link_stream[todo])
+    return ReceptionSamples(todo[pos], side, share)
+
+
 def leaf_transfer(solution, leaves, links):
     """The ``F V`` that link ``links[i]`` delivers to leaf ``leaves[i]`` (both (K,), the link
     received by the leaf or one of its ancestors) in the iteration, before any row scaling:
@@ -257,7 +277,10 @@ def leaf_transfer(solution, leaves, links):
         w = link_directions(h, r, s, solution.lamp_index, solution.sky_index,
                             solution.sky_corners)
         rec = ClusterReception(h, r, w)
-        out[cl] *= rec.share(np.arange(len(cl)), nd.side[leaves[cl]])
+        side = nd.side[leaves[cl]]
+        share = rec.share(np.arange(len(cl)), side)
+        sampled, ray_share = solution.reception.lookup(links[cl], side)
+        out[cl] *= np.where(sampled, ray_share, share)
     return out
 
 
@@ -489,7 +512,8 @@ def _escape_fraction(h, caster, settings, rays_per_leaf=16):
     return out, silent_share
 
 
-def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=None):
+def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=None,
+             reception=None):
     """Jacobi iteration with push-pull. Returns B, H, H_down, iterations, residual, warnings.
 
     Energy conservation at the leaves: the hierarchical form factors of a leaf (its own links
@@ -503,7 +527,8 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     scaled.
 
     Black surfaces (``dark``, from :func:`_escape_fraction`) limit the completion
-    (:class:`_BlackSurfaces`).
+    (:class:`_BlackSurfaces`). ``reception`` (:class:`core.hierarchy.ReceptionSamples`) says
+    where the light of links to clusters lands (:class:`core.clusters.ClusterReception`).
     """
     nd = h.nodes
     n = nd.n
@@ -526,7 +551,13 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     dirs = link_directions(h, recv, src, h.lamp_index, h.sky_index, h.sky_corners)
     slope = links.grad * links.V[:, None]
     source_slope = links.sgrad * links.V[:, None]
-    transport = Transport(h, rs, dirs[surf], ws, slope[surf], plan, ss, source_slope[surf])
+    samples = None
+    if reception is not None and len(reception):
+        # link numbers -> positions among the surface links
+        at = np.cumsum(surf) - 1
+        samples = (at[reception.link], reception.side, reception.share)
+    transport = Transport(h, rs, dirs[surf], ws, slope[surf], plan, ss, source_slope[surf],
+                          samples)
     transport_p = Transport(h, rp, dirs[~surf], wp, slope[~surf], plan)
     # Cluster sources send their projected radiosity towards each receiver (core.clusters):
     # the clamped-cosine series of the link's direction, fixed, and the cluster's radiosity

@@ -29,13 +29,15 @@ class Transport:
       would be (a leaf beside the shared edge of two walls takes more of the other wall than
       one in the middle); the children's shares average to the receiver's by area, so the
       power delivered is the same.
-    * A cluster receiver hands its irradiance to its sides by orientation
-      (:class:`core.clusters.ClusterReception`).
+    * A cluster receiver hands its irradiance to its sides by where its rays landed, or by
+      orientation (:class:`core.clusters.ClusterReception`); ``reception`` (positions (K,)
+      among these links, side (K,), share (K,)) are the rays' entries.
 
     :meth:`deliver` is that at every node (n, C), :meth:`transpose` its transpose per link
     (the camera's importance)."""
 
-    def __init__(self, h, recv, directions, weight, slope, plan, src=None, source_slope=None):
+    def __init__(self, h, recv, directions, weight, slope, plan, src=None, source_slope=None,
+                 reception=None):
         nd = h.nodes
         n = nd.n
         self.n = n
@@ -55,7 +57,15 @@ class Transport:
         self.plan = plan
         self.to_cluster = np.nonzero(nd.kind[recv] == CLUSTER)[0]
         self.to_element = np.nonzero(nd.kind[recv] != CLUSTER)[0]
-        self.reception = ClusterReception(h, recv[self.to_cluster], directions[self.to_cluster])
+        samples = None
+        if reception is not None and len(reception[0]):
+            at = np.full(len(recv), -1, np.int64)
+            at[self.to_cluster] = np.arange(len(self.to_cluster))
+            pos = at[np.asarray(reception[0], np.int64)]
+            ok = pos >= 0
+            samples = (pos[ok], np.asarray(reception[1])[ok], np.asarray(reception[2])[ok])
+        self.reception = ClusterReception(h, recv[self.to_cluster], directions[self.to_cluster],
+                                          samples)
         sl = np.asarray(slope, np.float64)[self.to_element]
         moving = np.abs(sl).sum(axis=1) > 0
         self._slope_links = self.to_element[moving]

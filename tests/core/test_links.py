@@ -124,6 +124,65 @@ def test_a_cluster_hands_a_two_sided_wall_its_light_on_the_lit_side():
     assert up.share(np.array([0]), np.array([back]))[0] == pytest.approx(0.0, abs=1e-12)
 
 
+def shelf_room():
+    """An 8 x 8 x 3 m room whose x = 0 wall glows, and in its far corner a shelf of four planks
+    (1 x 0.4 x 0.02 m, 8 cm apart): the planks' inner faces see the room only through the
+    gaps, and the room's walls light the shelf as one cluster."""
+    room = scenes.box_faces([0, 0, 0], [8, 8, 3], inward=True, subdivide=2)
+    parts = [room] + [scenes.box_faces([6.5, 6.0, z], [7.5, 6.4, z + 0.02], inward=False)
+                      for z in (0.5, 0.6, 0.7, 0.8)]
+    verts = np.concatenate(parts)
+    em = np.zeros((len(verts), 3))
+    em[:len(room)][np.isclose(room[:, :, 0], 0).all(axis=1)] = 5.0
+    return Scene.from_polygons(verts, reflectance=0.6, emission=em), len(room)
+
+
+def test_a_receiving_cluster_hands_each_side_the_light_that_reaches_it():
+    """The light that the shelf receives as a cluster, per group of its faces (the top plank's
+    top, the inner planks' tops, the bottoms, the edges), against 4,096 cosine rays from each
+    leaf (the radiosity of the leaves they hit in those links' sources), summed over six
+    seeds. The links' own rays hand the light to the faces they started from, so the faces
+    hidden between the planks get what the gaps let in: each group's share of the shelf's
+    light within 6 % of the rays' (measured 0.976-1.040), the shelf's total within 8 %
+    (1.046). By orientation alone the top takes 0.63 of its share and the hidden inner tops
+    1.90, which the last assertion checks the test can tell apart."""
+    from core.hierarchy import ReceptionSamples
+    sc, n_room = shelf_room()
+    caster = RayCaster(sc.poly_vertices, sc.poly_nverts, scene_size=sc.offset_scale)
+    groups = ("top", "inner tops", "bottoms", "edges")
+    stored = {"rays": np.zeros(4), "orientation": np.zeros(4)}
+    rays = np.zeros(4)
+    for seed in range(6):
+        sol = solver.solve(sc, SolverSettings(row_normalisation=False, refine_tolerance=2e-3,
+                                              seed=seed, threads=1))
+        assert sol.stats["reception_samples"] > 0
+        nd = sol.nodes
+        lf = leaves(sol)
+        shelf = lf[sol.hierarchy.sides.polygon[nd.side[lf]] >= n_room]
+        nz = nd.normal[shelf, 2]
+        z = nd.centroid[shelf, 2]
+        group = np.select([(nz > 0.9) & (z > 0.81), nz > 0.9, nz < -0.9], [0, 1, 2], 3)
+        a = nd.area[shelf]
+        for how in ("rays", "orientation"):
+            if how == "orientation":
+                sol.reception = ReceptionSamples()
+            g = LeafGather(sol, caster, shelf, rays=4096, rng=np.random.default_rng(seed))
+            m = (nd.kind[sol.links.recv[g.link]] == CLUSTER) & (g.kind >= 1) & (g.kind <= 2)
+            st = np.bincount(g.owner[m], weights=g.stored_light[m], minlength=len(shelf))
+            stored[how] += np.bincount(group, weights=st * a, minlength=4)
+            if how == "rays":
+                ry = np.bincount(g.owner[m], weights=g.ray_light[m], minlength=len(shelf))
+                rays += np.bincount(group, weights=ry * a, minlength=4)
+    assert np.all(rays > 0)
+    total = stored["rays"].sum() / rays.sum()
+    assert total == pytest.approx(1.0, abs=0.08)
+    ratio = stored["rays"] / rays / total
+    assert np.all(np.abs(ratio - 1) < 0.06), dict(zip(groups, ratio.round(3)))
+    by_orientation = stored["orientation"] / rays / total
+    assert by_orientation[0] < 0.8 and by_orientation[1] > 1.4, \
+        dict(zip(groups, by_orientation.round(3)))
+
+
 # ------------------------------------------------------------------------------- the audit
 def cluttered_room(seed=0):
     """A 4 x 4 x 2.5 m room whose x = 0 wall glows, with a row of five chairs (a seat, a back and
