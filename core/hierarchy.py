@@ -475,17 +475,21 @@ class HiddenPairs:
     """Pairs (receiver, source) that refinement dropped because all their visibility rays were
     blocked, with ``F`` (M,) the larger of their unoccluded form factor's estimate and its
     uncertainty (what the pair could carry: a cluster pair whose rays all weighed 0 has an
-    estimate of 0 and may still exchange light): not links (the solver's transport never
-    reads them), but what the local pass gathers the rest of the light from
-    (:mod:`core.local_pass.hidden`). Node indices as int32 and F, which only weighs how
-    often a pair is drawn, as float32: a large interior has millions of them."""
+    estimate of 0 and may still exchange light) and ``flags`` (M,) :data:`PRIMARY` where the
+    source is a primary one (a lamp, a sky cell, an emitter or a cluster holding one, as for
+    links): not links (the solver's transport never reads them), but what the local pass
+    gathers the rest of the light from (:mod:`core.local_pass.hidden`). Node indices as int32
+    and F, which only weighs how often a pair is drawn, as float32: a large interior has
+    millions of them."""
 
-    FIELDS = ("recv", "src", "F")
+    FIELDS = ("recv", "src", "F", "flags")
 
-    def __init__(self, recv=(), src=(), F=()):
+    def __init__(self, recv=(), src=(), F=(), flags=None):
         self.recv = np.asarray(recv, np.int32)
         self.src = np.asarray(src, np.int32)
         self.F = np.asarray(F, np.float32)
+        self.flags = np.zeros(len(self.recv), np.uint8) if flags is None \
+            else np.asarray(flags, np.uint8)
 
     def __len__(self):
         return len(self.recv)

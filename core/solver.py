@@ -206,7 +206,8 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
     # The pairs that stayed dropped: the local pass gathers their light at its points
     # (core.local_pass.hidden).
     hidden = HiddenPairs(ref.dropped_r, ref.dropped_s,
-                         np.maximum(ref.dropped_F, ref.dropped_dF))
+                         np.maximum(ref.dropped_F, ref.dropped_dF),
+                         np.where(ref.is_primary[ref.dropped_s], PRIMARY, 0))
     stats["hidden_pairs"] = len(hidden)
     stats["reception_samples"] = len(reception)
     sol = Solution(scene, h, links, B, H, H_down, stats, settings.to_json(),

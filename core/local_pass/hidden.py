@@ -37,10 +37,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..hierarchy import LAMP, PRIMARY, SKY
+from ..hierarchy import PRIMARY
 from ..sampling import keyed_rows, pair_keys, row_uniforms
 from .allocation import nearest_positive, segment_cumsum, segment_search
-from .links import _ancestor_entries
+from .links import ancestor_entries
 
 #: The stream of :func:`core.sampling.keyed_rows` that hidden-transfer draws take from.
 HIDDEN_STREAM = 0x686964
@@ -61,9 +61,8 @@ class _HiddenTables:
         self.start = np.searchsorted(recv, np.arange(n + 1))
         lum = np.maximum(lp.lum, 0.0)
         self.weight = lum[self.src] * np.maximum(hp.F[order], 0.0)
-        kind = lp.kind[self.src]
-        emits = nd.emission[self.src].max(axis=1) > 0
-        self.primary = (kind == LAMP) | (kind == SKY) | emits
+        # primary as the refiner saw it (a cluster holding an emitter is one), as D's links
+        self.primary = (hp.flags[order] & PRIMARY) > 0
         spread0 = float(lp.ray_spread(np.zeros(1))[0])
         hidden = np.bincount(recv, weights=self.weight * spread0, minlength=n)
         hidden_primary = np.bincount(recv, weights=np.where(self.primary, self.weight, 0.0)
@@ -109,7 +108,7 @@ class HiddenTransfer:
         primary_only = method == "D"
         ul, inv = np.unique(leaves, return_inverse=True)
         inv = inv.reshape(-1)
-        own, ent = _ancestor_entries(nd.parent, tab.start, ul)
+        own, ent = ancestor_entries(nd.parent, tab.start, ul)
         if not len(ent):
             return out, 0
         src = tab.src[ent]

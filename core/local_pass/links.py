@@ -23,7 +23,7 @@ OPEN_TOLERANCE = 2e-3
 OPEN_FLOOR = 1e-2
 
 
-def _ancestor_entries(parent, start, leaves):
+def ancestor_entries(parent, start, leaves):
     """CSR entries ``start[n]:start[n+1]`` of every leaf and of all its ancestors, walking all
     leaves up one level per step: (owner position (M,), entry index (M,)), sorted by owner."""
     cur = np.asarray(leaves).copy()
@@ -122,12 +122,12 @@ class LinkChains:
     def chain_walk(self, leaves):
         """Entries of the prepared walk (:meth:`prepare`) reaching each leaf from its ancestors
         and itself: (owner position (M,), walk index (M,)), sorted by owner."""
-        return _ancestor_entries(self.h.nodes.parent, self._walk["start"], leaves)
+        return ancestor_entries(self.h.nodes.parent, self._walk["start"], leaves)
 
     def chain_links(self, leaves):
         """Links received by each leaf and its ancestors: (owner position (M,), link (M,)),
         sorted by owner. Walks all leaves up the hierarchy one level per step."""
-        o, idx = _ancestor_entries(self.h.nodes.parent, self.start, leaves)
+        o, idx = ancestor_entries(self.h.nodes.parent, self.start, leaves)
         return o, self.order[idx]
 
     def source_radiosity(self, src, leaves):

@@ -633,7 +633,7 @@ def test_solution_save_load_round_trip(tmp_path):
         np.testing.assert_array_equal(getattr(back.links, k), getattr(sol.links, k))
     assert back.stats["links"] == sol.stats["links"]
     assert len(sol.hidden) > 0
-    for k in ("recv", "src", "F"):                            # the pairs found hidden too
+    for k in ("recv", "src", "F", "flags"):                   # the pairs found hidden too
         np.testing.assert_array_equal(getattr(back.hidden, k), getattr(sol.hidden, k))
     # stored deflated: the file is well below the arrays' size in memory
     import zipfile

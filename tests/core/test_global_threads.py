@@ -1,5 +1,6 @@
 """The global pass independent of the thread count and of the chunk sizes (issue 30): the same
-solution bit for bit (radiosity, and every link's ends, form factor and visibility) at 1 and
+solution bit for bit (radiosity; every link's ends, form factor and visibility; where the links
+received by clusters hand their light; the pairs found hidden) at 1 and
 2 threads and with the refiner's, the visibility rays' and the escape rays' chunks made small
 enough that every round is cut into many pieces. Every random number of the global pass is
 keyed by what it samples (the pair, pass and round; the leaf), never by the order in which the
@@ -39,7 +40,9 @@ SETTINGS = dict(refine_tolerance=2e-3, min_element_area=5e-4, importance="camera
 def _solve(threads):
     sol = solver.solve(_box_with_clusters(), SolverSettings(threads=threads, **SETTINGS))
     lk = sol.links
-    return sol, (sol.B, lk.recv, lk.src, lk.F, lk.V, lk.flags)
+    rc, hp = sol.reception, sol.hidden
+    return sol, (sol.B, lk.recv, lk.src, lk.F, lk.V, lk.flags, rc.link, rc.side, rc.share,
+                 hp.recv, hp.src, hp.flags)
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +59,10 @@ def _same(a, b):
 def test_the_scene_has_cluster_links_and_rays(reference):
     """The comparison means something: links with a cluster end, partly visible links measured
     by rays, and enough pairs per round for the small chunks below to cut them."""
-    sol, (B, recv, src, F, V, flags) = reference
+    sol, (B, recv, src, F, V, flags, *_) = reference
     nd = sol.hierarchy.nodes
     assert ((nd.kind[recv] == refinement.CLUSTER) | (nd.kind[src] == refinement.CLUSTER)).any()
+    assert len(sol.reception) > 50            # where clusters' links hand their light, too
     assert ((V > 0) & (V < 1)).sum() > 50
     assert len(recv) > 20 * 64
 

@@ -8,7 +8,7 @@ from core import solver
 from core.clusters import ClusterReception
 from core.form_factors import point_to_polygon
 from core.geometry import polygon_normals_areas, triangle_solid_angle
-from core.hierarchy import CLUSTER, ELEMENT, Hierarchy, Sides
+from core.hierarchy import CLUSTER, ELEMENT, PRIMARY, Hierarchy, Sides
 from core.link_audit import LeafGather, chain_links, sample_leaves
 from core.sampling import polygon_solid_angle_samples, spherical_triangle_directions
 from core.scene import Scene
@@ -181,6 +181,24 @@ def test_a_receiving_cluster_hands_each_side_the_light_that_reaches_it():
     by_orientation = stored["orientation"] / rays / total
     assert by_orientation[0] < 0.8 and by_orientation[1] > 1.4, \
         dict(zip(groups, by_orientation.round(3)))
+
+
+def test_a_saved_solution_keeps_where_its_clusters_hand_their_light(tmp_path):
+    """Solution.reception survives save and load bit for bit, and the link audit's transfer
+    to the shelf's leaves (which reads it) is the same from the file."""
+    from core.hierarchy import Solution
+    sc, n_room = shelf_room()
+    sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3, threads=1))
+    assert len(sol.reception) > 100
+    sol.save(tmp_path / "s.npz")
+    back = Solution.load(tmp_path / "s.npz", sc)
+    for k in ("link", "side", "share"):
+        np.testing.assert_array_equal(getattr(back.reception, k), getattr(sol.reception, k))
+    lf = leaves(sol)
+    shelf = lf[sol.hierarchy.sides.polygon[sol.nodes.side[lf]] >= n_room]
+    owner, link = chain_links(sol, shelf)
+    np.testing.assert_array_equal(solver.leaf_transfer(back, shelf[owner], link),
+                                  solver.leaf_transfer(sol, shelf[owner], link))
 
 
 # ------------------------------------------------------------------------------- the audit
@@ -377,6 +395,20 @@ def test_the_local_pass_gathers_the_light_of_hidden_pairs():
         sol = solver.solve(sc, SolverSettings(seed=seed, refine_tolerance=3e-4, refine_passes=1,
                                               threads=1))
         assert len(sol.hidden) > 50 and sol.stats["hidden_pairs"] == len(sol.hidden)
+        if seed == 0:
+            # a pair's source is primary as the refiner saw it: the emitter, or a cluster
+            # holding it; D (primary light only) draws among those pairs
+            nd = sol.nodes
+            src = sol.hidden.src.astype(np.int64)
+            first = np.nonzero(sol.hierarchy.side_order == sol.hierarchy.sides.front_side[0])[0][0]
+            holds = np.where(nd.kind[src] == CLUSTER,
+                             (nd.side_start[src] <= first) & (first < nd.side_end[src]),
+                             sol.hierarchy.sides.polygon[np.maximum(nd.side[src], 0)] == 0)
+            np.testing.assert_array_equal((sol.hidden.flags & PRIMARY) > 0, holds)
+            assert holds.any()
+            d = shade_points(sol, P, normals, poly,
+                             LocalPassSettings(method="D", rays=8, seed=seed, threads=1))
+            assert d.stats["hidden_rays"] > 0
         ls = LocalPassSettings(method="F", rays=32, seed=seed, threads=1)
         r = shade_points(sol, P, normals, poly, ls)
         assert r.stats["hidden_rays"] > 0
