@@ -27,8 +27,9 @@ the weights are. The expected number of draws is the point's ray count times the
 pairs' share of the chain's uncertainty (Laplace's spread of a stored V over its rays,
 :meth:`ray_spread`); a point draws its floor, and one more with the probability of the
 fraction, so that points where hidden pairs carry little cost little.
-D (light from primary sources only) draws among the hidden pairs from lamps, sky cells and
-emitters alone.
+D (light from primary sources only) draws among the hidden pairs whose source the refiner
+counted as primary alone (a lamp, a sky cell, an emitter or a cluster holding one: the pairs'
+``PRIMARY`` flag, as for links).
 
 The numbers a point draws are keyed by (seed, its leaf, its rank among the call's points of
 that leaf), so they do not depend on chunks or threads.
