@@ -215,7 +215,6 @@ class ClusterReception:
         node = h.side_root[side] if len(side) else np.zeros(0, np.int64)
         ok = node >= 0
         self._s_pos = pos[ok].astype(np.int64)
-        self._s_side = side[ok].astype(np.int64)
         self._s_node = node[ok].astype(np.int64)
         self._s_share = share[ok].astype(np.float64)
         self.order = np.argsort(self.recv, kind="stable")
@@ -279,21 +278,12 @@ class ClusterReception:
         return out
 
     def share(self, links_pos: np.ndarray, sides: np.ndarray) -> np.ndarray:
-        """The share (m,) that link ``links_pos`` (positions in ``recv``) hands to a side
-        ``sides`` (m,) inside its cluster."""
-        links_pos = np.asarray(links_pos, np.int64)
-        sides = np.asarray(sides, np.int64)
-        n = self.h.sides.normal[sides]
-        out = np.einsum("mj,mj->m", self.coef[links_pos], normal_moments(n))
-        if len(self._s_pos):
-            key = self._s_pos << 31 | self._s_side
-            order = np.argsort(key)
-            key = key[order]
-            want = links_pos << 31 | sides
-            at = np.minimum(np.searchsorted(key, want), len(key) - 1)
-            hit = key[at] == want
-            out = out + np.where(hit, self._s_share[order][at], 0.0)
-        return out
+        """The orientation's share (m,) that link ``links_pos`` (positions in ``recv``) hands
+        to a side ``sides`` (m,) inside its cluster (0 for links given ``samples``: their
+        shares are :meth:`core.hierarchy.ReceptionSamples.lookup`'s)."""
+        n = self.h.sides.normal[np.asarray(sides, np.int64)]
+        return np.einsum("mj,mj->m", self.coef[np.asarray(links_pos, np.int64)],
+                         normal_moments(n))
 
 
 def directions(from_nodes_centre: np.ndarray, to_centre: np.ndarray) -> np.ndarray:

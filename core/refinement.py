@@ -454,6 +454,15 @@ class Refiner:
         stream = (VISIBILITY_STREAM, p, r)
         return stream if d == 0 else stream + (d,)
 
+    def _stream_groups(self, codes):
+        """(positions, stream) for each distinct code of ``codes`` (M,) (:attr:`link_stream`):
+        the links whose rays one stream drew, to measure again together."""
+        order = np.argsort(codes, kind="stable")
+        bounds = np.flatnonzero(np.diff(codes[order])) + 1
+        for group in np.split(order, bounds):
+            if len(group):
+                yield group, self._stream_of(codes[group[0]])
+
     def _ray_visibility(self, recv, src, k=None, draw=0, stream=None):
         """Visibility by stratified rays, in chunks of :data:`VISIBILITY_CHUNK` rays (bounded
         memory, a cancel check per chunk); ``k`` x ``k`` rays per pair (default the settings').
@@ -602,12 +611,7 @@ class Refiner:
         V = np.empty(len(recv))
         n_eff = np.empty(len(recv))
         Vg = np.empty(len(recv))
-        order = np.argsort(codes, kind="stable")
-        bounds = np.flatnonzero(np.diff(codes[order])) + 1
-        for group in np.split(order, bounds):
-            if not len(group):
-                continue
-            stream = self._stream_of(codes[group[0]])
+        for group, stream in self._stream_groups(codes):
             out = self._chunked(lambda r, s: self._ray_visibility(r, s, stream=stream),
                                 recv[group], src[group])
             V[group], n_eff[group], Vg[group] = out[0], out[1], out[4]
@@ -636,14 +640,9 @@ class Refiner:
         R = k * k
         area = h.sides.area
         out_link, out_side, out_share = [], [], []
-        order = np.argsort(codes, kind="stable")
-        bounds = np.flatnonzero(np.diff(codes[order])) + 1
-        for group in np.split(order, bounds):
-            if not len(group):
-                continue
-            stream = self._stream_of(codes[group[0]])
+        for group, stream in self._stream_groups(codes):
 
-            def landed(r, s):
+            def landed(r, s, stream=stream):
                 side, weight, radiance, blocked, _ = self._visibility_rays(r, s, k, stream)
                 wv = weight * radiance
                 lit = wv.sum(axis=1) > 0
