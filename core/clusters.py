@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .hierarchy import CLUSTER
+from .hierarchy import CLUSTER, index_ranges
 
 #: A cluster that shows less than this share of its area towards a direction (an edge-on face
 #: shows 1/8 in the quadratic model) sends its mean radiosity there: power over a small
@@ -126,20 +126,28 @@ class ProjectedRadiosity:
     cumulative sum over the sides and one 10-term dot product per pair and channel.
     """
 
-    def __init__(self, projection: ClusterProjection, clusters: np.ndarray, w: np.ndarray):
+    def __init__(self, projection: ClusterProjection, clusters: np.ndarray, w: np.ndarray,
+                 threads: int = 1):
         from .form_factors import clamped_cosine_series
         self.projection = projection
+        self.threads = int(threads)
         self.clusters = np.asarray(clusters, np.int64)
         # Pairs are kept sorted by cluster (``order``), so that gathering the clusters'
         # moments reads them in order.
         self.order = np.argsort(self.clusters, kind="stable")
+        self._rank = np.empty_like(self.order)
+        self._rank[self.order] = np.arange(len(self.order))
+        self._sorted_clusters = self.clusters[self.order]
         self.unique, first, inv, self.counts = np.unique(
-            self.clusters[self.order], return_index=True, return_inverse=True, return_counts=True)
+            self._sorted_clusters, return_index=True, return_inverse=True, return_counts=True)
         self.first = first
         self.inverse = inv
+        nd = projection.h.nodes
+        self._start = nd.side_start[self.unique]
+        self._end = nd.side_end[self.unique]
         series = clamped_cosine_series(np.asarray(w, np.float64)[self.order])
         G = np.einsum("kj,kj->k", series, projection.range_moments(self.unique)[inv])
-        area = projection.h.nodes.area[self.clusters[self.order]]
+        area = nd.area[self._sorted_clusters]
         self.shows = G >= MIN_PROJECTED * area
         self.q = series / np.where(self.shows, G, 1.0)[:, None]
         self.area_over_projected = area / np.where(self.shows, G, area)
@@ -148,21 +156,41 @@ class ProjectedRadiosity:
         """(k, C) from node radiosities B (n, C) (or their cumulative moments ``cum``, when
         the caller already has them); the cluster's mean radiosity where it shows no area, or
         no power towards w (the cut series can dip below 0 for a dark side)."""
+        return np.take(self.sorted_values(B, cum), self._rank, axis=0)
+
+    def sorted_values(self, B: np.ndarray, cum: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`__call__`'s values in the pairs' order by cluster (``values[order]``)."""
+        from .settings import in_order
         p = self.projection
         cum = p.radiosity_moments(B) if cum is None else cum
         C = cum.shape[0]
-        P = np.empty((len(self.clusters), C))
+        mom = np.empty((len(self.unique), C, 10))                                  # (U, C, 10)
         for c in range(C):
-            mom = p.range_moments(self.unique, cum[c])                              # (U, 10)
-            P[:, c] = np.einsum("kj,kj->k", self.q, np.repeat(mom, self.counts, axis=0))
-        mean = B[self.clusters[self.order]]
+            mom[:, c] = np.take(cum[c], self._end, axis=0) - np.take(cum[c], self._start, axis=0)
+        k = len(self.clusters)
+        P = np.empty((k, C))
+
+        def block(i):
+            # each pair's value from its own cluster's moments: the blocks (and the threads
+            # that take them) change no bit of it
+            a, b = i * PROJECTED_BLOCK, min((i + 1) * PROJECTED_BLOCK, k)
+            g = np.take(mom, self.inverse[a:b], axis=0)                            # (b-a, C, 10)
+            P[a:b] = np.einsum("kj,kcj->kc", self.q[a:b], g)
+
+        for _ in in_order(block, -(-k // PROJECTED_BLOCK), self.threads):
+            pass
+        mean = np.take(B, self._sorted_clusters, axis=0)
         # A weighted mean with weights in [0, 1] of the area never exceeds the mean over the
         # projected share (sum A_i B_i / sum A_i k_i): the bound keeps a cut series from
         # amplifying a dark cluster's few lit faces.
-        P = np.minimum(np.maximum(P, 0.0), mean * self.area_over_projected[:, None])
-        out = np.empty_like(P)
-        out[self.order] = np.where(self.shows[:, None], P, mean)
-        return out
+        np.maximum(P, 0.0, out=P)
+        np.minimum(P, mean * self.area_over_projected[:, None], out=P)
+        return np.where(self.shows[:, None], P, mean)
+
+
+#: Pairs per block of :class:`ProjectedRadiosity`'s products (a block's gathered moments,
+#: 240 bytes a pair, stay in cache).
+PROJECTED_BLOCK = 16384
 
 
 class ClusterReception:
@@ -214,21 +242,29 @@ class ClusterReception:
         self.coef[self.sampled] = 0.0
         node = h.side_root[side] if len(side) else np.zeros(0, np.int64)
         ok = node >= 0
-        self._s_pos = pos[ok].astype(np.int64)
-        self._s_node = node[ok].astype(np.int64)
-        self._s_share = share[ok].astype(np.float64)
+        #: the rays' entries: position among the links (K,), side root element (K,), share (K,)
+        self.sample_pos = pos[ok].astype(np.int64)
+        self.sample_node = node[ok].astype(np.int64)
+        self.sample_share = share[ok].astype(np.float64)
+        #: the links handed out by orientation (positions among the links)
+        self.model_pos = np.nonzero(~self.sampled)[0]
         self.order = np.argsort(self.recv, kind="stable")
         self.clusters, self.first = np.unique(self.recv[self.order], return_index=True)
         sd = h.sides
         order = h.side_order
         self._side_nodes = h.side_root[order]                 # side roots in cluster order
         self._moments = normal_moments(sd.normal[order])       # (S, 10)
-        # term-major copies for the per-iteration sums: contiguous passes over links and sides
-        self._coef_t = np.ascontiguousarray(self.coef[self.order].T)       # (10, k), by cluster
-        self._moments_t = np.ascontiguousarray(self._moments.T)           # (10, S)
         self._start = nd.side_start[self.clusters]
         self._end = nd.side_end[self.clusters]
-        self._any_model = bool((~self.sampled).any())
+        # the orientation's links alone, by cluster, term-major: contiguous passes per sum
+        mr = self.recv[self.model_pos]
+        mo = np.argsort(mr, kind="stable")
+        self._m_order = mo
+        m_clusters, self._m_first = np.unique(mr[mo], return_index=True)
+        self._m_coef_t = np.ascontiguousarray(self.coef[self.model_pos[mo]].T)   # (10, k_m)
+        self._m_start = nd.side_start[m_clusters]
+        self._m_end = nd.side_end[m_clusters]
+        self._sample_sums = None
 
     def __len__(self):
         return len(self.recv)
@@ -236,30 +272,51 @@ class ClusterReception:
     def distribute(self, value: np.ndarray, n_nodes: int) -> np.ndarray:
         """Irradiance (n_nodes, C) at the side root elements from per-link irradiances
         ``value`` (k, C) of links received by clusters (0 elsewhere)."""
+        from .transport import RowSums
+        value = np.asarray(value, np.float64)
+        out = np.zeros((n_nodes, value.shape[1]))
+        if not len(self.recv):
+            return out
+        if self._sample_sums is None:
+            self._sample_sums = RowSums(self.sample_node, self.sample_pos, self.sample_share)
+        self._sample_sums.add_to(out, value)
+        if len(self.model_pos):
+            out += self.distribute_model(value[self.model_pos], n_nodes)
+        return out
+
+    def distribute_model(self, value: np.ndarray, n_nodes: int) -> np.ndarray:
+        """:meth:`distribute` of the links without rays' entries alone, from their
+        irradiances ``value`` (len(model_pos), C), by orientation."""
         value = np.asarray(value, np.float64)
         C = value.shape[1]
         S = len(self._side_nodes)
         out = np.zeros((n_nodes, C))
-        if not len(self.recv):
+        if not len(self.model_pos):
             return out
-        ok = self._side_nodes >= 0
+        # per cluster: the sums over its links of coefficient j times the value (U, 10, C)
+        v = value[self._m_order]                                                   # (k_m, C)
+        G = np.add.reduceat(self._m_coef_t.T[:, :, None] * v[:, None, :], self._m_first,
+                            axis=0)
+        span = self._m_end - self._m_start
+        if span.sum() <= S:
+            # few sides under these clusters: each (cluster, side) pair on its own
+            sides = index_ranges(self._m_start, self._m_end)
+            owner = np.repeat(np.arange(len(span)), span)
+            Hs_sides = np.einsum("pj,pjc->pc", self._moments[sides], G[owner])
+            node = self._side_nodes[sides]
+        else:
+            # each side takes the sum over the clusters whose side range holds it (entered at
+            # the start of each range, taken out at its end, summed along the side order)
+            G = G.reshape(-1, 10 * C)
+            D = np.zeros((S + 1, 10 * C))
+            np.add.at(D, self._m_start, G)
+            np.add.at(D, self._m_end, -G)
+            inside = np.cumsum(D[:-1], axis=0).reshape(S, 10, C)
+            Hs_sides = np.einsum("sj,sjc->sc", self._moments, inside)
+            node = self._side_nodes
+        ok = node >= 0
         for c in range(C):
-            if len(self._s_pos):
-                out[:, c] = np.bincount(self._s_node, weights=value[self._s_pos, c] * self._s_share,
-                                        minlength=n_nodes)
-            if not self._any_model:
-                continue
-            v = np.ascontiguousarray(value[self.order, c])
-            Hs = np.zeros(S)
-            for j in range(10):
-                # per cluster: the sum over its links of coefficient j times the value; each
-                # side takes the sum over the clusters whose side range holds it (entered at
-                # the start of each range, taken out at its end, summed along the side order)
-                G = np.add.reduceat(self._coef_t[j] * v, self.first)                # (U,)
-                D = np.bincount(self._start, weights=G, minlength=S + 1) \
-                    - np.bincount(self._end, weights=G, minlength=S + 1)
-                Hs += self._moments_t[j] * np.cumsum(D[:-1])
-            out[:, c] += np.bincount(self._side_nodes[ok], weights=Hs[ok], minlength=n_nodes)
+            out[:, c] = np.bincount(node[ok], weights=Hs_sides[ok, c], minlength=n_nodes)
         return out
 
     def gathered(self, u: np.ndarray) -> np.ndarray:
@@ -272,8 +329,8 @@ class ClusterReception:
         per_cluster = cum[self._end] - cum[self._start]                        # (U, 10)
         inv = np.searchsorted(self.clusters, self.recv)
         out = np.einsum("kj,kj->k", self.coef, per_cluster[inv])
-        if len(self._s_pos):
-            out += np.bincount(self._s_pos, weights=u[self._s_node] * self._s_share,
+        if len(self.sample_pos):
+            out += np.bincount(self.sample_pos, weights=u[self.sample_node] * self.sample_share,
                                minlength=len(self.recv))
         return out
 

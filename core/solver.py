@@ -557,13 +557,14 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
         # link numbers -> positions among the surface links
         at = np.cumsum(surf) - 1
         samples = (at[reception.link], reception.side, reception.share)
+    threads = worker_threads(settings.threads)
     transport = Transport(h, rs, dirs[surf], ws, slope[surf], plan, ss, source_slope[surf],
-                          samples)
-    transport_p = Transport(h, rp, dirs[~surf], wp, slope[~surf], plan)
+                          samples, threads=threads)
+    transport_p = Transport(h, rp, dirs[~surf], wp, slope[~surf], plan, threads=threads)
     # Cluster sources send their projected radiosity towards each receiver (core.clusters):
     # the clamped-cosine series of the link's direction, fixed, and the cluster's radiosity
     # moments, gathered from the sides every iteration.
-    from_cl, projected = cluster_sources(h, rs, ss)
+    from_cl, projected = cluster_sources(h, rs, ss, threads)
 
     push_down = plan.push
 
@@ -622,24 +623,34 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
     rates, last_change = [], None
+    # Per step, the links' factors are one gather: element sources read their radiosity,
+    # cluster sources their projected radiosity (appended after the n nodes, in the
+    # projection's order).
+    factor_of = ss.copy()
+    if len(from_cl):
+        factor_of[from_cl[projected.order]] = n + np.arange(len(from_cl))
+    leaves = np.nonzero(leaf)[0]
+    E_leaf, rho_leaf = E[leaves], rho[leaves]
+    scale_leaf = scale[leaves, None]
+    H_prim_leaf = H_prim_down[leaves]
     for it in range(1, settings.max_iterations + 1):
         if it % 8 == 0:
             check_cancel(cancel)
             report(progress, "", _iteration_progress(it, residual, first_residual,
                                                      settings.iteration_tolerance,
                                                      settings.max_iterations))
-        Bs = B
-        Bl = Bs[ss]
         if len(from_cl):
-            Bl[from_cl] = projected(Bs)
-        extra = transport.source_variation(Bs)
+            Bl = np.take(np.concatenate([B, projected.sorted_values(B)]), factor_of, axis=0)
+        else:
+            Bl = np.take(B, factor_of, axis=0)
+        extra = transport.source_variation(B)
         H = transport.gather(Bl, extra)
         H_down = transport.deliver(Bl, extra, gathered=H)
-        H_down[leaf] *= scale[leaf, None]
-        H_down += H_prim_down
-        B[leaf] = E[leaf] + rho[leaf] * H_down[leaf]
+        H_down[leaves] = H_down[leaves] * scale_leaf + H_prim_leaf
+        H_down[~leaf] += H_prim_down[~leaf]
+        B[leaves] = E_leaf + rho_leaf * H_down[leaves]
         B = plan.pull(B, inner)
-        cur = B[leaf]
+        cur = B[leaves]
         step = np.abs(cur - prev).sum(axis=1)
         total = (np.abs(cur).sum(axis=1) * aw).sum()         # area x mean radiosity
         change = (step * aw).sum() / total if total > 0 else 0.0

@@ -17,6 +17,60 @@ from .hierarchy import CLUSTER, ELEMENT, LAMP, SKY
 
 __all__ = ["Transport", "PullPlan", "link_directions", "cluster_sources"]
 
+class RowSums:
+    """Coefficient-weighted sums of rows into target rows, precomputed for repeated use:
+    ``out[target[k]] += coef[k] * x[source[k]]`` over entries k, for x (m, C).
+
+    The entries are sorted by target once, so a call is one gather of the rows, one product
+    and one contiguous segmented sum (``np.add.reduceat``) per target, in blocks of about
+    :data:`ROW_SUMS_BLOCK` entries that never split a target's run: the blocks run on
+    ``threads`` threads, and every target's sum is the same bits whatever the block and
+    thread counts. ``target`` (K,), ``source`` (K,) int; ``coef`` (K,) or None (1)."""
+
+    def __init__(self, target, source, coef=None, threads=1):
+        target = np.asarray(target, np.int64)
+        order = np.argsort(target, kind="stable")
+        self.source = np.ascontiguousarray(np.asarray(source, np.int64)[order])
+        self.coef = None if coef is None else \
+            np.ascontiguousarray(np.asarray(coef, np.float64)[order])[:, None]
+        self.rows, self.starts = np.unique(target[order], return_index=True)
+        self.threads = int(threads)
+        # blocks of whole runs: the run starting at or after each multiple of the block size
+        cut = np.unique(np.searchsorted(self.starts, np.arange(0, len(order), ROW_SUMS_BLOCK)))
+        self._blocks = np.append(cut[cut < len(self.starts)], len(self.starts))
+
+    def __len__(self):
+        return len(self.source)
+
+    def sums(self, x):
+        """(len(rows), C) per-target sums of ``x`` (m, C)."""
+        from .settings import in_order
+        out = np.empty((len(self.rows), x.shape[1]))
+        K = len(self.source)
+
+        def block(i):
+            r0, r1 = self._blocks[i], self._blocks[i + 1]
+            e0 = self.starts[r0]
+            e1 = self.starts[r1] if r1 < len(self.starts) else K
+            g = np.take(x, self.source[e0:e1], axis=0)
+            if self.coef is not None:
+                g *= self.coef[e0:e1]
+            out[r0:r1] = np.add.reduceat(g, self.starts[r0:r1] - e0, axis=0)
+
+        for _ in in_order(block, len(self._blocks) - 1, self.threads):
+            pass
+        return out
+
+    def add_to(self, out, x):
+        """``out`` (n, C) += the sums of ``x`` (m, C) at their targets; returns ``out``."""
+        if len(self.source):
+            out[self.rows] += self.sums(x)
+        return out
+
+
+#: Entries per block of :class:`RowSums` (a block's gathered rows stay in cache).
+ROW_SUMS_BLOCK = 1 << 16
+
 
 class Transport:
     """What a set of links delivers, and where: the links' ``F V`` (``weight`` (M,)) times a
@@ -34,23 +88,25 @@ class Transport:
       among these links, side (K,), share (K,)) are the rays' entries.
 
     :meth:`deliver` is that at every node (n, C), :meth:`transpose` its transpose per link
-    (the camera's importance)."""
+    (the camera's importance). The sums run over :class:`RowSums` made once (on ``threads``
+    threads): the Jacobi iteration calls them every step."""
 
     def __init__(self, h, recv, directions, weight, slope, plan, src=None, source_slope=None,
-                 reception=None):
+                 reception=None, threads=1):
         nd = h.nodes
         n = nd.n
         self.n = n
         self.recv = recv
         self.src = src
+        weight = np.asarray(weight, np.float64)
         # the links whose source's radiosity varies across it matters (element sources):
         # they take ``source_slope . M1_s`` besides ``F V B_s``
-        self._ss_links = np.zeros(0, np.int64)
+        self.varying = np.zeros(0, np.int64)
         if source_slope is not None:
             sl = np.asarray(source_slope, np.float64)
-            self._ss_links = np.nonzero(np.abs(sl).sum(axis=1) > 0)[0]
-            self._ss = sl[self._ss_links]
-            self._ss_src = src[self._ss_links]
+            self.varying = np.nonzero(np.abs(sl).sum(axis=1) > 0)[0]
+            self._ss = sl[self.varying]
+            self._ss_src = src[self.varying]
             # source_slope . c_s per link: M1_s's centroid term, constant
             self._ss_c = np.einsum("mk,mk->m", self._ss, nd.centroid[self._ss_src])
         self.weight = weight
@@ -66,50 +122,62 @@ class Transport:
             samples = (pos[ok], np.asarray(reception[1])[ok], np.asarray(reception[2])[ok])
         self.reception = ClusterReception(h, recv[self.to_cluster], directions[self.to_cluster],
                                           samples)
+        rc = self.reception
+        # Every link's F V into its element receiver, and into the sides its rays landed on
+        # (share times F V): one set of sums over the links' factors.
+        self._direct = RowSums(
+            np.concatenate([recv[self.to_element], rc.sample_node]),
+            np.concatenate([self.to_element, self.to_cluster[rc.sample_pos]]),
+            np.concatenate([weight[self.to_element],
+                            weight[self.to_cluster[rc.sample_pos]] * rc.sample_share]),
+            threads=threads)
+        self._varying_sums = RowSums(recv[self.varying], np.arange(len(self.varying)))
         sl = np.asarray(slope, np.float64)[self.to_element]
         moving = np.abs(sl).sum(axis=1) > 0
         self._slope_links = self.to_element[moving]
         self._slope = sl[moving]
         self._slope_recv = recv[self._slope_links]
         self._slope_c = np.einsum("mk,mk->m", self._slope, nd.centroid[self._slope_recv])
-        self._recv_element = recv[self.to_element]
+        # per slope link: (slope, slope . c_r) (m, 4), summed per receiver with the factor
+        self._slope_sums = RowSums(self._slope_recv, np.arange(len(self._slope_links)),
+                                   threads=threads)
+        self._slope4 = np.concatenate([self._slope, self._slope_c[:, None]], axis=1)
         self._centroid = nd.centroid[:n]
         self._leaf = (nd.kind[:n] == ELEMENT) & (nd.child_start[:n] < 0)
+        self._leaves = np.nonzero(self._leaf)[0]
         self._leaf_centroid = np.where(self._leaf[:, None], self._centroid, 0.0)
         self._inner = ~self._leaf & ((nd.kind[:n] == ELEMENT) | (nd.kind[:n] == CLUSTER))
         self._area = nd.area[:n]
 
     def source_variation(self, B):
-        """Per link (M, C): what the variation of its source's radiosity across the source adds
-        to the link, ``source_slope . M1_s`` (0 but for element sources), from node
-        radiosities B (n, C) (leaves, pulled up): M1_s = sum over the source's leaves of
-        ``(A_l / A_s) B_l (c_l - c_s)``."""
-        out = np.zeros((len(self.recv), B.shape[1]))
-        if not len(self._ss_links):
-            return out
+        """Per link of :attr:`varying` (m, C): what the variation of its source's radiosity
+        across the source adds to the link, ``source_slope . M1_s``, from node radiosities B
+        (n, C) (leaves, pulled up): M1_s = sum over the source's leaves of
+        ``(A_l / A_s) B_l (c_l - c_s)``. The other links take nothing."""
         C = B.shape[1]
+        if not len(self.varying):
+            return np.zeros((0, C))
         n = self.n
         Bc = (B[:n, :, None] * self._leaf_centroid[:, None, :]).reshape(n, 3 * C)
         P = self.plan.pull(Bc, self._inner)
         s = self._ss_src
         Ps = P[s].reshape(len(s), C, 3)
-        out[self._ss_links] = np.einsum("mck,mk->mc", Ps, self._ss) - B[s] * self._ss_c[:, None]
-        return out
+        return np.einsum("mck,mk->mc", Ps, self._ss) - B[s] * self._ss_c[:, None]
 
     def gather(self, factor, extra=None):
         """Irradiance (n, C) gathered at the receiving nodes (before the push) from per-link
-        factors (M, C), plus per-link irradiances ``extra`` (M, C) (:meth:`source_variation`)."""
-        values = self.weight[:, None] * np.asarray(factor, np.float64)
-        if extra is not None:
-            values = values + extra
-        C = values.shape[1]
-        H = np.empty((self.n, C))
-        r = self._recv_element
-        v = values[self.to_element]
-        for c in range(C):
-            H[:, c] = np.bincount(r, weights=v[:, c], minlength=self.n)
-        if len(self.to_cluster):
-            H += self.reception.distribute(values[self.to_cluster], self.n)
+        factors (M, C), plus irradiances ``extra`` (m, C) per link of :attr:`varying`
+        (:meth:`source_variation`)."""
+        factor = np.asarray(factor, np.float64)
+        C = factor.shape[1]
+        H = np.zeros((self.n, C))
+        self._direct.add_to(H, factor)
+        if extra is not None and len(self.varying):
+            self._varying_sums.add_to(H, extra)
+        rc = self.reception
+        if len(rc.model_pos):
+            m = self.to_cluster[rc.model_pos]
+            H += rc.distribute_model(self.weight[m, None] * factor[m], self.n)
         return H
 
     def deliver(self, factor, extra=None, gathered=None):
@@ -118,25 +186,23 @@ class Transport:
         share (see the class). ``gathered``: :meth:`gather` of the same arguments, when the
         caller has it already."""
         factor = np.asarray(factor, np.float64)
-        H = self.plan.push(self.gather(factor, extra) if gathered is None else gathered)
-        if len(self._slope_links):
-            C = factor.shape[1]
-            r = self._slope_recv
-            f = factor[self._slope_links]
+        H = self.gather(factor, extra) if gathered is None else gathered
+        C = factor.shape[1]
+        if not len(self._slope_links):
+            H = self.plan.push(H)
+        else:
             # per node: G = sum of slope x factor (3 C) and G . c_r (C), summed down the
-            # hierarchy; a leaf at c takes G . c - sum (G . c_r)
-            acc = np.empty((self.n, 4 * C))
-            for c in range(C):
-                for k in range(3):
-                    acc[:, 4 * c + k] = np.bincount(r, weights=self._slope[:, k] * f[:, c],
-                                                    minlength=self.n)
-                acc[:, 4 * c + 3] = np.bincount(r, weights=self._slope_c * f[:, c],
-                                                minlength=self.n)
-            acc = self.plan.push(acc)
-            lf = self._leaf
-            cl = self._centroid[lf]
-            for c in range(C):
-                H[lf, c] += np.einsum("mk,mk->m", acc[lf, 4 * c:4 * c + 3], cl) - acc[lf, 4 * c + 3]
+            # hierarchy with the irradiance; a leaf at c takes G . c - sum (G . c_r)
+            f = np.take(factor, self._slope_links, axis=0)
+            g = (self._slope4[:, :, None] * f[:, None, :]).reshape(len(f), 4 * C)
+            X = np.zeros((self.n, 5 * C))
+            X[:, :C] = H
+            X[self._slope_sums.rows, C:] = self._slope_sums.sums(g)
+            X = self.plan.push(X)
+            H = np.ascontiguousarray(X[:, :C])
+            lf = self._leaves
+            A = X[lf, C:].reshape(len(lf), 4, C)
+            H[lf] += np.einsum("lkc,lk->lc", A[:, :3], self._centroid[lf]) - A[:, 3]
         # (the orientation's quadratic dips a little below 0 for sides turned away from a
         # source, and a leaf can take nothing else: no light is less than none)
         np.maximum(H, 0.0, out=H)
@@ -182,7 +248,7 @@ def link_directions(h, recv, src, lamp_index, sky_index, sky_corners):
     return cluster_directions(np.zeros_like(w), w)
 
 
-def cluster_sources(h, rs, ss):
+def cluster_sources(h, rs, ss, threads=1):
     """Surface links whose source is a cluster (positions (k,)) and the projected radiosity
     (:class:`core.clusters.ProjectedRadiosity`) each sends towards its receiver, from box
     centre to box centre as the form factor was estimated; (empty, None) when there are none."""
@@ -193,12 +259,14 @@ def cluster_sources(h, rs, ss):
     s, r = ss[from_cl], rs[from_cl]
     c_s = 0.5 * (nd.lo[s] + nd.hi[s])
     c_r = 0.5 * (nd.lo[r] + nd.hi[r])
-    return from_cl, ProjectedRadiosity(h.projection, s, cluster_directions(c_s, c_r))
+    return from_cl, ProjectedRadiosity(h.projection, s, cluster_directions(c_s, c_r),
+                                      threads)
 
 
 class PullPlan:
     """Precomputed level structure for push and pull (built once per solve, reused every
-    iteration): per level, the nodes with a parent, their parents renumbered compactly."""
+    iteration): per level, the nodes with a parent sorted by parent (each parent's children
+    one contiguous run), their parents renumbered compactly."""
 
     def __init__(self, levels, parent, area):
         self.steps = []
@@ -206,22 +274,24 @@ class PullPlan:
             lv = lv[parent[lv] >= 0]
             if not len(lv):
                 continue
-            up, inv = np.unique(parent[lv], return_inverse=True)
+            lv = lv[np.argsort(parent[lv], kind="stable")]
+            up, start, inv = np.unique(parent[lv], return_index=True, return_inverse=True)
             self.steps.append((lv, up, inv, area[lv][:, None],
-                               1.0 / np.where(area[up] > 0, area[up], 1.0)[:, None]))
+                               1.0 / np.where(area[up] > 0, area[up], 1.0)[:, None], start,
+                               parent[lv]))
 
     def push(self, H):
         """Add every node's value to its descendants' (top-down)."""
         Hd = H.copy()
-        for lv, up, inv, _, _ in self.steps:
-            Hd[lv] += Hd[up][inv]
+        for lv, _, _, _, _, _, par in self.steps:
+            Hd[lv] += np.take(Hd, par, axis=0)
         return Hd
 
     def pull_sum(self, X):
         """(n,) values summed into every inner node from its children (bottom-up); leaves
         keep theirs. The transpose of :meth:`push`."""
         X = X.copy()
-        for lv, up, inv, _, _ in reversed(self.steps):
+        for lv, up, inv, _, _, _, _ in reversed(self.steps):
             X[up] = np.bincount(inv, weights=X[lv], minlength=len(up))
         return X
 
@@ -230,15 +300,13 @@ class PullPlan:
         :meth:`pull`, i.e. ``U_s = sum over s and its ancestors a of Q_a * (the weight of s in
         a's pulled value)``."""
         U = Q.copy()
-        for lv, up, inv, a, inv_area in self.steps:
+        for lv, up, inv, a, inv_area, _, _ in self.steps:
             U[lv] += U[up][inv] * a[:, 0] * inv_area[inv, 0]
         return U
 
     def pull(self, B, inner=None):
-        """Area-weighted mean of children into every inner node (bottom-up)."""
-        for lv, up, inv, a, inv_area in reversed(self.steps):
-            w = B[lv] * a
-            acc = np.stack([np.bincount(inv, weights=w[:, c], minlength=len(up))
-                            for c in range(B.shape[1])], axis=1)
-            B[up] = acc * inv_area
+        """Area-weighted mean of children into every inner node (bottom-up), in place in B
+        (n, C); returns B."""
+        for lv, up, _, a, inv_area, start, _ in reversed(self.steps):
+            B[up] = np.add.reduceat(np.take(B, lv, axis=0) * a, start, axis=0) * inv_area
         return B

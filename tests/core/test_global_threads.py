@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import refinement, solver
+from core import clusters, refinement, solver, transport
 from core.sampling import keyed_rows, pair_keys, row_uniforms, shuffle_rows, stratify_2d
 from core.scene import Scene
 from core.settings import SolverSettings
@@ -69,12 +69,14 @@ def test_the_scene_has_cluster_links_and_rays(reference):
 
 def test_two_threads_and_small_chunks_give_the_same_solution(reference, monkeypatch):
     """Threads 2, with refiner chunks of 64 pairs, visibility chunks of 100 rays (not a multiple
-    of a pair's 16) and escape chunks of 37 leaves: the same bits as one thread and whole
-    rounds."""
+    of a pair's 16), escape chunks of 37 leaves, and the iteration's sums and projections in
+    blocks of 50 entries and 7 pairs: the same bits as one thread and whole rounds."""
     _, ref = reference
     monkeypatch.setattr(refinement, "REFINE_CHUNK", 64)
     monkeypatch.setattr(refinement, "VISIBILITY_CHUNK", 100)
     monkeypatch.setattr(solver, "ESCAPE_CHUNK", 37)
+    monkeypatch.setattr(transport, "ROW_SUMS_BLOCK", 50)
+    monkeypatch.setattr(clusters, "PROJECTED_BLOCK", 7)
     _, got = _solve(2)
     _same(ref, got)
 
@@ -103,3 +105,23 @@ def test_keyed_rows_do_not_depend_on_the_batch():
     u, v = shuffle_rows(row_uniforms(rows, 32, 16), u, v)
     cells = np.sort((np.floor(u * k) + k * np.floor(v * k)).astype(int), axis=1)
     assert (cells == np.arange(k * k)).all()
+
+
+@pytest.mark.parametrize("block, threads", [(1, 1), (5, 3), (1 << 16, 2)])
+def test_row_sums_are_the_same_bits_in_any_blocks(block, threads, monkeypatch):
+    """The iteration's sums into receivers (:class:`core.transport.RowSums`): each target's sum
+    the same bits whatever the block size and thread count, and equal to a plain scatter-add
+    to round-off; targets without entries get nothing."""
+    rng = np.random.default_rng(3)
+    target = rng.integers(0, 500, 20000) * 2                 # odd rows get no entry
+    source = rng.integers(0, 3000, 20000)
+    coef = rng.random(20000)
+    x = rng.random((3000, 3))
+    want = np.zeros((1000, 3))
+    np.add.at(want, target, coef[:, None] * x[source])
+    ref = transport.RowSums(target, source, coef).add_to(np.zeros((1000, 3)), x)
+    monkeypatch.setattr(transport, "ROW_SUMS_BLOCK", block)
+    got = transport.RowSums(target, source, coef, threads=threads).add_to(np.zeros((1000, 3)), x)
+    assert np.array_equal(got, ref)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+    assert not got[1::2].any()
