@@ -138,9 +138,7 @@ class ProjectedRadiosity:
         self._rank = np.empty_like(self.order)
         self._rank[self.order] = np.arange(len(self.order))
         self._sorted_clusters = self.clusters[self.order]
-        self.unique, first, inv, self.counts = np.unique(
-            self._sorted_clusters, return_index=True, return_inverse=True, return_counts=True)
-        self.first = first
+        self.unique, inv = np.unique(self._sorted_clusters, return_inverse=True)
         self.inverse = inv
         nd = projection.h.nodes
         self._start = nd.side_start[self.unique]
@@ -216,8 +214,10 @@ class ClusterReception:
 
     ``recv`` (k,) are the links' receiving clusters and ``w`` (k, 3) the unit directions
     towards their sources; ``samples`` (pos (K,) positions in ``recv``, side (K,), share (K,))
-    or None. A call :meth:`distribute` turns per-link irradiances into irradiance at the side
-    root elements; :meth:`gathered` is its transpose.
+    or None. The samples' entries (:attr:`sample_pos`, :attr:`sample_node`,
+    :attr:`sample_share`) are summed by the caller with its other links
+    (:class:`core.transport.Transport`); :meth:`distribute_model` hands out the light of the
+    links without them, and :meth:`gathered` is the transpose of both.
     """
 
     def __init__(self, hierarchy, recv: np.ndarray, w: np.ndarray, samples=None):
@@ -248,8 +248,7 @@ class ClusterReception:
         self.sample_share = share[ok].astype(np.float64)
         #: the links handed out by orientation (positions among the links)
         self.model_pos = np.nonzero(~self.sampled)[0]
-        self.order = np.argsort(self.recv, kind="stable")
-        self.clusters, self.first = np.unique(self.recv[self.order], return_index=True)
+        self.clusters = np.unique(self.recv)
         sd = h.sides
         order = h.side_order
         self._side_nodes = h.side_root[order]                 # side roots in cluster order
@@ -264,29 +263,14 @@ class ClusterReception:
         self._m_coef_t = np.ascontiguousarray(self.coef[self.model_pos[mo]].T)   # (10, k_m)
         self._m_start = nd.side_start[m_clusters]
         self._m_end = nd.side_end[m_clusters]
-        self._sample_sums = None
 
     def __len__(self):
         return len(self.recv)
 
-    def distribute(self, value: np.ndarray, n_nodes: int) -> np.ndarray:
-        """Irradiance (n_nodes, C) at the side root elements from per-link irradiances
-        ``value`` (k, C) of links received by clusters (0 elsewhere)."""
-        from .transport import RowSums
-        value = np.asarray(value, np.float64)
-        out = np.zeros((n_nodes, value.shape[1]))
-        if not len(self.recv):
-            return out
-        if self._sample_sums is None:
-            self._sample_sums = RowSums(self.sample_node, self.sample_pos, self.sample_share)
-        self._sample_sums.add_to(out, value)
-        if len(self.model_pos):
-            out += self.distribute_model(value[self.model_pos], n_nodes)
-        return out
-
     def distribute_model(self, value: np.ndarray, n_nodes: int) -> np.ndarray:
-        """:meth:`distribute` of the links without rays' entries alone, from their
-        irradiances ``value`` (len(model_pos), C), by orientation."""
+        """Irradiance (n_nodes, C) at the side root elements from the links handed out by
+        orientation (:attr:`model_pos`), from their irradiances ``value`` (len(model_pos),
+        C)."""
         value = np.asarray(value, np.float64)
         C = value.shape[1]
         S = len(self._side_nodes)
@@ -320,7 +304,8 @@ class ClusterReception:
         return out
 
     def gathered(self, u: np.ndarray) -> np.ndarray:
-        """The transpose of :meth:`distribute` for one channel: per link (k,), the sum over the
+        """The transpose of handing out the links' light (by the samples' shares and
+        :meth:`distribute_model`) for one channel: per link (k,), the sum over the
         receiving cluster's sides of ``u`` at their root elements (``u`` (n_nodes,)) times
         each side's share."""
         S = len(self._side_nodes)

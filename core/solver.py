@@ -566,8 +566,6 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     # moments, gathered from the sides every iteration.
     from_cl, projected = cluster_sources(h, rs, ss, threads)
 
-    push_down = plan.push
-
     target = 1.0 - escape
     black = None
     if dark is not None:
