@@ -4,10 +4,11 @@
 
 1. **hierarchy** — polygon sides, clusters, the Embree scene, lamp and sky nodes;
 2. **refine** — :class:`core.refinement.Refiner` from the root self-link and the primary sources;
-3. **solve** — Jacobi iteration of ``H = sum F V B_src`` (``np.bincount`` per channel over all
-   links), push H down (level by level), ``B = E + rho H`` at the leaves, pull area-weighted B
+3. **solve** — Jacobi iteration of ``H = sum F V B_src`` (each receiver's links one segmented
+   sum, :class:`core.transport.RowSums`), push H down (level by level), ``B = E + rho H`` at the leaves, pull area-weighted B
    up; stops when the bound on the remaining error, relative to the mean radiosity, is below
    ``iteration_tolerance`` area-weighted and below ``MAX_NORM_FACTOR`` times it at every leaf;
+   once the error is one slowly decaying mode, :class:`DominantMode` removes it at once;
 4. repeat 2-3 ``refine_passes`` times (Hanrahan et al. 1991: refine against the current B).
    Each later pass re-examines every link for both reasons to split (form-factor uncertainty,
    visibility measured by rays but not proven) and the pairs an earlier pass dropped because
@@ -621,6 +622,10 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
     it = 0
     H = np.zeros((n, 3)); H_down = np.zeros((n, 3))
     rates, last_change = [], None
+    # the slowest mode's rate, once extrapolated away (DominantMode): a floor for q below
+    slowest = (0.0, 0.0)
+    mode = DominantMode()
+    last_delta = None
     # Per step, the links' factors are one gather: element sources read their radiosity,
     # cluster sources their projected radiosity (appended after the n nodes, in the
     # projection's order).
@@ -649,7 +654,8 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
         B[leaves] = E_leaf + rho_leaf * H_down[leaves]
         B = plan.pull(B, inner)
         cur = B[leaves]
-        step = np.abs(cur - prev).sum(axis=1)
+        delta = cur - prev
+        step = np.abs(delta).sum(axis=1)
         total = (np.abs(cur).sum(axis=1) * aw).sum()         # area x mean radiosity
         change = (step * aw).sum() / total if total > 0 else 0.0
         # the largest element's change, relative to the area-weighted mean radiosity
@@ -672,9 +678,12 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
         # stays as large as it was.
         if last_change is not None and last_change[0] > 0 and last_change[1] > 0:
             rates.append((change / last_change[0], change_max / last_change[1]))
+            mode.observe(rates[-1], delta, last_delta, aw)
         recent = rates[-OBSERVED_RATES:]
         q = max(r[0] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
         q_max = max(r[1] for r in recent) if len(rates) >= OBSERVED_RATES else 1.0
+        # a mode extrapolated away still decays at its rate in what remains of it
+        q, q_max = max(q, slowest[0]), max(q_max, slowest[1])
         if contraction < 1:
             q, q_max = min(q, contraction), min(q_max, contraction)
         last_change = (change, change_max)
@@ -683,11 +692,21 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
         residual = max(change * q / (1 - q) if q > 0 else change,
                        (change_max * q_max / (1 - q_max) if q_max > 0 else change_max)
                        / MAX_NORM_FACTOR)
-        prev = cur.copy()
+        prev, last_delta = cur.copy(), delta
         if not np.isfinite(first_residual) and np.isfinite(residual):
             first_residual = residual
         if residual < settings.iteration_tolerance:
             break
+        factor = mode.extrapolation()
+        if factor > 0:
+            # the slowest mode's whole remaining sum, q/(1 - q) times its last step, at once;
+            # radiosity is never below emission where the transport is non-negative
+            slowest = (max(slowest[0], mode.rate[0]), max(slowest[1], mode.rate[1]))
+            B[leaves] = np.maximum(cur + factor * delta, E_leaf)
+            B = plan.pull(B, inner)
+            prev = B[leaves].copy()
+            last_change = None
+            mode.restart()
     if residual >= settings.iteration_tolerance:
         # (where the row bound proves nothing, the observed decay stands for it: a pass that
         # met the tolerance by that bound converged, and says nothing)
@@ -702,6 +721,68 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
 #: Ratios of successive changes whose largest stands for the contraction where the row bound
 #: does not (see ``_iterate``).
 OBSERVED_RATES = 3
+
+
+class DominantMode:
+    """When the iteration's error is one slowly decaying mode, its remaining sum at once.
+
+    Jacobi's error after many steps is the operator's dominant eigenvector decaying at its
+    eigenvalue q (in a closed room with rho = 0.99, q is about 0.99: 1,400 steps to 1e-4).
+    Once successive changes are one vector shrinking at one rate, the error is
+    ``e_k ~= q/(1 - q) (B_k - B_{k-1})`` (Aitken's extrapolation applied to the whole
+    vector); subtracting it leaves of that mode ``eps/(1 - q)`` of it, eps the relative error
+    of q's estimate, and amplifies the faster modes by up to ``q/(1 - q)`` where they have not
+    yet died out. So it applies only when, over the last :data:`MODE_RATIOS` steps, the ratios
+    of both norms' changes (area-weighted mean and largest element) spread by less than
+    :data:`MODE_AGREEMENT` times ``1 - q``, and each change points the way of the one before
+    (area-weighted cosine within as much of 1: a mode that flips sign, as between two facing
+    plates, or two modes of one rate, are not extrapolated); and q is at least
+    :data:`MODE_MIN_RATE` (faster iterations need no help). The fixed point is the plain
+    iteration's, and so is the stopping rule: it is judged on plain steps only, with q never
+    below the rate of a mode extrapolated away.
+    """
+
+    def __init__(self):
+        self.restart()
+
+    def restart(self):
+        self._ratios = []
+        self._cosines = []
+        self.rate = (0.0, 0.0)
+
+    def observe(self, ratio, delta, last_delta, weight):
+        """One step's ratios of changes (mean norm, max norm) and its change ``delta`` (m, 3)
+        against the step before's, both weighted by ``weight`` (m,)."""
+        self._ratios.append(ratio)
+        w = weight[:, None]
+        a = float(np.sum(w * delta * last_delta))
+        d = np.sqrt(float(np.sum(w * delta * delta)) * float(np.sum(w * last_delta * last_delta)))
+        self._cosines.append(a / d if d > 0 else 0.0)
+
+    def extrapolation(self):
+        """``q/(1 - q)`` to apply now, or 0."""
+        if len(self._ratios) < MODE_RATIOS:
+            return 0.0
+        r = np.array(self._ratios[-MODE_RATIOS:])
+        q = r[-1]
+        if not (MODE_MIN_RATE <= q[0] < 1 and 0 < q[1] < 1):
+            return 0.0
+        spread = r.max(axis=0) - r.min(axis=0)
+        tolerance = MODE_AGREEMENT * (1 - q)
+        if np.any(spread > tolerance):
+            return 0.0
+        if min(self._cosines[-MODE_RATIOS:]) < 1 - tolerance[0]:
+            return 0.0
+        self.rate = (float(q[0]), float(q[1]))
+        return float(q[0] / (1 - q[0]))
+
+
+#: Successive ratios of changes that must agree before :class:`DominantMode` extrapolates.
+MODE_RATIOS = 3
+#: Their largest spread, relative to ``1 - q``: the share of the slow mode left after it.
+MODE_AGREEMENT = 0.05
+#: Below this rate of decay the plain iteration is fast enough.
+MODE_MIN_RATE = 0.5
 
 #: The largest element's remaining error, relative to the mean radiosity, may be this many
 #: times ``iteration_tolerance`` (see ``_iterate``): 1 % at the default 1e-4. On the classroom

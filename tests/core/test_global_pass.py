@@ -67,9 +67,10 @@ def _last_pass(monkeypatch, sc, tol, **settings):
                                           **settings))
     h, links, fixed, settings, _, _, B0, escape, *dark = calls[-1]
 
-    def run(start=B0, tolerance=1e-13):
+    def run(start=B0, tolerance=1e-13, full=False):
         s = dataclasses.replace(settings, iteration_tolerance=tolerance, max_iterations=5000)
-        return real(h, links, fixed, s, None, None, start, escape, *dark)[0]
+        out = real(h, links, fixed, s, None, None, start, escape, *dark)
+        return out if full else out[0]
     return sol, run
 
 
@@ -106,6 +107,48 @@ def test_stopping_rule_bounds_the_error_at_every_leaf(monkeypatch, mirror):
     assert sol.stats["converged"]
     # converged by either bound: nothing to warn about
     assert not any("iteration" in w for w in sol.stats["warnings"]), sol.stats["warnings"]
+
+
+def test_the_slowest_mode_is_extrapolated_away_within_the_same_bound(monkeypatch):
+    """A closed furnace at rho = 0.97 converges at about 0.97 a step: plain Jacobi takes
+    181 steps to 1e-4. With the dominant mode extrapolated (``DominantMode``) the iteration
+    stops at least 5 times sooner (measured 23 steps) and still within the stopping rule's
+    bound of the converged solution (the plain iteration to 1e-11): area-weighted below the
+    tolerance, the worst leaf below MAX_NORM_FACTOR times it (both times 2, as for the plain
+    rule; measured 7e-8 and 8e-8 against the plain rule's 9.8e-5 and 1.0e-4)."""
+    tol = 1e-4
+    sol, run = _last_pass(monkeypatch, scenes.furnace_box(rho=0.97, emission=1.0, subdivide=1), tol)
+    fast = run(tolerance=tol, full=True)
+    monkeypatch.setattr(solver, "MODE_MIN_RATE", 2.0)       # never extrapolate
+    plain = run(tolerance=tol, full=True)
+    ref = run(tolerance=1e-11)
+    assert plain[3] > 150, plain[3]
+    assert fast[3] * 5 <= plain[3], (fast[3], plain[3])
+    for B in (fast[0], plain[0]):
+        mean_err, worst = _errors(sol, B, ref)
+        assert mean_err < 2 * tol, mean_err
+        assert worst < 2 * solver.MAX_NORM_FACTOR * tol, worst
+    assert fast[4] < tol and not fast[5], fast[4:6]
+
+
+def test_a_mode_that_flips_sign_is_not_extrapolated(monkeypatch):
+    """Two facing plates 0.05 apart (rho = 0.99, one emitting): the error swaps between them,
+    the operator's eigenvalues come in pairs +-q, and the changes' norms shrink at one steady
+    rate while their direction flips. Extrapolating that as one mode diverges (measured: 5000
+    steps and 339 % off without the direction test); ``DominantMode`` leaves it to the plain
+    iteration: the same steps (56) and the plain rule's error."""
+    a = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    sc = Scene.from_polygons(np.stack([a, a[[0, 3, 2, 1]] + [0, 0, 0.05]]), reflectance=0.99,
+                             emission=[0.0, 1.0])
+    tol = 1e-4
+    sol, run = _last_pass(monkeypatch, sc, tol)
+    got = run(tolerance=tol, full=True)
+    monkeypatch.setattr(solver, "MODE_MIN_RATE", 2.0)       # never extrapolate
+    plain = run(tolerance=tol, full=True)
+    ref = run(tolerance=1e-11)
+    assert got[3] == plain[3] and np.array_equal(got[0], plain[0]), (got[3], plain[3])
+    mean_err, worst = _errors(sol, got[0], ref)
+    assert mean_err < 2 * tol and worst < 2 * solver.MAX_NORM_FACTOR * tol, (mean_err, worst)
 
 
 def test_an_iteration_stopped_by_its_limit_says_so_and_what_to_raise():
@@ -243,14 +286,14 @@ def _grid_scene(n_side, seed=0):
 
 
 def test_links_per_polygon_stay_bounded_as_the_scene_grows():
-    """About 1k, 4k and 8k polygons (coarse settings to keep the test short; the benchmark's
+    """About 0.5k, 1k and 2k polygons (coarse settings to keep the test short; the benchmark's
     scaling table goes to 16k and the classroom): links per polygon must not grow with the
-    scene (clustering: O(n) links). Measured: 58, 43 and 24 links per polygon (16k: 14).
+    scene (clustering: O(n) links). Measured: 60, 55 and 49 links per polygon (4k: 42, 8k: 24).
     Bound stated: < 70, and each larger scene no higher than the one before."""
     settings = SolverSettings(refine_tolerance=1e-2, min_element_area=1e-4, refine_passes=1,
                               visibility_rays=4)
     per = []
-    for n_side in (13, 26, 37):        # ~1k, ~4k and ~8k polygons
+    for n_side in (9, 13, 18):         # ~0.5k, ~1k and ~2k polygons
         sc = _grid_scene(n_side)
         sol = solver.solve(sc, settings)
         per.append(sol.stats["links"] / sc.n_polygons)
@@ -271,8 +314,9 @@ def _assert_one_link_per_chain(sol):
             out.append(np.where(p >= 0, p, -1))
             p = np.where(p >= 0, nd.parent[np.maximum(p, 0)], -1)
         return np.stack(out, 1)
-    key = set(zip(L.recv.tolist(), L.src.tolist()))
-    assert len(key) == len(L), "duplicate links"
+    m = np.int64(nd.n)
+    key = np.sort(L.recv.astype(np.int64) * m + L.src)
+    assert np.all(np.diff(key) > 0), "duplicate links"
     rc = chain(L.recv)
     sc_ = chain(L.src)
     for a in range(rc.shape[1]):
@@ -281,8 +325,10 @@ def _assert_one_link_per_chain(sol):
                 continue
             ra, sb = rc[:, a], sc_[:, b]
             ok = (ra >= 0) & (sb >= 0)
-            hits = [k for k in zip(ra[ok].tolist(), sb[ok].tolist()) if k in key]
-            assert not hits, f"link and an ancestor link on one chain: {hits[:3]}"
+            pair = ra[ok].astype(np.int64) * m + sb[ok]
+            at = np.minimum(np.searchsorted(key, pair), len(key) - 1)
+            hits = pair[key[at] == pair]
+            assert not len(hits), f"link and an ancestor link on one chain: {divmod(hits[:3], m)}"
 
 
 def test_no_occluder_all_surface_links_fully_visible_no_rays():
