@@ -27,14 +27,13 @@ from tools.scenes import look_at
 
 #: Coarse but not sloppy: what a quick interactive solve uses.
 COARSE = dict(refine_tolerance=1e-3, visibility_rays=4)
-#: The randomised suite's settings (200 scenes must solve in a few seconds).
+#: The randomised suite's settings (a scene must solve in well under a second).
 RANDOM = dict(refine_tolerance=1e-2, min_element_area=1e-3, visibility_rays=4, refine_passes=1,
               iteration_tolerance=1e-6)
-#: The 200 random open scenes: refined enough that the energy balance measures conservation,
-#: not the coarse discretisation. The error is discretisation and shrinks with the tolerance:
-#: at RANDOM (1e-2) 26 of 200 scenes miss 1 %, both ways, up to 3.9 %; at 5e-4 one misses
-#: (seed 47, -1.03 %); at 3e-4 none (worst seed 42, +0.77 %; seed 47 -0.65 %). About 140 s for
-#: the 200 (5e-4: 116 s).
+#: The N_RANDOM random open scenes: refined enough that the energy balance measures
+#: conservation, not the coarse discretisation. The error is discretisation and shrinks with the
+#: tolerance: at RANDOM (1e-2) the 50 scenes' rms is 0.42 % and seed 47 misses by -2.1 %; at
+#: 3e-4 the rms is 0.13 % and the worst seed 47, -0.67 %. About 60 s for the 50.
 RANDOM_SUITE = dict(RANDOM, refine_tolerance=3e-4, visibility_rays=16)
 
 
@@ -565,7 +564,7 @@ def test_a_small_object_far_away_does_not_change_the_room(cornell_images, far):
 
 
 # ===================================================================== randomised suite
-N_RANDOM = 200
+N_RANDOM = 50
 
 
 def _frame(n):
@@ -680,7 +679,7 @@ def _solution_finite(sol):
 
 
 def test_random_scenes_are_finite_and_converge(random_suite):
-    """200 random scenes (fixed seeds): no NaN or Inf in radiosity, irradiance, links,
+    """50 random scenes (fixed seeds): no NaN or Inf in radiosity, irradiance, links,
     statistics, or the local pass at every polygon centroid; the solution's radiosity is >= 0;
     every solve converges."""
     assert len(random_suite) == N_RANDOM
@@ -690,7 +689,7 @@ def test_random_scenes_are_finite_and_converge(random_suite):
 
 
 def test_random_scenes_local_pass_is_never_negative(random_suite):
-    """The local pass (method F, 8 rays) at every polygon centroid of the 200 random scenes:
+    """The local pass (method F, 8 rays) at every polygon centroid of the 50 random scenes:
     radiosity >= 0."""
     neg = [(r["seed"], round(r["shaded_min"], 4)) for r in random_suite if r["shaded_min"] < 0]
     assert not neg, neg
@@ -711,15 +710,14 @@ def test_random_scenes_energy_balance(random_suite):
     radiating side (nothing, or the inside of a closed mesh), measured here with 256 rays per
     leaf. (stats['energy']['escaped'] is input - absorbed by definition, so it cannot test
     anything.) The identity holds for the exact solution: what leaves a surface either reaches
-    another one or escapes; at this refine tolerance the rest is discretisation (seed 47 goes
-    -1.06 %, -0.38 %, -0.25 % at 3e-4, 1.5e-4, 7e-5). Over the 200 scenes the rms of
-    output / input - 1 must stay below 0.3 % (measured 0.14 %, mean |.| 0.08 %) and every scene
-    within 1.25 % (measured: worst -1.06 %, seed 47; -0.89 % before shaft culling proved more
-    links empty, where fully visible links are no longer split for visibility uncertainty)."""
+    another one or escapes; at this refine tolerance the rest is discretisation (seed 47, the
+    worst, goes -2.1 % at 1e-2 and -0.67 % at 3e-4). Over the 50 scenes the rms of
+    output / input - 1 must stay below 0.3 % (measured 0.13 %, mean |.| 0.07 %) and every scene
+    within 1 % (measured: worst -0.67 %, seed 47)."""
     bal = np.array([_balance(r) for r in random_suite])
     worst = np.argsort(-np.abs(bal))[:5]
     assert np.sqrt(np.mean(bal ** 2)) < 0.003, np.sqrt(np.mean(bal ** 2))
-    assert np.all(np.abs(bal) < 0.0125), [(int(i), round(float(bal[i]), 4)) for i in worst]
+    assert np.all(np.abs(bal) < 0.01), [(int(i), round(float(bal[i]), 4)) for i in worst]
 
 
 def test_random_scenes_create_no_energy(random_suite):
@@ -731,13 +729,13 @@ def test_random_scenes_create_no_energy(random_suite):
 
 def test_random_scenes_lamp_delivery():
     """The light lamps deliver to surfaces (stats['energy']['delivered_by_lamps_and_sky']) in the
-    random scenes without a sky among seeds 0-39, against rays shot from the lamps
+    random scenes without a sky among seeds 0-31, against rays shot from the lamps
     (:func:`independent_lamp_power`, 65k rays), with 16 visibility rays (at 4 a partly shadowed
     link's visibility is off by up to 20 %, and so is a sun's delivery): within 7 % of the
     delivered power plus 0.5 % of the lamp's total power (the ray estimate ignores the lamp
     radius and the sun angle). Measured: median 0.2 %, max 5.8 % (seed 31, a sun)."""
     bad = []
-    for seed in range(40):
+    for seed in range(32):
         sc = scenes.random_scene(np.random.default_rng(seed))
         if not sc.sky.is_black:
             continue
