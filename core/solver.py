@@ -5,9 +5,10 @@
 1. **hierarchy** — polygon sides, clusters, the Embree scene, lamp and sky nodes;
 2. **refine** — :class:`core.refinement.Refiner` from the root self-link and the primary sources;
 3. **solve** — Jacobi iteration of ``H = sum F V B_src`` (each receiver's links one segmented
-   sum, :class:`core.transport.RowSums`), push H down (level by level), ``B = E + rho H`` at the leaves, pull area-weighted B
-   up; stops when the bound on the remaining error, relative to the mean radiosity, is below
-   ``iteration_tolerance`` area-weighted and below ``MAX_NORM_FACTOR`` times it at every leaf;
+   sum, :class:`core.transport.RowSums`), push H down (level by level), ``B = E + rho H`` at
+   the leaves, pull area-weighted B up; stops when the bound on the remaining error, relative
+   to the mean radiosity, is below ``iteration_tolerance`` area-weighted and below
+   ``MAX_NORM_FACTOR`` times it at every leaf;
    once the error is one slowly decaying mode, :class:`DominantMode` removes it at once;
 4. repeat 2-3 ``refine_passes`` times (Hanrahan et al. 1991: refine against the current B).
    Each later pass re-examines every link for both reasons to split (form-factor uncertainty,
@@ -704,7 +705,7 @@ def _iterate(h, links, fixed_B, settings, progress, cancel, B0, escape, dark=Non
             slowest = (max(slowest[0], mode.rate[0]), max(slowest[1], mode.rate[1]))
             B[leaves] = np.maximum(cur + factor * delta, E_leaf)
             B = plan.pull(B, inner)
-            prev = B[leaves].copy()
+            prev = B[leaves]                                  # (a copy: fancy indexing)
             last_change = None
             mode.restart()
     if residual >= settings.iteration_tolerance:
