@@ -443,7 +443,9 @@ class Links:
         """``Vg / V`` of links ``idx`` (1 where V is 0): the factor that turns the light a
         link delivers (F V) into its geometric share of the receiver's hemisphere (F Vg)."""
         V = self.V[idx]
-        return np.where(V > 0, self.Vg[idx] / np.where(V > 0, V, 1.0), 1.0)
+        # (a V below the smallest normal float carries nothing, and Vg / V would overflow)
+        ok = V > np.finfo(np.float64).tiny
+        return np.where(ok, self.Vg[idx] / np.where(ok, V, 1.0), 1.0)
 
     def keep(self, mask):
         for n in self.FIELDS:
@@ -497,7 +499,7 @@ class HiddenPairs:
 
 class ReceptionSamples:
     """Where the light of the links received by clusters lands, by their own rays
-    (:meth:`core.refinement.Refiner.reception_samples`): entries (link, side, share), one per
+    (:meth:`core.refinement.Refiner.remeasure`): entries (link, side, share), one per
     link and side its open rays started from, sorted by link. The side's irradiance from the
     link is ``share`` times the cluster's ``F V B_s``. Links without entries hand their light
     out by orientation (:class:`core.clusters.ClusterReception`). Indices int32 and shares

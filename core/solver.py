@@ -15,7 +15,10 @@
    visibility measured by rays but not proven) and the pairs an earlier pass dropped because
    no ray got through. With ``importance="camera"`` the later
    passes weigh every error by the receiver's view importance (:mod:`core.importance`,
-   :func:`_set_view_importance`).
+   :func:`_set_view_importance`);
+5. **settle** (with two passes or more) — the final links' partly hidden visibility weighed
+   again by the solved radiosity, with the same rays (:func:`_remeasure`; one cast of those
+   links' rays), then the iteration goes on from where it stopped.
 
 Convergence: the a-posteriori bound ``|B - B_k| <= q/(1 - q) |B_k - B_{k-1}|`` is reported
 as ``stats['error_bound']``. Where rho times a leaf's form-factor row would reach 1 (quadrature
@@ -169,8 +172,6 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         ref.progress = staged.stage(f"refine {p}")
         if len(cand_r):
             ref.refine(cand_r, cand_s, cand_fv, threshold)
-        if p == passes - 1:
-            reception = _reception_samples(ref, h, links)
         seconds["refine"] += time.perf_counter() - t
         peak["refine"] = peak_resident_mb()
         check_cancel(cancel)
@@ -187,11 +188,35 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         else:
             escape = np.ones(nd.n)
+        reception = None
+        if last:
+            # where clusters' links land, their rays weighted as they were
+            reception = _remeasure(ref, h, links, None)
         B, H, H_down, iterations_p, residual, row_warn, row_correction = _iterate(
-            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark,
-            reception if last else None)
+            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark, reception)
         iterations += iterations_p
         check_cancel(cancel)
+        last_row_warnings = row_warn
+        seconds["solve"] += time.perf_counter() - t
+        peak["solve"] = peak_resident_mb()
+    if passes > 1:
+        # The final links' partly hidden visibility measured once more, by their own rays
+        # weighted by the solved radiosity: each pass weighs its new links' rays by the
+        # radiosity of the pass before (the first, coarse one for the camera's pass), whose
+        # light is spread evenly where the final solution has lit and dark parts. Then the
+        # iteration goes on from where it stopped. (Where clusters' links land stays as the
+        # rays weighted before found it: weighted by the solved radiosity too, it darkened the
+        # classroom's image by 1.5 % of the reference's mean.)
+        t = time.perf_counter()
+        ref.progress = staged.stage("remeasure")
+        _remeasure(ref, h, links, B, land=False)
+        seconds["refine"] += time.perf_counter() - t
+        check_cancel(cancel)
+        t = time.perf_counter()
+        B, H, H_down, iterations_p, residual, row_warn, row_correction = _iterate(
+            h, links, fixed, settings, staged.stage("settle"), cancel, B, escape, dark,
+            reception)
+        iterations += iterations_p
         last_row_warnings = row_warn
         seconds["solve"] += time.perf_counter() - t
         peak["solve"] = peak_resident_mb()
@@ -220,7 +245,8 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
 
 def _global_pass_progress(progress, passes):
     """The global pass's stages on one bar (:class:`core.settings.StagedProgress`): the
-    hierarchy, then per pass its refinement and iteration. The weights are rough shares of the
+    hierarchy, then per pass its refinement and iteration, then the final links' visibility
+    measured again and the iteration settled (:func:`_remeasure`). The weights are rough shares of the
     time (the later passes refine for the camera and hold most links; the last pass measures
     hemisphere coverage too)."""
     weights, labels = [("hierarchy", 0.02)], {"hierarchy": "hierarchy"}
@@ -230,6 +256,11 @@ def _global_pass_progress(progress, passes):
                     (f"iterate {p}", 0.35 if p == passes - 1 else 0.15)]
         labels[f"refine {p}"] = "refine" + of
         labels[f"iterate {p}"] = "iterate" + of
+    # the final links' rays once more (about what the last round of refinement casts), and the
+    # iteration going on from where it stopped
+    if passes > 1:
+        weights += [("remeasure", 0.3), ("settle", 0.05)]
+    labels.update(remeasure="visibility by the solved light", settle="iterate")
     return StagedProgress(progress, weights, labels)
 
 
@@ -243,19 +274,28 @@ def _iteration_progress(it, residual, first, tolerance, max_iterations):
     return min(f, 0.99)
 
 
-def _reception_samples(ref, h, links):
-    """Where the light of the final links received by clusters lands, by their own rays
-    (:meth:`core.refinement.Refiner.reception_samples`), as :class:`ReceptionSamples`; links
-    whose V no rays measured (none to clusters: shafts are culled for element receivers only)
-    keep the orientation's shares."""
+def _remeasure(ref, h, links, B, land=True):
+    """The final links' visibility by their own rays weighted by the radiosity ``B`` (n, C)
+    (:meth:`core.refinement.Refiner.remeasure`), written into ``links``, and where the light of
+    links received by clusters lands, as :class:`ReceptionSamples` (with ``land``); with ``B``
+    None, only the latter (the rays weighted as they were). Links whose V no rays
+    measured (shaft culling proved them visible; none to clusters: shafts are culled for
+    element receivers only) keep it, and clusters' links without entries hand their light out
+    by orientation. Only links some of whose rays were blocked can change V."""
     nd = h.nodes
+    if B is not None:
+        ref.radiance = B.mean(axis=1)
     ks = nd.kind[links.src]
-    todo = np.nonzero((nd.kind[links.recv] == CLUSTER) & ((ks == ELEMENT) | (ks == CLUSTER))
-                      & np.isfinite(ref.link_neff))[0]
+    rays = ((ks == ELEMENT) | (ks == CLUSTER)) & np.isfinite(ref.link_neff)
+    land = rays & (nd.kind[links.recv] == CLUSTER) & land
+    partly = rays & (links.V > 0) & (links.V < 1) & (B is not None)
+    todo = np.nonzero(land | partly)[0]
     if not len(todo):
         return ReceptionSamples()
-    pos, side, share = ref.reception_samples(links.recv[todo], links.src[todo],
-                                             ref.link_stream[todo])
+    V, n_eff, Vg, (pos, side, share) = ref.remeasure(links.recv[todo], links.src[todo],
+                                                     ref.link_stream[todo], land[todo])
+    re = partly[todo]
+    links.V[todo[re]], ref.link_neff[todo[re]], links.Vg[todo[re]] = V[re], n_eff[re], Vg[re]
     return ReceptionSamples(todo[pos], side, share)
 
 

@@ -56,16 +56,19 @@ def test_furnace_without_normalisation(rho, mean, worst):
 
 def _last_pass(monkeypatch, sc, tol, **settings):
     """Solve ``sc`` at iteration tolerance ``tol``; return the solution and ``run(start,
-    tolerance)``, which iterates its last pass again (``_iterate`` with the same arguments) from
-    ``start`` (default: that pass's own start) to ``tolerance`` (default 1e-13: converged) and
-    returns B."""
+    tolerance)``, which iterates its final links again (``_iterate`` with the arguments of the
+    solver's last call) from ``start`` (default: where the last refinement pass's iteration
+    started) to ``tolerance`` (default 1e-13: converged) and returns B."""
     import dataclasses
     calls = []
     real = solver._iterate
     monkeypatch.setattr(solver, "_iterate", lambda *a: calls.append(a) or real(*a))
     sol = solver.solve(sc, SolverSettings(refine_tolerance=2e-3, iteration_tolerance=tol,
                                           **settings))
-    h, links, fixed, settings, _, _, B0, escape, *dark = calls[-1]
+    # with two passes or more the last call settles the final links from the converged B;
+    # iterate them from where the last pass started instead
+    h, links, fixed, settings, _, _, _, escape, *dark = calls[-1]
+    B0 = calls[-2][6] if len(calls) > 1 else calls[-1][6]
 
     def run(start=B0, tolerance=1e-13, full=False):
         s = dataclasses.replace(settings, iteration_tolerance=tolerance, max_iterations=5000)

@@ -338,15 +338,16 @@ def test_transfer_through_a_slatted_screen_is_unbiased_over_seeds(tolerance):
 
 
 def test_a_later_pass_weighs_the_rays_that_decided_each_link(refiners):
-    """From the second pass on, a partly hidden link's V weighs its own first-pass rays by the
-    radiosity where they arrive (``Refiner.reweigh_visibility``), not a fresh set: a pass
-    drops the pairs whose rays were all blocked, so the kept pairs' rays are on average above
-    the kept pairs' true visibility by what the dropped ones lose, and fresh rays for the kept
-    pairs alone lose the dropped pairs' light (roomfront's links and dropped pairs against 256
-    rays each: stored 0.987 of the true transfer with fresh rays, 0.994 with the same). With
-    an even radiosity the weights are all equal, so the same rays give every link the same
-    bits of V, its effective ray count and Vg, whichever round and draw measured it."""
-    sol = solver.solve(slatted_screen(), SolverSettings(refine_tolerance=3e-4, refine_passes=1,
+    """A partly hidden link's V weighs its own rays by the radiosity where they arrive
+    (``Refiner.reweigh_visibility``, ``Refiner.remeasure``), not a fresh set: a pass drops the
+    pairs whose rays were all blocked, so the kept pairs' rays are on average above the kept
+    pairs' true visibility by what the dropped ones lose, and fresh rays for the kept pairs
+    alone lose the dropped pairs' light (roomfront's links and dropped pairs against 256 rays
+    each: stored 0.987 of the true transfer with fresh rays, 0.994 with the same). The final
+    links' V, effective ray count and Vg are the same bits as their rays weighted by the
+    radiosity the solver last weighed them with, whichever round and draw measured them; with
+    an even radiosity the same rays give V = Vg, the stored Vg."""
+    sol = solver.solve(slatted_screen(), SolverSettings(refine_tolerance=3e-4, refine_passes=2,
                                                         threads=1))
     ref = refiners[0]
     lk = sol.links
@@ -355,13 +356,18 @@ def test_a_later_pass_weighs_the_rays_that_decided_each_link(refiners):
                       & np.isfinite(ref.link_neff))[0]
     codes = ref.link_stream[part]
     assert len(part) > 100 and len(np.unique(codes)) > 3          # several rounds and draws
+    assert len(np.unique(codes >> 32)) == 2                       # and both passes
     assert np.any(codes & 0xFF == 1)                              # second draws among them
-    ref.radiance = np.ones(sol.nodes.n)
-    ref.pass_index = 1
+    assert ref.radiance is not None and np.ptp(ref.radiance) > 0
     V, n_eff, Vg = ref.reweigh_visibility(lk.recv[part], lk.src[part], codes)
     np.testing.assert_array_equal(V, lk.V[part])
     np.testing.assert_array_equal(Vg, lk.Vg[part])
     np.testing.assert_array_equal(n_eff, ref.link_neff[part])
+    ref.radiance = np.ones(sol.nodes.n)
+    V, n_eff, Vg = ref.reweigh_visibility(lk.recv[part], lk.src[part], codes)
+    np.testing.assert_array_equal(Vg, lk.Vg[part])
+    np.testing.assert_allclose(V, Vg, rtol=1e-12)
+    assert np.any(V != lk.V[part])                  # the solved light weighed them
 
 
 def test_the_local_pass_gathers_the_light_of_hidden_pairs():
