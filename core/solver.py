@@ -245,10 +245,10 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
 
 def _global_pass_progress(progress, passes):
     """The global pass's stages on one bar (:class:`core.settings.StagedProgress`): the
-    hierarchy, then per pass its refinement and iteration, then the final links' visibility
-    measured again and the iteration settled (:func:`_remeasure`). The weights are rough shares of the
-    time (the later passes refine for the camera and hold most links; the last pass measures
-    hemisphere coverage too)."""
+    hierarchy, then per pass its refinement and iteration, then (two passes or more) the final
+    links' visibility measured again and the iteration settled (:func:`_remeasure`). The
+    weights are rough shares of the time (the later passes refine for the camera and hold most
+    links; the last pass measures hemisphere coverage too)."""
     weights, labels = [("hierarchy", 0.02)], {"hierarchy": "hierarchy"}
     for p in range(passes):
         of = f" (pass {p + 1} of {passes})" if passes > 1 else ""
