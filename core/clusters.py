@@ -198,7 +198,7 @@ class ClusterReception:
     cluster's surface (its form factor is the area average over the contents, facing or not).
 
     * By the link's own rays, where it has them (``samples``,
-      :meth:`core.refinement.Refiner.remeasure`): each side takes the light of the
+      :meth:`core.refinement.Refiner.reception_samples`): each side takes the light of the
       open rays that started on it, so a side gets what reaches it -- its orientation, its
       distance from the source and the cluster's own contents in between all count.
     * Otherwise by orientation: a side of normal ``n`` receives, of that average, the share its

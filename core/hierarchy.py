@@ -499,7 +499,7 @@ class HiddenPairs:
 
 class ReceptionSamples:
     """Where the light of the links received by clusters lands, by their own rays
-    (:meth:`core.refinement.Refiner.remeasure`): entries (link, side, share), one per
+    (:meth:`core.refinement.Refiner.reception_samples`): entries (link, side, share), one per
     link and side its open rays started from, sorted by link. The side's irradiance from the
     link is ``share`` times the cluster's ``F V B_s``. Links without entries hand their light
     out by orientation (:class:`core.clusters.ClusterReception`). Indices int32 and shares

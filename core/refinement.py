@@ -490,7 +490,7 @@ class Refiner:
         of the unoccluded transfer (0 where it carries no light), the source's radiosity
         where it arrives (:attr:`radiance`; 1 without one), whether it was blocked, and
         which pairs have a surface or cluster source (M,). :meth:`_ray_visibility_chunk`
-        reduces them to V; :meth:`remeasure` to where the light lands too."""
+        reduces them to V; :meth:`reception_samples` to where the light lands."""
         h = self.h
         nd = h.nodes
         M = len(recv)
@@ -556,14 +556,8 @@ class Refiner:
         return origin_side, weight, radiance, blocked, surf
 
     def _ray_visibility_chunk(self, recv, src, k, stream):
+        R = k * k
         _, weight, radiance, blocked, surf = self._visibility_rays(recv, src, k, stream)
-        return self._reduce_visibility(weight, radiance, blocked, surf)
-
-    @staticmethod
-    def _reduce_visibility(weight, radiance, blocked, surf):
-        """V, its effective number of rays, the rays' form factor and its standard error, and
-        Vg (each (M,)) from the rays of :meth:`_visibility_rays`."""
-        R = weight.shape[1]
         w_all = weight.sum(axis=1)
         # V weighs each ray by the source's radiosity where it arrives too: what gets through
         # is then the share of the transfer, not of the unoccluded form factor, and a source
@@ -617,75 +611,69 @@ class Refiner:
         V = np.empty(len(recv))
         n_eff = np.empty(len(recv))
         Vg = np.empty(len(recv))
+        done = 0
         for group, stream in self._stream_groups(codes):
+            report(self.progress, "visibility", done / max(len(recv), 1))
+            done += len(group)
             out = self._chunked(lambda r, s: self._ray_visibility(r, s, stream=stream),
                                 recv[group], src[group])
             V[group], n_eff[group], Vg[group] = out[0], out[1], out[4]
         return V, n_eff, Vg
 
-    def remeasure(self, recv, src, codes, land):
-        """The final links' visibility and where their light lands, by the rays that measured
-        them (``codes`` (M,), :attr:`link_stream`), now weighted by :attr:`radiance`, in one
-        cast: V (M,), its effective number of rays (M,), Vg (M,) (as
-        :meth:`reweigh_visibility`), and for the links ``land`` (M,) (links received by
-        clusters) the reception entries (link (K,) positions in ``recv``, side (K,), share (K,)).
+    def reception_samples(self, recv, src, codes):
+        """Where the light of links received by clusters lands on the clusters' sides, by
+        the rays that measured each link's V (``codes`` (M,), :attr:`link_stream`), weighted
+        as V weighs them (:attr:`radiance`).
 
-        Where the light lands: a link's rays start on its receiving cluster's sides, chosen by
-        area; the open ones carry the light that gets through. Handing each open ray's share of
-        that light to the side it started from, over the side's share of the cluster's area,
-        gives every side the transfer that reaches it, in expectation: its orientation towards
-        the source, its distance from it and how much of the cluster's own contents stands in
-        between (a seat under a desk, the inside of a drawer) all count, where the orientation
-        alone (:class:`core.clusters.ClusterReception`) lit every side turned the same way alike.
-        The side's irradiance from the link is ``share`` times the cluster's, ``F V B_s``; per
+        A link's rays start on its receiving cluster's sides, chosen by area; the open ones
+        carry the light that gets through. Handing each open ray's share of that light to the
+        side it started from, over the side's share of the cluster's area, gives every side
+        the transfer that reaches it, in expectation: its orientation towards the source, its
+        distance from it and how much of the cluster's own contents stands in between (a seat
+        under a desk, the inside of a drawer) all count, where the orientation alone
+        (:class:`core.clusters.ClusterReception`) lit every side turned the same way alike.
+
+        Returns (link (K,) positions in ``recv``, side (K,) side indices, share (K,)): the
+        side's irradiance from the link is ``share`` times the cluster's, ``F V B_s``; per
         link ``sum(share * A_side) = A_cluster``. Links whose open rays all weigh nothing have
-        no entries (the orientation hands their light out)."""
+        no samples (the orientation hands their light out)."""
         h = self.h
         nd = h.nodes
         k = self.settings.visibility_grid
         R = k * k
         area = h.sides.area
-        M = len(recv)
-        V = np.empty(M); n_eff = np.empty(M); Vg = np.empty(M)
-        land = np.asarray(land, bool)
-        done = 0
         out_link, out_side, out_share = [], [], []
         for group, stream in self._stream_groups(codes):
 
-            def cast(r, s, lnd, stream=stream):
-                side, weight, radiance, blocked, surf = self._visibility_rays(r, s, k, stream)
-                v, ne, _, _, vg = self._reduce_visibility(weight, radiance, blocked, surf)
+            def landed(r, s, stream=stream):
+                side, weight, radiance, blocked, _ = self._visibility_rays(r, s, k, stream)
                 wv = weight * radiance
                 lit = wv.sum(axis=1) > 0
                 wv = np.where(lit[:, None], wv, weight)
-                wv = np.where(blocked | (side < 0) | ~lnd[:, None], 0.0, wv)
+                wv = np.where(blocked | (side < 0), 0.0, wv)
                 total = wv.sum(axis=1, keepdims=True)
                 frac = np.where(total > 0, wv / np.where(total > 0, total, 1.0), 0.0)
-                return v, ne, vg, side, frac
+                return side, frac
 
             per = max(VISIBILITY_CHUNK // R, 1)
             for a in range(0, len(group), per):
                 check_cancel(self.cancel)
-                report(self.progress, "visibility", done / max(M, 1))
                 g = group[a:a + per]
-                done += len(g)
-                v, ne, vg, side, frac = self._chunked(cast, recv[g], src[g], land[g])
-                V[g], n_eff[g], Vg[g] = v, ne, vg
+                side, frac = self._chunked(landed, recv[g], src[g])
                 link = np.repeat(g, R)
                 side, frac = side.ravel(), frac.ravel()
                 keep = frac > 0
                 out_link.append(link[keep]); out_side.append(side[keep])
                 out_share.append(frac[keep] * nd.area[recv[link[keep]]] / area[side[keep]])
         if not out_link:
-            empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-            return V, n_eff, Vg, empty
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
         link = np.concatenate(out_link)
         side = np.concatenate(out_side)
         share = np.concatenate(out_share)
         # one entry per (link, side): several rays of a link often start on the same side
         key = link * len(area) + side
         uniq, inv = np.unique(key, return_inverse=True)
-        return V, n_eff, Vg, (uniq // len(area), uniq % len(area), np.bincount(inv, weights=share))
+        return uniq // len(area), uniq % len(area), np.bincount(inv, weights=share)
 
     # ------------------------------------------------------------------ the loop
     def splittable(self, nodes):

@@ -17,8 +17,8 @@
    passes weigh every error by the receiver's view importance (:mod:`core.importance`,
    :func:`_set_view_importance`);
 5. **settle** (with two passes or more) — the final links' partly hidden visibility weighed
-   again by the solved radiosity, with the same rays (:func:`_remeasure`; one cast of those
-   links' rays), then the iteration goes on from where it stopped.
+   again by the solved radiosity, with the same rays (:func:`_reweigh_partly_hidden`; one cast
+   of those links' rays), then the iteration goes on from where it stopped.
 
 Convergence: the a-posteriori bound ``|B - B_k| <= q/(1 - q) |B_k - B_{k-1}|`` is reported
 as ``stats['error_bound']``. Where rho times a leaf's form-factor row would reach 1 (quadrature
@@ -160,18 +160,14 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             # From here on a visibility ray weighs by the radiosity where it arrives, and V is
             # the share of the source's light that gets through (Refiner.radiance). The kept
             # links that rays found partly hidden weigh their own rays again that way.
-            ref.radiance = B.mean(axis=1)
-            ks = nd.kind[links.src]
-            again = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (links.V > 0)
-                               & (links.V < 1) & np.isfinite(ref.link_neff))[0]
-            if len(again):
-                links.V[again], ref.link_neff[again], links.Vg[again] = ref.reweigh_visibility(
-                    links.recv[again], links.src[again], ref.link_stream[again])
+            _reweigh_partly_hidden(ref, h, links, B)
         else:
             cand_fv = np.zeros(len(cand_r), bool)
         ref.progress = staged.stage(f"refine {p}")
         if len(cand_r):
             ref.refine(cand_r, cand_s, cand_fv, threshold)
+        if p == passes - 1:
+            reception = _reception_samples(ref, h, links)
         seconds["refine"] += time.perf_counter() - t
         peak["refine"] = peak_resident_mb()
         check_cancel(cancel)
@@ -188,12 +184,9 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
             coverage_rays += int(getattr(caster, "_last_escape_rays", 0))
         else:
             escape = np.ones(nd.n)
-        reception = None
-        if last:
-            # where clusters' links land, their rays weighted as they were
-            reception = _remeasure(ref, h, links, None)
         B, H, H_down, iterations_p, residual, row_warn, row_correction = _iterate(
-            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark, reception)
+            h, links, fixed, settings, iterate_progress, cancel, B, escape, dark,
+            reception if last else None)
         iterations += iterations_p
         check_cancel(cancel)
         last_row_warnings = row_warn
@@ -204,12 +197,13 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
         # weighted by the solved radiosity: each pass weighs its new links' rays by the
         # radiosity of the pass before (the first, coarse one for the camera's pass), whose
         # light is spread evenly where the final solution has lit and dark parts. Then the
-        # iteration goes on from where it stopped. (Where clusters' links land stays as the
-        # rays weighted before found it: weighted by the solved radiosity too, it darkened the
-        # classroom's image by 1.5 % of the reference's mean.)
+        # iteration goes on from where it stopped. (Where clusters' links land,
+        # _reception_samples, stays as the rays weighted before found it: weighted by the
+        # solved radiosity too, it darkened the classroom's image by 1.5 % of the reference's
+        # mean.)
         t = time.perf_counter()
         ref.progress = staged.stage("remeasure")
-        _remeasure(ref, h, links, B, land=False)
+        _reweigh_partly_hidden(ref, h, links, B)
         seconds["refine"] += time.perf_counter() - t
         check_cancel(cancel)
         t = time.perf_counter()
@@ -246,9 +240,10 @@ def solve(scene: Scene, settings: SolverSettings | None = None, *, progress=None
 def _global_pass_progress(progress, passes):
     """The global pass's stages on one bar (:class:`core.settings.StagedProgress`): the
     hierarchy, then per pass its refinement and iteration, then (two passes or more) the final
-    links' visibility measured again and the iteration settled (:func:`_remeasure`). The
-    weights are rough shares of the time (the later passes refine for the camera and hold most
-    links; the last pass measures hemisphere coverage too)."""
+    links' visibility measured again and the iteration settled
+    (:func:`_reweigh_partly_hidden`). The weights are rough shares of the time (the later passes
+    refine for the camera and hold most links; the last pass measures hemisphere coverage
+    too)."""
     weights, labels = [("hierarchy", 0.02)], {"hierarchy": "hierarchy"}
     for p in range(passes):
         of = f" (pass {p + 1} of {passes})" if passes > 1 else ""
@@ -274,29 +269,34 @@ def _iteration_progress(it, residual, first, tolerance, max_iterations):
     return min(f, 0.99)
 
 
-def _remeasure(ref, h, links, B, land=True):
-    """The final links' visibility by their own rays weighted by the radiosity ``B`` (n, C)
-    (:meth:`core.refinement.Refiner.remeasure`), written into ``links``, and where the light of
-    links received by clusters lands, as :class:`ReceptionSamples` (with ``land``); with ``B``
-    None, only the latter (the rays weighted as they were). Links whose V no rays
-    measured (shaft culling proved them visible; none to clusters: shafts are culled for
-    element receivers only) keep it, and clusters' links without entries hand their light out
-    by orientation. Only links some of whose rays were blocked can change V."""
+def _reception_samples(ref, h, links):
+    """Where the light of the final links received by clusters lands, by their own rays
+    (:meth:`core.refinement.Refiner.reception_samples`), as :class:`ReceptionSamples`; links
+    whose V no rays measured (none to clusters: shafts are culled for element receivers only)
+    keep the orientation's shares."""
     nd = h.nodes
-    if B is not None:
-        ref.radiance = B.mean(axis=1)
     ks = nd.kind[links.src]
-    rays = ((ks == ELEMENT) | (ks == CLUSTER)) & np.isfinite(ref.link_neff)
-    land = rays & (nd.kind[links.recv] == CLUSTER) & land
-    partly = rays & (links.V > 0) & (links.V < 1) & (B is not None)
-    todo = np.nonzero(land | partly)[0]
+    todo = np.nonzero((nd.kind[links.recv] == CLUSTER) & ((ks == ELEMENT) | (ks == CLUSTER))
+                      & np.isfinite(ref.link_neff))[0]
     if not len(todo):
         return ReceptionSamples()
-    V, n_eff, Vg, (pos, side, share) = ref.remeasure(links.recv[todo], links.src[todo],
-                                                     ref.link_stream[todo], land[todo])
-    re = partly[todo]
-    links.V[todo[re]], ref.link_neff[todo[re]], links.Vg[todo[re]] = V[re], n_eff[re], Vg[re]
+    pos, side, share = ref.reception_samples(links.recv[todo], links.src[todo],
+                                             ref.link_stream[todo])
     return ReceptionSamples(todo[pos], side, share)
+
+
+def _reweigh_partly_hidden(ref, h, links, B):
+    """Weigh the rays of the links that rays found partly hidden (0 < V < 1) by the radiosity
+    ``B`` (n, C) where they arrive (:meth:`core.refinement.Refiner.reweigh_visibility`: the
+    same rays), writing V, Vg and the effective ray count; from then on ``ref`` weighs new
+    links' rays by it too."""
+    ref.radiance = B.mean(axis=1)
+    ks = h.nodes.kind[links.src]
+    again = np.nonzero(((ks == ELEMENT) | (ks == CLUSTER)) & (links.V > 0) & (links.V < 1)
+                       & np.isfinite(ref.link_neff))[0]
+    if len(again):
+        links.V[again], ref.link_neff[again], links.Vg[again] = ref.reweigh_visibility(
+            links.recv[again], links.src[again], ref.link_stream[again])
 
 
 def leaf_transfer(solution, leaves, links):
